@@ -1,0 +1,29 @@
+# Two entry points: `make train` and `make test`. Both bootstrap .venv from pyproject.toml first
+# (idempotent: a stamp file makes the second run skip pip when pyproject.toml has not changed).
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed-stamp
+export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
+
+.PHONY: venv train test test-all bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+train: venv
+	$(VENV)/bin/python train.py --num_envs 256
+
+# pytest exits 5 when it collected no test; that must fail, not pass.
+test: venv
+	@$(VENV)/bin/python -m pytest -q; rc=$$?; \
+	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
+
+test-all: venv
+	$(VENV)/bin/python -m pytest -q -m "slow or not slow"
+
+clean:
+	rm -rf $(VENV) .jax_cache

@@ -1,0 +1,33 @@
+"""efn-jax: Experience Feedback Networks (Dejavu, CVPR 2026) in JAX.
+
+The core math is importable from here directly; ``act``, ``export_policy`` and ``load_policy`` are
+loaded on first use (they pull in Flax and orbax, which the pure math does not need).
+"""
+from efn_jax import bank, config
+from efn_jax.bank import ExperienceBank
+from efn_jax.config import EFNConfig, get_preset
+from efn_jax.keys import mean_max_key, token_cosine_matrix
+from efn_jax.retrieval import Retrieved, RetrievalConfig, retrieve
+from efn_jax.reward import RewardConfig, RewardTerms, shaped_reward
+from efn_jax.similarity import sinkhorn_plan, sinkhorn_similarity
+
+_LAZY = {
+    "act": ("efn_jax.act", "act"),
+    "export_policy": ("efn_jax.checkpoint", "export_policy"),
+    "load_policy": ("efn_jax.checkpoint", "load_policy"),
+}
+
+__all__ = [
+    "ExperienceBank", "EFNConfig", "RetrievalConfig", "Retrieved", "RewardConfig", "RewardTerms", "bank",
+    "config", "get_preset", "mean_max_key", "retrieve", "shaped_reward", "sinkhorn_plan",
+    "sinkhorn_similarity", "token_cosine_matrix", *_LAZY,
+]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'efn_jax' has no attribute {name!r}")

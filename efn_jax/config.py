@@ -1,0 +1,208 @@
+"""Frozen configuration dataclasses and the named presets ``smoke``, ``default`` and ``paper``.
+
+Every knob of the method lives here (or in the module that owns the equation: ``RewardConfig`` in
+``reward.py``, ``RetrievalConfig`` in ``retrieval.py``). Configs are frozen and hashable, so they can be
+passed as static arguments to ``jax.jit``. ``to_dict``/``from_dict`` give the JSON form written into
+checkpoints and exported policies.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from efn_jax.retrieval import RetrievalConfig
+from efn_jax.reward import RewardConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Shapes:
+    """The latent interface of the frozen base policy (SPEC "The latent interface")."""
+
+    num_tokens: int = 16  # L: visual/scene tokens per frame
+    token_dim: int = 64  # C: channels per token (= key size d_k)
+    action_tokens: int = 4  # T_a: latent action tokens per decision
+    action_dim: int = 16  # D_a: channels per latent action token
+    instruction_dim: int = 384  # D_l: instruction embedding (MiniLM-L6 gives 384)
+
+    @property
+    def token_shape(self) -> tuple[int, int]:
+        return (self.num_tokens, self.token_dim)
+
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        return (self.action_tokens, self.action_dim)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig:
+    """EFN actor and critic sizes (App. B.3)."""
+
+    width: int = 128  # model width (paper: 1024)
+    num_heads: int = 4
+    actor_latents: int = 4  # MAP seeds per view in the actor
+    critic_latents: int = 1  # MAP seeds per view in the critic
+    encoder_layers: int = 2  # pre-norm Transformer layers over the T_a action tokens
+    ffn_multiplier: int = 2  # SwiGLU hidden = ffn_multiplier * width
+    head_hidden: int = 256  # hidden width of the 3-layer MLP heads
+    dropout: float = 0.0  # dropout in the actor's feed-forward block (train mode only)
+    residual_scale: float = 0.5  # |residual| <= residual_scale (tanh-squashed), in latent units
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    mean_init_scale: float = 1e-3  # the mean head starts near zero, so training starts at the base policy
+    dtype: str = "float32"  # compute dtype; params stay float32
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Soft Actor-Critic (App. B.2) and the ablation/baseline switches used by eval."""
+
+    gamma: float = 0.98
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    init_alpha: float = 0.1
+    entropy_kappa: float = 0.25  # target entropy = -kappa * dim(residual)
+    batch_size: int = 256
+    updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
+    replay_capacity: int = 200_000
+    # Running reward normaliser (the authors' beta code: momentum 0.002, gain 8, clip 4).
+    normalize_reward: bool = True
+    norm_momentum: float = 0.002
+    norm_gain: float = 8.0
+    norm_clip: float = 4.0
+    # Ablation / baseline switches.
+    reward_source: str = "dense"  # "dense" (Eq. 13) or "env" (sparse success; w/o dense, ResAct, R2A)
+    use_retrieval: bool = True  # False: ResAct-style inputs (tokens, their difference, previous action)
+    direct_action: bool = False  # True: no base action; the actor's output is the whole latent action
+    deterministic: bool = False  # True: w/o SAC (deterministic actor, no entropy term)
+
+    def __post_init__(self):
+        if self.reward_source not in ("dense", "env"):
+            raise ValueError(f"reward_source must be 'dense' or 'env', got {self.reward_source!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class BankConfig:
+    """Experience bank sizes and the offline bank's construction."""
+
+    capacity: int = 262_144  # rows; rollouts are stored in fixed slots of capacity // max_rollouts rows
+    max_rollouts: int = 4_096
+    vol: int | None = None  # per-task cap counted in rollouts (None: no cap)
+    retention: str = "shortest_success"  # or "fifo", "reservoir"
+    rollouts_per_task: int = 64  # offline bank: base-policy rollouts per task
+    admission: str = "all"  # offline bank admits "success", "success_near" or "all" rollouts
+
+    def __post_init__(self):
+        if self.retention not in ("shortest_success", "fifo", "reservoir"):
+            raise ValueError(f"unknown retention {self.retention!r}; use shortest_success, fifo or reservoir")
+        if self.admission not in ("success", "success_near", "all"):
+            raise ValueError(f"unknown admission {self.admission!r}; use success, success_near or all")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Outer training loop."""
+
+    num_envs: int = 256
+    total_steps: int = 2_000_000  # env decision steps over all envs
+    steps_per_epoch: int = 50  # actor steps per jitted epoch (one lax.scan)
+    seed: int = 0
+    eval_episodes: int = 1_024
+    log_every: int = 1  # epochs
+    checkpoint_every: int = 10  # epochs
+
+
+@dataclasses.dataclass(frozen=True)
+class EFNConfig:
+    name: str = "default"
+    shapes: Shapes = Shapes()
+    network: NetworkConfig = NetworkConfig()
+    retrieval: RetrievalConfig = RetrievalConfig()
+    reward: RewardConfig = RewardConfig()
+    sac: SACConfig = SACConfig()
+    bank: BankConfig = BankConfig()
+    train: TrainConfig = TrainConfig()
+
+    def replace(self, **sections) -> "EFNConfig":
+        """``cfg.replace(sac=dict(batch_size=64))`` updates fields inside a section."""
+        updates = {}
+        for section, value in sections.items():
+            current = getattr(self, section)
+            if isinstance(value, dict):
+                value = dataclasses.replace(current, **value)
+            updates[section] = value
+        return dataclasses.replace(self, **updates)
+
+
+_SECTIONS = {
+    "shapes": Shapes,
+    "network": NetworkConfig,
+    "retrieval": RetrievalConfig,
+    "reward": RewardConfig,
+    "sac": SACConfig,
+    "bank": BankConfig,
+    "train": TrainConfig,
+}
+
+
+def to_dict(config: EFNConfig) -> dict[str, Any]:
+    return dataclasses.asdict(config)
+
+
+def from_dict(data: dict[str, Any]) -> EFNConfig:
+    """Inverse of ``to_dict``; unknown keys raise so that a config from another version is not half-read."""
+    kwargs: dict[str, Any] = {"name": data.get("name", "default")}
+    for key, cls in _SECTIONS.items():
+        section = dict(data.get(key, {}))
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(section) - known
+        if unknown:
+            raise ValueError(f"config section {key!r} has unknown fields {sorted(unknown)}")
+        kwargs[key] = cls(**section)
+    unknown_sections = set(data) - set(_SECTIONS) - {"name"}
+    if unknown_sections:
+        raise ValueError(f"config has unknown sections {sorted(unknown_sections)}")
+    return EFNConfig(**kwargs)
+
+
+def smoke() -> EFNConfig:
+    """Tiny shapes and budgets for CPU tests."""
+    return EFNConfig(
+        name="smoke",
+        network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32),
+        retrieval=RetrievalConfig(k=4, top_n_rollouts=8),
+        sac=SACConfig(batch_size=32, updates_per_step=1, replay_capacity=4_096),
+        bank=BankConfig(capacity=8_192, max_rollouts=128, rollouts_per_task=2),
+        train=TrainConfig(num_envs=8, total_steps=8 * 2 * 5, steps_per_epoch=5, eval_episodes=16,
+                          checkpoint_every=1),
+    )
+
+
+def default() -> EFNConfig:
+    """Small shapes for the shipped MJX suites: 256 envs train fast on one GPU."""
+    return EFNConfig(name="default")
+
+
+def paper() -> EFNConfig:
+    """The paper's shapes (tokens 256x4096, latent action 4x4096, width 1024, 2 encoder layers) and its SAC
+    schedule (batch 32, one update per env step)."""
+    return EFNConfig(
+        name="paper",
+        shapes=Shapes(num_tokens=256, token_dim=4096, action_tokens=4, action_dim=4096, instruction_dim=4096),
+        network=NetworkConfig(width=1024, num_heads=8, encoder_layers=2, head_hidden=1024, dropout=0.1,
+                              dtype="bfloat16"),
+        sac=SACConfig(batch_size=32, updates_per_step=1),
+        bank=BankConfig(capacity=65_536, max_rollouts=256),
+        train=TrainConfig(num_envs=1),
+    )
+
+
+PRESETS = {"smoke": smoke, "default": default, "paper": paper}
+
+
+def get_preset(name: str) -> EFNConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

@@ -1,0 +1,181 @@
+"""Key fusion, token cosine matrix, Sinkhorn similarity and the shaped reward against float64 NumPy
+references and their invariants (paper Eq. 1-2, App. B.2, Eq. 13)."""
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from efn_jax import RewardConfig, mean_max_key, shaped_reward, sinkhorn_plan, sinkhorn_similarity, token_cosine_matrix
+
+
+# ----------------------------------------------------------------------------- float64 references
+def ref_normalize(x, eps=1e-6):
+    return x / (np.linalg.norm(x, axis=-1, keepdims=True) + eps)
+
+
+def ref_mean_max_key(f, eps=1e-6):
+    t = ref_normalize(np.asarray(f, np.float64), eps)
+    m = ref_normalize(t.mean(-2), eps)
+    x = ref_normalize(t.max(-2), eps)
+    return ref_normalize(0.5 * m + 0.5 * x, eps)
+
+
+def ref_logsumexp(a, axis):
+    m = a.max(axis=axis, keepdims=True)
+    return (m + np.log(np.exp(a - m).sum(axis=axis, keepdims=True))).squeeze(axis)
+
+
+def ref_sinkhorn(x, y, eps_ot=0.05, n_iter=50):
+    """Plain float64 log-domain Sinkhorn, written independently of the library."""
+    s = ref_normalize(np.asarray(x, np.float64)) @ ref_normalize(np.asarray(y, np.float64)).T
+    logk = s / eps_ot
+    n1, n2 = s.shape
+    f = np.zeros(n1)
+    g = np.zeros(n2)
+    for _ in range(n_iter):
+        f = -np.log(n1) - ref_logsumexp(logk + g[None, :], 1)
+        g = -np.log(n2) - ref_logsumexp(logk + f[:, None], 0)
+    plan = np.exp(f[:, None] + logk + g[None, :])
+    score = (plan * s).sum()
+    return plan, 0.5 * (np.clip(score, -1, 1) + 1)
+
+
+def ref_reward(s_next, s_cur, s_stay, c=RewardConfig()):
+    p = s_next - s_cur
+    n = max(c.eps - p, 0.0)
+    r = c.w_abs * s_next + c.w_prog * max(p, 0.0) + c.w_mot * (1 - s_stay) - c.w_lazy * s_next * n * s_stay - c.lam_time
+    return float(np.clip(r, -1, 1))
+
+
+@pytest.fixture
+def rng(request):
+    # fresh inputs per test, reproducible from the test's name
+    return np.random.default_rng(zlib.crc32(request.node.name.encode()))
+
+
+# ----------------------------------------------------------------------------- keys
+def test_mean_max_key_matches_float64_reference(rng):
+    f = rng.normal(size=(3, 5, 12, 32)).astype(np.float32)
+    k = mean_max_key(f)
+    assert k.shape == (3, 5, 32) and k.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(k), ref_mean_max_key(f), atol=2e-6)
+
+
+def test_mean_max_key_is_unit_norm_and_token_order_invariant(rng):
+    f = rng.normal(size=(7, 16, 64)).astype(np.float32) * rng.uniform(0.1, 10, size=(7, 16, 1))
+    k = np.asarray(mean_max_key(f))
+    np.testing.assert_allclose(np.linalg.norm(k, axis=-1), 1.0, atol=1e-5)
+    perm = rng.permutation(16)
+    np.testing.assert_allclose(np.asarray(mean_max_key(f[:, perm])), k, atol=1e-6)
+
+
+def test_mean_max_key_under_jit_and_vmap(rng):
+    f = rng.normal(size=(4, 8, 16)).astype(np.float32)
+    np.testing.assert_allclose(jax.jit(jax.vmap(mean_max_key))(f), mean_max_key(f), atol=1e-6)
+
+
+def test_token_cosine_matrix_matches_reference(rng):
+    x = rng.normal(size=(2, 6, 24)).astype(np.float32)
+    y = rng.normal(size=(2, 9, 24)).astype(np.float32)
+    s = token_cosine_matrix(x, y)
+    assert s.shape == (2, 6, 9)
+    ref = np.einsum("bic,bjc->bij", ref_normalize(x.astype(np.float64)), ref_normalize(y.astype(np.float64)))
+    np.testing.assert_allclose(np.asarray(s), ref, atol=1e-6)
+    assert np.all(np.abs(np.asarray(s)) <= 1 + 1e-6)
+
+
+# ----------------------------------------------------------------------------- Sinkhorn similarity
+def test_sinkhorn_matches_float64_reference(rng):
+    x = rng.normal(size=(12, 32)).astype(np.float32)
+    y = (x + 0.7 * rng.normal(size=(12, 32))).astype(np.float32)[rng.permutation(12)]
+    ref_plan, ref_sim = ref_sinkhorn(x, y)
+    np.testing.assert_allclose(np.asarray(sinkhorn_plan(x, y)), ref_plan, atol=1e-5)
+    assert abs(float(sinkhorn_similarity(x, y)) - ref_sim) < 1e-5
+
+
+def test_sinkhorn_plan_has_uniform_marginals(rng):
+    x = rng.normal(size=(5, 16, 32)).astype(np.float32)
+    y = rng.normal(size=(5, 20, 32)).astype(np.float32)
+    p = np.asarray(sinkhorn_plan(x, y, n_iter=200))
+    assert p.shape == (5, 16, 20) and np.all(p >= 0)
+    np.testing.assert_allclose(p.sum(-1), 1 / 16, atol=1e-4)
+    np.testing.assert_allclose(p.sum(-2), 1 / 20, atol=1e-6)
+    np.testing.assert_allclose(p.sum((-2, -1)), 1.0, atol=1e-5)
+
+
+def test_similarity_range_and_ordering(rng):
+    x = rng.normal(size=(8, 16, 32)).astype(np.float32)
+    near = (x + 0.3 * rng.normal(size=x.shape)).astype(np.float32)
+    unrelated = rng.normal(size=x.shape).astype(np.float32)
+    s_self, s_near, s_far = (np.asarray(sinkhorn_similarity(x, y)) for y in (x, near, unrelated))
+    for s in (s_self, s_near, s_far):
+        assert np.all((s >= 0) & (s <= 1))
+    assert np.all(s_self > s_near) and np.all(s_near > s_far)
+    np.testing.assert_allclose(s_self, 1.0, atol=1e-4)
+
+
+def test_similarity_batched_equals_loop_and_jit(rng):
+    x = rng.normal(size=(3, 4, 8, 16)).astype(np.float32)
+    y = rng.normal(size=(3, 4, 8, 16)).astype(np.float32)
+    batched = np.asarray(jax.jit(sinkhorn_similarity)(x, y))
+    loop = np.array([[float(sinkhorn_similarity(x[i, j], y[i, j])) for j in range(4)] for i in range(3)])
+    np.testing.assert_allclose(batched, loop, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jax.vmap(sinkhorn_similarity)(x, y)), loop, atol=1e-6)
+
+
+def test_similarity_agrees_with_ott_jax(rng):
+    ott = pytest.importorskip("ott")
+    from ott.geometry import costs, pointcloud
+    from ott.problems.linear import linear_problem
+    from ott.solvers.linear import sinkhorn
+
+    solver = sinkhorn.Sinkhorn(min_iterations=500, max_iterations=500, threshold=-1.0, inner_iterations=1)
+    for _ in range(3):
+        x = rng.normal(size=(16, 32)).astype(np.float32)
+        y = (x + rng.uniform(0.2, 2.0) * rng.normal(size=(16, 32))).astype(np.float32)
+        geom = pointcloud.PointCloud(jnp.asarray(x), jnp.asarray(y), cost_fn=costs.Cosine(), epsilon=0.05)
+        plan = solver(linear_problem.LinearProblem(geom)).matrix
+        ott_sim = 0.5 * (float(jnp.sum(plan * token_cosine_matrix(x, y))) + 1)
+        assert abs(float(sinkhorn_similarity(x, y)) - ott_sim) < 1e-3
+
+
+def test_sinkhorn_rejects_zero_iterations():
+    with pytest.raises(ValueError, match="n_iter"):
+        sinkhorn_plan(np.ones((2, 3)), np.ones((2, 3)), n_iter=0)
+
+
+# ----------------------------------------------------------------------------- shaped reward (Eq. 13)
+def test_reward_hand_computed_cases():
+    c = RewardConfig()
+    # progress: s_next 0.8, s_cur 0.7, s_stay 0.9 -> 0.1*0.8 + 20*0.1 + 0.3*0.1 - 0 - 0.01 = 2.1 -> clipped 1
+    r, t = shaped_reward(0.8, 0.7, 0.9)
+    assert float(r) == 1.0 and abs(float(t.unclipped) - 2.1) < 1e-5
+    # idle: p = 0 -> n = eps; r = 0.08 + 0 + 0.03 - 20*0.8*0.005*0.9 - 0.01 = 0.028
+    r, t = shaped_reward(0.8, 0.8, 0.9)
+    assert abs(float(r) - 0.028) < 1e-6
+    assert abs(float(t.lazy) + 0.072) < 1e-6 and abs(float(t.progress)) < 1e-9
+    # regress: p = -0.1 -> n = 0.105; lazy = -20*0.5*0.105*0.99 = -1.0395
+    r, t = shaped_reward(0.5, 0.6, 0.99)
+    assert abs(float(t.unclipped) - (0.05 + 0.003 - 1.0395 - 0.01)) < 1e-5
+    assert abs(float(r) - (0.05 + 0.003 - 1.0395 - 0.01)) < 1e-5
+    assert abs(float(t.time) + c.lam_time) < 1e-9
+
+
+def test_reward_matches_reference_on_random_inputs(rng):
+    s = rng.uniform(0, 1, size=(3, 200)).astype(np.float32)
+    s[1] = np.clip(s[0] - rng.normal(0, 0.01, 200), 0, 1)  # include near-idle cases around eps
+    r, terms = shaped_reward(s[0], s[1], s[2])
+    ref = np.array([ref_reward(*map(float, col)) for col in s.T])
+    np.testing.assert_allclose(np.asarray(r), ref, atol=1e-5)
+    summed = sum(np.asarray(getattr(terms, f)) for f in ("absolute", "progress", "motion", "lazy", "time", "residual"))
+    np.testing.assert_allclose(summed, np.asarray(terms.unclipped), atol=1e-6)
+    assert np.all(np.abs(np.asarray(r)) <= 1)
+
+
+def test_reward_residual_penalty(rng):
+    res = rng.normal(size=(5, 4, 16)).astype(np.float32)
+    c = RewardConfig(lam_res=0.01)
+    _, terms = shaped_reward(np.full(5, 0.5), np.full(5, 0.5), np.full(5, 0.5), c, residual=res)
+    np.testing.assert_allclose(np.asarray(terms.residual), -0.01 * (res.astype(np.float64) ** 2).sum((1, 2)), rtol=1e-5)

@@ -1,0 +1,170 @@
+"""Retrieval (Sec. 3.2, 3.4) against a float64 NumPy reference, sampling statistics and invariants."""
+import functools
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+from efn_jax import RetrievalConfig, bank as bank_lib, mean_max_key, retrieve
+
+L, C, TA, DA, DL = 4, 16, 2, 3, 8
+SLOT, ROLLOUTS = 10, 12
+CFG = RetrievalConfig(k=5, temperature=0.05, top_n_rollouts=3, lam=0.8, beta=1.0)
+
+
+@pytest.fixture
+def rng(request):
+    return np.random.default_rng(zlib.crc32(request.node.name.encode()))
+
+
+@pytest.fixture(scope="module")
+def append():
+    return jax.jit(bank_lib.append_rollout)
+
+
+@pytest.fixture(scope="module")
+def retrieve_fn():
+    return jax.jit(retrieve, static_argnames=("config", "deterministic"))
+
+
+def build_bank(rng, append, lengths, instructions, tokens=None):
+    bank = bank_lib.create(SLOT * ROLLOUTS, (L, C), (TA, DA), DL, ROLLOUTS, num_tasks=len(lengths))
+    for i, (n, instr) in enumerate(zip(lengths, instructions)):
+        toks = rng.normal(size=(SLOT, L, C)).astype(np.float32) if tokens is None else tokens[i]
+        acts = rng.normal(size=(SLOT, TA, DA)).astype(np.float32)
+        bank = append(bank, toks, acts, instr, True, i, n)
+    return bank
+
+
+def reference(bank, query, instruction, cfg):
+    """Independent float64 reference of the retrieval distribution: (rows best first, probs)."""
+    b = jax.tree.map(np.asarray, bank)
+    unit = lambda x: x / (np.linalg.norm(x, axis=-1, keepdims=True) + 1e-6)
+    icos = unit(b.rollout_instruction.astype(np.float64)) @ unit(np.asarray(instruction, np.float64))
+    icos[~b.rollout_valid] = -np.inf
+    keep = np.argsort(-icos, kind="stable")[: cfg.top_n_rollouts]
+    keep = keep[np.isfinite(icos[keep])]
+    slot = np.arange(b.keys.shape[0]) // SLOT
+    cand = b.valid & (b.successor >= 0) & np.isin(slot, keep)
+    lbar = b.rollout_length[keep].astype(np.float64).mean()
+    prior = np.exp(-cfg.beta * b.rollout_length.astype(np.float64) / lbar)[slot]
+    score = cfg.lam * (b.keys.astype(np.float64) @ unit(np.asarray(query, np.float64))) + (1 - cfg.lam) * prior
+    score[~cand] = -np.inf
+    top = np.argsort(-score, kind="stable")[: cfg.k]
+    top = top[np.isfinite(score[top])]
+    logits = score[top] / cfg.temperature
+    p = np.exp(logits - logits.max())
+    return top, p / p.sum()
+
+
+def random_setup(rng, append, n_tasks=6):
+    lengths = rng.integers(3, SLOT + 1, size=n_tasks)
+    instructions = rng.normal(size=(n_tasks, DL)).astype(np.float32)
+    return build_bank(rng, append, lengths, instructions), instructions
+
+
+def test_probabilities_match_float64_reference(rng, append, retrieve_fn):
+    bank, instructions = random_setup(rng, append)
+    for trial in range(5):
+        instr = instructions[trial % len(instructions)] + 0.1 * rng.normal(size=DL).astype(np.float32)
+        query = np.asarray(bank.keys[rng.integers(0, bank.capacity)]) + 0.3 * rng.normal(size=C).astype(np.float32)
+        out = retrieve_fn(bank, query, instr, jax.random.key(trial), CFG)
+        rows, probs = reference(bank, query, instr, CFG)
+        assert bool(out.valid)
+        np.testing.assert_array_equal(np.asarray(out.topk_rows)[: len(rows)], rows)
+        np.testing.assert_allclose(np.asarray(out.topk_probs)[: len(rows)], probs, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(out.topk_probs).sum(), 1.0, atol=1e-6)
+        assert int(out.row) in rows.tolist()
+        assert int(out.successor) == int(bank.successor[int(out.row)]) >= 0
+
+
+def test_sampled_frequencies_match_probabilities(rng, append, retrieve_fn):
+    bank, instructions = random_setup(rng, append)
+    instr = instructions[0]
+    query = np.asarray(bank.keys[3])
+    cfg = RetrievalConfig(k=5, temperature=0.5, top_n_rollouts=6, lam=0.8)  # a flat distribution: every row drawn
+    draws = 20_000
+    out = retrieve_fn(bank, np.tile(query, (draws, 1)), np.tile(instr, (draws, 1)), jax.random.key(7), cfg)
+    rows, probs = reference(bank, query, instr, cfg)
+    counts = np.array([(np.asarray(out.row) == r).sum() for r in rows])
+    assert counts.sum() == draws  # nothing outside the shortlist
+    chi2 = stats.chisquare(counts, draws * probs)
+    assert chi2.pvalue > 1e-3, (counts, draws * probs)
+
+
+def test_instruction_filter_excludes_other_instructions(rng, append, retrieve_fn):
+    instructions = np.eye(4, DL, dtype=np.float32) + 0.01 * rng.normal(size=(4, DL)).astype(np.float32)
+    bank = build_bank(rng, append, [SLOT] * 4, instructions)
+    cfg = RetrievalConfig(k=5, top_n_rollouts=1)
+    for task in range(4):
+        # the query matches a row of ANOTHER task exactly, yet only the filtered task may be returned
+        other = (task + 1) % 4
+        out = retrieve_fn(bank, bank.keys[other * SLOT + 2], instructions[task], jax.random.key(task), cfg)
+        assert np.all(np.asarray(out.topk_rows) // SLOT == task)
+    off = retrieve_fn(bank, bank.keys[SLOT + 2], instructions[0], jax.random.key(0),
+                      RetrievalConfig(k=5, use_instruction_filter=False), deterministic=True)
+    assert int(off.row) == SLOT + 2
+
+
+def test_efficiency_prior_favours_shorter_rollouts(rng, append, retrieve_fn):
+    toks = rng.normal(size=(SLOT, L, C)).astype(np.float32)
+    instr = rng.normal(size=(1, DL)).astype(np.float32)
+    bank = build_bank(rng, append, [SLOT, 4], np.repeat(instr, 2, 0), tokens=[toks, toks])
+    query = np.asarray(mean_max_key(toks[1]))
+    out = retrieve_fn(bank, query, instr[0], jax.random.key(0), RetrievalConfig(k=2, top_n_rollouts=2, lam=0.5))
+    long_row, short_row = 1, SLOT + 1  # identical keys, rollouts of length 10 and 4
+    assert int(out.topk_rows[0]) == short_row and int(out.topk_rows[1]) == long_row
+    assert float(out.topk_probs[0]) > float(out.topk_probs[1])
+    flat = retrieve_fn(bank, query, instr[0], jax.random.key(0),
+                       RetrievalConfig(k=2, top_n_rollouts=2, use_efficiency_prior=False))
+    np.testing.assert_allclose(np.asarray(flat.topk_probs), 0.5, atol=1e-6)
+
+
+def test_rows_without_successor_are_never_candidates(rng, append, retrieve_fn):
+    bank, instructions = random_setup(rng, append)
+    last_rows = np.flatnonzero(np.asarray(bank.valid) & (np.asarray(bank.successor) < 0))
+    queries = np.asarray(bank.keys[last_rows])
+    out = retrieve_fn(bank, queries, instructions[np.asarray(bank.rollout_task)[last_rows // SLOT]],
+                      jax.random.key(1), CFG)
+    finite = np.isfinite(np.asarray(out.topk_scores))
+    assert not np.isin(np.asarray(out.topk_rows)[finite], last_rows).any()
+    assert np.all(np.asarray(bank.successor)[np.asarray(out.row)] >= 0)
+
+
+def test_empty_bank_is_invalid_and_finite(retrieve_fn):
+    bank = bank_lib.create(SLOT * ROLLOUTS, (L, C), (TA, DA), DL, ROLLOUTS)
+    out = retrieve_fn(bank, jnp.ones((3, C)), jnp.ones((3, DL)), jax.random.key(0), CFG)
+    assert not np.any(np.asarray(out.valid))
+    for leaf in (out.row, out.successor, out.prob, out.topk_probs):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert np.all(np.asarray(out.row) == 0) and np.all(np.asarray(out.topk_probs) == 0)
+
+
+def test_deterministic_takes_the_best_row_and_batching_matches(rng, append, retrieve_fn):
+    bank, instructions = random_setup(rng, append)
+    queries = np.asarray(bank.keys[rng.integers(0, bank.capacity, size=(2, 3))])
+    instr = instructions[rng.integers(0, len(instructions), size=(2, 3))]
+    batched = retrieve_fn(bank, queries, instr, jax.random.key(0), CFG, deterministic=True)
+    assert batched.row.shape == (2, 3) and batched.topk_rows.shape == (2, 3, CFG.k)
+    np.testing.assert_array_equal(np.asarray(batched.row), np.asarray(batched.topk_rows[..., 0]))
+    for i in range(2):
+        for j in range(3):
+            one = retrieve(bank, queries[i, j], instr[i, j], jax.random.key(0), CFG, deterministic=True)
+            assert int(one.row) == int(batched.row[i, j])
+            np.testing.assert_allclose(np.asarray(one.topk_probs), np.asarray(batched.topk_probs[i, j]), atol=1e-6)
+    vmapped = jax.vmap(functools.partial(retrieve, config=CFG, deterministic=True), in_axes=(None, 0, 0, None))(
+        bank, queries[0], instr[0], jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(vmapped.row), np.asarray(batched.row[0]))
+
+
+def test_bad_shapes_raise_clear_errors(rng, append):
+    bank, _ = random_setup(rng, append)
+    with pytest.raises(ValueError, match="channels"):
+        retrieve(bank, jnp.ones(C + 1), jnp.ones(DL), jax.random.key(0), CFG)
+    with pytest.raises(ValueError, match="instruction"):
+        retrieve(bank, jnp.ones(C), jnp.ones(DL + 2), jax.random.key(0), CFG)
+    with pytest.raises(ValueError, match="batch"):
+        retrieve(bank, jnp.ones((2, C)), jnp.ones((3, DL)), jax.random.key(0), CFG)
