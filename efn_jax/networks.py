@@ -1,0 +1,322 @@
+"""EFN actor and twin critic (paper App. B.3) in Flax linen, plus the tanh-squashed Gaussian (Sec. 3.3).
+
+Shapes (``config.shapes``): tokens ``[..., L, C]``, latent actions ``[..., T_a, D_a]``; any number of leading
+batch dims (including none). Parameters are float32; the compute dtype is ``config.network.dtype``
+(attention softmax, norms and the output heads run in float32).
+
+Actor (App. B.3, "EFN policy network"): two MAP blocks pool the current and retrieved tokens into
+``actor_latents`` vectors each; the current and retrieved latent-action tokens are projected to ``width``;
+the projected current action tokens query the context [pooled current, pooled retrieved, retrieved action
+tokens] (12 tokens for T_a = 4) through a multi-head attention with layer-normed q, k and v; a feed-forward
+block with norm and dropout, an ``encoder_layers``-layer pre-norm Transformer encoder over the T_a tokens, and
+a final LayerNorm + 3-layer MLP per token give the mean and log-std of the pre-tanh Gaussian over the residual.
+Learned position embeddings mark the T_a query tokens and the three context segments (the paper does not say
+how tokens are told apart; without them the cross-attention is blind to which segment a context token is from).
+
+Critic (App. B.3, "actor--critic training"): MAP with one latent per view for the current and retrieved tokens,
+mean-pooled corrected and retrieved action tokens each through a linear projection, the four vectors
+concatenated, a float32 LayerNorm and an MLP to a scalar. ``TwinCritic`` holds two independent copies.
+"""
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from efn_jax.config import EFNConfig
+
+_LOG2 = math.log(2.0)
+
+
+def compute_dtype(config: EFNConfig):
+    """The activation dtype named by ``config.network.dtype`` (parameters stay float32)."""
+    return jnp.dtype(config.network.dtype)
+
+
+def base_action(latent_action, config: EFNConfig):
+    """The action the residual is added to: a^(0), or zeros for the direct-action ablation (``sac.direct_action``).
+
+    Shared by ``act`` and the learner so that both treat the ablation identically.
+    """
+    return jnp.zeros_like(latent_action) if config.sac.direct_action else latent_action
+
+
+def _scaled_lecun(scale: float):
+    """LeCun-normal init multiplied by ``scale`` (the near-zero mean head, so training starts at a^(0))."""
+    base = nn.initializers.lecun_normal()
+    return lambda key, shape, dtype=jnp.float32: scale * base(key, shape, dtype)
+
+
+class MultiHeadAttention(nn.Module):
+    """Scaled dot-product attention: softmax(q k^T / sqrt(d_h)) v over ``num_heads`` heads, projected to ``width``.
+
+    ``q_in [..., Tq, Dq]``, ``k_in``/``v_in [..., Tk, Dk]`` -> ``[..., Tq, width]``. Logits and softmax in float32.
+    """
+
+    width: int
+    num_heads: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, q_in, k_in, v_in):
+        if self.width % self.num_heads:
+            raise ValueError(f"width {self.width} is not divisible by num_heads {self.num_heads}")
+        head_dim = self.width // self.num_heads
+        proj = lambda name: nn.DenseGeneral((self.num_heads, head_dim), dtype=self.dtype, name=name)
+        q, k, v = proj("query")(q_in), proj("key")(k_in), proj("value")(v_in)
+        logits = jnp.einsum("...qhd,...khd->...hqk", q, k, preferred_element_type=jnp.float32)
+        weights = jax.nn.softmax(logits / math.sqrt(head_dim), axis=-1).astype(v.dtype)
+        out = jnp.einsum("...hqk,...khd->...qhd", weights, v)
+        return nn.DenseGeneral(self.width, axis=(-2, -1), dtype=self.dtype, name="out")(out)
+
+
+class SwiGLU(nn.Module):
+    """SwiGLU feed-forward (App. B.3): Dense to 2*hidden, split value/gate, value * SiLU(gate), Dense to ``width``."""
+
+    width: int
+    hidden: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        value, gate = jnp.split(nn.Dense(2 * self.hidden, dtype=self.dtype, name="wi")(x), 2, axis=-1)
+        return nn.Dense(self.width, dtype=self.dtype, name="wo")(value * nn.silu(gate))
+
+
+class MLPBlock(nn.Module):
+    """Position-wise GELU MLP ``width -> hidden -> width`` with dropout (the Transformer feed-forward)."""
+
+    width: int
+    hidden: int
+    dropout: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        h = nn.gelu(nn.Dense(self.hidden, dtype=self.dtype, name="wi")(x))
+        h = nn.Dropout(self.dropout)(h, deterministic=not train)
+        return nn.Dense(self.width, dtype=self.dtype, name="wo")(h)
+
+
+class MAPBlock(nn.Module):
+    """Multihead Attention Pooling (App. B.3): ``num_latents`` learned seeds attend over the tokens.
+
+    ``tokens [..., L, C] -> latents [..., num_latents, width]``, post-norm as in UniVLA's MAP block:
+    X = F W_p; z = RMSNorm(s + Attn(s, X, X)); z = RMSNorm(z + SwiGLU(z)).
+    """
+
+    width: int
+    num_heads: int
+    num_latents: int
+    ffn_hidden: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, tokens):
+        seeds = self.param("seeds", nn.initializers.normal(0.02), (self.num_latents, self.width), jnp.float32)
+        seeds = jnp.broadcast_to(seeds.astype(self.dtype), tokens.shape[:-2] + seeds.shape)
+        x = nn.Dense(self.width, dtype=self.dtype, name="proj")(tokens)
+        z = seeds + MultiHeadAttention(self.width, self.num_heads, self.dtype, name="attn")(seeds, x, x)
+        z = nn.RMSNorm(dtype=self.dtype, name="attn_norm")(z)
+        z = z + SwiGLU(self.width, self.ffn_hidden, self.dtype, name="ffn")(z)
+        return nn.RMSNorm(dtype=self.dtype, name="ffn_norm")(z)
+
+
+class EncoderLayer(nn.Module):
+    """Pre-norm Transformer encoder layer: x += SelfAttn(LN(x)); x += MLP(LN(x))."""
+
+    width: int
+    num_heads: int
+    ffn_hidden: int
+    dropout: float = 0.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train: bool = False):
+        h = nn.LayerNorm(dtype=self.dtype, name="attn_norm")(x)
+        x = x + nn.Dropout(self.dropout)(
+            MultiHeadAttention(self.width, self.num_heads, self.dtype, name="attn")(h, h, h), deterministic=not train)
+        h = nn.LayerNorm(dtype=self.dtype, name="ffn_norm")(x)
+        mlp = MLPBlock(self.width, self.ffn_hidden, self.dropout, self.dtype, name="ffn")
+        return x + nn.Dropout(self.dropout)(mlp(h, train), deterministic=not train)
+
+
+def _position_embedding(module: nn.Module, name: str, n: int, width: int, dtype):
+    return module.param(name, nn.initializers.normal(0.02), (n, width), jnp.float32).astype(dtype)
+
+
+class Actor(nn.Module):
+    """EFN policy network (App. B.3): ``(F_t, a0_t, F_hat, a_hat) -> (mean, log_std)``, each ``[..., T_a, D_a]``.
+
+    ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
+    Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is clipped to [log_std_min, log_std_max].
+    Dropout is active only with ``train=True`` (pass ``rngs={'dropout': key}``).
+    """
+
+    config: EFNConfig
+
+    @nn.compact
+    def __call__(self, cur_tokens, cur_action, ret_tokens, ret_action, train: bool = False):
+        net, shapes = self.config.network, self.config.shapes
+        dt, w, heads = compute_dtype(self.config), net.width, net.num_heads
+        hidden = net.ffn_multiplier * w
+        t_a = cur_action.shape[-2]
+        cur_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_cur")(cur_tokens)
+        ret_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")(ret_tokens)
+        cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)
+        ret_a = nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)
+        segments = _position_embedding(self, "context_segments", 3, w, dt)
+        context = jnp.concatenate(
+            [cur_lat + segments[0], ret_lat + segments[1], ret_a + segments[2]], axis=-2)  # [..., 2M + T_a, w]
+        x = cur_a + _position_embedding(self, "query_pos", t_a, w, dt)
+        x = x + MultiHeadAttention(w, heads, dt, name="cross_attn")(
+            nn.LayerNorm(dtype=dt, name="q_norm")(x),
+            nn.LayerNorm(dtype=dt, name="k_norm")(context),
+            nn.LayerNorm(dtype=dt, name="v_norm")(context))
+        h = MLPBlock(w, hidden, net.dropout, dt, name="cross_ffn")(nn.LayerNorm(dtype=dt, name="ffn_norm")(x), train)
+        x = x + nn.Dropout(net.dropout)(h, deterministic=not train)
+        for i in range(net.encoder_layers):
+            x = EncoderLayer(w, heads, hidden, net.dropout, dt, name=f"encoder_{i}")(x, train)
+        return self._heads(nn.LayerNorm(dtype=dt, name="out_norm")(x), shapes.action_dim, dt)
+
+    def _heads(self, x, action_dim: int, dt):
+        """3-layer MLP per token: two hidden GELU layers, then the mean and log-std output layers (float32)."""
+        net = self.config.network
+        for i in range(2):
+            x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"head_{i}")(x))
+        x = x.astype(jnp.float32)
+        mean = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
+                        name="mean")(x)
+        log_std = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
+                           name="log_std")(x)
+        return mean, jnp.clip(log_std, net.log_std_min, net.log_std_max)
+
+
+class Critic(nn.Module):
+    """One Q-network (App. B.3): ``(F_t, F_hat, a_t = a0 + Delta a, a_hat) -> Q [...]`` float32."""
+
+    config: EFNConfig
+
+    @nn.compact
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action):
+        net = self.config.network
+        dt, w = compute_dtype(self.config), net.width
+        hidden = net.ffn_multiplier * w
+        pool = lambda name, t: MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name=name)(t).mean(-2)
+        feats = [
+            pool("map_cur", cur_tokens),
+            pool("map_ret", ret_tokens),
+            nn.Dense(w, dtype=dt, name="action_proj")(jnp.mean(corrected_action, axis=-2)),
+            nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)),
+        ]
+        x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
+        for i in range(2):
+            x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x))
+        return nn.Dense(1, dtype=jnp.float32, name="q")(x.astype(jnp.float32))[..., 0]
+
+
+class TwinCritic(nn.Module):
+    """Two independent critics (a vmapped parameter axis of size 2): ``-> q [2, ...]``."""
+
+    config: EFNConfig
+
+    @nn.compact
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action):
+        twin = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
+                       in_axes=None, out_axes=0, axis_size=2)
+        return twin(self.config, name="critics")(cur_tokens, ret_tokens, corrected_action, ret_action)
+
+
+# --------------------------------------------------------------------------- tanh-squashed Gaussian (Sec. 3.3)
+
+def _gaussian_log_prob(u, mean, log_std):
+    z = (u - mean) * jnp.exp(-log_std)
+    return -0.5 * jnp.square(z) - log_std - 0.5 * math.log(2.0 * math.pi)
+
+
+def _log_tanh_jacobian(u, scale):
+    """log |d(scale tanh u)/du| = log scale + log(1 - tanh^2 u), computed stably as
+    log(1 - tanh^2 u) = 2 (log 2 - u - softplus(-2u))."""
+    return jnp.log(scale) + 2.0 * (_LOG2 - u - jax.nn.softplus(-2.0 * u))
+
+
+def _squashed_log_prob(u, mean, log_std, scale):
+    """log pi(Delta a) = sum_{T_a, D_a} [log N(u; mean, std) - log|J|] for Delta a = scale * tanh(u)."""
+    per_dim = _gaussian_log_prob(u, mean, log_std) - _log_tanh_jacobian(u, scale)
+    return jnp.sum(per_dim, axis=(-2, -1))
+
+
+def sample_residual(mean, log_std, rng, scale):
+    """Reparameterised sample Delta a = scale * tanh(mean + std * eps) and its log-probability.
+
+    ``mean``/``log_std [..., T_a, D_a]`` -> ``(residual [..., T_a, D_a], log_prob [...])`` float32; ``scale`` a
+    scalar or an array broadcasting against ``mean`` (the residual range).
+    """
+    mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
+    scale = jnp.asarray(scale, jnp.float32)
+    u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, jnp.float32)
+    residual = jnp.clip(scale * jnp.tanh(u), -scale, scale)
+    return residual, _squashed_log_prob(u, mean, log_std, scale)
+
+
+def residual_log_prob(mean, log_std, residual, scale, eps: float = 1e-6):
+    """log pi(residual) under the squashed Gaussian; the residual is clipped to (1 - eps) * scale before atanh."""
+    mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
+    scale = jnp.asarray(scale, jnp.float32)
+    u = jnp.arctanh(jnp.clip(residual.astype(jnp.float32) / scale, -1.0 + eps, 1.0 - eps))
+    return _squashed_log_prob(u, mean, log_std, scale)
+
+
+def deterministic_residual(mean, scale):
+    """The evaluation residual scale * tanh(mean) (the squashed mean), clipped to [-scale, scale]."""
+    scale = jnp.asarray(scale, jnp.float32)
+    return jnp.clip(scale * jnp.tanh(mean.astype(jnp.float32)), -scale, scale)
+
+
+# --------------------------------------------------------------------------- parameters
+
+def dummy_inputs(config: EFNConfig, batch_shape: tuple[int, ...] = ()):
+    """Zero ``(tokens, action)`` arrays of the config's shapes (float32) for init and benchmarks."""
+    s = config.shapes
+    return (jnp.zeros(batch_shape + s.token_shape, jnp.float32), jnp.zeros(batch_shape + s.action_shape, jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_actor(config: EFNConfig, rng) -> dict:
+    """Flax variables of ``Actor(config)`` (float32), for ``Actor(config).apply``."""
+    tokens, action = dummy_inputs(config)
+    return Actor(config).init(rng, tokens, action, tokens, action)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def init_critic(config: EFNConfig, rng) -> dict:
+    """Flax variables of ``TwinCritic(config)`` (float32, a leading axis of 2 on every leaf)."""
+    tokens, action = dummy_inputs(config)
+    return TwinCritic(config).init(rng, tokens, tokens, action, action)
+
+
+def init_params(config: EFNConfig, rng) -> dict:
+    """``{'actor': variables, 'critic': variables}``: Flax variable dicts for ``Actor(config).apply`` and
+    ``TwinCritic(config).apply``. ``abstract_params(config)`` gives the shapes without allocating."""
+    actor_rng, critic_rng = jax.random.split(rng)
+    return {"actor": init_actor(config, actor_rng), "critic": init_critic(config, critic_rng)}
+
+
+def abstract_params(config: EFNConfig) -> dict:
+    """``init_params``'s tree as ``jax.ShapeDtypeStruct`` leaves (``jax.eval_shape``: nothing is allocated)."""
+    return jax.eval_shape(functools.partial(init_params, config), jax.random.key(0))
+
+
+def param_count(tree) -> int:
+    """Number of scalars in a pytree of arrays (or ``jax.ShapeDtypeStruct``)."""
+    return sum(math.prod(x.shape) for x in jax.tree.leaves(tree))
+
+
+def param_bytes(tree, dtype=None) -> int:
+    """Bytes of a pytree of arrays, as stored (``dtype=None``) or if every leaf were cast to ``dtype``."""
+    size = lambda x: jnp.dtype(dtype if dtype is not None else x.dtype).itemsize
+    return sum(math.prod(x.shape) * size(x) for x in jax.tree.leaves(tree))
