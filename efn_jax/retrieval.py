@@ -42,9 +42,18 @@ def _unit(x, eps=1e-6):
     return x / (jnp.linalg.norm(x, axis=-1, keepdims=True) + eps)
 
 
+TIE_BREAK = 1e-4  # far below the cosine gaps between different instructions, far above float32 rounding
+
+
 def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
-    """R_n (Sec. 3.4): a [R] mask of the ``top_n`` stored rollouts with the highest cos(l*, l_tau)."""
+    """R_n (Sec. 3.4): a [R] mask of the ``top_n`` stored rollouts with the highest cos(l*, l_tau).
+
+    Rollouts of one task share one embedding and so tie exactly; ties go to successful, then shorter rollouts
+    (the efficiency the paper prefers) instead of to the lowest slots, so rollouts grown at deployment
+    compete with the offline ones."""
     cos = _unit(bank.rollout_instruction) @ _unit(instruction)
+    shortness = 1.0 - bank.rollout_length.astype(jnp.float32) / bank.slot_len
+    cos = cos + TIE_BREAK * (0.5 * bank.rollout_success.astype(jnp.float32) + 0.5 * shortness)
     cos = jnp.where(bank.rollout_valid, cos, -jnp.inf)
     n = min(top_n, bank.max_rollouts)
     best, slots = jax.lax.top_k(cos, n)

@@ -168,3 +168,16 @@ def test_bad_shapes_raise_clear_errors(rng, append):
         retrieve(bank, jnp.ones(C), jnp.ones(DL + 2), jax.random.key(0), CFG)
     with pytest.raises(ValueError, match="batch"):
         retrieve(bank, jnp.ones((2, C)), jnp.ones((3, DL)), jax.random.key(0), CFG)
+
+
+def test_instruction_ties_prefer_successful_then_shorter_rollouts(rng, append, retrieve_fn):
+    instr = rng.normal(size=DL).astype(np.float32)
+    bank = bank_lib.create(SLOT * ROLLOUTS, (L, C), (TA, DA), DL, ROLLOUTS)
+    spec = [(9, False), (9, True), (4, True), (6, True), (3, False)]  # (length, success) in slots 0..4
+    for n, ok in spec:
+        toks = rng.normal(size=(SLOT, L, C)).astype(np.float32)
+        bank = append(bank, toks, rng.normal(size=(SLOT, TA, DA)).astype(np.float32), instr, ok, 0, n)
+    from efn_jax.retrieval import instruction_filter
+
+    mask = np.asarray(jax.jit(instruction_filter, static_argnums=2)(bank, instr, 2))
+    assert np.flatnonzero(mask).tolist() == [2, 3]  # the two shortest successful rollouts, not slots 0 and 1

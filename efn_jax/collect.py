@@ -1,0 +1,69 @@
+"""Vectorized episode collection: one episode per env, with any controller, recorded for the bank.
+
+Used for the offline bank (the frozen base policy), for evaluation and for live bank growth (EFN, kNN-RAG,
+...). A controller maps ``(env_state, base_latent, memory, rng) -> (executed_latent, memory, info)``; ``memory`` is
+the controller's own carry (e.g. ResAct's previous frame and action).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from efn_jax import bank as bank_lib
+from efn_jax.bank import ExperienceBank
+
+
+class Episodes(NamedTuple):
+    """The first episode of each env. Row t < ``steps`` of ``tokens``/``base_actions`` is decision step t."""
+
+    tokens: jax.Array | None  # [E, T, L, C] frames before each decision (None when not recorded)
+    base_actions: jax.Array | None  # [E, T, T_a, D_a] the base policy's latent action at each frame
+    success: jax.Array  # [E] bool
+    steps: jax.Array  # [E] int32 decisions taken (blank warm-up excluded by the env)
+    finished: jax.Array  # [E] bool: the episode ended within the collected steps
+    task_id: jax.Array  # [E] int32
+    info: Any  # per-step controller info, [T, E, ...] (or None)
+
+
+def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_steps: int, rng,
+                 record: bool = True) -> Episodes:
+    """Runs ``num_steps`` decisions on ``num_envs`` auto-resetting envs (``env.reset`` takes one key, as
+    ``envs.make_batched`` envs do) and keeps each env's first episode."""
+    reset_rng, rng = jax.random.split(rng)
+    env_state = env.reset(reset_rng)
+    task_id = env_state.info["task_id"]
+
+    def step(carry, step_rng):
+        env_state, memory, finished, success, steps = carry
+        base_rng, ctrl_rng = jax.random.split(step_rng)
+        base = jax.vmap(policy.latent_action)(env_state, jax.random.split(base_rng, num_envs))
+        executed, memory, info = controller(env_state, base, memory, ctrl_rng)
+        next_state = env.step(env_state, jax.vmap(policy.decode)(executed))
+        done = next_state.done.astype(bool) & ~finished
+        success = jnp.where(done, next_state.info["last_success"].astype(bool), success)
+        steps = jnp.where(done, next_state.info["last_steps"].astype(jnp.int32), steps)
+        frame = (env_state.obs, base) if record else None
+        return (next_state, memory, finished | done, success, steps), (frame, info)
+
+    init = (env_state, memory, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.int32))
+    (_, _, finished, success, steps), (frames, info) = jax.lax.scan(step, init, jax.random.split(rng, num_steps))
+    steps = jnp.where(finished, steps, num_steps)
+    tokens = base_actions = None
+    if record:
+        tokens, base_actions = (jnp.swapaxes(x, 0, 1) for x in frames)
+    return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info)
+
+
+def base_controller(env_state, base, memory, rng):
+    """The frozen base policy: executes a0_t unchanged."""
+    return base, memory, None
+
+
+def append_episodes(bank: ExperienceBank, episodes: Episodes, policy, admit=None) -> ExperienceBank:
+    """Appends every recorded episode (``admit`` [E] bool selects) to the bank, one rollout each."""
+    instructions = jax.vmap(policy.instruction)(episodes.task_id)
+    t = min(episodes.tokens.shape[1], bank.slot_len)
+    return bank_lib.append_rollouts(bank, episodes.tokens[:, :t], episodes.base_actions[:, :t], instructions,
+                                    episodes.success, episodes.task_id, jnp.minimum(episodes.steps, t), admit=admit)

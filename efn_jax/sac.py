@@ -1,0 +1,198 @@
+"""Soft Actor-Critic for the EFN residual (Sec. 3.3, App. B.2): training state, losses, one gradient step.
+
+Everything here is pure and jittable; the vectorized collection loop that feeds it lives in ``training.py``.
+The context c_t of the paper is the 4-tuple of network inputs ``(F_t, a0_t, F_hat, a_hat)`` (``Context``); the
+ResAct-style baseline fills the retrieved slots with (F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from efn_jax.config import EFNConfig
+from efn_jax.networks import Actor, TwinCritic, deterministic_residual, init_params, sample_residual
+
+
+class Context(NamedTuple):
+    """Network inputs for one step (leading batch dims allowed)."""
+
+    tokens: jax.Array  # F_t [..., L, C]
+    base_action: jax.Array  # a0_t [..., T_a, D_a] (zeros for the direct-action ablation)
+    ret_tokens: jax.Array  # F_hat (or F_t - F_{t-1} for ResAct) [..., L, C]
+    ret_action: jax.Array  # a_hat (or a_{t-1} for ResAct) [..., T_a, D_a]
+
+
+class Transition(NamedTuple):
+    """One replay entry. The retrieved experience is stored as its bank row (``row``/``next_row``), never copied."""
+
+    tokens: jax.Array  # F_t
+    next_tokens: jax.Array  # F_{t+1}
+    base_action: jax.Array  # a0_t
+    next_base_action: jax.Array  # a0_{t+1}
+    residual: jax.Array  # Delta a_t
+    prev_tokens: jax.Array  # F_{t-1} (ResAct inputs)
+    prev_action: jax.Array  # a_{t-1} executed (ResAct inputs)
+    row: jax.Array  # bank row retrieved at t (float in the replay, exact below 2^24)
+    next_row: jax.Array  # bank row retrieved at t+1
+    reward: jax.Array  # the training reward (dense Eq. 13, normalised; or the env's sparse reward)
+    discount: jax.Array  # 0 at a true terminal, else 1
+    mask: jax.Array  # 0 for transitions cut by an episode end that is not a terminal (truncation)
+    success: jax.Array  # the env's sparse success flag, kept even when it is not the reward
+
+
+@struct.dataclass
+class RunningNorm:
+    """Running mean/variance of the scalar reward (exponential, the authors' beta uses momentum 0.002)."""
+
+    mean: jax.Array
+    var: jax.Array
+    initialised: jax.Array
+
+
+@struct.dataclass
+class TrainingState:
+    actor_params: dict
+    critic_params: dict
+    target_critic_params: dict
+    actor_opt_state: optax.OptState
+    critic_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    log_alpha: jax.Array
+    reward_norm: RunningNorm
+    rng: jax.Array
+    env_steps: jax.Array  # int32 env decision steps summed over envs
+    grad_steps: jax.Array  # int32
+
+
+def optimizers(config: EFNConfig):
+    s = config.sac
+    return optax.adam(s.actor_lr), optax.adam(s.critic_lr), optax.adam(s.alpha_lr)
+
+
+def target_entropy(config: EFNConfig) -> float:
+    """H_target = -kappa * dim(Delta a) (App. B.2)."""
+    return -config.sac.entropy_kappa * config.shapes.action_tokens * config.shapes.action_dim
+
+
+def init_training_state(config: EFNConfig, rng) -> TrainingState:
+    params_rng, rng = jax.random.split(rng)
+    params = init_params(config, params_rng)
+    actor_opt, critic_opt, alpha_opt = optimizers(config)
+    log_alpha = jnp.asarray(jnp.log(config.sac.init_alpha), jnp.float32)
+    return TrainingState(
+        actor_params=params["actor"], critic_params=params["critic"], target_critic_params=params["critic"],
+        actor_opt_state=actor_opt.init(params["actor"]), critic_opt_state=critic_opt.init(params["critic"]),
+        alpha_opt_state=alpha_opt.init(log_alpha), log_alpha=log_alpha,
+        reward_norm=RunningNorm(jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), jnp.zeros((), bool)),
+        rng=rng, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
+
+
+# ----------------------------------------------------------------------------- reward normalisation
+def update_reward_norm(norm: RunningNorm, rewards, momentum: float) -> RunningNorm:
+    """EMA of the batch mean and variance; the first batch initialises the statistics."""
+    m, v = jnp.mean(rewards), jnp.var(rewards)
+    mean = jnp.where(norm.initialised, (1 - momentum) * norm.mean + momentum * m, m)
+    var = jnp.where(norm.initialised, (1 - momentum) * norm.var + momentum * v, v)
+    return RunningNorm(mean, var, jnp.ones((), bool))
+
+
+def normalize_reward(norm: RunningNorm, rewards, clip: float):
+    """(r - mean) / std, clipped to +-clip: raw Sinkhorn rewards have a high mean and a tiny variance."""
+    return jnp.clip((rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)
+
+
+# ----------------------------------------------------------------------------- policy
+def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
+    """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t)."""
+    kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
+    return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
+                               train=train, **kwargs)
+
+
+def sample_action(config: EFNConfig, actor_params, ctx: Context, rng, train: bool = False):
+    """(Delta a, log pi). The w/o-SAC ablation uses the squashed mean with log pi = 0."""
+    drop_rng, noise_rng = jax.random.split(rng)
+    mean, log_std = policy_distribution(config, actor_params, ctx, drop_rng, train)
+    scale = config.network.residual_scale
+    if config.sac.deterministic:
+        return deterministic_residual(mean, scale), jnp.zeros(mean.shape[:-2], jnp.float32)
+    return sample_residual(mean, log_std, noise_rng, scale)
+
+
+def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
+    """Q_theta_i(c_t, a0_t + Delta a_t) for both critics: [2, ...]."""
+    return TwinCritic(config).apply(critic_params, ctx.tokens, ctx.ret_tokens, ctx.base_action + residual,
+                                    ctx.ret_action)
+
+
+# ----------------------------------------------------------------------------- losses (Sec. 3.3)
+def critic_target(config: EFNConfig, state: TrainingState, next_ctx: Context, reward, discount, rng):
+    """y_t = r_t + gamma * discount * (min_i Q_target_i(c_{t+1}, a0_{t+1} + Delta a') - alpha log pi(Delta a'))."""
+    next_residual, next_log_prob = sample_action(config, state.actor_params, next_ctx, rng)
+    next_q = jnp.min(q_values(config, state.target_critic_params, next_ctx, next_residual), axis=0)
+    alpha = 0.0 if config.sac.deterministic else jnp.exp(state.log_alpha)
+    soft_value = next_q - alpha * next_log_prob
+    return jax.lax.stop_gradient(reward + config.sac.gamma * discount * soft_value)
+
+
+def critic_loss(critic_params, config: EFNConfig, ctx: Context, residual, target, mask):
+    """L_critic = sum_i E[(Q_i(c_t, a0_t + Delta a_t) - y_t)^2], truncated transitions masked out."""
+    q = q_values(config, critic_params, ctx, residual)
+    per_sample = jnp.sum(jnp.square(q - target[None]), axis=0)
+    loss = jnp.sum(mask * per_sample) / jnp.maximum(jnp.sum(mask), 1.0)
+    return loss, jnp.mean(q)
+
+
+def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng):
+    """L_actor = E[alpha log pi(Delta a | c) - min_i Q_i(c, a0 + Delta a)], Delta a reparameterised."""
+    residual, log_prob = sample_action(config, actor_params, ctx, rng, train=True)
+    min_q = jnp.min(q_values(config, critic_params, ctx, residual), axis=0)
+    alpha = 0.0 if config.sac.deterministic else jnp.exp(log_alpha)
+    return jnp.mean(alpha * log_prob - min_q), log_prob
+
+
+def alpha_loss(log_alpha, log_prob, entropy_target: float):
+    """L_alpha = -log alpha * (log pi + H_target) (App. B.2)."""
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + entropy_target))
+
+
+def polyak(target, online, tau: float):
+    """theta_bar <- (1 - tau) theta_bar + tau theta."""
+    return jax.tree.map(lambda t, o: (1.0 - tau) * t + tau * o, target, online)
+
+
+# ----------------------------------------------------------------------------- one gradient step
+def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Context, batch: Transition):
+    """Critic update, actor update, temperature update and the soft target update (Algorithm B.1)."""
+    actor_opt, critic_opt, alpha_opt = optimizers(config)
+    rng, target_rng, actor_rng = jax.random.split(state.rng, 3)
+    target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng)
+    (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.critic_params, config, ctx, batch.residual, target, batch.mask)
+    c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state, state.critic_params)
+    critic_params = optax.apply_updates(state.critic_params, c_updates)
+
+    (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+        state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
+    a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
+    actor_params = optax.apply_updates(state.actor_params, a_updates)
+
+    if config.sac.deterministic:
+        al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
+    else:
+        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config))
+        al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
+        log_alpha = optax.apply_updates(state.log_alpha, al_update)
+
+    new_state = state.replace(
+        actor_params=actor_params, critic_params=critic_params,
+        target_critic_params=polyak(state.target_critic_params, critic_params, config.sac.tau),
+        actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state,
+        log_alpha=log_alpha, rng=rng, grad_steps=state.grad_steps + 1)
+    metrics = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=jnp.exp(log_alpha),
+                   entropy=-jnp.mean(log_prob), mean_q=mean_q, target_q=jnp.mean(target))
+    return new_state, metrics

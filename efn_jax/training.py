@@ -1,0 +1,247 @@
+"""The vectorized residual-SAC loop (Algorithm B.1) over batched envs, fully on device.
+
+One jitted ``epoch`` is a ``lax.scan`` over actor steps. Each actor step: the frozen base policy's latent
+action a0_t for every env -> the retrieval for the current frame (computed at the end of the previous step)
+-> residual Delta a_t ~ pi(. | c_t) -> env step with decode(a0_t + Delta a_t) -> a0_{t+1} and the retrieval for
+the new frame -> the three Sinkhorn similarities against the retrieved row and its successor -> the shaped
+reward (Eq. 13) -> replay insert -> ``updates_per_step`` SAC gradient steps.
+
+The library does not import ``envs``: ``env`` is any brax-style batched env with auto-reset whose ``obs`` are
+the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
+``policy`` is the frozen base policy (``efn_jax.interface.BasePolicy``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from brax.training import replay_buffers
+from flax import struct
+
+from efn_jax import sac
+from efn_jax.act import act
+from efn_jax.bank import ExperienceBank
+from efn_jax.collect import Episodes, run_episodes
+from efn_jax.config import EFNConfig
+from efn_jax.keys import mean_max_key
+from efn_jax.networks import base_action, deterministic_residual
+from efn_jax.retrieval import Retrieved, retrieve
+from efn_jax.reward import shaped_reward
+from efn_jax.similarity import sinkhorn_similarity
+
+EXPLORATION_NOISE = 0.1  # w/o-SAC ablation: Gaussian noise (x residual_scale) on the deterministic residual
+
+
+@struct.dataclass
+class EnvCarry:
+    env_state: Any  # batched brax State
+    base_action: jax.Array  # a0_t [E, T_a, D_a] for the current frame
+    instruction: jax.Array  # [E, D_l]
+    retrieved: Retrieved  # for the current frame
+    prev_tokens: jax.Array  # F_{t-1} (ResAct inputs)
+    prev_action: jax.Array  # a_{t-1} executed (ResAct inputs)
+
+
+@struct.dataclass
+class Carry:
+    train: sac.TrainingState
+    env: EnvCarry
+    replay: replay_buffers.ReplayBufferState
+
+
+def context(config: EFNConfig, bank: ExperienceBank, tokens, base, rows, prev_tokens, prev_action) -> sac.Context:
+    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN), or with the frame
+    difference and the previous action (ResAct-style, ``use_retrieval=False``)."""
+    base = base_action(base, config)
+    if config.sac.use_retrieval:
+        rows = rows.astype(jnp.int32)
+        return sac.Context(tokens, base, bank.tokens[rows].astype(jnp.float32), bank.actions[rows])
+    return sac.Context(tokens, base, tokens - prev_tokens, prev_action)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """Holds the static pieces (config, env, policy, replay buffer layout). The bank is an argument of every
+    method, never a closure: jitting a method that closed over it would bake its arrays into the program."""
+
+    config: EFNConfig
+    env: Any
+    policy: Any
+    num_envs: int
+
+    @property
+    def replay_buffer(self):
+        s = self.config.shapes
+        zeros = lambda shape: jnp.zeros(shape, jnp.float32)
+        dummy = sac.Transition(
+            tokens=zeros(s.token_shape), next_tokens=zeros(s.token_shape), base_action=zeros(s.action_shape),
+            next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
+            prev_tokens=zeros(s.token_shape), prev_action=zeros(s.action_shape), row=zeros(()),
+            next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
+        return replay_buffers.UniformSamplingQueue(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
+
+    # ------------------------------------------------------------------ env-side pieces
+    def _observe(self, bank, env_state, rng, deterministic: bool):
+        """Base latent action, instruction and retrieval for the frames in ``env_state``."""
+        e = self.num_envs
+        base_rng, ret_rng = jax.random.split(rng)
+        base = jax.vmap(self.policy.latent_action)(env_state, jax.random.split(base_rng, e))
+        instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
+        retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
+                             deterministic=deterministic)
+        return base, instruction, retrieved
+
+    def _env_carry(self, bank, env_state, rng) -> EnvCarry:
+        base, instruction, retrieved = self._observe(bank, env_state, rng, deterministic=False)
+        return EnvCarry(env_state, base, instruction, retrieved, env_state.obs, base)
+
+    def init(self, rng, bank: ExperienceBank) -> Carry:
+        env_rng, state_rng, obs_rng, replay_rng = jax.random.split(rng, 4)
+        env_state = self.env.reset(env_rng)
+        return Carry(sac.init_training_state(self.config, state_rng), self._env_carry(bank, env_state, obs_rng),
+                     self.replay_buffer.init(replay_rng))
+
+    def _rewards(self, bank, ts: sac.TrainingState, ec: EnvCarry, next_state, residual):
+        """Training reward, discount and mask for one actor step, plus the raw terms for logging."""
+        cfg = self.config
+        obs, next_obs = ec.env_state.obs, next_state.obs
+        done = next_state.done.astype(bool)
+        success = done & next_state.info["last_success"].astype(bool)
+        s_next = sinkhorn_similarity(next_obs, bank.tokens[ec.retrieved.successor].astype(jnp.float32))
+        s_cur = sinkhorn_similarity(obs, bank.tokens[ec.retrieved.row].astype(jnp.float32))
+        s_stay = sinkhorn_similarity(next_obs, obs)
+        dense, terms = shaped_reward(s_next, s_cur, s_stay, cfg.reward, residual=residual)
+        keep = ~done & ec.retrieved.valid if cfg.sac.use_retrieval else ~done
+        norm = ts.reward_norm
+        if cfg.sac.reward_source == "env":
+            reward, discount = next_state.reward.astype(jnp.float32), 1.0 - success.astype(jnp.float32)
+            mask = (keep | success).astype(jnp.float32)
+        else:
+            discount = jnp.ones_like(dense)
+            mask = keep.astype(jnp.float32)
+            reward = dense
+            if cfg.sac.normalize_reward:
+                valid = jnp.where(keep, dense, jnp.nan)
+                batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
+                norm = jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, cfg.sac.norm_momentum),
+                                    lambda: norm)
+                reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip)
+        logs = dict(reward_raw=dense, reward_train=reward, s_next=s_next, s_cur=s_cur, s_stay=s_stay,
+                    **{f"r_{k}": v for k, v in terms._asdict().items()})
+        weights = keep.astype(jnp.float32)
+        logs = {k: jnp.sum(v * weights) / jnp.maximum(jnp.sum(weights), 1.0) for k, v in logs.items()}
+        return reward, discount, mask, success, norm, logs
+
+    def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
+        cfg = self.config
+        rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
+        ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
+                      ec.prev_action)
+        residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
+        if cfg.sac.deterministic:
+            scale = cfg.network.residual_scale
+            noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
+            residual = jnp.clip(residual + noise, -scale, scale)
+        executed = ctx.base_action + residual
+        next_state = self.env.step(ec.env_state, jax.vmap(self.policy.decode)(executed))
+        next_base, next_instruction, next_retrieved = self._observe(bank, next_state, obs_rng, deterministic=False)
+        reward, discount, mask, success, norm, logs = self._rewards(bank, ts, ec, next_state, residual)
+        transition = sac.Transition(
+            tokens=ec.env_state.obs, next_tokens=next_state.obs, base_action=ec.base_action,
+            next_base_action=next_base, residual=residual, prev_tokens=ec.prev_tokens, prev_action=ec.prev_action,
+            row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
+            reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32))
+        done = next_state.done.astype(bool)
+        reset = lambda fresh, old: jnp.where(done.reshape(done.shape + (1,) * (fresh.ndim - 1)), fresh, old)
+        next_ec = EnvCarry(next_state, next_base, next_instruction, next_retrieved,
+                           reset(next_state.obs, ec.env_state.obs), reset(next_base, executed))
+        episodes = jnp.sum(done)
+        logs.update(
+            episodes=episodes.astype(jnp.float32), successes=jnp.sum(success).astype(jnp.float32),
+            episode_steps=jnp.sum(jnp.where(done, next_state.info["last_steps"], 0)).astype(jnp.float32),
+            residual_norm=jnp.mean(jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1)))),
+            retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)))
+        ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self.num_envs)
+        return ts, next_ec, transition, logs
+
+    # ------------------------------------------------------------------ learner-side pieces
+    def _batch_contexts(self, bank, batch: sac.Transition):
+        cfg = self.config
+        ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
+                      batch.prev_action)
+        executed = base_action(batch.base_action, cfg) + batch.residual
+        next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
+                           batch.tokens, executed)
+        return ctx, next_ctx
+
+    def _updates(self, bank, ts: sac.TrainingState, replay_state):
+        buffer = self.replay_buffer
+
+        def one(carry, _):
+            ts, rb = carry
+            rb, batch = buffer.sample(rb)
+            ctx, next_ctx = self._batch_contexts(bank, batch)
+            ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch)
+            return (ts, rb), metrics
+
+        (ts, replay_state), metrics = jax.lax.scan(one, (ts, replay_state), None,
+                                                   length=self.config.sac.updates_per_step)
+        return ts, replay_state, jax.tree.map(jnp.mean, metrics)
+
+    def _train_step(self, bank, carry: Carry):
+        ts, ec, transition, logs = self._actor_step(bank, carry.train, carry.env)
+        buffer = self.replay_buffer
+        replay_state = buffer.insert(carry.replay, transition)
+        zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
+        ready = buffer.size(replay_state) >= self.config.sac.batch_size
+        ts, replay_state, sgd_metrics = jax.lax.cond(
+            ready, lambda: self._updates(bank, ts, replay_state), lambda: (ts, replay_state, zero_metrics))
+        logs.update(sgd_metrics, updating=ready.astype(jnp.float32))
+        return Carry(ts, ec, replay_state), logs
+
+    def epoch(self, carry: Carry, bank: ExperienceBank, num_steps: int):
+        """``num_steps`` actor steps (each followed by its gradient steps) in one scan; returns epoch means/sums.
+        Jit with ``static_argnums=2``."""
+        carry, logs = jax.lax.scan(lambda c, _: self._train_step(bank, c), carry, None, length=num_steps)
+        summed = {k: jnp.sum(logs[k]) for k in ("episodes", "successes", "episode_steps")}
+        metrics = jax.tree.map(jnp.mean, logs)
+        metrics.update(summed)
+        metrics["success_rate"] = summed["successes"] / jnp.maximum(summed["episodes"], 1.0)
+        metrics["episode_length"] = summed["episode_steps"] / jnp.maximum(summed["episodes"], 1.0)
+        metrics["env_steps"] = carry.train.env_steps
+        metrics["grad_steps"] = carry.train.grad_steps
+        return carry, metrics
+
+    # ------------------------------------------------------------------ evaluation
+    def controller(self, actor_params, bank: ExperienceBank, use_residual: bool = True):
+        """Frozen evaluation controller: ``efn_jax.act`` (deterministic retrieval, squashed-mean residual, zero
+        residual where no candidate was found), the ResAct-style residual (``use_retrieval=False``; memory =
+        (F_{t-1}, a_{t-1}, started)), or the base policy itself (``use_residual=False``)."""
+        cfg = self.config
+
+        def control(env_state, base, memory, rng):
+            if not use_residual:
+                return base, memory, None
+            instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
+            if cfg.sac.use_retrieval:
+                executed, info = act(actor_params, bank, env_state.obs, base, instruction, rng, cfg)
+                return executed, memory, info
+            prev_tokens, prev_action, started = memory
+            # before the first decision F_{t-1} and a_{t-1} are the first frame and its base action (App. B.4)
+            prev_tokens = jnp.where(started, prev_tokens, env_state.obs)
+            prev_action = jnp.where(started, prev_action, base_action(base, cfg))
+            ctx = context(cfg, bank, env_state.obs, base, None, prev_tokens, prev_action)
+            mean, _ = sac.policy_distribution(cfg, actor_params, ctx)
+            executed = ctx.base_action + deterministic_residual(mean, cfg.network.residual_scale)
+            return executed, (env_state.obs, executed, jnp.ones((), bool)), None
+
+        return control
+
+    def evaluate(self, actor_params, bank: ExperienceBank, rng, num_steps: int, use_residual: bool = True) -> Episodes:
+        """The first episode of every env under the frozen controller (nothing recorded)."""
+        e, shapes = self.num_envs, self.config.shapes
+        memory = (jnp.zeros((e,) + shapes.token_shape), jnp.zeros((e,) + shapes.action_shape), jnp.zeros((), bool))
+        return run_episodes(self.env, self.policy, self.controller(actor_params, bank, use_residual), memory, e,
+                            num_steps, rng, record=False)

@@ -1,0 +1,139 @@
+"""SAC pieces (Sec. 3.3, App. B.2) against float64 NumPy computations of the same formulas."""
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from efn_jax import config as config_lib, sac
+
+CFG = config_lib.smoke()
+B = 6
+
+
+@pytest.fixture
+def rng(request):
+    return np.random.default_rng(zlib.crc32(request.node.name.encode()))
+
+
+@pytest.fixture(scope="module")
+def state():
+    return jax.jit(sac.init_training_state, static_argnums=0)(CFG, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def sample_and_q():
+    """(Delta a, log pi, Q [2, B]) through jit: eager Flax applies compile op by op and are slow on CPU."""
+    def f(actor_params, critic_params, ctx, key, train):
+        res, logp = sac.sample_action(CFG, actor_params, ctx, key, train=train)
+        return res, logp, sac.q_values(CFG, critic_params, ctx, res)
+    return jax.jit(f, static_argnums=4)
+
+
+def random_ctx(rng):
+    s = CFG.shapes
+    f = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(np.float32))
+    return sac.Context(f(B, *s.token_shape), f(B, *s.action_shape), f(B, *s.token_shape), f(B, *s.action_shape))
+
+
+def test_critic_target_matches_soft_bellman_backup(rng, state, sample_and_q):
+    next_ctx = random_ctx(rng)
+    reward = rng.normal(size=B).astype(np.float32)
+    discount = (rng.uniform(size=B) > 0.3).astype(np.float32)
+    key = jax.random.key(3)
+    target_fn = jax.jit(sac.critic_target, static_argnums=0)
+    y = np.asarray(target_fn(CFG, state, next_ctx, reward, discount, key), np.float64)
+    _, logp, q = sample_and_q(state.actor_params, state.target_critic_params, next_ctx, key, False)
+    q = np.asarray(q, np.float64)
+    alpha = np.exp(float(state.log_alpha))
+    ref = reward + CFG.sac.gamma * discount * (q.min(0) - alpha * np.asarray(logp, np.float64))
+    np.testing.assert_allclose(y, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_critic_loss_is_masked_twin_mse(rng, state):
+    ctx = random_ctx(rng)
+    residual = jnp.asarray(rng.uniform(-0.5, 0.5, size=(B, *CFG.shapes.action_shape)).astype(np.float32))
+    target = rng.normal(size=B).astype(np.float32)
+    mask = np.array([1, 0, 1, 1, 0, 1], np.float32)
+    loss, mean_q = sac.critic_loss(state.critic_params, CFG, ctx, residual, target, mask)
+    q = np.asarray(sac.q_values(CFG, state.critic_params, ctx, residual), np.float64)
+    ref = (mask * ((q - target) ** 2).sum(0)).sum() / mask.sum()
+    np.testing.assert_allclose(float(loss), ref, rtol=1e-5)
+    np.testing.assert_allclose(float(mean_q), q.mean(), rtol=1e-5, atol=1e-6)
+
+
+def test_actor_loss_is_alpha_logp_minus_min_q(rng, state, sample_and_q):
+    ctx = random_ctx(rng)
+    key = jax.random.key(5)
+    loss_fn = jax.jit(sac.actor_loss, static_argnums=1)
+    loss, logp = loss_fn(state.actor_params, CFG, state.critic_params, state.log_alpha, ctx, key)
+    _, logp_ref, q = sample_and_q(state.actor_params, state.critic_params, ctx, key, True)
+    q = np.asarray(q, np.float64)
+    alpha = np.exp(float(state.log_alpha))
+    ref = np.mean(alpha * np.asarray(logp_ref, np.float64) - q.min(0))
+    np.testing.assert_allclose(float(loss), ref, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(logp), np.asarray(logp_ref), rtol=1e-6)
+
+
+@pytest.mark.parametrize("entropy_above_target", [True, False])
+def test_alpha_moves_toward_target_entropy(entropy_above_target):
+    h_target = sac.target_entropy(CFG)
+    log_prob = jnp.full(8, -h_target + (-1.0 if entropy_above_target else 1.0))  # entropy = -log_prob
+    log_alpha = jnp.asarray(0.0)
+    opt = optax.adam(CFG.sac.alpha_lr)
+    grad = jax.grad(sac.alpha_loss)(log_alpha, log_prob, h_target)
+    update, _ = opt.update(grad, opt.init(log_alpha), log_alpha)
+    new = float(optax.apply_updates(log_alpha, update))
+    # too much entropy -> lower the temperature; too little -> raise it
+    assert (new < 0.0) if entropy_above_target else (new > 0.0)
+
+
+def test_target_entropy_is_minus_kappa_times_dim():
+    s = CFG.shapes
+    assert sac.target_entropy(CFG) == pytest.approx(-0.25 * s.action_tokens * s.action_dim)
+    paper = config_lib.paper()
+    assert sac.target_entropy(paper) == pytest.approx(-0.25 * 4 * 4096)
+
+
+def test_polyak_update(rng):
+    target = {"a": rng.normal(size=(3, 4)), "b": rng.normal(size=5)}
+    online = {"a": rng.normal(size=(3, 4)), "b": rng.normal(size=5)}
+    out = sac.polyak(target, online, 0.005)
+    for k in target:
+        np.testing.assert_allclose(np.asarray(out[k]), 0.995 * target[k] + 0.005 * online[k], rtol=1e-6)
+
+
+def test_reward_normaliser_tracks_mean_and_variance(rng):
+    norm = sac.RunningNorm(jnp.zeros(()), jnp.ones(()), jnp.zeros((), bool))
+    data = rng.normal(0.7, 0.02, size=(4000, 64)).astype(np.float32)
+    update = jax.jit(sac.update_reward_norm, static_argnums=2)
+    for batch in data:
+        norm = update(norm, batch, 0.01)
+    assert abs(float(norm.mean) - 0.7) < 0.005
+    assert abs(np.sqrt(float(norm.var)) - 0.02) < 0.004
+    z = np.asarray(sac.normalize_reward(norm, jnp.asarray([0.7, 0.72, 10.0]), 4.0))
+    assert abs(z[0]) < 0.3 and 0.6 < z[1] < 1.4 and z[2] == 4.0
+
+
+def test_sgd_step_updates_every_part(rng, state):
+    ctx, next_ctx = random_ctx(rng), random_ctx(rng)
+    batch = sac.Transition(
+        tokens=ctx.tokens, next_tokens=next_ctx.tokens, base_action=ctx.base_action,
+        next_base_action=next_ctx.base_action,
+        residual=jnp.asarray(rng.uniform(-0.4, 0.4, size=(B, *CFG.shapes.action_shape)).astype(np.float32)),
+        prev_tokens=ctx.tokens, prev_action=ctx.base_action, row=jnp.zeros(B), next_row=jnp.zeros(B),
+        reward=jnp.asarray(rng.normal(size=B).astype(np.float32)), discount=jnp.ones(B), mask=jnp.ones(B),
+        success=jnp.zeros(B))
+    new, metrics = jax.jit(sac.sgd_step, static_argnums=0)(CFG, state, ctx, next_ctx, batch)
+    changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+    assert changed(new.actor_params, state.actor_params)
+    assert changed(new.critic_params, state.critic_params)
+    assert float(new.log_alpha) != float(state.log_alpha)
+    np.testing.assert_allclose(
+        np.asarray(jax.tree.leaves(new.target_critic_params)[0]),
+        0.995 * np.asarray(jax.tree.leaves(state.target_critic_params)[0])
+        + 0.005 * np.asarray(jax.tree.leaves(new.critic_params)[0]), rtol=1e-5, atol=1e-7)
+    assert int(new.grad_steps) == 1
+    assert all(np.isfinite(float(v)) for v in metrics.values())

@@ -1,0 +1,171 @@
+"""The vectorized residual-SAC loop and train.py end to end, on the real MJX suite with the smoke preset."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from efn_jax import bank as bank_lib, config as config_lib
+from efn_jax.training import Trainer, context
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import train  # noqa: E402
+CFG = config_lib.smoke()
+SUITE = "spatial"
+E = CFG.train.num_envs
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    # the same builders (and so the same compiled programs, via JAX's persistent cache) as train.py's smoke runs
+    bank, _ = train.offline_bank(CFG, SUITE, None, str(tmp_path_factory.mktemp("bank") / "bank"))
+    env, policy, _, horizon = train.make_env(SUITE, None, E)
+    trainer = Trainer(CFG, env, policy, E)
+    carry = jax.jit(trainer.init)(jax.random.key(1), bank)
+    epoch = jax.jit(trainer.epoch, static_argnums=2)
+    after, metrics = epoch(carry, bank, CFG.train.steps_per_epoch)
+    return dict(trainer=trainer, bank=bank, before=carry, after=after, metrics=metrics, horizon=horizon)
+
+
+def test_offline_bank_holds_the_base_rollouts(setup):
+    bank = setup["bank"]
+    n = CFG.bank.rollouts_per_task * len(envs.list_tasks(SUITE))
+    assert int(bank_lib.num_rollouts(bank)) == n  # admission "all": every finished rollout
+    lengths = np.asarray(bank.rollout_length)[np.asarray(bank.rollout_valid)]
+    assert int(bank_lib.num_rows(bank)) == lengths.sum() and np.all(lengths <= setup["horizon"])
+    succ = np.asarray(bank.successor)
+    rows = np.flatnonzero(succ >= 0)
+    np.testing.assert_array_equal(np.asarray(bank.step_idx)[succ[rows]], np.asarray(bank.step_idx)[rows] + 1)
+
+
+def test_epoch_runs_and_changes_parameters(setup):
+    before, after, m = setup["before"], setup["after"], setup["metrics"]
+    assert int(after.train.env_steps) == CFG.train.steps_per_epoch * E
+    # updates start once one batch (32) is stored: 8 envs store 40 transitions by the 5th step
+    assert int(after.train.grad_steps) == 2 * CFG.sac.updates_per_step
+    leaves = lambda t: jax.tree.leaves(t)
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves(before.train.actor_params),
+                                                        leaves(after.train.actor_params)))
+    assert any(not np.array_equal(a, b) for a, b in zip(leaves(before.train.critic_params),
+                                                        leaves(after.train.critic_params)))
+    for k, v in m.items():
+        assert np.isfinite(float(v)), k
+    assert 0.0 <= float(m["s_next"]) <= 1.0 and 0.0 <= float(m["retrieval_valid"]) <= 1.0
+
+
+def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
+    trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
+    size = int(trainer.replay_buffer.size(after.replay))
+    assert size == CFG.train.steps_per_epoch * E
+    _, batch = trainer.replay_buffer.sample(after.replay)
+    rows = np.asarray(batch.row)
+    np.testing.assert_array_equal(rows, np.round(rows))  # exact integers in the float replay
+    assert np.all((rows >= 0) & (rows < bank.capacity))
+    ctx = context(CFG, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens, batch.prev_action)
+    np.testing.assert_array_equal(np.asarray(ctx.ret_tokens), np.asarray(bank.tokens)[rows.astype(int)])
+    np.testing.assert_array_equal(np.asarray(ctx.ret_action), np.asarray(bank.actions)[rows.astype(int)])
+
+
+def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
+    from efn_jax import checkpoint
+
+    trainer, bank = setup["trainer"], setup["bank"]
+    epoch = jax.jit(trainer.epoch, static_argnums=2)
+    steps = CFG.train.steps_per_epoch
+    straight, straight_metrics = epoch(setup["after"], bank, steps)
+    checkpoint.save_checkpoint(str(tmp_path / "ckpt"), 1, setup["after"])
+    template = jax.jit(trainer.init)(jax.random.key(99), bank)  # a different state of the same structure
+    restored = checkpoint.restore_checkpoint(str(tmp_path / "ckpt"), template)
+    resumed, resumed_metrics = epoch(restored, bank, steps)
+    for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
+        if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in straight_metrics:
+        np.testing.assert_array_equal(np.asarray(straight_metrics[k]), np.asarray(resumed_metrics[k]))
+
+
+# ----------------------------------------------------------------------------- train.py as a user runs it
+def train_cmd(run_dir, bank_dir, *args):
+    return [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", "--suite", SUITE, "--run_dir",
+            str(run_dir), "--bank_dir", str(bank_dir), *args]
+
+
+def read_metrics(run_dir):
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+@pytest.fixture(scope="module")
+def interrupted_then_resumed(tmp_path_factory):
+    """train.py stopped by Ctrl-C after its first epoch, then resumed to one epoch more, as a user would."""
+    base = tmp_path_factory.mktemp("cli")
+    run_dir, bank_dir = base / "run", base / "bank"
+    per_epoch = CFG.train.steps_per_epoch * E
+    proc = subprocess.Popen(train_cmd(run_dir, bank_dir, "--total_steps", str(10_000 * per_epoch),
+                                      "--checkpoint_every", "10000"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = run_dir / "metrics.jsonl"
+    deadline = time.time() + 900
+    while time.time() < deadline and proc.poll() is None and not (metrics.exists() and metrics.read_text()):
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, interrupt_err = proc.communicate(timeout=600)
+    stopped_at = len(read_metrics(run_dir))
+    from efn_jax import checkpoint
+
+    latest = checkpoint.latest_step(str(run_dir / "checkpoints"))
+    resumed = subprocess.run(train_cmd(run_dir, bank_dir, "--total_steps", str((stopped_at + 1) * per_epoch),
+                                       "--checkpoint_every", "10000", "--resume"),
+                             cwd=ROOT, capture_output=True, text=True, timeout=900)
+    return dict(run_dir=run_dir, code=proc.returncode, err=interrupt_err, stopped_at=stopped_at, latest=latest,
+                resumed=resumed)
+
+
+def test_sigint_saves_a_loadable_checkpoint(interrupted_then_resumed):
+    r = interrupted_then_resumed
+    assert r["code"] == 130, r["err"][-2000:]
+    assert "checkpoint" in r["err"] and r["latest"] == r["stopped_at"] >= 1
+
+
+def test_train_py_resumes_then_writes_metrics_eval_and_export(interrupted_then_resumed):
+    r = interrupted_then_resumed
+    assert r["resumed"].returncode == 0, r["resumed"].stderr[-3000:]
+    assert f"resumed from epoch {r['stopped_at']}" in r["resumed"].stdout
+    run = r["run_dir"]
+    assert [m["epoch"] for m in read_metrics(run)] == list(range(1, r["stopped_at"] + 2))
+    assert (run / "config.json").exists() and (run / "tb").is_dir() and any((run / "tb").iterdir())
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["efn"]["episodes"] == ev["base"]["episodes"] == CFG.train.eval_episodes
+    from efn_jax import load_policy
+
+    policy = load_policy(str(run / "policy"))
+    s = policy.config.shapes
+    out, info = policy.act(jnp.zeros(s.token_shape), jnp.zeros(s.action_shape), jnp.ones(s.instruction_dim),
+                           jax.random.key(0))
+    assert out.shape == s.action_shape and np.all(np.isfinite(np.asarray(out)))
+    assert "device:" in r["resumed"].stdout and "exported policy" in r["resumed"].stdout
+
+
+def run_train(*args, timeout=300):
+    cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_bad_flags_give_one_line_errors(tmp_path):
+    out = run_train("--run_dir", "/proc/forbidden")
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "not writable" in out.stderr
+    out = run_train("--suite", "nonexistent", "--run_dir", str(tmp_path / "x"))
+    assert out.returncode == 2 and "unknown suite" in out.stderr and "Traceback" not in out.stderr
+    out = run_train("--run_dir", str(tmp_path / "y"), "--resume")
+    assert out.returncode == 2 and "nothing to resume" in out.stderr
+    out = run_train("--preset", "huge", "--run_dir", str(tmp_path / "z"))
+    assert out.returncode == 2 and "unknown preset" in out.stderr

@@ -1,0 +1,372 @@
+"""Train EFN with vectorized residual SAC on the MJX suites.
+
+    python train.py --num_envs 256                       # default suite and preset
+    python train.py --preset smoke --suite long          # tiny CPU run
+    python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
+
+Writes under the run directory: config.json, metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, full
+training state for exact resume), eval.json (EFN vs the frozen base policy) and policy/ (the exported policy
+that eval.py loads).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import signal
+import sys
+import time
+
+LOSS_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mean_q", "entropy", "reward_train")
+
+
+class UsageError(Exception):
+    """A problem with the user's input, reported as one line without a traceback."""
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
+    p.add_argument("--suite", default="spatial", help="spatial | object | goal | long")
+    p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
+    p.add_argument("--preset", default="default", help="smoke | default | paper")
+    p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
+    p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--run_dir", default=None, help="default: runs/<suite>-<preset>-s<seed>")
+    p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if it matches)")
+    p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
+    p.add_argument("--log_every", type=int, default=None, help="epochs between log lines")
+    p.add_argument("--checkpoint_every", type=int, default=None, help="epochs between checkpoints")
+    p.add_argument("--eval_episodes", type=int, default=None, help="final evaluation episodes (EFN and base)")
+    p.add_argument("--max_minutes", type=float, default=None,
+                   help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
+    g = p.add_argument_group("ablations and baselines")
+    g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual: no retrieval")
+    g.add_argument("--reward", choices=("dense", "env"), default=None, help="env = sparse success (w/o dense)")
+    g.add_argument("--no_instruction_filter", action="store_true")
+    g.add_argument("--no_efficiency_prior", action="store_true")
+    g.add_argument("--no_anti_idle", action="store_true", help="w_lazy = w_mot = 0")
+    g.add_argument("--direct_action", action="store_true", help="no base action: the actor outputs the action")
+    g.add_argument("--no_sac", action="store_true", help="deterministic actor without entropy (w/o SAC)")
+    g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
+                   help="which base rollouts the offline bank keeps")
+    args = p.parse_args(argv)
+    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "eval_episodes"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            p.error(f"--{name} must be positive, got {value}")
+    return args
+
+
+def build_config(args):
+    from efn_jax import config as config_lib
+
+    try:
+        cfg = config_lib.get_preset(args.preset)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    train = {k: getattr(args, k) for k in ("num_envs", "total_steps", "steps_per_epoch", "log_every",
+                                           "checkpoint_every", "eval_episodes") if getattr(args, k) is not None}
+    train["seed"] = args.seed
+    sac = {}
+    if args.no_retrieval:
+        sac.update(use_retrieval=False, reward_source="env")
+    if args.reward:
+        sac["reward_source"] = args.reward
+    if args.direct_action:
+        sac["direct_action"] = True
+    if args.no_sac:
+        sac["deterministic"] = True
+    retrieval = {}
+    if args.no_instruction_filter:
+        retrieval["use_instruction_filter"] = False
+    if args.no_efficiency_prior:
+        retrieval["use_efficiency_prior"] = False
+    reward = dict(w_lazy=0.0, w_mot=0.0) if args.no_anti_idle else {}
+    bank = {"admission": args.admission} if args.admission else {}
+    return cfg.replace(train=train, sac=sac, retrieval=retrieval, reward=reward, bank=bank)
+
+
+def check_writable(path: str) -> None:
+    try:
+        os.makedirs(path, exist_ok=True)
+        probe = os.path.join(path, ".write-test")
+        with open(probe, "w") as f:
+            f.write("ok")
+        os.remove(probe)
+    except OSError as e:
+        raise UsageError(f"run directory {path!r} is not writable: {e.strerror}") from None
+
+
+# ----------------------------------------------------------------------------- envs + efn_jax glue
+def make_env(suite: str, tasks: str | None, num_envs: int):
+    """(batched auto-resetting env, its frozen base policy, number of task ids, longest horizon)."""
+    import envs
+
+    name = suite if not tasks else f"{suite}/{tasks}"
+    try:
+        env = envs.make_batched(name, num_envs)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    names = envs.list_tasks(suite) if not tasks else [name]
+    horizon = max(t.horizon for t in envs.tasks.TASKS if envs.tasks.full_name(t) in names)
+    return env, env.base_policy, len(envs.tasks.TASKS), horizon
+
+
+def bank_fingerprint(cfg, suite: str, tasks: str | None) -> str:
+    import hashlib
+
+    key = json.dumps(dict(suite=suite, tasks=tasks, shapes=dataclasses.asdict(cfg.shapes),
+                          rollouts=cfg.bank.rollouts_per_task, admission=cfg.bank.admission, seed=cfg.train.seed),
+                     sort_keys=True)
+    return hashlib.sha1(key.encode()).hexdigest()[:10]
+
+
+def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None):
+    """The offline bank of base-policy rollouts (App. C.1): loaded from ``bank_dir`` when it matches the config,
+    else built once by rolling out the frozen base policy on every task of the suite and saved there."""
+    import jax
+    import jax.numpy as jnp
+
+    from efn_jax import bank as bank_lib
+    from efn_jax.collect import append_episodes, base_controller, run_episodes
+
+    explicit = bank_dir is not None
+    bank_dir = bank_dir or os.path.join("runs", "banks", f"{suite}-{bank_fingerprint(cfg, suite, tasks)}")
+    s = cfg.shapes
+    if os.path.exists(os.path.join(bank_dir, "meta.json")):
+        try:
+            bank = bank_lib.load(bank_dir)
+        except bank_lib.BankFormatError as e:
+            raise UsageError(f"bank at {bank_dir!r} cannot be used: {e}") from None
+        if (bank.token_shape, bank.action_shape, bank.instruction_dim) != (s.token_shape, s.action_shape,
+                                                                             s.instruction_dim):
+            raise UsageError(f"bank at {bank_dir!r} was built for tokens {bank.token_shape}, actions "
+                             f"{bank.action_shape}, instructions {bank.instruction_dim}; this config needs "
+                             f"{s.token_shape}, {s.action_shape}, {s.instruction_dim}")
+        print(f"bank: reusing {bank_dir} ({int(bank_lib.num_rollouts(bank))} rollouts, "
+              f"{int(bank_lib.num_rows(bank))} steps)")
+        return bank, bank_dir
+    if explicit and os.path.exists(bank_dir) and os.listdir(bank_dir):
+        raise UsageError(f"--bank_dir {bank_dir!r} exists but holds no bank (no meta.json)")
+    import envs
+
+    num_tasks = len(envs.list_tasks(suite)) if not tasks else 1
+    episodes_n = cfg.bank.rollouts_per_task * num_tasks
+    env, policy, num_task_ids, horizon = make_env(suite, tasks, episodes_n)
+    t0 = time.time()
+    episodes = jax.jit(lambda rng: run_episodes(env, policy, base_controller, (), episodes_n, horizon, rng))(
+        jax.random.key(cfg.train.seed + 10_000))
+    admit = episodes.finished
+    if cfg.bank.admission == "success":
+        admit = admit & episodes.success
+    elif cfg.bank.admission == "success_near":
+        admit = admit & (episodes.success | (episodes.steps >= 0))  # TODO near-success from env progress
+    max_rollouts = max(cfg.bank.max_rollouts, episodes_n)
+    bank = bank_lib.create(max_rollouts * horizon, s.token_shape, s.action_shape, s.instruction_dim, max_rollouts,
+                           num_tasks=num_task_ids, retention=cfg.bank.retention, seed=cfg.train.seed)
+    bank = jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, admit)
+    bank_lib.save(bank, bank_dir)
+    rate = float(jnp.mean(episodes.success))
+    print(f"bank: built {bank_dir} from {episodes_n} base rollouts (base success {100 * rate:.1f}%, "
+          f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
+    return bank, bank_dir
+
+
+class Interrupted:
+    """Ctrl-C sets a flag; the run saves a checkpoint at the end of the current epoch and exits cleanly."""
+
+    def __init__(self):
+        self.flag = False
+
+    def __enter__(self):
+        self._old = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.flag:  # a second Ctrl-C stops at once
+            raise KeyboardInterrupt
+        self.flag = True
+        print("\ninterrupt: saving a checkpoint after this epoch (Ctrl-C again to abort)", file=sys.stderr)
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._old)
+
+
+def host_metrics(metrics) -> dict:
+    return {k: float(v) for k, v in metrics.items()}
+
+
+def first_nonfinite(metrics: dict) -> str | None:
+    for name in LOSS_METRICS:
+        if name in metrics and not math.isfinite(metrics[name]):
+            return name
+    return None
+
+
+def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, seed: int) -> dict:
+    """EFN (frozen, deterministic) and the frozen base policy on the same reset keys, one episode per env."""
+    import jax
+
+    from efn_jax.metrics import gap_outside_intervals, summarize
+    from efn_jax.training import Trainer
+
+    env, policy, _, horizon = make_env(suite, tasks, episodes)
+    trainer = Trainer(cfg, env, policy, episodes)
+    rng = jax.random.key(seed + 20_000)
+    results = {}
+    for name, use_residual in (("efn", True), ("base", False)):
+        run = jax.jit(lambda p, b, r, u=use_residual: trainer.evaluate(p, b, r, horizon, use_residual=u))
+        eps = run(params, bank, rng)
+        results[name] = summarize(eps.success, eps.steps, eps.finished)
+    results["efn_beats_base"] = gap_outside_intervals(results["efn"], results["base"])
+    return results
+
+
+def train_run(cfg, args, run_dir: str) -> int:
+    import jax
+    import numpy as np
+    from tensorboardX import SummaryWriter
+    from tqdm import tqdm
+
+    from efn_jax import checkpoint
+    from efn_jax.training import Trainer
+
+    bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir)
+    env, policy, _, _ = make_env(args.suite, args.tasks, cfg.train.num_envs)
+    trainer = Trainer(cfg, env, policy, cfg.train.num_envs)
+    t = cfg.train
+    steps_per_epoch = t.steps_per_epoch
+    epochs = max(1, math.ceil(t.total_steps / (t.num_envs * steps_per_epoch)))
+    ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
+    carry = jax.jit(trainer.init)(jax.random.key(t.seed), bank)
+    start_epoch = 0
+    if args.resume:
+        step = checkpoint.latest_step(ckpt_dir)
+        if step is None:
+            raise UsageError(f"--resume: no checkpoint under {ckpt_dir!r}")
+        carry = checkpoint.restore_checkpoint(ckpt_dir, carry, step)
+        start_epoch = step
+        print(f"resumed from epoch {step} ({int(carry.train.env_steps)} env steps)")
+    epoch_fn = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0)
+    save = lambda epoch, c: checkpoint.save_checkpoint(ckpt_dir, epoch, c)
+    log_path = os.path.join(run_dir, "metrics.jsonl")
+    writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    status = 0
+    bar = tqdm(total=epochs * t.num_envs * steps_per_epoch, initial=start_epoch * t.num_envs * steps_per_epoch,
+               unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
+    started = time.time()
+    with Interrupted() as interrupted, open(log_path, "a") as log:
+        epoch = start_epoch
+        while epoch < epochs:
+            t0 = time.time()
+            carry, metrics = epoch_fn(carry, bank, steps_per_epoch)
+            m = host_metrics(metrics)
+            epoch += 1
+            m.update(epoch=epoch, sps=t.num_envs * steps_per_epoch / (time.time() - t0), wall=time.time())
+            log.write(json.dumps(m) + "\n")
+            log.flush()
+            for k, v in m.items():
+                writer.add_scalar(k, v, int(m["env_steps"]))
+            bar.update(t.num_envs * steps_per_epoch)
+            bar.set_postfix(sps=f"{m['sps']:.0f}", success=f"{m['success_rate']:.2f}", r=f"{m['reward_raw']:.3f}",
+                            q=f"{m['mean_q']:.2f}")
+            if epoch % t.log_every == 0:
+                bar.write(f"epoch {epoch}/{epochs} steps {int(m['env_steps'])} sps {m['sps']:.0f} "
+                          f"success {m['success_rate']:.3f} reward {m['reward_raw']:.4f} alpha {m['alpha']:.3g} "
+                          f"critic {m['critic_loss']:.3g} residual {m['residual_norm']:.3f}")
+            bad = first_nonfinite(m)
+            if bad is not None:
+                save(epoch, carry)
+                print(f"\ntrain.py: stopping: {bad} became {m[bad]} at epoch {epoch}; checkpoint saved in "
+                      f"{ckpt_dir}", file=sys.stderr)
+                status = 3
+                break
+            if interrupted.flag:
+                save(epoch, carry)
+                print(f"\ninterrupted: checkpoint of epoch {epoch} saved in {ckpt_dir}", file=sys.stderr)
+                status = 130
+                break
+            out_of_time = args.max_minutes is not None and time.time() - started > 60 * args.max_minutes
+            if epoch % t.checkpoint_every == 0 or epoch == epochs or out_of_time:
+                save(epoch, carry)
+            if out_of_time:
+                bar.write(f"--max_minutes {args.max_minutes} reached after epoch {epoch}")
+                break
+    bar.close()
+    writer.close()
+    if status:
+        return status
+    params = carry.train.actor_params
+    results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
+    results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir)
+    with open(os.path.join(run_dir, "eval.json"), "w") as f:
+        json.dump(results, f, indent=1)
+    for name in ("base", "efn"):
+        r = results[name]
+        print(f"eval {name:>4}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "
+              f"{r['episodes']} episodes, {r['steps']:.1f} steps when successful")
+    checkpoint.export_policy(os.path.join(run_dir, "policy"), params, cfg, bank, overwrite=True)
+    print(f"exported policy to {os.path.join(run_dir, 'policy')}")
+    return 0
+
+
+def same_run(saved: dict, current: dict, args) -> bool:
+    """A resumed run must match the saved one in everything but its length (``--total_steps``)."""
+    strip = lambda c: {**c, "train": {k: v for k, v in c["train"].items() if k != "total_steps"}}
+    return (strip(saved["config"]) == strip(current) and saved["suite"] == args.suite
+            and saved.get("tasks") == args.tasks)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        return run(args)
+    except UsageError as e:
+        print(f"train.py: error: {e}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    cfg = build_config(args)
+    # compiled programs are cached across runs (a second run of the same config skips most compilation)
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/efn-jax/xla"))
+    import jax
+
+    from efn_jax import config as config_lib
+
+    import envs
+
+    try:
+        task_names = envs.list_tasks(args.suite)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if args.tasks and f"{args.suite}/{args.tasks}" not in task_names:
+        raise UsageError(f"unknown task {args.tasks!r} in suite {args.suite!r}; valid: "
+                         + ", ".join(t.split("/", 1)[1] for t in task_names))
+    run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
+    check_writable(run_dir)
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}".rstrip())
+    if device.platform == "cpu" and cfg.name != "smoke":
+        print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
+    saved_cfg_path = os.path.join(run_dir, "config.json")
+    if args.resume:
+        if not os.path.exists(saved_cfg_path):
+            raise UsageError(f"--resume: no config.json in {run_dir!r} (nothing to resume)")
+        with open(saved_cfg_path) as f:
+            saved = json.load(f)
+        if not same_run(saved, config_lib.to_dict(cfg), args):
+            raise UsageError(f"--resume: the flags differ from the run saved in {run_dir!r}; pass the same flags "
+                             "(only --total_steps may grow)")
+    with open(saved_cfg_path, "w") as f:
+        json.dump(dict(suite=args.suite, tasks=args.tasks, config=config_lib.to_dict(cfg)), f, indent=1)
+    return train_run(cfg, args, run_dir)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
