@@ -32,7 +32,7 @@ def setup(tmp_path_factory):
     carry = jax.jit(trainer.init)(jax.random.key(1), bank)
     epoch = jax.jit(trainer.epoch, static_argnums=2)
     after, metrics = epoch(carry, bank, CFG.train.steps_per_epoch)
-    return dict(trainer=trainer, bank=bank, before=carry, after=after, metrics=metrics, horizon=horizon)
+    return dict(trainer=trainer, bank=bank, epoch=epoch, before=carry, after=after, metrics=metrics, horizon=horizon)
 
 
 def test_offline_bank_holds_the_base_rollouts(setup):
@@ -77,8 +77,7 @@ def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
 def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
     from efn_jax import checkpoint
 
-    trainer, bank = setup["trainer"], setup["bank"]
-    epoch = jax.jit(trainer.epoch, static_argnums=2)
+    trainer, bank, epoch = setup["trainer"], setup["bank"], setup["epoch"]
     steps = CFG.train.steps_per_epoch
     straight, straight_metrics = epoch(setup["after"], bank, steps)
     checkpoint.save_checkpoint(str(tmp_path / "ckpt"), 1, setup["after"])

@@ -1,0 +1,148 @@
+"""Success of the frozen base policy on every suite (deterministic seeds, one episode per env).
+
+    python bench/base_success.py --episodes 1024 --num_envs 1024 --out bench/results/base_success.json
+    python bench/base_success.py --episodes 16 --num_envs 8          # quick CPU check
+
+Prints a Markdown table (suite, episodes, success % with its 95% Wilson interval, success-
+conditioned mean decision steps and control steps) and the per-task breakdown, plus the JAX
+device; writes the same numbers as JSON to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+from efn_jax.metrics import wilson_interval  # noqa: E402
+
+
+def make_runner(env, chunk: int):
+    """Jitted (reset(keys), run(state, key, t0)) for a batched rollout of the base policy.
+
+    `run` advances every env by `chunk` decisions and returns the per-decision done and success
+    flags [chunk, B]; the step does not depend on the suite, so its compile is shared."""
+    policy = env.base_policy
+
+    def one(state, key):
+        keys = jax.random.split(key, state.done.shape[0])
+        action = jax.vmap(policy.control)(state, keys)
+        nstate = jax.vmap(env.step)(state, action)
+        return nstate, (nstate.done > 0.5, nstate.info["success"])
+
+    def run(state, key, t0):
+        keys = jax.vmap(lambda t: jax.random.fold_in(key, t))(t0 + jnp.arange(chunk))
+        return jax.lax.scan(one, state, keys)
+
+    return jax.jit(jax.vmap(env.reset)), jax.jit(run)
+
+
+def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: int) -> dict:
+    """Runs `episodes` episodes (in batches of `num_envs`) and returns per-episode outcomes."""
+    env = envs.make(suite)
+    reset, run = make_runner(env, chunk)
+    horizon = int(np.max(env.task_table.horizon[env.task_ids]))
+    out = dict(task=[], success=[], steps=[])
+    key = jax.random.key(seed)
+    for b in range(math.ceil(episodes / num_envs)):
+        k_reset, k_run = jax.random.split(jax.random.fold_in(key, b))
+        n = min(num_envs, episodes - b * num_envs)
+        state = reset(jax.random.split(k_reset, num_envs))
+        first = np.full(num_envs, -1)
+        succ = np.zeros(num_envs, bool)
+        task = np.asarray(state.info["task_id"])
+        for t0 in range(0, horizon, chunk):
+            state, (done, ok) = run(state, k_run, t0)
+            done, ok = np.asarray(done), np.asarray(ok)
+            for i in range(done.shape[0]):
+                new = done[i] & (first < 0)
+                first[new] = t0 + i + 1
+                succ[new] = ok[i][new]
+            if np.all(first >= 0):
+                break
+        out["task"] += task[:n].tolist()
+        out["success"] += succ[:n].tolist()
+        out["steps"] += first[:n].tolist()
+    return out
+
+
+def summarize(name: str, res: dict, action_tokens: int) -> dict:
+    """Success rate, Wilson interval and success-conditioned mean steps of a set of episodes."""
+    succ = np.asarray(res["success"], bool)
+    steps = np.asarray(res["steps"], float)
+    n, k = len(succ), int(succ.sum())
+    lo, hi = wilson_interval(k, n)
+    mean_steps = float(steps[succ].mean()) if k else None
+    return dict(name=name, episodes=n, successes=k, success=k / max(n, 1), ci95=[lo, hi],
+                mean_steps_success=mean_steps,
+                mean_control_steps_success=None if mean_steps is None else mean_steps * action_tokens)
+
+
+def _row(s: dict) -> str:
+    fmt = lambda x: "-" if x is None else f"{x:.1f}"
+    return (f"| {s['name']} | {s['episodes']} | {100 * s['success']:.1f} "
+            f"[{100 * s['ci95'][0]:.1f}, {100 * s['ci95'][1]:.1f}] | {fmt(s['mean_steps_success'])} | "
+            f"{fmt(s['mean_control_steps_success'])} |")
+
+
+def _write(args, device, suites, per_task) -> None:
+    if not args.out:
+        return
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
+                       seed=args.seed, suites=suites, tasks=per_task, argv=sys.argv[1:]), f, indent=2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Base-policy success per suite.")
+    parser.add_argument("--suites", nargs="*", default=list(envs.list_suites()))
+    parser.add_argument("--episodes", type=int, default=1024, help="episodes per suite")
+    parser.add_argument("--num_envs", type=int, default=1024, help="envs stepped in parallel")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--chunk", type=int, default=10, help="decisions per jitted call")
+    parser.add_argument("--out", default=None, help="JSON output path")
+    parser.add_argument("--cache_dir", default=os.path.join(ROOT, ".jax_cache"),
+                        help="persistent XLA compilation cache ('' to disable)")
+    args = parser.parse_args()
+    if args.cache_dir:
+        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}", flush=True)
+    head = "| suite | episodes | success % [95% CI] | mean decision steps (success) | mean control steps (success) |"
+    suites, per_task = [], []
+    for suite in args.suites:
+        t = time.time()
+        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk)
+        a_tok = envs.make(suite).action_tokens
+        suites.append(summarize(suite, res, a_tok) | dict(seconds=time.time() - t))
+        names = envs.list_tasks(None)
+        for tid in sorted(set(res["task"])):
+            sel = [i for i, x in enumerate(res["task"]) if x == tid]
+            sub = {k: [v[i] for i in sel] for k, v in res.items()}
+            per_task.append(summarize(names[tid], sub, a_tok))
+        print(f"{suite}: {100 * suites[-1]['success']:.1f}% of {suites[-1]['episodes']} "
+              f"({time.time() - t:.0f}s)", flush=True)
+        _write(args, device, suites, per_task)  # after every suite, so a run cut short keeps its results
+    print(f"\nBase policy success ({device.device_kind}, seed {args.seed})\n")
+    print(head + "\n|---|---|---|---|---|")
+    print("\n".join(_row(s) for s in suites))
+    print("\nPer task\n\n" + head.replace("| suite", "| task") + "\n|---|---|---|---|---|")
+    print("\n".join(_row(s) for s in per_task))
+    if args.out:
+        print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""Env throughput with the base policy and token encoder in the loop, next to raw MJX stepping.
+
+    python bench/env_throughput.py --out bench/results/env_throughput.json              # GPU
+    python bench/env_throughput.py --num_envs 8 32 --decisions 2 --repeats 1           # quick CPU check
+
+For each batch size it times (a) the full loop used by training/eval: `make_batched` (VmapWrapper +
+fresh-key auto-reset) stepping decisions decoded from the base policy's latent actions (tokens are
+computed by the env as its observation), and (b) raw ``jax.vmap(mjx.step)`` scanned over the same
+number of physics steps of the same model. Prints a Markdown table with physics steps/s and
+decision steps/s for both, and their ratio; writes JSON to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+
+
+def env_loop(env, decisions: int):
+    """Jitted scan of `decisions` decision steps of a batched env driven by the base policy."""
+    policy = env.base_policy
+
+    def one(state, key):
+        keys = jax.random.split(key, state.done.shape[0])
+        latent = jax.vmap(policy.latent_action)(state, keys)
+        return env.step(state, policy.decode(latent)), None
+
+    def run(state, key):
+        return jax.lax.scan(one, state, jax.random.split(key, decisions))[0]
+
+    return jax.jit(run)
+
+
+def raw_loop(model, physics_steps: int):
+    """Jitted scan of `physics_steps` raw ``jax.vmap(mjx.step)`` calls (controls held fixed)."""
+    step = jax.vmap(mjx.step, in_axes=(None, 0))
+
+    def run(data):
+        return jax.lax.scan(lambda d, _: (step(model, d), None), data, None, length=physics_steps)[0]
+
+    return jax.jit(run)
+
+
+def _time(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile + first run seconds, best of `repeats` timed runs in seconds)."""
+    t = time.perf_counter()
+    out = fn(*args)
+    jax.block_until_ready(out)
+    first = time.perf_counter() - t
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return first, best
+
+
+def measure(suite: str, num_envs: int, decisions: int, repeats: int) -> dict:
+    env = envs.make_batched(suite, num_envs)
+    inner = env.unwrapped
+    per_decision = inner.action_tokens * inner.substeps
+    state = jax.jit(env.reset)(jax.random.key(0))
+    first_env, t_env = _time(env_loop(env, decisions), (state, jax.random.key(1)), repeats)
+    first_raw, t_raw = _time(raw_loop(inner.scene.mjx_model, decisions * per_decision),
+                             (state.pipeline_state,), repeats)
+    n_dec = num_envs * decisions
+    return dict(
+        num_envs=num_envs, decisions=decisions, physics_per_decision=per_decision,
+        env_decisions_per_s=n_dec / t_env, env_physics_per_s=n_dec * per_decision / t_env,
+        raw_physics_per_s=n_dec * per_decision / t_raw, raw_decisions_per_s=n_dec / t_raw,
+        ratio=t_raw / t_env, env_compile_s=first_env - t_env, raw_compile_s=first_raw - t_raw,
+    )
+
+
+def _write(args, device, rows) -> None:
+    if not args.out:
+        return
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
+                       suite=args.suite, rows=rows, argv=sys.argv[1:]), f, indent=2)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description="Env vs raw MJX throughput.")
+    parser.add_argument("--suite", default="spatial")
+    parser.add_argument("--num_envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
+    parser.add_argument("--decisions", type=int, default=20, help="decision steps per timed call")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--out", default=None, help="JSON output path")
+    parser.add_argument("--cache_dir", default=os.path.join(ROOT, ".jax_cache"),
+                        help="persistent XLA compilation cache ('' to disable)")
+    args = parser.parse_args()
+    if args.cache_dir:
+        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+    device = jax.devices()[0]
+    print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}", flush=True)
+    rows = []
+    for n in args.num_envs:
+        rows.append(measure(args.suite, n, args.decisions, args.repeats))
+        r = rows[-1]
+        print(f"{n} envs: env {r['env_physics_per_s']:.3g} physics/s, raw {r['raw_physics_per_s']:.3g} "
+              f"(compile {r['env_compile_s']:.0f}s / {r['raw_compile_s']:.0f}s)", flush=True)
+        _write(args, device, rows)  # after every size, so a run cut short keeps what it measured
+    print(f"\nEnv throughput on {device.device_kind} (suite {args.suite}, "
+          f"{rows[0]['physics_per_decision']} physics steps per decision)\n")
+    print("| envs | env decisions/s | env physics steps/s | raw mjx.step physics steps/s | env / raw |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['num_envs']} | {r['env_decisions_per_s']:,.0f} | {r['env_physics_per_s']:,.0f} | "
+              f"{r['raw_physics_per_s']:,.0f} | {100 * r['ratio']:.0f}% |")
+    if args.out:
+        print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

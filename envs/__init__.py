@@ -1,0 +1,69 @@
+"""Batched MJX tabletop manipulation suites (spatial / object / goal / long) and their frozen base policy.
+
+    env = envs.make("spatial")                    # multi-task suite env (task drawn per episode)
+    env = envs.make("long/red_cube_red_plate_then_green_box_tray", horizon=80)
+    env = envs.make_batched("object", num_envs=256)   # VmapWrapper + fresh-key auto-reset
+    policy = env.base_policy                      # tokens / instruction / latent_action / decode
+
+Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,
+encoder_seed (env); action_dim, instruction_dim, controller (base policy, a `ControllerConfig`).
+"""
+from __future__ import annotations
+
+from brax.envs.wrappers.training import VmapWrapper
+
+from envs import tasks
+from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
+from envs.tabletop import TabletopEnv
+from envs.wrappers import FreshAutoResetWrapper
+
+__all__ = ["make", "make_batched", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
+           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper"]
+
+_ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed")
+_POLICY_KEYS = ("action_dim", "instruction_dim")
+
+
+def list_suites() -> tuple[str, ...]:
+    """The suite names."""
+    return tasks.SUITES
+
+
+def list_tasks(suite: str | None = None) -> tuple[str, ...]:
+    """Full task names ``suite/task`` of one suite (or of all suites when `suite` is None)."""
+    if suite is not None and suite not in tasks.SUITES:
+        raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(tasks.SUITES)}")
+    return tuple(tasks.full_name(t) for t in tasks.TASKS if suite is None or t.suite == suite)
+
+
+def _resolve(name: str) -> tuple[int, ...]:
+    """Global task ids for a suite name, a ``suite/task`` name or a unique bare task name."""
+    if name in tasks.SUITES:
+        return tasks.task_ids(name)
+    full = [tasks.full_name(t) for t in tasks.TASKS]
+    if name in full:
+        return (full.index(name),)
+    bare = [i for i, t in enumerate(tasks.TASKS) if t.name == name]
+    if len(bare) == 1:
+        return tuple(bare)
+    listing = "\n  ".join(("suites: " + ", ".join(tasks.SUITES),) + tuple(full))
+    why = "ambiguous task name" if bare else "unknown env name"
+    raise ValueError(f"{why} {name!r}; valid names:\n  {listing}")
+
+
+def make(task_or_suite: str, controller: ControllerConfig | None = None, **overrides) -> TabletopEnv:
+    """Builds the env of a suite (a task drawn per episode) or of one task, with its base policy
+    attached as ``env.base_policy``. Unknown names raise ValueError listing the valid ones."""
+    unknown = set(overrides) - set(_ENV_KEYS) - set(_POLICY_KEYS)
+    if unknown:
+        raise TypeError(f"unknown overrides {sorted(unknown)}; valid: {_ENV_KEYS + _POLICY_KEYS}")
+    ids = _resolve(task_or_suite)
+    env = TabletopEnv(ids, name=task_or_suite, **{k: v for k, v in overrides.items() if k in _ENV_KEYS})
+    env.base_policy = BasePolicy(env, config=controller or ControllerConfig(),
+                                 **{k: v for k, v in overrides.items() if k in _POLICY_KEYS})
+    return env
+
+
+def make_batched(task_or_suite: str, num_envs: int, **overrides) -> FreshAutoResetWrapper:
+    """`make` + brax's `VmapWrapper` + `FreshAutoResetWrapper`; ``reset`` takes one key."""
+    return FreshAutoResetWrapper(VmapWrapper(make(task_or_suite, **overrides)), num_envs=num_envs)

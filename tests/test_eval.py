@@ -1,0 +1,429 @@
+"""Frozen evaluation with live bank growth (efn_jax.growth, eval.py) on the real MJX spatial suite, CPU.
+
+One module fixture builds a smoke "run directory" (untrained smoke-preset EFN and ResAct actors exported with an
+offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method shares; the
+end-to-end test runs eval.py on it in a subprocess with the same shapes, so the subprocess loads that program
+from the persistent compilation cache (tests/conftest.py) instead of compiling it again.
+"""
+import importlib.util
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+import train
+from efn_jax import bank as bank_lib
+from efn_jax import config as config_lib
+from efn_jax import growth, networks
+from efn_jax.checkpoint import export_policy, load_policy
+from efn_jax.keys import mean_max_key
+from efn_jax.metrics import summarize, wilson_interval
+from efn_jax.retrieval import candidate_scores
+from efn_jax.similarity import sinkhorn_similarity
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SUITE = "spatial"
+E = 8  # envs per wave, in the fixture and in the end-to-end run (same compiled program)
+VOLS = (2, 4)  # the end-to-end run's --vol; the starting bank has room for max(VOLS) per task
+CFG = config_lib.smoke()
+RESACT_CFG = CFG.replace(sac=dict(use_retrieval=False, reward_source="env"))
+TASK_IDS = list(envs.tasks.task_ids(SUITE))
+
+
+def _load_eval_module():
+    spec = importlib.util.spec_from_file_location("eval_cli", os.path.join(ROOT, "eval.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+evalcli = _load_eval_module()
+
+
+def _write_run(run_dir, cfg, params, bank):
+    os.makedirs(run_dir, exist_ok=True)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(dict(suite=SUITE, tasks=None, config=config_lib.to_dict(cfg)), f)
+    export_policy(os.path.join(run_dir, "policy"), params, cfg, bank)
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    base_dir = tmp_path_factory.mktemp("eval_runs")
+    env, policy, _, horizon = train.make_env(SUITE, None, E)
+    s = CFG.shapes
+    efn_params = networks.init_params(CFG, jax.random.key(0))["actor"]
+    resact_params = networks.init_params(RESACT_CFG, jax.random.key(1))["actor"]
+    # the program is compiled for the starting bank's shapes: E offline rollouts + max(VOLS) per task
+    placeholder = bank_lib.create((E + max(VOLS) * len(TASK_IDS)) * horizon, s.token_shape, s.action_shape,
+                                  s.instruction_dim, E + max(VOLS) * len(TASK_IDS), num_tasks=len(envs.tasks.TASKS))
+    ev = growth.Evaluator(env, policy, CFG, efn_params, E, horizon, resact_config=RESACT_CFG,
+                          resact_params=resact_params)
+    wave = ev.rollout(placeholder, efn_params, resact_params, jnp.int32(growth.BRANCH["base"]), jax.random.key(42))
+    offline = bank_lib.create(E * horizon, s.token_shape, s.action_shape, s.instruction_dim, E,
+                              num_tasks=len(envs.tasks.TASKS))
+    offline, _, _, _ = ev.grow_fn("all", "env", 0.9)(offline, wave)
+    assert int(bank_lib.num_rollouts(offline)) == E
+    _write_run(str(base_dir / "efn-spatial"), CFG, efn_params, offline)
+    _write_run(str(base_dir / "resact-spatial"), RESACT_CFG, resact_params, offline)
+    main = load_policy(str(base_dir / "efn-spatial" / "policy"))
+    resact = load_policy(str(base_dir / "resact-spatial" / "policy"))
+    start = growth.starting_bank(main.bank, max_vol=max(VOLS), num_suite_tasks=len(TASK_IDS), slot_len=horizon)
+    # evaluate with the loaded parameters, as eval.py does (they are arguments of the compiled program)
+    ev.efn_params, ev.resact_params = main.params, resact.params
+    rng = jax.random.key(7)
+    knn = ev.run("knn_rag", start, rng, task_ids=TASK_IDS, episodes_per_task=1, vol=max(VOLS), keep_first_wave=True,
+                 max_waves=1)
+    efn = ev.run("efn", start, rng, task_ids=TASK_IDS, episodes_per_task=1, vol=min(VOLS), warmup_waves=1,
+                 max_waves=1)
+    return dict(base_dir=base_dir, env=env, policy=policy, horizon=horizon, evaluator=ev, wave=wave,
+                offline=offline, main=main, resact=resact, start=start, knn=knn, efn=efn, rng=rng)
+
+
+# ----------------------------------------------------------------------------------------------- the bank
+
+
+def test_starting_bank_copies_the_offline_rollouts_with_room_for_growth(setup):
+    offline, start = setup["main"].bank, setup["start"]
+    assert start.vol is None and start.retention == "shortest_success"
+    assert start.max_rollouts == E + max(VOLS) * len(TASK_IDS) and start.slot_len == setup["horizon"]
+    assert int(bank_lib.num_rollouts(start)) == int(bank_lib.num_rollouts(offline)) == E
+    np.testing.assert_array_equal(bank_lib.task_counts(start), bank_lib.task_counts(offline))
+    assert int(bank_lib.num_rows(start)) == int(bank_lib.num_rows(offline))
+    slots_o, len_o = growth.stored_rollouts(offline)
+    slots_s, len_s = growth.stored_rollouts(start)
+    np.testing.assert_array_equal(len_o, len_s)
+    host = lambda b: (np.asarray(b.tokens), np.asarray(b.actions), np.asarray(b.rollout_instruction))
+    (tok_o, act_o, ins_o), (tok_s, act_s, ins_s) = host(offline), host(start)
+    for so, ss, n in zip(slots_o, slots_s, len_o):
+        ro, rs = so * offline.slot_len, ss * start.slot_len
+        np.testing.assert_array_equal(tok_o[ro:ro + n], tok_s[rs:rs + n])
+        np.testing.assert_array_equal(act_o[ro:ro + n], act_s[rs:rs + n])
+        np.testing.assert_array_equal(ins_o[so], ins_s[ss])
+    assert growth.with_vol(start, 3).vol == 3 and growth.with_vol(start, 3).keys is start.keys
+
+
+def _rollouts(bank, task):
+    """Host list of (inserted, success, length) of the task's stored rollouts."""
+    valid = np.asarray(bank.rollout_valid) & (np.asarray(bank.rollout_task) == task)
+    return sorted(zip(np.asarray(bank.rollout_inserted)[valid], np.asarray(bank.rollout_success)[valid],
+                      np.asarray(bank.rollout_length)[valid]))
+
+
+def _offers(bank, wave, admitted_mask):
+    """What each task was offered, in order: existing rollouts first, then the admitted-mask episodes."""
+    out = {}
+    for t in TASK_IDS:
+        out[t] = [(bool(s), int(n)) for _, s, n in _rollouts(bank, t)]
+    for e in range(E):
+        if admitted_mask[e]:
+            out[int(wave.task_id[e])].append((bool(wave.success[e]), int(wave.steps[e])))
+    return out
+
+
+def test_growth_admits_only_successes_and_stores_them(setup):
+    start, wave, ev = setup["start"], setup["wave"], setup["evaluator"]
+    success, finished = np.asarray(wave.success), np.asarray(wave.finished)
+    assert success.any() and (~success).any(), "the wave should mix successes and failures"
+    bank, offered, admitted, _ = ev.grow_fn("success", "env", 0.9)(growth.with_vol(jax.tree.map(jnp.copy, start), 100),
+                                                                  wave)
+    offered, admitted = np.asarray(offered), np.asarray(admitted)
+    np.testing.assert_array_equal(offered, success & finished)
+    np.testing.assert_array_equal(admitted, success & finished)  # under the cap every success fits
+    assert int(bank_lib.num_rollouts(bank)) == E + int(success.sum())
+    new = np.asarray(bank.rollout_valid) & (np.asarray(bank.rollout_inserted) >= E)
+    assert np.all(np.asarray(bank.rollout_success)[new])
+    # the stored steps of each admitted rollout are its recorded frames and base actions
+    slots = np.flatnonzero(new)
+    order = slots[np.argsort(np.asarray(bank.rollout_inserted)[slots])]
+    for slot, e in zip(order, np.flatnonzero(admitted)):
+        n = int(wave.steps[e])
+        assert int(bank.rollout_length[slot]) == n and int(bank.rollout_task[slot]) == int(wave.task_id[e])
+        rows = slot * bank.slot_len + np.arange(n)
+        np.testing.assert_array_equal(np.asarray(bank.tokens)[rows], np.asarray(wave.tokens)[e, :n])
+        np.testing.assert_array_equal(np.asarray(bank.actions)[rows], np.asarray(wave.base_actions)[e, :n])
+
+
+def test_all_rollouts_mode_admits_everything(setup):
+    start, wave, ev = setup["start"], setup["wave"], setup["evaluator"]
+    bank, offered, admitted, _ = ev.grow_fn("all", "env", 0.9)(growth.with_vol(jax.tree.map(jnp.copy, start), 100),
+                                                              wave)
+    assert np.all(np.asarray(offered)) and np.all(np.asarray(admitted))
+    assert int(bank_lib.num_rollouts(bank)) == 2 * E
+    new = np.asarray(bank.rollout_valid) & (np.asarray(bank.rollout_inserted) >= E)
+    assert (~np.asarray(bank.rollout_success)[new]).any()  # failures are stored too, flagged as failed
+
+
+@pytest.mark.parametrize("retention", ["shortest_success", "fifo"])
+def test_growth_respects_the_cap_and_the_retention_rule(setup, retention):
+    start, wave = setup["start"], setup["wave"]
+    bank = growth.with_vol(jax.tree.map(jnp.copy, start), 1).replace(retention=retention)
+    success, task, steps = np.asarray(wave.success), np.asarray(wave.task_id), np.asarray(wave.steps)
+    # what each task holds, then what it is offered (the same wave twice), in order
+    sequence = {t: [(bool(s), int(n)) for _, s, n in _rollouts(bank, t)] for t in TASK_IDS}
+    held = {t: len(v) for t, v in sequence.items()}
+    for _ in range(2):
+        for e in np.flatnonzero(success):
+            sequence[int(task[e])].append((True, int(steps[e])))
+    grow = growth.make_grow(setup["policy"], "success", "env")
+    for _ in range(2):
+        bank, _, _, _ = grow(bank, wave)
+    for t in TASK_IDS:
+        stored = [(bool(s), int(n)) for _, s, n in _rollouts(bank, t)]  # in insertion order
+        # cap 1 per task: a task already above it (offline) keeps its count, replacing one for one
+        n = min(max(1, held[t]), len(sequence[t]))
+        assert len(stored) == n
+        if retention == "fifo":  # the newest survive
+            assert stored == sequence[t][len(sequence[t]) - n:]
+        else:  # keep-shortest-successful: the best n (successful first, then shortest)
+            best = sorted(sequence[t], key=lambda x: (not x[0], x[1]))[:n]
+            assert sorted(stored) == sorted(best)
+
+
+def test_live_growth_warms_up_then_scores_under_the_cap(setup):
+    efn, knn, start = setup["efn"], setup["knn"], setup["start"]
+    assert [c["warmup"] for c in efn.curve] == [True, False] and efn.waves == 1 and len(efn.success) == E
+    assert efn.curve[0]["stored_rollouts"] == E
+    assert efn.curve[1]["stored_rollouts"] >= efn.curve[0]["stored_rollouts"]
+    assert efn.curve[1]["stored_rollouts"] - E <= efn.curve[0]["admitted"] <= efn.curve[0]["offered"]
+    # scored waves see the same resets whatever the warm-up (the kNN run had none)
+    np.testing.assert_array_equal(efn.task_id, np.asarray(knn.first_wave.task_id))
+    counts = growth.suite_counts(efn.bank, TASK_IDS)
+    assert np.all(counts <= np.maximum(min(VOLS), growth.suite_counts(start, TASK_IDS)))
+    new = np.asarray(efn.bank.rollout_valid) & (np.asarray(efn.bank.rollout_inserted) >= E)
+    assert np.all(np.asarray(efn.bank.rollout_success)[new])
+    # the shared starting bank is untouched
+    assert int(bank_lib.num_rollouts(start)) == E and start.vol is None
+
+
+def test_a_low_temperature_retrieval_sample_is_the_argmax(setup):
+    start, wave, policy, main = setup["start"], setup["wave"], setup["policy"], setup["main"]
+    tokens, base = wave.tokens[:, 3], wave.base_actions[:, 3]
+    instr = jax.vmap(policy.instruction)(wave.task_id)
+    fn = jax.jit(growth.efn_action, static_argnames=("config", "retrieval_temperature"))
+    ref, (row, _, _, valid) = fn(main.params, start, tokens, base, instr, jax.random.key(0), config=main.config)
+    assert bool(jnp.all(valid))
+    cold, (cold_row, _, _, _) = fn(main.params, start, tokens, base, instr, jax.random.key(1), config=main.config,
+                                   retrieval_temperature=1e-6)
+    np.testing.assert_array_equal(np.asarray(cold_row), np.asarray(row))
+    np.testing.assert_allclose(np.asarray(cold), np.asarray(ref), atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------- kNN-RAG
+
+
+def test_knn_rag_executes_exactly_the_stored_action_of_the_nearest_row(setup):
+    knn, start, policy = setup["knn"], setup["start"], setup["policy"]
+    eps = knn.first_wave
+    info = jax.tree.map(np.asarray, eps.info)
+    steps = np.asarray(eps.steps)
+    live = np.arange(info.valid.shape[0])[:, None] < steps[None, :]  # [T, E] decisions of the first episode
+    assert info.valid[live].all()  # the bank has candidates for every task's instruction
+    actions = np.asarray(start.actions)
+    np.testing.assert_array_equal(info.executed[live], actions[info.row[live]])  # bitwise: copied, not decoded
+    # the row is the argmax of the shared retrieval score (cosine + instruction filter + efficiency prior)
+    tokens, task = np.asarray(eps.tokens), np.asarray(eps.task_id)
+    t_idx, e_idx = np.nonzero(live)
+    scores_of = jax.jit(lambda b, f, l: candidate_scores(b, mean_max_key(f), l, CFG.retrieval))
+    for i in np.linspace(0, len(t_idx) - 1, 6).astype(int):
+        t, e = t_idx[i], e_idx[i]
+        scores = scores_of(start, tokens[e, t], policy.instruction(int(task[e])))
+        assert float(scores[int(info.row[t, e])]) >= float(jnp.max(scores)) - 1e-5
+
+
+def test_knn_rag_falls_back_to_the_base_action_without_candidates(setup):
+    wave, policy = setup["wave"], setup["policy"]
+    s = CFG.shapes
+    empty = bank_lib.create(4 * 10, s.token_shape, s.action_shape, s.instruction_dim, 4, num_tasks=16)
+    tokens, base = wave.tokens[:, 0], wave.base_actions[:, 0]
+    instr = jax.vmap(policy.instruction)(wave.task_id)
+    knn = jax.jit(growth.knn_rag_action, static_argnames="config")
+    executed, found = knn(empty, tokens, base, instr, jax.random.key(0), config=CFG.retrieval)
+    assert not bool(jnp.any(found.valid))
+    np.testing.assert_array_equal(np.asarray(executed), np.asarray(base))
+
+
+# ----------------------------------------------------------------------------------------------- metrics
+
+
+def test_wilson_interval_and_success_conditioned_steps_by_hand():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == pytest.approx(0.0) and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(0, 10)[1] == pytest.approx(0.2775, abs=1e-4)  # 3.8416 / 13.8416
+    m = summarize([True, False, True, True, False], [10, 50, 20, 30, 50])
+    assert m["episodes"] == 5 and m["successes"] == 3 and m["success"] == pytest.approx(60.0)
+    assert m["steps"] == pytest.approx(20.0)  # failures' steps are excluded
+    m = summarize([True, True], [12, 40], finished=[True, False])  # an unfinished "success" does not count
+    assert m["successes"] == 1 and m["steps"] == 12.0
+    assert np.isnan(summarize([False], [50])["steps"])
+
+
+def test_per_task_summary_and_table_cells():
+    run = growth.MethodRun(success=np.array([True, False, True, True]), steps=np.array([10, 50, 30, 20]),
+                           finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]), curve=[])
+    s = evalcli.summarize_run(run, [0, 1], {0: "a", 1: "b"})
+    assert s["per_task"]["a"]["success"] == 50.0 and s["per_task"]["a"]["steps"] == 10.0
+    assert s["per_task"]["b"]["success"] == 100.0 and s["per_task"]["b"]["steps"] == 25.0
+    assert s["summary"]["success"] == 75.0 and s["summary"]["steps"] == 20.0
+    suites = {"spatial": dict(rows=["base"], methods={"base": dict(label="Base", **s)}),
+              "object": dict(rows=["base"], methods={"base": dict(label="Base", **s)})}
+    results = dict(suites=suites, average={"base": evalcli.average(suites, "base")})
+    tab = evalcli.table(results)
+    lo, hi = wilson_interval(3, 4)
+    assert tab["columns"] == ["Spatial", "Object", "Average"]
+    assert tab["rows"] == [["Base", f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]", "20.0",
+                            f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]", "20.0", "75.0", "20.0"]]
+    assert "| Base |" in evalcli.format_markdown(tab) and "Spatial" in evalcli.format_console(tab)
+    # a skipped row, and a method present in one suite only (its average is marked incomplete)
+    suites["spatial"]["rows"] = ["base", "resact", "efn_vol300"]
+    suites["spatial"]["methods"]["resact"] = dict(label="+ResAct", skipped="no checkpoint at 'x'")
+    suites["spatial"]["methods"]["efn_vol300"] = dict(label="+EFN (Vol=300)", **s)
+    results["average"] = {k: evalcli.average(suites, k) for k in ("base", "resact", "efn_vol300")}
+    rows = evalcli.table(results)["rows"]
+    assert rows[1] == ["+ResAct", "skipped", "—", "—", "—", "—", "—"]
+    assert rows[2][0] == "+EFN (Vol=300)" and rows[2][3:5] == ["—", "—"] and rows[2][5:] == ["75.0*", "20.0*"]
+
+
+def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
+    ev, start, first = setup["evaluator"], setup["start"], setup["efn"]
+    again = ev.run("efn", start, setup["rng"], task_ids=TASK_IDS, episodes_per_task=1, vol=min(VOLS),
+                   warmup_waves=1, max_waves=1)
+    for k in ("success", "steps", "finished", "task_id"):
+        np.testing.assert_array_equal(getattr(first, k), getattr(again, k))
+    assert first.curve == again.curve
+    for a, b in zip(jax.tree.leaves(first.bank), jax.tree.leaves(again.bank)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    names = {t: str(t) for t in TASK_IDS}
+
+    def tab(run):
+        suites = {SUITE: dict(rows=["efn"], methods={"efn": dict(label="EFN", **evalcli.summarize_run(
+            run, TASK_IDS, names))})}
+        return evalcli.format_markdown(evalcli.table(dict(suites=suites, average={"efn": evalcli.average(suites,
+                                                                                                       "efn")})))
+
+    assert tab(first) == tab(again)
+
+
+# ----------------------------------------------------------------------------------------------- detector
+
+
+def test_similarity_success_detector(setup):
+    start, wave = setup["start"], setup["wave"]
+    slots, lengths = growth.stored_rollouts(start)
+    ok = np.asarray(start.rollout_success)[slots]
+    tasks = np.asarray(start.rollout_task)[slots]
+    assert ok.any()
+    slot, n, task = slots[ok][0], lengths[ok][0], int(tasks[ok][0])
+    final = start.tokens[slot * start.slot_len + n - 1]
+    self_sim = float(sinkhorn_similarity(final, final))
+    without = [t for t in TASK_IDS if not np.any(ok & (tasks == t))]
+    frames = jnp.stack([final, wave.tokens[0, 0]])
+    ids = jnp.array([task, without[0] if without else task])
+    success, best = jax.jit(growth.similarity_success)(start, frames, ids, self_sim - 1e-3)
+    assert bool(success[0]) and float(best[0]) >= self_sim - 1e-5  # its own final frame is found
+    if without:  # a task with no stored success cannot be detected
+        assert not bool(success[1]) and float(best[1]) == 0.0
+    success, _ = jax.jit(growth.similarity_success)(start, frames, ids, 1.01)
+    assert not bool(jnp.any(success))  # nothing reaches an impossible threshold
+    # growth with the detector: its verdict decides admission and is the stored success flag
+    grow = setup["evaluator"].grow_fn("success", "similarity", 0.8)
+    bank, offered, admitted, detected = grow(growth.with_vol(jax.tree.map(jnp.copy, start), 100), wave)
+    detected, offered = np.asarray(detected), np.asarray(offered)
+    np.testing.assert_array_equal(offered, detected & np.asarray(wave.finished))
+    np.testing.assert_array_equal(np.asarray(admitted), offered)
+    new = np.asarray(bank.rollout_valid) & (np.asarray(bank.rollout_inserted) >= E)
+    assert int(new.sum()) == int(offered.sum()) and np.all(np.asarray(bank.rollout_success)[new])
+
+
+# ----------------------------------------------------------------------------------------------- eval.py
+
+
+def run_eval(*args, timeout=900):
+    cmd = [sys.executable, os.path.join(ROOT, "eval.py"), *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def _one_error_line(proc):
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("eval.py: error:")]
+    assert len(errors) == 1, proc.stderr
+    return errors[0]
+
+
+def test_missing_checkpoint_is_a_one_line_error(tmp_path):
+    line = _one_error_line(run_eval("--checkpoint", str(tmp_path / "nope")))
+    assert "no checkpoint" in line
+    line = _one_error_line(run_eval("--checkpoint", str(tmp_path / "efn-{suite}")))
+    assert "no checkpoint" in line
+
+
+def test_mismatched_checkpoint_is_a_one_line_error(setup, tmp_path):
+    run = str(setup["base_dir"] / "efn-spatial")
+    line = _one_error_line(run_eval("--checkpoint", run, "--suites", "object"))
+    assert "trained on suite 'spatial'" in line
+    broken = tmp_path / "broken"
+    shutil.copytree(run, broken)
+    os.remove(broken / "policy" / "actor_params.npz")
+    line = _one_error_line(run_eval("--checkpoint", str(broken)))
+    assert "actor_params.npz" in line
+
+
+def test_checkpoint_checks_in_process(setup, tmp_path):
+    base_dir = setup["base_dir"]
+    # a baseline that is missing, or is not a --no_retrieval run, is skipped with a reason
+    loaded, why = evalcli.load_baseline(str(tmp_path / "resact-{suite}"), SUITE, "resact")
+    assert loaded is None and "no checkpoint" in why
+    loaded, why = evalcli.load_baseline(str(base_dir / "efn-{suite}"), SUITE, "resact")
+    assert loaded is None and "--no_retrieval" in why
+    loaded, why = evalcli.load_baseline(str(base_dir / "resact-{suite}"), SUITE, "resact")
+    assert why is None and not loaded.config.sac.use_retrieval
+    # shapes that do not fit the suite's base policy
+    other = CFG.replace(shapes=dict(token_dim=32))
+    with pytest.raises(evalcli.UsageError, match="tokens"):
+        evalcli.check_shapes(other, setup["policy"], "checkpoint x")
+    with pytest.raises(evalcli.UsageError, match="ResAct"):
+        evalcli.load_main(dict(path="r", policy=str(base_dir / "resact-spatial" / "policy")), SUITE, ["efn"])
+    # the {suite} convention and the default output directory
+    args = evalcli.parse_args(["--checkpoint", str(base_dir / "efn-{suite}")])
+    assert [s for s, _ in evalcli.plan_suites(args)] == [SUITE]
+    assert evalcli.baseline_template(args, "resact") == str(base_dir / "resact-{suite}")
+    assert evalcli.default_out("runs/efn-{suite}") == os.path.join("runs", "efn-all", "eval")
+    assert evalcli.method_rows(["base", "efn"], [300, 1000])[-1] == ("efn_vol1000", "efn", "+EFN (Vol=1000)", 1000)
+    assert evalcli.DEFAULT_SIMILARITY_THRESHOLD == growth.DEFAULT_SIMILARITY_THRESHOLD
+
+
+def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
+    base_dir = setup["base_dir"]
+    out = tmp_path / "out"
+    proc = run_eval("--checkpoint", str(base_dir / "efn-{suite}"), "--suites", SUITE, "--vol",
+                    ",".join(map(str, VOLS)), "--episodes_per_task", "1", "--wave_envs", str(E), "--seed", "0",
+                    "--out", str(out))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Spatial" in proc.stdout and "+EFN (Vol=4)" in proc.stdout and "+kNN-RAG" in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    methods = results["suites"][SUITE]["methods"]
+    assert list(methods) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
+    for key, m in methods.items():
+        assert "skipped" not in m, (key, m)
+        assert m["summary"]["episodes"] >= len(TASK_IDS) and all(t["episodes"] >= 1 for t in m["per_task"].values())
+        assert 0.0 <= m["summary"]["success"] <= 100.0
+    assert methods["knn_rag"]["vol"] == 4 and methods["efn_vol2"]["vol"] == 2
+    assert methods["efn_vol4"]["final_bank"]["rollouts"] >= E
+    md = (out / "results.md").read_text()
+    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in md
+    assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+EFN (Vol=2)",
+                                                        "+EFN (Vol=4)"]
+    plots = results["suites"][SUITE]["plots"]
+    assert set(plots) == {"growth", "reward", "topk", "residual_pca"}
+    for rel in plots.values():
+        png = out / rel
+        assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
