@@ -44,6 +44,8 @@ def parse_args(argv=None):
     p.add_argument("--eval_episodes", type=int, default=None, help="final evaluation episodes (EFN and base)")
     p.add_argument("--max_minutes", type=float, default=None,
                    help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override any config field, e.g. --set sac.batch_size=128 (repeatable)")
     g = p.add_argument_group("ablations and baselines")
     g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual: no retrieval")
     g.add_argument("--reward", choices=("dense", "env"), default=None, help="env = sparse success (w/o dense)")
@@ -88,7 +90,11 @@ def build_config(args):
         retrieval["use_efficiency_prior"] = False
     reward = dict(w_lazy=0.0, w_mot=0.0) if args.no_anti_idle else {}
     bank = {"admission": args.admission} if args.admission else {}
-    return cfg.replace(train=train, sac=sac, retrieval=retrieval, reward=reward, bank=bank)
+    cfg = cfg.replace(train=train, sac=sac, retrieval=retrieval, reward=reward, bank=bank)
+    try:
+        return config_lib.override(cfg, args.set)
+    except ValueError as e:
+        raise UsageError(f"--set: {e}") from None
 
 
 def check_writable(path: str) -> None:

@@ -85,6 +85,8 @@ def measure(name: str, jitted, args, opts, batch: int = 1, **extra) -> dict:
            **time_calls(jitted, args, opts.warmup, opts.iters)}
     row["steps_per_s"] = 1e3 * batch / row["mean_ms"]
     print(f"  {name:<44s} batch {batch:<4d} {row['mean_ms']:9.3f} ms", flush=True)
+    if getattr(opts, "sink", None) is not None:
+        opts.sink(row)
     return row
 
 
@@ -183,6 +185,7 @@ def network_cases(cfg, opts) -> list[dict]:
             for key in ("mean_ms", "median_ms", "p90_ms", "min_ms"):
                 scan[key] /= opts.iters
             scan["steps_per_s"] *= opts.iters
+            print(f"  {'  = per step':<44s} batch 1    {scan['mean_ms']:9.3f} ms", flush=True)
             rows.append(scan)
             b_tok, b_a0, _ = inputs(cfg, opts.throughput_batch)
             rows.append(measure("actor throughput", actor_fn(variant),
@@ -283,6 +286,13 @@ def parse_args(argv=None) -> Options:
     return opts
 
 
+def write_json(result: dict, path: str | None) -> None:
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(result, f, indent=1)
+
+
 def main(argv=None) -> dict:
     opts = parse_args(argv)
     cfg = cfglib.get_preset(opts.preset)
@@ -293,20 +303,18 @@ def main(argv=None) -> dict:
               "preset": cfg.name, "dtype": cfg.network.dtype, "warmup": opts.warmup, "iters": opts.iters,
               "params": param_report(cfg), "paper": PAPER, "cases": []}
     print(f"{result['device']}: preset {cfg.name}, dtype {cfg.network.dtype}", flush=True)
+    opts.sink = lambda row: (result["cases"].append(row), write_json(result, opts.out))  # partial results survive
     if not opts.skip_networks:
-        result["cases"] += network_cases(cfg, opts)
+        network_cases(cfg, opts)
     if not opts.skip_act:
         params = nets.init_actor(cfg, jax.random.key(0))
-        result["cases"] += act_cases(cfg, params, opts)
+        act_cases(cfg, params, opts)
     stats = device.memory_stats() or {}
     if "peak_bytes_in_use" in stats:
         result["peak_device_mb"] = stats["peak_bytes_in_use"] / MB
     text = table(result)
     print("\n" + text)
-    if opts.out:
-        os.makedirs(os.path.dirname(os.path.abspath(opts.out)), exist_ok=True)
-        with open(opts.out, "w") as f:
-            json.dump(result, f, indent=1)
+    write_json(result, opts.out)
     if opts.md:
         os.makedirs(os.path.dirname(os.path.abspath(opts.md)), exist_ok=True)
         with open(opts.md, "w") as f:

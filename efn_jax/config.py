@@ -49,6 +49,7 @@ class NetworkConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     mean_init_scale: float = 1e-3  # the mean head starts near zero, so training starts at the base policy
+    init_log_std: float = 0.0  # bias of the log-std head at init (pre-tanh std = exp(init_log_std))
     dtype: str = "float32"  # compute dtype; params stay float32
 
 
@@ -144,6 +145,46 @@ _SECTIONS = {
     "bank": BankConfig,
     "train": TrainConfig,
 }
+
+
+def _parse_field(text: str, current: Any, name: str):
+    if text.lower() == "none":
+        return None
+    kind = type(current)
+    if kind is bool:
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"{name} takes true or false, got {text!r}")
+        return text.lower() in ("true", "1")
+    if kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            raise ValueError(f"{name} takes a {kind.__name__}, got {text!r}") from None
+    if current is None:  # an optional number that is unset by default
+        try:
+            return float(text)
+        except ValueError:
+            return text
+    return text
+
+
+def override(config: EFNConfig, assignments) -> EFNConfig:
+    """``override(cfg, ["sac.batch_size=128", "network.residual_scale=0.2"])``: set fields by dotted name,
+    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them."""
+    sections: dict[str, dict] = {}
+    for item in assignments:
+        name, sep, text = item.partition("=")
+        section, dot, field = name.strip().partition(".")
+        if not sep or not dot:
+            raise ValueError(f"expected section.field=value, got {item!r}")
+        if section not in _SECTIONS:
+            raise ValueError(f"unknown config section {section!r}; valid: {', '.join(_SECTIONS)}")
+        fields = {f.name for f in dataclasses.fields(_SECTIONS[section])}
+        if field not in fields:
+            raise ValueError(f"unknown field {field!r} of section {section!r}; valid: {', '.join(sorted(fields))}")
+        current = getattr(getattr(config, section), field)
+        sections.setdefault(section, {})[field] = _parse_field(text.strip(), current, name)
+    return config.replace(**sections)
 
 
 def to_dict(config: EFNConfig) -> dict[str, Any]:

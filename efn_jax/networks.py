@@ -192,7 +192,7 @@ class Actor(nn.Module):
         mean = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
                         name="mean")(x)
         log_std = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
-                           name="log_std")(x)
+                           bias_init=nn.initializers.constant(net.init_log_std), name="log_std")(x)
         return mean, jnp.clip(log_std, net.log_std_min, net.log_std_max)
 
 
