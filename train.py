@@ -126,7 +126,9 @@ def make_env(suite: str, tasks: str | None, num_envs: int):
 def bank_fingerprint(cfg, suite: str, tasks: str | None) -> str:
     import hashlib
 
-    key = json.dumps(dict(suite=suite, tasks=tasks, shapes=dataclasses.asdict(cfg.shapes),
+    import envs
+
+    key = json.dumps(dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, shapes=dataclasses.asdict(cfg.shapes),
                           rollouts=cfg.bank.rollouts_per_task, admission=cfg.bank.admission, seed=cfg.train.seed),
                      sort_keys=True)
     return hashlib.sha1(key.encode()).hexdigest()[:10]

@@ -17,8 +17,12 @@ from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
 from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
-__all__ = ["make", "make_batched", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
+__all__ = ["ENV_VERSION", "make", "make_batched", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
            "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper"]
+
+# Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
+# offline banks built by an older version are rebuilt instead of reused (train.bank_fingerprint).
+ENV_VERSION = 2  # 2: latent gain 4 (envs/codec.py)
 
 _ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed")
 _POLICY_KEYS = ("action_dim", "instruction_dim")

@@ -74,6 +74,7 @@ class ControllerConfig:
     premature_prob: float = 0.2  # long tasks: chance per episode of releasing stage 2 early
     premature_dist: float = 0.05  # ... as soon as the held object is this close (xy) to its target
     action_noise: float = 0.03  # per-decision std of the move commands (in [-1, 1] units)
+    systematic_errors: float = 1.0  # multiplies OBJECT_OFFSET and REGION_BIAS (0: an "oracle" without them)
 
 
 def load_instructions(path: str = INSTRUCTIONS_FILE) -> dict:
@@ -180,8 +181,9 @@ class BasePolicy:
             g=g, hold=data.ctrl[:3], closure=closure, held=held,
             finished=placed[stage] & ~held,
             premature=(stage == 1) & (ndtr(n[4]) < cfg.premature_prob),
-            p_hat=p[:2] + jnp.asarray(OBJECT_OFFSET)[obj] + cfg.grasp_noise * n[0:2],
-            r_hat=scene.region_pos(data)[reg, :2] + jnp.asarray(REGION_BIAS)[reg] + cfg.place_noise * n[2:4],
+            p_hat=p[:2] + cfg.systematic_errors * jnp.asarray(OBJECT_OFFSET)[obj] + cfg.grasp_noise * n[0:2],
+            r_hat=(scene.region_pos(data)[reg, :2] + cfg.systematic_errors * jnp.asarray(REGION_BIAS)[reg]
+                   + cfg.place_noise * n[2:4]),
             grasp_z=jnp.maximum(p[2], cfg.grasp_z_min),
             bottom=success.lowest_corner_z(p, scene.object_quat(data)[obj], jnp.asarray(self.half_sizes)[obj]),
         )

@@ -4,8 +4,16 @@ Each of the T_a control steps gets its own fixed orthonormal embedding E_t [ctrl
 (rows orthonormal, fixed seed): encode(a)_t = scale * a_t E_t, decode(z)_t = clip(z_t E_t^T / scale,
 -1, 1). decode(encode(a)) == a for controls in [-1, 1]; latent directions orthogonal to the
 embedding (D_a - ctrl_dim of them per token) do not change the control, as with an action head
-that maps many latents to one action. With scale 1, a control chunk in [-1, 1] gives latent entries
-of typical magnitude 0.1-0.6 (|z_t| = |a_t|).
+that maps many latents to one action. Norms scale exactly: |z_t| = scale * |a_t|.
+
+The default gain ``LATENT_GAIN = 4`` sets the units of the latent space, and with them what a residual of a
+given size does to the robot: SAC explores with a residual that is near-uniform over its tanh range early on
+(and again whenever the entropy target asks for it), so with the default range +-0.5 per latent entry the
+random part of the executed control is ~0.3 / LATENT_GAIN of the control range per control step. With unit
+gain that was 10x the base policy's own action noise and loosened grasps through the grip channel (measured:
+training-time success fell from 67% to 20-30%, bench/results/learning/README.md); at gain 4 it is ~0.07,
+while a saturated residual can still move a control entry by ~0.4 per step, enough to cancel the base
+policy's few-cm perception and placement biases.
 """
 from __future__ import annotations
 
@@ -16,12 +24,15 @@ import jax.numpy as jnp
 import numpy as np
 
 
+LATENT_GAIN = 4.0
+
+
 @dataclasses.dataclass(frozen=True)
 class LatentCodec:
     action_tokens: int = 4  # T_a
     ctrl_dim: int = 4
     action_dim: int = 16  # D_a
-    scale: float = 1.0
+    scale: float = 4.0  # LATENT_GAIN
     seed: int = 1
 
     def __post_init__(self):

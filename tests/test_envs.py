@@ -239,8 +239,9 @@ def test_codec_round_trip_and_scale(suite_envs):
     z = policy.encode(a)
     assert z.shape == (64,) + policy.shapes.action_shape
     np.testing.assert_allclose(np.asarray(policy.decode(z)), np.asarray(a), atol=1e-5)
-    rms = float(jnp.sqrt(jnp.mean(z ** 2)))
-    assert 0.05 < rms < 1.0
+    gain = policy.codec.scale
+    np.testing.assert_allclose(np.linalg.norm(np.asarray(z), axis=-1), gain * np.linalg.norm(np.asarray(a), axis=-1),
+                               rtol=1e-5)  # |z_t| = gain * |a_t| for every token
     assert np.all(np.abs(np.asarray(policy.decode(10.0 * z))) <= 1.0)
 
 

@@ -1,0 +1,132 @@
+"""Does the dense reward (Eq. 13) prefer what succeeds on our suites? A check that needs no training.
+
+Rolls out, on the same reset keys, (1) the frozen base policy, (2) an "oracle" base policy without its
+systematic perception/placement errors and per-episode noise (what a perfect residual could reach), and (3)
+the base policy plus a uniform random residual over the default range (what SAC executes early on), then scores
+every decision step with the training reward: retrieval from the offline bank as in training (instruction
+filter, efficiency prior, softmax sampling), s_next / s_cur / s_stay by Sinkhorn, Eq. 13. Reports per
+controller: success, the mean per-step reward of an episode (its last step excluded: its next frame is the
+reset frame), for successful and failed episodes, and the probability that a successful episode out-scores a
+failed one (Mann-Whitney AUC; 0.5 = no preference).
+
+    python bench/reward_alignment.py --suite spatial --episodes 256 --out bench/results/reward_alignment.json
+    python bench/reward_alignment.py --suite spatial --episodes 16 --num_envs 16 --rollouts_per_task 4  # CPU
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+import train  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.collect import base_controller, run_episodes  # noqa: E402
+from efn_jax.keys import mean_max_key  # noqa: E402
+from efn_jax.metrics import wilson_interval  # noqa: E402
+from efn_jax.retrieval import retrieve  # noqa: E402
+from efn_jax.reward import shaped_reward  # noqa: E402
+from efn_jax.similarity import sinkhorn_similarity  # noqa: E402
+
+
+def noisy_controller(scale: float):
+    def control(env_state, base, memory, rng):
+        return base + jax.random.uniform(rng, base.shape, minval=-scale, maxval=scale), memory, None
+    return control
+
+
+def step_rewards(cfg, bank, policy, episodes, rng):
+    """Eq. 13 for every recorded step t -> t+1: [E, T-1] rewards and the matching validity mask."""
+    tokens = episodes.tokens  # [E, T, L, C]
+    e, t = tokens.shape[:2]
+    instruction = jax.vmap(policy.instruction)(episodes.task_id)
+    cur, nxt = tokens[:, :-1], tokens[:, 1:]
+    flat = cur.reshape((-1,) + cur.shape[2:])
+    instr = jnp.repeat(instruction, t - 1, axis=0)
+    got = retrieve(bank, mean_max_key(flat), instr, rng, cfg.retrieval)
+    nxt_flat = nxt.reshape(flat.shape)
+    s_next = sinkhorn_similarity(nxt_flat, bank.tokens[got.successor].astype(jnp.float32))
+    s_cur = sinkhorn_similarity(flat, bank.tokens[got.row].astype(jnp.float32))
+    s_stay = sinkhorn_similarity(nxt_flat, flat)
+    reward, _ = shaped_reward(s_next, s_cur, s_stay, cfg.reward)
+    valid = (jnp.arange(t - 1)[None, :] < episodes.steps[:, None] - 1) & got.valid.reshape(e, t - 1)
+    return reward.reshape(e, t - 1), valid
+
+
+def auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    diff = pos[:, None] - neg[None, :]
+    return float(np.mean((diff > 0) + 0.5 * (diff == 0)))
+
+
+def summarize(name, episodes, reward, valid) -> dict:
+    success = np.asarray(episodes.success)
+    r, v = np.asarray(reward), np.asarray(valid)
+    per_ep = (r * v).sum(1) / np.maximum(v.sum(1), 1)
+    lo, hi = wilson_interval(int(success.sum()), len(success))
+    row = dict(controller=name, episodes=len(success), success=100 * success.mean(), ci=[100 * lo, 100 * hi],
+               reward=float(per_ep.mean()), reward_success=float(per_ep[success].mean()) if success.any() else None,
+               reward_failure=float(per_ep[~success].mean()) if (~success).any() else None,
+               auc_success_vs_failure=auc(per_ep[success], per_ep[~success]))
+    return row, per_ep
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--suite", default="spatial")
+    p.add_argument("--episodes", type=int, default=256)
+    p.add_argument("--num_envs", type=int, default=None, help="default: --episodes (one wave)")
+    p.add_argument("--rollouts_per_task", type=int, default=None, help="offline bank size (default: the preset's)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    cfg = config_lib.default()
+    if args.rollouts_per_task:
+        cfg = cfg.replace(bank=dict(rollouts_per_task=args.rollouts_per_task))
+    n = args.num_envs or args.episodes
+    bank, _ = train.offline_bank(cfg, args.suite, None, None)
+    horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
+    oracle = envs.ControllerConfig(systematic_errors=0.0, grasp_noise=0.0, place_noise=0.0)
+    runs = [("base", {}, base_controller), ("oracle (no perception errors)", dict(controller=oracle), base_controller),
+            (f"base + uniform residual +-{cfg.network.residual_scale}", {},
+             noisy_controller(cfg.network.residual_scale))]
+    rows, started = [], time.time()
+    for name, overrides, controller in runs:
+        env = envs.make_batched(args.suite, n, **overrides)
+        collect = jax.jit(lambda rng, env=env, controller=controller: run_episodes(
+            env, env.base_policy, controller, (), n, horizon, rng))
+        score = jax.jit(lambda b, e, rng, policy=env.base_policy: step_rewards(cfg, b, policy, e, rng))
+        eps, rewards, valids = [], [], []
+        for wave in range(-(-args.episodes // n)):  # same reset keys for every controller
+            key = jax.random.fold_in(jax.random.key(args.seed), wave)
+            ep = collect(key)
+            r, v = score(bank, ep, jax.random.fold_in(key, 1))
+            eps.append(ep), rewards.append(r), valids.append(v)
+        cat = lambda xs: jnp.concatenate(xs)[:args.episodes]
+        ep = eps[0]._replace(success=cat([e.success for e in eps]), steps=cat([e.steps for e in eps]))
+        row, _ = summarize(name, ep, cat(rewards), cat(valids))
+        rows.append(row)
+        print(f"{name:<40s} success {row['success']:5.1f}%  reward/step {row['reward']:+.4f}  "
+              f"(success {row['reward_success']}, failure {row['reward_failure']})  AUC {row['auc_success_vs_failure']:.3f}",
+              flush=True)
+    device = jax.devices()[0]
+    result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
+                  bank_rollouts_per_task=cfg.bank.rollouts_per_task, seed=args.seed, rows=rows,
+                  wall_s=time.time() - started)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()
