@@ -16,7 +16,8 @@ run in waves of ``--wave_envs`` batched envs; after each wave the successful rol
     efn       EFN, one row per --vol
 
 Run-directory convention. A checkpoint is a ``train.py`` run directory (``config.json`` naming its suite, and
-``policy/``, the exported policy with its offline bank) and covers ONE suite. For several suites put
+``policy/``, the exported policy with its offline bank) and covers ONE suite, or every suite when it was trained
+with ``train.py --suite all`` (then a plain path evaluates all four suites). For per-suite runs put
 ``{suite}`` in the path: ``--checkpoint runs/efn-{suite}`` reads runs/efn-spatial, runs/efn-object, ...
 Without ``--suites`` the suites are those whose directory exists (a plain path: its own suite). The ResAct
 checkpoint defaults to the sibling ``<checkpoint's parent>/resact-{suite}`` (train it with
@@ -162,9 +163,15 @@ def _is_policy(file: str) -> bool:
         return False
 
 
+def envs_all() -> str:
+    import envs
+
+    return envs.ALL
+
+
 def check_suite(run: dict, suite: str, what: str) -> str | None:
     """None when ``run`` is for ``suite``, else why not."""
-    if run["suite"] is None:
+    if run["suite"] in (None, envs_all()):
         return None
     if run["suite"] != suite:
         return f"{what} {run['path']!r} was trained on suite {run['suite']!r}, not {suite!r}"
@@ -188,7 +195,9 @@ def plan_suites(args) -> list[tuple[str, dict]]:
         suites = [read_run(template)["suite"]]
         if suites[0] is None:
             raise UsageError(f"cannot tell the suite of {template!r} (no run config.json); pass --suites")
-        if suites[0] not in SUITES:
+        if suites[0] == envs_all():  # trained on every task: evaluated on every suite
+            suites = list(SUITES)
+        elif suites[0] not in SUITES:
             raise UsageError(f"checkpoint {template!r} names unknown suite {suites[0]!r}")
     plan = []
     for suite in suites:

@@ -30,7 +30,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
-    p.add_argument("--suite", default="spatial", help="spatial | object | goal | long")
+    p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
     p.add_argument("--preset", default="default", help="smoke | default | paper")
     p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")

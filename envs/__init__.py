@@ -1,6 +1,7 @@
 """Batched MJX tabletop manipulation suites (spatial / object / goal / long) and their frozen base policy.
 
     env = envs.make("spatial")                    # multi-task suite env (task drawn per episode)
+    env = envs.make("all")                        # every task of every suite
     env = envs.make("long/red_cube_red_plate_then_green_box_tray", horizon=80)
     env = envs.make_batched("object", num_envs=256)   # VmapWrapper + fresh-key auto-reset
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
@@ -33,15 +34,22 @@ def list_suites() -> tuple[str, ...]:
     return tasks.SUITES
 
 
+ALL = "all"  # the name of the env over every task of every suite
+
+
 def list_tasks(suite: str | None = None) -> tuple[str, ...]:
-    """Full task names ``suite/task`` of one suite (or of all suites when `suite` is None)."""
+    """Full task names ``suite/task`` of one suite (or of all suites when `suite` is None or "all")."""
+    if suite == ALL:
+        suite = None
     if suite is not None and suite not in tasks.SUITES:
-        raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(tasks.SUITES)}")
+        raise ValueError(f"unknown suite {suite!r}; valid suites: {', '.join(tasks.SUITES)} (or {ALL!r})")
     return tuple(tasks.full_name(t) for t in tasks.TASKS if suite is None or t.suite == suite)
 
 
 def _resolve(name: str) -> tuple[int, ...]:
-    """Global task ids for a suite name, a ``suite/task`` name or a unique bare task name."""
+    """Global task ids for a suite name (or "all"), a ``suite/task`` name or a unique bare task name."""
+    if name == ALL:
+        return tuple(range(len(tasks.TASKS)))
     if name in tasks.SUITES:
         return tasks.task_ids(name)
     full = [tasks.full_name(t) for t in tasks.TASKS]
@@ -50,7 +58,7 @@ def _resolve(name: str) -> tuple[int, ...]:
     bare = [i for i, t in enumerate(tasks.TASKS) if t.name == name]
     if len(bare) == 1:
         return tuple(bare)
-    listing = "\n  ".join(("suites: " + ", ".join(tasks.SUITES),) + tuple(full))
+    listing = "\n  ".join(("suites: " + ", ".join(tasks.SUITES + (ALL,)),) + tuple(full))
     why = "ambiguous task name" if bare else "unknown env name"
     raise ValueError(f"{why} {name!r}; valid names:\n  {listing}")
 
