@@ -1,4 +1,13 @@
-"""Retrieval (Sec. 3.2, 3.4): instruction filter, efficiency prior, top-k, softmax sampling."""
+"""Retrieval (Sec. 3.2, 3.4): instruction filter, efficiency prior, top-k, softmax sampling.
+
+All queries are scored at once: one [Q, C] @ [C, N] matmul (bank-dtype inputs, float32 accumulation) with the
+instruction filter and the efficiency prior broadcast from per-(query, rollout) terms, so XLA fuses them into
+the reduction that follows. The shortlist is the exact two-stage top-k of ``efn_jax.topk`` (``impl``
+"two_stage", the default); "plain" runs ``lax.top_k`` over all N rows of the same scores, "vmap" is the
+per-query path this module had before (``candidate_scores`` + ``lax.top_k`` under vmap), and "pallas" fuses
+the score matmul with the block maxima in a GPU kernel (``efn_jax.kernels``) so the [Q, N] scores never reach
+memory. All give the rows, order and probabilities of ``lax.top_k`` over ``candidate_scores``.
+"""
 from __future__ import annotations
 
 import dataclasses
@@ -7,6 +16,8 @@ from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from efn_jax import topk
 
 if TYPE_CHECKING:  # the bank module imports config, which imports this module
     from efn_jax.bank import ExperienceBank
@@ -22,6 +33,11 @@ class RetrievalConfig:
     ref_length: float | None = None  # L-bar; None: the mean length of the candidate rollouts
     use_instruction_filter: bool = True
     use_efficiency_prior: bool = True
+    impl: str = "two_stage"  # shortlist algorithm, see the module docstring; all return the same rows
+    top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
+
+
+IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")
 
 
 class Retrieved(NamedTuple):
@@ -56,13 +72,21 @@ def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
     cos = cos + TIE_BREAK * (0.5 * bank.rollout_success.astype(jnp.float32) + 0.5 * shortness)
     cos = jnp.where(bank.rollout_valid, cos, -jnp.inf)
     n = min(top_n, bank.max_rollouts)
-    best, slots = jax.lax.top_k(cos, n)
+    best, slots = topk.top_k(cos, n)
     return jnp.zeros(bank.max_rollouts, bool).at[slots].set(jnp.isfinite(best))
 
 
 def efficiency_prior(lengths, ref_length, beta: float):
     """g(L) = exp(-beta L / L-bar) in (0, 1], decreasing in the rollout length (Sec. 3.4)."""
     return jnp.exp(-beta * lengths.astype(jnp.float32) / ref_length)
+
+
+def _combine(lam, cos, prior):
+    """lam * cos + prior with the product rounded on its own. XLA fuses a score expression differently for
+    each consumer and may contract a*b+c into one FMA in one fusion and not in another (seen on CPU), which
+    would make the block maxima and the rescored rows of the two-stage top-k differ in the last bit; the max
+    with a constant below every score is an identity that no compiler contracts through."""
+    return jnp.maximum(lam * cos, -1e30) + prior
 
 
 def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig):
@@ -83,16 +107,89 @@ def candidate_scores(bank: ExperienceBank, query_key, instruction, config: Retri
             ref = jnp.maximum(ref, 1.0)
         else:
             ref = config.ref_length
-        score = config.lam * cos + (1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta)[slots]
+        prior = (1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta)
+        score = _combine(config.lam, cos, jax.lax.optimization_barrier(prior)[slots])
     else:
         score = cos
     return jnp.where(candidate, score, -jnp.inf)
 
 
-def _retrieve_one(bank, query_key, instruction, rng, config: RetrievalConfig, deterministic: bool):
-    scores = candidate_scores(bank, query_key, instruction, config)
+def rollout_terms(bank: ExperienceBank, instructions, config: RetrievalConfig):
+    """Per query and rollout slot: ``ok`` [Q, R] (the rollout passes the instruction filter) and the prior term
+    (1 - lam) g(L_r) [Q, R] with L-bar the mean length of the query's filtered rollouts (None without prior)."""
+    q = instructions.shape[0]
+    if config.use_instruction_filter:
+        ok = jax.vmap(lambda l: instruction_filter(bank, l, config.top_n_rollouts))(instructions)
+    else:
+        ok = jnp.broadcast_to(bank.rollout_valid, (q, bank.max_rollouts))
+    if not config.use_efficiency_prior:
+        return ok, None
+    lengths = bank.rollout_length.astype(jnp.float32)
+    if config.ref_length is None:
+        count = jnp.sum(ok, axis=-1, keepdims=True)
+        ref = jnp.sum(jnp.where(ok, lengths, 0.0), axis=-1, keepdims=True) / jnp.maximum(count, 1)
+        ref = jnp.maximum(ref, 1.0)
+    else:
+        ref = config.ref_length
+    # materialised once, so every fusion that reads the prior reads the same bits
+    return ok, jax.lax.optimization_barrier((1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta))
+
+
+def query_cosines(bank: ExperienceBank, query_keys):
+    """cos(q, k_i) for all queries and rows: ``[Q, C] -> [Q, N]`` float32, one matmul in the bank's dtype."""
+    q = _unit(query_keys).astype(bank.keys.dtype)
+    return jnp.einsum("qc,nc->qn", q, bank.keys, preferred_element_type=jnp.float32)
+
+
+def dense_scores(bank: ExperienceBank, cos, ok, prior, config: RetrievalConfig):
+    """s-tilde [Q, N] from cos [Q, N]: the per-rollout terms broadcast over each slot's rows (no gathers,
+    so XLA fuses this into the consumer), -inf where a row is no candidate; = ``candidate_scores`` per query."""
+    q, n = cos.shape
+    shape = (q, bank.max_rollouts, bank.slot_len)
+    cos = cos.reshape(shape)
+    score = cos if prior is None else _combine(config.lam, cos, prior[:, :, None])
+    row_ok = (bank.valid & (bank.successor >= 0)).reshape(shape[1:])
+    return jnp.where(ok[:, :, None] & row_ok, score, -jnp.inf).reshape(q, n)
+
+
+def scores_at(bank: ExperienceBank, cos, rows, ok, prior, config: RetrievalConfig):
+    """s-tilde at int32 ``rows`` [Q, M] given their cosines ``cos`` [Q, M]; the same formula as ``dense_scores``."""
+    slots = rows // bank.slot_len
+    score = cos if prior is None else _combine(config.lam, cos, jnp.take_along_axis(prior, slots, axis=-1))
+    candidate = jnp.take_along_axis(ok, slots, axis=-1) & bank.valid[rows] & (bank.successor[rows] >= 0)
+    return jnp.where(candidate, score, -jnp.inf)
+
+
+def _on_gpu() -> bool:
+    return jax.default_backend() == "gpu"
+
+
+def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalConfig):
+    """(scores, rows) [Q, k] of the top-k candidates (``lax.top_k`` order) for flat queries [Q, C], [Q, D_l]."""
     k = min(config.k, bank.capacity)
-    top_scores, top_rows = jax.lax.top_k(scores, k)
+    if config.impl == "vmap":
+        one = lambda qk, l: jax.lax.top_k(candidate_scores(bank, qk, l, config), k)
+        return jax.vmap(one)(query_keys, instructions)
+    ok, prior = rollout_terms(bank, instructions, config)
+    if config.impl in ("pallas", "pallas_interpret") and (_on_gpu() or config.impl == "pallas_interpret"):
+        from efn_jax import kernels
+
+        return kernels.fused_shortlist(bank, query_keys, ok, prior, config, k,
+                                       interpret=config.impl == "pallas_interpret")
+    cos = query_cosines(bank, query_keys)
+    scores = dense_scores(bank, cos, ok, prior, config)
+    if config.impl == "plain":
+        return jax.lax.top_k(scores, k)
+    n = bank.capacity
+    block = config.top_k_block or topk.block_size(n, k)
+    if (config.top_k_block is None and n < topk.MIN_TWO_STAGE) or -(-n // block) < k:
+        return jax.lax.top_k(scores, k)
+    at = lambda rows: scores_at(bank, jnp.take_along_axis(cos, rows, axis=-1), rows, ok, prior, config)
+    return topk.top_k_from_maxima(topk.block_maxima(scores, block), at, n, k, block)
+
+
+def _sample(top_scores, top_rows, rng, successor, config: RetrievalConfig, deterministic: bool):
+    """Softmax(s-tilde / tau) over one query's shortlist and the chosen row (Sec. 3.2)."""
     finite = jnp.isfinite(top_scores)
     valid = finite[0]
     logits = jnp.where(finite, top_scores / config.temperature, -jnp.inf)
@@ -102,8 +199,8 @@ def _retrieve_one(bank, query_key, instruction, rng, config: RetrievalConfig, de
     else:
         choice = jax.random.categorical(rng, jnp.where(valid, logits, 0.0))
     row = jnp.where(valid, top_rows[choice], 0).astype(jnp.int32)
-    successor = jnp.where(valid, bank.successor[row], 0).astype(jnp.int32)
-    return Retrieved(row, successor, probs[choice], top_rows.astype(jnp.int32), probs, top_scores, valid)
+    succ = jnp.where(valid, successor[row], 0).astype(jnp.int32)
+    return Retrieved(row, succ, probs[choice], top_rows.astype(jnp.int32), probs, top_scores, valid)
 
 
 def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
@@ -112,8 +209,11 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
 
     ``query_key`` [..., C] (a mean-max key, Eq. 1-2) and ``instruction`` [..., D_l] share leading dims (one
     query per env); ``rng`` is one key, split per query. ``deterministic`` takes the best-scoring row
-    (argmax; used by kNN-RAG and tests) instead of sampling from softmax(s-tilde / tau).
+    (argmax; used by kNN-RAG and tests) instead of sampling from softmax(s-tilde / tau). ``config.impl``
+    picks the shortlist algorithm; every choice returns the same rows (see the module docstring).
     """
+    if config.impl not in IMPLS:
+        raise ValueError(f"unknown retrieval impl {config.impl!r}; use one of {IMPLS}")
     query_key = jnp.asarray(query_key)
     instruction = jnp.asarray(instruction)
     if query_key.shape[-1] != bank.keys.shape[-1]:
@@ -126,6 +226,7 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     flat_q = query_key.reshape((-1, query_key.shape[-1]))
     flat_l = instruction.reshape((-1, instruction.shape[-1]))
     rngs = jax.random.split(rng, flat_q.shape[0])
-    one = functools.partial(_retrieve_one, config=config, deterministic=deterministic)
-    out = jax.vmap(one, in_axes=(None, 0, 0, 0))(bank, flat_q, flat_l, rngs)
+    top_scores, top_rows = shortlist(bank, flat_q, flat_l, config)
+    sample = functools.partial(_sample, successor=bank.successor, config=config, deterministic=deterministic)
+    out = jax.vmap(sample)(top_scores, top_rows, rngs)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)

@@ -1,4 +1,5 @@
 """Retrieval (Sec. 3.2, 3.4) against a float64 NumPy reference, sampling statistics and invariants."""
+import dataclasses
 import functools
 import zlib
 
@@ -8,7 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from efn_jax import RetrievalConfig, bank as bank_lib, mean_max_key, retrieve
+from efn_jax import RetrievalConfig, bank as bank_lib, mean_max_key, retrieve, topk
+from efn_jax.retrieval import IMPLS
 
 L, C, TA, DA, DL = 4, 16, 2, 3, 8
 SLOT, ROLLOUTS = 10, 12
@@ -41,23 +43,34 @@ def build_bank(rng, append, lengths, instructions, tokens=None):
 
 def reference(bank, query, instruction, cfg):
     """Independent float64 reference of the retrieval distribution: (rows best first, probs)."""
+    score = reference_scores(bank, query, instruction, cfg)
+    top = np.argsort(-score, kind="stable")[: cfg.k]
+    top = top[np.isfinite(score[top])]
+    logits = score[top] / cfg.temperature
+    p = np.exp(logits - logits.max()) if len(top) else logits
+    return top, p / p.sum()
+
+
+def reference_scores(bank, query, instruction, cfg):
+    """float64 s-tilde over all rows, -inf where a row is no candidate."""
     b = jax.tree.map(np.asarray, bank)
     unit = lambda x: x / (np.linalg.norm(x, axis=-1, keepdims=True) + 1e-6)
     icos = unit(b.rollout_instruction.astype(np.float64)) @ unit(np.asarray(instruction, np.float64))
     icos[~b.rollout_valid] = -np.inf
-    keep = np.argsort(-icos, kind="stable")[: cfg.top_n_rollouts]
+    keep = np.argsort(-icos, kind="stable")[: cfg.top_n_rollouts] if cfg.use_instruction_filter else \
+        np.arange(len(icos))
     keep = keep[np.isfinite(icos[keep])]
     slot = np.arange(b.keys.shape[0]) // SLOT
     cand = b.valid & (b.successor >= 0) & np.isin(slot, keep)
-    lbar = b.rollout_length[keep].astype(np.float64).mean()
-    prior = np.exp(-cfg.beta * b.rollout_length.astype(np.float64) / lbar)[slot]
-    score = cfg.lam * (b.keys.astype(np.float64) @ unit(np.asarray(query, np.float64))) + (1 - cfg.lam) * prior
+    cos = b.keys.astype(np.float64) @ unit(np.asarray(query, np.float64))
+    if cfg.use_efficiency_prior and len(keep):
+        lbar = b.rollout_length[keep].astype(np.float64).mean()
+        prior = np.exp(-cfg.beta * b.rollout_length.astype(np.float64) / lbar)[slot]
+        score = cfg.lam * cos + (1 - cfg.lam) * prior
+    else:
+        score = cos
     score[~cand] = -np.inf
-    top = np.argsort(-score, kind="stable")[: cfg.k]
-    top = top[np.isfinite(score[top])]
-    logits = score[top] / cfg.temperature
-    p = np.exp(logits - logits.max())
-    return top, p / p.sum()
+    return score
 
 
 def random_setup(rng, append, n_tasks=6):
@@ -181,3 +194,98 @@ def test_instruction_ties_prefer_successful_then_shorter_rollouts(rng, append, r
 
     mask = np.asarray(jax.jit(instruction_filter, static_argnums=2)(bank, instr, 2))
     assert np.flatnonzero(mask).tolist() == [2, 3]  # the two shortest successful rollouts, not slots 0 and 1
+
+
+# ----------------------------------------------------------------------------- exact two-stage top-k (issue 7)
+def ref_top_k(x, k):
+    """NumPy reference of lax.top_k's order: float total order (-0.0 < +0.0), ties to the lower index."""
+    bits = np.asarray(x, np.float32).view(np.int32)
+    key = np.where(bits < 0, bits ^ 0x7FFFFFFF, bits).astype(np.int64)
+    order = np.argsort(-key, axis=-1, kind="stable")[..., :k]
+    return np.take_along_axis(np.asarray(x, np.float32), order, -1), order
+
+
+def _topk_case(rng, kind, shape):
+    if kind == "normal":
+        return rng.normal(size=shape)
+    if kind == "ties":
+        return rng.integers(-3, 3, size=shape).astype(float)
+    if kind == "sparse":  # fewer finite entries than k in some rows, -inf ties elsewhere
+        x = rng.normal(size=shape)
+        x[rng.random(shape) < 0.98] = -np.inf
+        if len(shape) > 1:
+            x[(0,) * (len(shape) - 1)] = -np.inf  # one row with no finite entry at all
+        return x
+    return rng.choice([0.0, -0.0, 1.0, -np.inf], size=shape)  # signed zeros and -inf only
+
+
+# (shape, k, block, min_size, kind): blocks that do not divide N, k > finite entries, recursion over the
+# block maxima (small min_size), unbatched and 3-d inputs, k blocks = all blocks, the automatic path
+TOPK_CASES = [((5, 1000), 8, 16, 64, "normal"), ((3, 777), 10, 8, 64, "ties"), ((4, 500), 16, 7, 64, "sparse"),
+              ((2, 300), 12, 5, 64, "zeros"), ((2, 5000), 4, 8, 64, "ties"), ((1234,), 5, 32, 64, "normal"),
+              ((2, 3, 400), 6, 9, 64, "sparse"), ((2, 40), 5, 8, 64, "ties"), ((2, 20000), 8, None, 4096, "ties")]
+
+
+@pytest.mark.parametrize("case", range(len(TOPK_CASES)))
+def test_two_stage_top_k_equals_lax_top_k(case):
+    shape, k, block, min_size, kind = TOPK_CASES[case]
+    x = _topk_case(np.random.default_rng(case), kind, shape).astype(np.float32)
+    fn = jax.jit(topk.top_k, static_argnums=(1, 2, 3))
+    vals, idx = fn(x, k, block, min_size)
+    ref_vals, ref_idx = ref_top_k(x, k)
+    lax_vals, lax_idx = jax.lax.top_k(x, k)
+    np.testing.assert_array_equal(np.asarray(idx), ref_idx)
+    np.testing.assert_array_equal(np.asarray(idx), np.asarray(lax_idx))
+    np.testing.assert_array_equal(np.asarray(vals).view(np.int32), ref_vals.view(np.int32))  # -0.0 stays -0.0
+
+
+@pytest.fixture(scope="module")
+def impl_banks():
+    """Banks of one shape: rollouts with identical tokens (exact score ties), a bank with fewer candidates
+    than k (its shortlist ends in -inf rows), and an empty bank."""
+    rng = np.random.default_rng(11)
+    append = jax.jit(bank_lib.append_rollout)
+    instructions = rng.normal(size=(4, DL)).astype(np.float32)
+    shared = rng.normal(size=(SLOT, L, C)).astype(np.float32)
+    lengths = [SLOT, 7, SLOT, 7, 4, 9, SLOT, 6]
+    tokens = [shared if i % 2 == 0 else rng.normal(size=(SLOT, L, C)).astype(np.float32) for i in range(8)]
+    near = instructions[np.arange(8) % 4] + 0.05 * rng.normal(size=(8, DL)).astype(np.float32)  # no filter ties
+    ties = build_bank(rng, append, lengths, near, tokens)
+    sparse = build_bank(rng, append, [2, 3], instructions[:2])
+    empty = bank_lib.create(SLOT * ROLLOUTS, (L, C), (TA, DA), DL, ROLLOUTS)
+    queries = np.array(ties.keys[rng.integers(0, 8 * SLOT, size=(2, 3))])
+    queries[0, 0] = np.asarray(ties.keys[0])  # an exact duplicate of rows 0 and 20 (and 40, 60)
+    return dict(ties=ties, sparse=sparse, empty=empty), queries, instructions[rng.integers(0, 4, size=(2, 3))]
+
+
+IMPL_CONFIGS = [RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, top_k_block=7),
+                RetrievalConfig(k=8, use_instruction_filter=False, use_efficiency_prior=False, top_k_block=4)]
+
+
+@pytest.mark.parametrize("cfg", IMPL_CONFIGS, ids=["filter+prior", "plain-cosine"])
+def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
+    banks, queries, instr = impl_banks
+    outs = {impl: {name: retrieve_fn(b, queries, instr, jax.random.key(3), dataclasses.replace(cfg, impl=impl))
+                   for name, b in banks.items()} for impl in IMPLS}
+    assert set(IMPLS) >= {"plain", "vmap", "two_stage", "pallas_interpret"}
+    for name, bank in banks.items():
+        ref = outs["plain"][name]
+        for impl in IMPLS:
+            out = outs[impl][name]
+            np.testing.assert_array_equal(np.asarray(out.topk_rows), np.asarray(ref.topk_rows), err_msg=impl)
+            for field in ("row", "successor", "valid"):
+                np.testing.assert_array_equal(np.asarray(getattr(out, field)), np.asarray(getattr(ref, field)))
+            np.testing.assert_allclose(np.asarray(out.topk_probs), np.asarray(ref.topk_probs), atol=1e-6)
+        for i in range(2):
+            for j in range(3):
+                rows, probs = reference(bank, queries[i, j], instr[i, j], cfg)
+                got = np.asarray(ref.topk_rows[i, j])
+                np.testing.assert_array_equal(got[: len(rows)], rows)
+                np.testing.assert_allclose(np.asarray(ref.topk_probs[i, j])[: len(rows)], probs, atol=1e-6)
+                # past the candidates, lax.top_k's -inf entries: the lowest rows that are no candidate
+                none = np.flatnonzero(np.isneginf(reference_scores(bank, queries[i, j], instr[i, j], cfg)))
+                np.testing.assert_array_equal(got[len(rows):], none[: cfg.k - len(rows)])
+                assert np.all(np.isneginf(np.asarray(ref.topk_scores[i, j])[len(rows):]))
+    # duplicated keys tie exactly; the lower row comes first (cfg 2 has no filter and no prior)
+    if not cfg.use_efficiency_prior:
+        assert np.asarray(outs["two_stage"]["ties"].topk_rows[0, 0])[:4].tolist() == [0, 20, 40, 60]
