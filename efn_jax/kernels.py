@@ -6,6 +6,13 @@ when asked for in interpret mode (``interpret=True``, the CPU tests).
   the candidates, computed tile by tile on chip and reduced to maxima over blocks of ``sub`` rows, so the
   [Q, N] score matrix never reaches memory. ``fused_shortlist`` finishes the exact two-stage top-k of
   ``efn_jax.topk`` by rescoring the rows of the winning blocks with XLA.
+* ``sinkhorn_score``: sim(X, Y) of App. B.2 in two kernels. The first computes, per pair and block of rows,
+  S = X Y^T / (|x_i| |y_j|) with the norms accumulated from the same tiles (every input read once) and
+  writes the row-shifted kernel K = exp((S - max_j S) / eps) and the row maxima m. The second runs the
+  ``n_iter`` scaling iterations of ``similarity.sinkhorn_scalings`` per pair in ONE pass over K per
+  iteration: a block of rows gives its row sums, hence its u = a / (K v), and at once its share of K^T u.
+  Blocks are visited in alternating order so the ones read last are re-read first (cache reuse). The score
+  sum_ij u_i K_ij v_j S_ij recovers S = m + eps log K.
 """
 from __future__ import annotations
 
@@ -42,11 +49,11 @@ def _score_block_max_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, n, d
         qt = q_ref[:, pl.ds(c * block_d, block_d)]
         mask = in_bank[:, None] & (cols[None, :] < d) if d % block_d else in_bank[:, None]
         kt = plt.load(keys_ref.at[pl.ds(nj * block_n, block_n), pl.ds(c * block_d, block_d)], mask=mask,
-                      other=0)
+                      other=0.0)
         return acc + jnp.dot(qt, kt.T, preferred_element_type=jnp.float32)
 
     acc = jax.lax.fori_loop(0, d_pad // block_d, body, jnp.zeros((block_q, block_n), jnp.float32))
-    slots = jnp.minimum(rows // slot_len, rollouts - 1)
+    slots = jnp.minimum(jax.lax.div(rows, jnp.int32(slot_len)), rollouts - 1)
     qrows = qi * block_q + jnp.arange(block_q, dtype=jnp.int32)
     bias = bias_ref[qrows[:, None] * rollouts + slots[None, :]]
     row_bias = plt.load(row_ref.at[pl.ds(nj * block_n, block_n)], mask=in_bank, other=-jnp.inf)
@@ -109,3 +116,153 @@ def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 1
         return retrieval.scores_at(bank, cos, rows, ok, prior, config)
 
     return topk.top_k_from_maxima(maxima, at, n, k, sub)
+
+
+def _pair_blocks(l1p: int, l2p: int, budget: int = 16384) -> int:
+    """Rows per block so that a [rows, L2] float32 block holds ``budget`` values (registers)."""
+    return max(1, min(l1p, budget // l2p))
+
+
+def _cosine_kernel_kernel(x_ref, y_ref, k_ref, m_ref, *, l1, l2, c, eps, block_m, block_c, l2p):
+    """Rows [i*block_m, +block_m) of pair p: S over C in chunks (norms from the same tiles), then K and m."""
+    i, p = pl.program_id(0), pl.program_id(1)
+    rows = i * block_m + jnp.arange(block_m, dtype=jnp.int32)
+    cols = jnp.arange(l2p, dtype=jnp.int32)
+
+    def body(t, carry):
+        acc, sx, sy = carry
+        ch = t * block_c + jnp.arange(block_c, dtype=jnp.int32)
+        xt = plt.load(x_ref.at[p, pl.ds(i * block_m, block_m), pl.ds(t * block_c, block_c)],
+                      mask=(rows < l1)[:, None] & (ch < c)[None, :], other=0.0).astype(jnp.float32)
+        yt = plt.load(y_ref.at[p, pl.ds(0, l2p), pl.ds(t * block_c, block_c)],
+                      mask=(cols < l2)[:, None] & (ch < c)[None, :], other=0.0).astype(jnp.float32)
+        acc = acc + jnp.dot(xt, yt.T, preferred_element_type=jnp.float32)
+        return acc, sx + jnp.sum(xt * xt, axis=1), sy + jnp.sum(yt * yt, axis=1)
+
+    init = (jnp.zeros((block_m, l2p), jnp.float32), jnp.zeros(block_m, jnp.float32), jnp.zeros(l2p, jnp.float32))
+    acc, sx, sy = jax.lax.fori_loop(0, -(-c // block_c), body, init)
+    s = acc / ((jnp.sqrt(sx) + 1e-6)[:, None] * (jnp.sqrt(sy) + 1e-6)[None, :])
+    valid = (rows < l1)[:, None] & (cols < l2)[None, :]
+    s = jnp.where(valid, s, -jnp.inf)
+    m = jnp.where(rows < l1, jnp.max(s, axis=1), 0.0)
+    k_ref[...] = jnp.where(valid, jnp.exp((s - m[:, None]) / eps), 0.0)
+    m_ref[...] = m
+
+
+def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
+    """K [P, L1p, L2p] = exp((S - m) / eps) (0 on the padding to powers of two) and m [P, L1p] for flat pairs
+    x [P, L1, C], y [P, L2, C], S the token cosine matrix (keys.token_cosine_matrix)."""
+    pairs, l1, c = x.shape
+    l2 = y.shape[1]
+    l1p, l2p = max(16, _pow2(l1)), max(16, _pow2(l2))
+    block_m = min(l1p, max(16, _pair_blocks(l1p, l2p, 16384)))
+    block_c = min(32, max(16, _pow2(c)))
+    kernel = functools.partial(_cosine_kernel_kernel, l1=l1, l2=l2, c=c, eps=float(eps), block_m=block_m,
+                               block_c=block_c, l2p=l2p)
+    return pl.pallas_call(
+        kernel,
+        grid=(l1p // block_m, pairs),  # row blocks of one pair vary fastest: its y tiles stay in cache
+        in_specs=[_whole(x), _whole(y)],
+        out_specs=[pl.BlockSpec((None, block_m, l2p), lambda i, p: (p, i, 0)),
+                   pl.BlockSpec((None, block_m), lambda i, p: (p, i))],
+        out_shape=[jax.ShapeDtypeStruct((pairs, l1p, l2p), jnp.float32),
+                   jax.ShapeDtypeStruct((pairs, l1p), jnp.float32)],
+        compiler_params=plt.CompilerParams(num_warps=8 if block_m * l2p >= 8192 else 4, num_stages=3),
+        interpret=interpret,
+        name="efn_sinkhorn_kernel",
+    )(x, y)
+
+
+def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, l1p, l2p):
+    """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
+    sum_ij u_i K_ij v_j S_ij with S = m + eps log K."""
+    nb = l1p // block_r
+    col_ok = jnp.arange(l2p, dtype=jnp.int32) < l2
+
+    def rows_pass(r, v):
+        kb = k_ref[pl.ds(r * block_r, block_r), :]
+        rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
+        rs = jnp.sum(kb * v[None, :], axis=1)
+        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0), kb
+
+    def iteration(t, carry):
+        v = carry[1]
+
+        def block(j, col):
+            r = jnp.where(jax.lax.rem(t, 2) == 0, j, nb - 1 - j)  # alternate the order: the last blocks read come first
+            u, kb = rows_pass(r, v)
+            return col + jnp.sum(kb * u[:, None], axis=0)
+
+        col = jax.lax.fori_loop(0, nb, block, jnp.zeros(l2p, jnp.float32))
+        return v, jnp.where(col_ok, (1.0 / l2) / jnp.where(col_ok, col, 1.0), 0.0)
+
+    v0 = col_ok.astype(jnp.float32)
+    v_prev, v = jax.lax.fori_loop(0, n_iter, iteration, (v0, v0))
+
+    def score(r, acc):
+        u, kb = rows_pass(r, v_prev)  # the u of the last iteration, recomputed bit for bit
+        u_ref[pl.ds(r * block_r, block_r)] = u
+        s = m_ref[pl.ds(r * block_r, block_r)][:, None] + eps * jnp.log(jnp.where(kb > 0, kb, 1.0))
+        return acc + jnp.sum(jnp.where(kb > 0, u[:, None] * kb * v[None, :] * s, 0.0))
+
+    total = jax.lax.fori_loop(0, nb, score, jnp.float32(0.0))
+    v_ref[...] = v
+    score_ref[...] = jnp.full((1,), total, jnp.float32)
+
+
+def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
+                        num_warps: int | None = None):
+    """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m."""
+    pairs, l1p, l2p = kernel.shape
+    block_r = _pair_blocks(l1p, l2p)
+    warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
+    body = functools.partial(_sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
+                             block_r=block_r, l1p=l1p, l2p=l2p)
+    return pl.pallas_call(
+        body,
+        grid=(pairs,),
+        in_specs=[pl.BlockSpec((None, l1p, l2p), lambda p: (p, 0, 0)), pl.BlockSpec((None, l1p), lambda p: (p, 0))],
+        out_specs=[pl.BlockSpec((None, l1p), lambda p: (p, 0)), pl.BlockSpec((None, l2p), lambda p: (p, 0)),
+                   pl.BlockSpec((None, 1), lambda p: (p, 0))],
+        out_shape=[jax.ShapeDtypeStruct((pairs, l1p), jnp.float32), jax.ShapeDtypeStruct((pairs, l2p), jnp.float32),
+                   jax.ShapeDtypeStruct((pairs, 1), jnp.float32)],
+        compiler_params=plt.CompilerParams(num_warps=warps, num_stages=1),
+        interpret=interpret,
+        name="efn_sinkhorn_iterations",
+    )(kernel, m)
+
+
+def _flat_pairs(x, y):
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    lead = jnp.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    x = jnp.broadcast_to(x, lead + x.shape[-2:]).reshape((-1,) + x.shape[-2:])
+    y = jnp.broadcast_to(y, lead + y.shape[-2:]).reshape((-1,) + y.shape[-2:])
+    return x, y, lead
+
+
+def sinkhorn_score(x, y, eps: float, n_iter: int, *, interpret: bool = False, pair_chunk: int | None = None,
+                   num_warps: int | None = None):
+    """sum_ij P_ij S_ij [...] for x [..., L1, C], y [..., L2, C] (broadcast leading dims), App. B.2.
+
+    ``pair_chunk`` runs the iteration kernel on that many pairs at a time, one launch after the other, so
+    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache (a tuning knob)."""
+    xf, yf, lead = _flat_pairs(x, y)
+    k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
+    it = functools.partial(sinkhorn_iterations, l1=xf.shape[1], l2=yf.shape[1], eps=eps, n_iter=n_iter,
+                           interpret=interpret, num_warps=num_warps)
+    pairs = k.shape[0]
+    chunk = pair_chunk or pairs
+    score = jnp.concatenate([it(k[c:c + chunk], m[c:c + chunk])[2] for c in range(0, pairs, chunk)])
+    return score[:, 0].reshape(lead)
+
+
+def sinkhorn_plan_and_cosine(x, y, eps: float, n_iter: int, *, interpret: bool = False):
+    """(P [..., L1, L2], S [..., L1, L2]) by the kernels (P = diag(u) K diag(v))."""
+    from efn_jax.keys import token_cosine_matrix
+
+    xf, yf, lead = _flat_pairs(x, y)
+    l1, l2 = xf.shape[1], yf.shape[1]
+    k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
+    u, v, _ = sinkhorn_iterations(k, m, l1, l2, eps, n_iter, interpret=interpret)
+    plan = (u[:, :, None] * k * v[:, None, :])[:, :l1, :l2]
+    return plan.reshape(lead + (l1, l2)), token_cosine_matrix(x, y)

@@ -141,6 +141,56 @@ def test_similarity_agrees_with_ott_jax(rng):
         assert abs(float(sinkhorn_similarity(x, y)) - ott_sim) < 1e-3
 
 
+def _adversarial_pairs(rng):
+    """Equal-size pairs (16 x 32 tokens): identical, orthogonal, random, near-duplicate, opposite, zero tokens;
+    unequal pairs (12 vs 20 tokens): random and one token set repeated."""
+    x = rng.normal(size=(16, 32))
+    eye = np.eye(32)
+    same = [(x, x), (eye[:16], eye[16:]), (rng.normal(size=(16, 32)), rng.normal(size=(16, 32))),
+            (x, x + 1e-3 * rng.normal(size=x.shape)), (x, -x), (np.zeros((16, 32)), x)]
+    z = rng.normal(size=(12, 32))
+    unequal = [(z, rng.normal(size=(20, 32))), (z, np.concatenate([z, z[:8]]))]
+    stack = lambda pairs: tuple(np.stack([p[i] for p in pairs]).astype(np.float32) for i in (0, 1))
+    return [stack(same), stack(unequal)]
+
+
+@pytest.mark.parametrize("method", ["log", "exp", "pallas_interpret"])
+def test_every_sinkhorn_method_matches_float64_on_adversarial_inputs(rng, method):
+    sim = jax.jit(lambda a, b: sinkhorn_similarity(a, b, method=method))
+    plan = jax.jit(lambda a, b: sinkhorn_plan(a, b, method=method))
+    for x, y in _adversarial_pairs(rng):
+        got_sim, got_plan = np.asarray(sim(x, y)), np.asarray(plan(x, y))
+        assert np.all(np.isfinite(got_sim)) and np.all(np.isfinite(got_plan))
+        for i in range(len(x)):
+            ref_plan, ref_sim = ref_sinkhorn(x[i], y[i])
+            np.testing.assert_allclose(got_plan[i], ref_plan, atol=1e-5, err_msg=f"{method} pair {i}")
+            assert abs(float(got_sim[i]) - ref_sim) < 1e-5, (method, i, float(got_sim[i]), ref_sim)
+
+
+def test_exp_method_falls_back_to_log_domain_for_small_eps(rng):
+    x = (np.eye(16)[0] + 0.1 * rng.normal(size=(8, 16))).astype(np.float32)
+    y = rng.normal(size=(8, 16)).astype(np.float32)
+    y[0] = -np.eye(16)[0]  # cos ~ -1 to every x token: e^(-2/0.01) underflows, the exp form would divide by 0
+    _, ref_sim = ref_sinkhorn(x, y, eps_ot=0.01)
+    assert abs(float(sinkhorn_similarity(x, y, eps_ot=0.01, method="exp")) - ref_sim) < 1e-5
+    with pytest.raises(ValueError, match="method"):
+        sinkhorn_similarity(x, y, method="fast")
+
+
+@pytest.mark.parametrize("pairs, length, channels", [(256, 256, 4096), (256, 16, 64), (3, 12, 20)])
+def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels):
+    """The Pallas path lowers for CUDA (Triton IR) at the benchmark shapes, without a GPU."""
+    from jax import export
+
+    from efn_jax import kernels
+
+    checks = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    shape = jax.ShapeDtypeStruct((pairs, length, channels), jnp.float32)
+    fn = jax.jit(lambda x, y: kernels.sinkhorn_score(x, y, 0.05, 50))
+    exported = export.export(fn, platforms=["cuda"], disabled_checks=checks)(shape, shape)
+    assert exported.mlir_module().count("xla.gpu.triton") == 2  # the kernel matrix and the iterations
+
+
 def test_sinkhorn_rejects_zero_iterations():
     with pytest.raises(ValueError, match="n_iter"):
         sinkhorn_plan(np.ones((2, 3)), np.ones((2, 3)), n_iter=0)

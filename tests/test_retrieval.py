@@ -289,3 +289,23 @@ def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
     # duplicated keys tie exactly; the lower row comes first (cfg 2 has no filter and no prior)
     if not cfg.use_efficiency_prior:
         assert np.asarray(outs["two_stage"]["ties"].topk_rows[0, 0])[:4].tolist() == [0, 20, 40, 60]
+
+
+def lowers_for_cuda(fn, *shapes):
+    """True when ``fn`` lowers for CUDA with its Pallas kernels compiled to Triton IR (no GPU needed)."""
+    from jax import export
+
+    checks = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    exported = export.export(jax.jit(fn), platforms=["cuda"], disabled_checks=checks)(*shapes)
+    return "xla.gpu.triton" in exported.mlir_module()
+
+
+@pytest.mark.parametrize("q, d", [(256, 256), (1, 4096)])
+def test_score_kernel_lowers_to_triton_at_the_benchmark_shapes(q, d):
+    from efn_jax import kernels
+
+    n, slot = 1_000_000, 100
+    fn = functools.partial(kernels.score_block_maxima, slot_len=slot, scale=0.9)
+    shape = jax.ShapeDtypeStruct
+    assert lowers_for_cuda(fn, shape((q, d), jnp.bfloat16), shape((n, d), jnp.bfloat16),
+                           shape((q, n // slot), jnp.float32), shape((n,), jnp.float32))
