@@ -6,7 +6,9 @@
 Paths (``RetrievalConfig.impl``): ``vmap`` the code before issue 7 (per-query matvec + lax.top_k under vmap),
 ``plain`` one batched matmul + lax.top_k over all N rows, ``two_stage`` (the default) the exact block-maxima
 top-k, ``pallas`` the fused score + block-max kernel (GPU; ``pallas_interpret`` under --quick). ``matmul`` is
-the cosine matmul alone. Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
+the cosine matmul alone; at N=1e6, d=256, Q=256 the kernel is also timed with other tile shapes
+(``pallas_n64``/``pallas_n256``: 64/256 rows per tile, ``pallas_s32``: block maxima over 32 rows; in the JSON).
+Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
 every key once, or the matmul at peak. Every path's shortlist rows are compared with ``plain`` (and ``vmap``)
 on the device: ``rows_ok`` counts the paths whose rows are identical for every query.
 
@@ -25,8 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from _util import copy_bandwidth_gbs, device_name, table, time_fn, write_json
-from efn_jax import RetrievalConfig, bank as bank_lib, retrieve
-from efn_jax.retrieval import query_cosines
+from efn_jax import RetrievalConfig, bank as bank_lib, kernels, retrieve
+from efn_jax.retrieval import query_cosines, rollout_terms
 
 SLOT = 100
 D_L = 64
@@ -55,7 +57,31 @@ def synthetic_bank(n_rows: int, dim: int, dtype, rng):
         rollout_uid=jnp.arange(rollouts, dtype=jnp.int32))
 
 
-def run_case(bank, q, cfg, impls, rng):
+def kernel_variants(cfg, interpret=False):
+    """The Pallas shortlist with other tile shapes (rows per tile ``block_n``, rows per block maximum ``sub``);
+    each returns the shortlist rows [Q, k]."""
+    def variant(block_n, sub):
+        def fn(bank, query, instr):
+            ok, prior = rollout_terms(bank, instr, cfg)
+            return kernels.fused_shortlist(bank, query, ok, prior, cfg, cfg.k, sub=sub, block_n=block_n,
+                                           interpret=interpret)[1]
+        return jax.jit(fn)
+    return {"pallas_n64": variant(64, 16), "pallas_n256": variant(256, 16), "pallas_s32": variant(128, 32)}
+
+
+def _attempt(row, name, fn, *args):
+    """fn(*args) and its time into row; a kernel that does not lower on this device must not end the run."""
+    try:
+        out = jax.device_get(fn(*args))
+        row[f"{name}_ms"] = time_fn(fn, *args)
+        return out
+    except Exception as e:
+        row[f"{name}_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
+        print(f"  {name} failed: {row[f'{name}_error']}", flush=True)
+        return None
+
+
+def run_case(bank, q, cfg, impls, rng, variants=None):
     """Times every impl on q queries; returns the row's timings and agreement with plain / vmap."""
     kq, kl, ks = jax.random.split(rng, 3)
     query = jax.random.normal(kq, (q, bank.keys.shape[1]))
@@ -64,20 +90,22 @@ def run_case(bank, q, cfg, impls, rng):
     row["matmul_ms"] = time_fn(jax.jit(query_cosines), bank, query)
     for impl in impls:
         fn = jax.jit(lambda b, qq, ll, kk, c=dataclasses.replace(cfg, impl=impl): retrieve(b, qq, ll, kk, c))
-        try:
-            outs[impl] = jax.device_get(fn(bank, query, instr, ks))
-            row[f"{impl}_ms"] = time_fn(fn, bank, query, instr, ks)
-        except Exception as e:  # a kernel that does not lower on this device must not end the run
-            row[f"{impl}_error"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
-            print(f"  {impl} failed: {row[f'{impl}_error']}", flush=True)
+        out = _attempt(row, impl, fn, bank, query, instr, ks)
+        if out is not None:
+            outs[impl] = out
     same, worst = [], 0.0
     for impl, out in outs.items():
         for ref in ("plain", "vmap"):
-            if ref in outs and ref != impl:
+            if ref in outs and ref != impl and not (impl == "plain" and ref == "vmap"):
                 ok = np.array_equal(out.topk_rows, outs[ref].topk_rows)
                 row[f"{impl}_rows_eq_{ref}"] = bool(ok)
                 worst = max(worst, float(np.max(np.abs(out.topk_probs - outs[ref].topk_probs))))
                 same.append(ok)
+    for name, fn in (variants or {}).items():
+        rows = _attempt(row, name, fn, bank, query, instr)
+        if rows is not None and "plain" in outs:
+            row[f"{name}_rows_eq_plain"] = bool(np.array_equal(rows, outs["plain"].topk_rows))
+            same.append(row[f"{name}_rows_eq_plain"])
     row["rows_ok"] = f"{sum(same)}/{len(same)}"
     row["max_prob_diff"] = worst
     return row
@@ -110,18 +138,26 @@ def main():
                     print(f"N={n_eff} d={d} {dtype.name} Q={q}", flush=True)
                     row = dict(N=n_eff, d=d, dtype=dtype.name, queries=q, read_floor_ms=read_ms,
                                matmul_floor_ms=mm_ms, floor_ms=floor)
-                    row.update(run_case(bank, q, cfg, impls, jax.random.fold_in(rng, q)))
+                    sweep = (on_gpu and n_eff >= 1_000_000 and d == 256 and q == 256) or (args.quick and q > 1)
+                    row.update(run_case(bank, q, cfg, impls, jax.random.fold_in(rng, q),
+                                        kernel_variants(cfg, interpret=not on_gpu) if sweep else None))
                     for impl in impls:
                         if f"{impl}_ms" in row:
                             row[f"{impl}_x_floor"] = row[f"{impl}_ms"] / floor
+                    new = [v for k, v in row.items() if k.endswith("_ms") and k.split("_")[0] in ("two", "pallas")]
+                    row["best_new_x_floor"] = min(new) / floor if new else float("nan")
                     rows.append(row)
                 del bank
     pallas = impls[-1]
     cols = ["N", "d", "dtype", "queries", "floor_ms", "read_floor_ms", "matmul_floor_ms", "matmul_ms", "vmap_ms",
             "plain_ms", "two_stage_ms", f"{pallas}_ms", "vmap_x_floor", "two_stage_x_floor", f"{pallas}_x_floor",
-            "rows_ok", "max_prob_diff"]
+            "best_new_x_floor", "rows_ok", "max_prob_diff"]
     text = (f"device: {device_name()}; copy bandwidth {bw:.0f} GB/s (read+write); k=16, top_n_rollouts=32\n"
             + table(rows, cols))
+    sweep = [{k: v for k, v in r.items() if k.startswith("pallas_") and k.endswith("_ms")} for r in rows]
+    text += "".join(f"\nkernel tile sweep at N={r['N']} d={r['d']} Q={r['queries']}: "
+                    + ", ".join(f"{k} {v:.3g}" for k, v in s.items()) for r, s in zip(rows, sweep)
+                    if len(s) > 1)
     print(text)
     errors = {f"{r['N']}/{r['d']}/{r['queries']}/{k}": v for r in rows for k, v in r.items() if k.endswith("_error")}
     if errors:

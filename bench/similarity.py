@@ -7,7 +7,8 @@ same fixed iterations on the same inputs, and against the floor.
 Methods: ``log`` (log-domain, the reference), ``exp`` (scaling form on the row-shifted kernel, XLA, the
 default), ``pallas`` (the two GPU kernels of efn_jax.kernels; ``pallas_interpret`` under --quick), and for the
 first case the pallas variants ``pallas_c128`` (the iteration kernel on 128 pairs per launch, so that K fits
-the L2 cache) and ``pallas_w16`` (16 warps per pair). Floor = max(reading both inputs once at the measured
+the L2 cache), ``pallas_r2w16`` (2 of the 4 row blocks of K kept in registers, 16 warps per pair) and both.
+Floor = max(reading both inputs once at the measured
 copy bandwidth, the S matmuls at peak TF32). ``max_diff_*`` is the largest |sim - sim_log| over the batch;
 ott-jax (dev extra) is skipped with a note when it is not installed.
 """
@@ -45,7 +46,8 @@ def methods(quick: bool, first: bool):
     pallas = "pallas_interpret" if quick else "pallas"
     out = {m: jax.jit(functools.partial(sinkhorn_similarity, method=m)) for m in ("log", "exp", pallas)}
     if first and not quick:
-        for name, kw in (("pallas_c128", dict(pair_chunk=128)), ("pallas_w16", dict(num_warps=16))):
+        for name, kw in (("pallas_c128", dict(pair_chunk=128)), ("pallas_r2w16", dict(resident=2, num_warps=16)),
+                         ("pallas_c128_r2w16", dict(pair_chunk=128, resident=2, num_warps=16))):
             score = functools.partial(kernels.sinkhorn_score, eps=0.05, n_iter=50, **kw)
             out[name] = jax.jit(lambda x, y, f=score: 0.5 * (jnp.clip(f(x, y), -1.0, 1.0) + 1.0))
     return out

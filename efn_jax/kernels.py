@@ -95,7 +95,8 @@ def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, 
     return maxima[:nq, : -(-n // sub)]
 
 
-def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 16, interpret: bool = False):
+def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 16, block_n: int = 128,
+                    interpret: bool = False):
     """Exact top-k candidates (``lax.top_k`` order) with the scores of ``retrieval.dense_scores``: kernel block
     maxima, the k best blocks (``topk``), and their ``sub`` rows rescored by XLA (``retrieval.scores_at``)."""
     from efn_jax import retrieval
@@ -109,10 +110,11 @@ def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 1
     row_bias = jnp.where(bank.valid & (bank.successor >= 0), 0.0, -jnp.inf)
     scale = 1.0 if prior is None else config.lam
     maxima = score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale, sub=sub,
-                                interpret=interpret)
+                                block_n=block_n, interpret=interpret)
 
     def at(rows):
-        cos = jnp.einsum("qmc,qc->qm", bank.keys[rows], q, preferred_element_type=jnp.float32)
+        # a multiply + sum XLA fuses with the gather (the gathered rows are never written out)
+        cos = jnp.sum(bank.keys[rows].astype(jnp.float32) * q[:, None, :].astype(jnp.float32), axis=-1)
         return retrieval.scores_at(bank, cos, rows, ok, prior, config)
 
     return topk.top_k_from_maxima(maxima, at, n, k, sub)
@@ -155,7 +157,7 @@ def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
     pairs, l1, c = x.shape
     l2 = y.shape[1]
     l1p, l2p = max(16, _pow2(l1)), max(16, _pow2(l2))
-    block_m = min(l1p, max(16, _pair_blocks(l1p, l2p, 16384)))
+    block_m = min(l1p, max(16, _pair_blocks(l1p, l2p, 32768)))  # 128 x 256: y re-read twice per pair
     block_c = min(32, max(16, _pow2(c)))
     kernel = functools.partial(_cosine_kernel_kernel, l1=l1, l2=l2, c=c, eps=float(eps), block_m=block_m,
                                block_c=block_c, l2p=l2p)
@@ -173,51 +175,67 @@ def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
     )(x, y)
 
 
-def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, l1p, l2p):
+def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident, l1p,
+                          l2p):
     """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
-    sum_ij u_i K_ij v_j S_ij with S = m + eps log K."""
+    sum_ij u_i K_ij v_j S_ij with S = m + eps log K. The first ``resident`` row blocks are loaded once and
+    stay on chip; the others are re-read every iteration, in alternating order."""
     nb = l1p // block_r
+    streamed = nb - resident
     col_ok = jnp.arange(l2p, dtype=jnp.int32) < l2
+    load = lambda r: k_ref[pl.ds(r * block_r, block_r), :]
+    kept = [load(r) for r in range(resident)]
 
-    def rows_pass(r, v):
-        kb = k_ref[pl.ds(r * block_r, block_r), :]
+    def row_scaling(r, kb, v):
         rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
         rs = jnp.sum(kb * v[None, :], axis=1)
-        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0), kb
+        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0)
+
+    def col_share(r, kb, v):
+        return jnp.sum(kb * row_scaling(r, kb, v)[:, None], axis=0)
 
     def iteration(t, carry):
         v = carry[1]
+        col = jnp.zeros(l2p, jnp.float32)
+        for r, kb in enumerate(kept):
+            col = col + col_share(r, kb, v)
 
         def block(j, col):
-            r = jnp.where(jax.lax.rem(t, 2) == 0, j, nb - 1 - j)  # alternate the order: the last blocks read come first
-            u, kb = rows_pass(r, v)
-            return col + jnp.sum(kb * u[:, None], axis=0)
+            r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
+            return col + col_share(r, load(r), v)
 
-        col = jax.lax.fori_loop(0, nb, block, jnp.zeros(l2p, jnp.float32))
+        col = jax.lax.fori_loop(0, streamed, block, col)
         return v, jnp.where(col_ok, (1.0 / l2) / jnp.where(col_ok, col, 1.0), 0.0)
 
     v0 = col_ok.astype(jnp.float32)
     v_prev, v = jax.lax.fori_loop(0, n_iter, iteration, (v0, v0))
 
-    def score(r, acc):
-        u, kb = rows_pass(r, v_prev)  # the u of the last iteration, recomputed bit for bit
+    def score(r, kb, acc):
+        u = row_scaling(r, kb, v_prev)  # the u of the last iteration, recomputed bit for bit
         u_ref[pl.ds(r * block_r, block_r)] = u
         s = m_ref[pl.ds(r * block_r, block_r)][:, None] + eps * jnp.log(jnp.where(kb > 0, kb, 1.0))
         return acc + jnp.sum(jnp.where(kb > 0, u[:, None] * kb * v[None, :] * s, 0.0))
 
-    total = jax.lax.fori_loop(0, nb, score, jnp.float32(0.0))
+    total = jnp.float32(0.0)
+    for r, kb in enumerate(kept):
+        total = score(r, kb, total)
+    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, load(r), acc), total)
     v_ref[...] = v
     score_ref[...] = jnp.full((1,), total, jnp.float32)
 
 
 def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
-                        num_warps: int | None = None):
-    """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m."""
+                        num_warps: int | None = None, resident: int | None = None):
+    """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m. A pair's K is cut in
+    row blocks of 16384 values; ``resident`` of them (default: all when there is one, else none) are kept
+    on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair."""
     pairs, l1p, l2p = kernel.shape
     block_r = _pair_blocks(l1p, l2p)
+    nb = l1p // block_r
+    resident = min(nb, (1 if nb == 1 else 0) if resident is None else resident)
     warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
     body = functools.partial(_sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
-                             block_r=block_r, l1p=l1p, l2p=l2p)
+                             block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
     return pl.pallas_call(
         body,
         grid=(pairs,),
@@ -241,15 +259,16 @@ def _flat_pairs(x, y):
 
 
 def sinkhorn_score(x, y, eps: float, n_iter: int, *, interpret: bool = False, pair_chunk: int | None = None,
-                   num_warps: int | None = None):
+                   num_warps: int | None = None, resident: int | None = None):
     """sum_ij P_ij S_ij [...] for x [..., L1, C], y [..., L2, C] (broadcast leading dims), App. B.2.
 
     ``pair_chunk`` runs the iteration kernel on that many pairs at a time, one launch after the other, so
-    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache (a tuning knob)."""
+    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache; it, ``num_warps`` and
+    ``resident`` (see ``sinkhorn_iterations``) are tuning knobs."""
     xf, yf, lead = _flat_pairs(x, y)
     k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
     it = functools.partial(sinkhorn_iterations, l1=xf.shape[1], l2=yf.shape[1], eps=eps, n_iter=n_iter,
-                           interpret=interpret, num_warps=num_warps)
+                           interpret=interpret, num_warps=num_warps, resident=resident)
     pairs = k.shape[0]
     chunk = pair_chunk or pairs
     score = jnp.concatenate([it(k[c:c + chunk], m[c:c + chunk])[2] for c in range(0, pairs, chunk)])

@@ -177,6 +177,20 @@ def test_exp_method_falls_back_to_log_domain_for_small_eps(rng):
         sinkhorn_similarity(x, y, method="fast")
 
 
+def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
+    """A pair too large for one block of the iteration kernel (130 x 70 tokens: two row blocks), with none or
+    one block kept on chip and one pair per launch: the same similarity as the float64 reference."""
+    from efn_jax import kernels
+
+    x = rng.normal(size=(2, 130, 48)).astype(np.float32)
+    y = (x[:, :70] + 0.5 * rng.normal(size=(2, 70, 48))).astype(np.float32)
+    ref = [ref_sinkhorn(x[i], y[i])[1] for i in range(2)]
+    for kw in (dict(resident=0), dict(resident=1, pair_chunk=1)):
+        fn = jax.jit(lambda a, b: kernels.sinkhorn_score(a, b, 0.05, 50, interpret=True, **kw))
+        got = 0.5 * (np.clip(np.asarray(fn(x, y)), -1, 1) + 1)
+        np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=str(kw))
+
+
 @pytest.mark.parametrize("pairs, length, channels", [(256, 256, 4096), (256, 16, 64), (3, 12, 20)])
 def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels):
     """The Pallas path lowers for CUDA (Triton IR) at the benchmark shapes, without a GPU."""
