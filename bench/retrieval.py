@@ -7,7 +7,8 @@ Paths (``RetrievalConfig.impl``): ``vmap`` the code before issue 7 (per-query ma
 ``plain`` one batched matmul + lax.top_k over all N rows, ``two_stage`` (the default) the exact block-maxima
 top-k, ``pallas`` the fused score + block-max kernel (GPU; ``pallas_interpret`` under --quick). ``matmul`` is
 the cosine matmul alone; at N=1e6, d=256, Q=256 the kernel is also timed with other tile shapes
-(``pallas_n64``/``pallas_n256``: 64/256 rows per tile, ``pallas_s32``: block maxima over 32 rows; in the JSON).
+(``pallas_n64``/``pallas_n256``: 64/256 rows per tile, ``pallas_s32``: block maxima over 32 rows,
+``pallas_persist``: one program per SM and query tile that keeps its query tile on chip).
 Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
 every key once, or the matmul at peak. Every path's shortlist rows are compared with ``plain`` (and ``vmap``)
 on the device: ``rows_ok`` counts the paths whose rows are identical for every query.
@@ -60,13 +61,15 @@ def synthetic_bank(n_rows: int, dim: int, dtype, rng):
 def kernel_variants(cfg, interpret=False):
     """The Pallas shortlist with other tile shapes (rows per tile ``block_n``, rows per block maximum ``sub``);
     each returns the shortlist rows [Q, k]."""
-    def variant(block_n, sub):
+    def variant(block_n, sub, persistent=None):
         def fn(bank, query, instr):
             ok, prior = rollout_terms(bank, instr, cfg)
             return kernels.fused_shortlist(bank, query, ok, prior, cfg, cfg.k, sub=sub, block_n=block_n,
-                                           interpret=interpret)[1]
+                                           persistent=persistent, interpret=interpret)[1]
         return jax.jit(fn)
-    return {"pallas_n64": variant(64, 16), "pallas_n256": variant(256, 16), "pallas_s32": variant(128, 32)}
+    sms = getattr(jax.devices()[0], "core_count", 132) if not interpret else 3
+    return {"pallas_n64": variant(64, 16), "pallas_n256": variant(256, 16), "pallas_s32": variant(128, 32),
+            "pallas_persist": variant(128, 16, sms)}
 
 
 def _attempt(row, name, fn, *args):

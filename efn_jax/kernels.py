@@ -35,14 +35,24 @@ def _whole(x):
     return pl.BlockSpec(x.shape, lambda *_: (0,) * x.ndim)
 
 
-def _score_block_max_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, n, d, slot_len, rollouts, scale,
-                            block_q, block_n, block_d, sub):
-    """One (query tile, row tile): acc = q k^T over d in chunks, s = scale acc + bias[q, slot] + row_bias[n],
-    then the total-order maximum of every ``sub`` consecutive rows."""
-    qi, nj = pl.program_id(0), pl.program_id(1)
+def _tile_maxima(acc, bias_ref, row_ref, qi, nj, *, n, slot_len, rollouts, scale, block_q, block_n, sub):
+    """Scores of one (query tile, row tile) from its dot products ``acc`` [block_q, block_n]: scale acc +
+    bias[q, slot] + row_bias[n] (-inf outside the bank), reduced to the total-order max of each ``sub`` rows."""
     rows = nj * block_n + jnp.arange(block_n, dtype=jnp.int32)
     in_bank = rows < n
-    d_pad = q_ref.shape[-1]
+    slots = jnp.minimum(jax.lax.div(rows, jnp.int32(slot_len)), rollouts - 1)
+    qrows = qi * block_q + jnp.arange(block_q, dtype=jnp.int32)
+    bias = bias_ref[qrows[:, None] * rollouts + slots[None, :]]
+    row_bias = plt.load(row_ref.at[pl.ds(nj * block_n, block_n)], mask=in_bank, other=-jnp.inf)
+    score = jnp.where(in_bank[None, :], scale * acc + bias + row_bias[None, :], -jnp.inf)
+    return topk.total_order_max(score.reshape(block_q, block_n // sub, sub), axis=-1)
+
+
+def _score_block_max_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, d, block_d, **tile):
+    """One (query tile, row tile): acc = q k^T over d in chunks of ``block_d``, then ``_tile_maxima``."""
+    qi, nj = pl.program_id(0), pl.program_id(1)
+    block_n = tile["block_n"]
+    in_bank = nj * block_n + jnp.arange(block_n, dtype=jnp.int32) < tile["n"]
 
     def body(c, acc):
         cols = c * block_d + jnp.arange(block_d, dtype=jnp.int32)
@@ -52,53 +62,85 @@ def _score_block_max_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, n, d
                       other=0.0)
         return acc + jnp.dot(qt, kt.T, preferred_element_type=jnp.float32)
 
-    acc = jax.lax.fori_loop(0, d_pad // block_d, body, jnp.zeros((block_q, block_n), jnp.float32))
-    slots = jnp.minimum(jax.lax.div(rows, jnp.int32(slot_len)), rollouts - 1)
-    qrows = qi * block_q + jnp.arange(block_q, dtype=jnp.int32)
-    bias = bias_ref[qrows[:, None] * rollouts + slots[None, :]]
-    row_bias = plt.load(row_ref.at[pl.ds(nj * block_n, block_n)], mask=in_bank, other=-jnp.inf)
-    score = scale * acc + bias + row_bias[None, :]
-    score = jnp.where(in_bank[None, :], score, -jnp.inf)
-    out_ref[...] = topk.total_order_max(score.reshape(block_q, block_n // sub, sub), axis=-1)
+    acc = jax.lax.fori_loop(0, q_ref.shape[-1] // block_d, body,
+                            jnp.zeros((tile["block_q"], block_n), jnp.float32))
+    out_ref[...] = _tile_maxima(acc, bias_ref, row_ref, qi, nj, **tile)
+
+
+def _score_block_max_persistent_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, d, programs, steps,
+                                       **tile):
+    """A query tile loaded once, then row tiles pid, pid + programs, ... (``steps`` of them) against it."""
+    qi, pid = pl.program_id(0), pl.program_id(1)
+    block_q, block_n, sub = tile["block_q"], tile["block_n"], tile["sub"]
+    q = q_ref[...]
+    col_ok = jnp.arange(q.shape[-1], dtype=jnp.int32) < d
+
+    def body(t, carry):
+        nj = pid + t * programs
+        in_bank = nj * block_n + jnp.arange(block_n, dtype=jnp.int32) < tile["n"]
+        kt = plt.load(keys_ref.at[pl.ds(nj * block_n, block_n), pl.ds(0, q.shape[-1])],
+                      mask=in_bank[:, None] & col_ok[None, :], other=0.0)
+        acc = jnp.dot(q, kt.T, preferred_element_type=jnp.float32)
+        width = block_n // sub
+        out_ref[pl.ds(qi * block_q, block_q), pl.ds(nj * width, width)] = _tile_maxima(
+            acc, bias_ref, row_ref, qi, nj, **tile)
+        return carry
+
+    jax.lax.fori_loop(0, steps, body, jnp.int32(0))
 
 
 def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, sub: int = 16,
-                       block_n: int = 128, interpret: bool = False):
+                       block_n: int = 128, persistent: int | None = None, interpret: bool = False):
     """Block maxima [Q, ceil(N / sub)] of s[q, i] = scale * (q_q . k_i) + bias[q, i // slot_len] + row_bias[i].
 
     ``q`` [Q, C] (the bank's dtype), ``keys`` [N, C], ``bias`` [Q, R] float32 (-inf: rollout filtered out),
     ``row_bias`` [N] float32 (-inf: no candidate). The maxima are those of ``topk.block_maxima`` over the
-    same scores up to the float32 rounding of the dot products."""
+    same scores up to the float32 rounding of the dot products. One program per (query tile, row tile), or
+    with ``persistent`` = P (C <= 512) P programs per query tile that keep it on chip and loop over the row
+    tiles (the query tile is then read once per program instead of once per row tile)."""
     nq, d = q.shape
     n = keys.shape[0]
     rollouts = bias.shape[1]
     block_q = min(128, max(16, _pow2(nq)))
     block_d = min(64 if keys.dtype.itemsize <= 2 else 32, max(16, _pow2(d)))
     q_pad = -(-nq // block_q) * block_q
-    d_pad = -(-d // block_d) * block_d
+    d_pad = -(-d // block_d) * block_d if not persistent else max(16, _pow2(d))
     qp = jnp.zeros((q_pad, d_pad), keys.dtype).at[:nq, :d].set(q.astype(keys.dtype))
     bias_p = jnp.full((q_pad, rollouts), -jnp.inf, jnp.float32).at[:nq].set(bias).reshape(-1)
     tiles = -(-n // block_n)
-    kernel = functools.partial(_score_block_max_kernel, n=n, d=d, slot_len=slot_len, rollouts=rollouts,
-                               scale=float(scale), block_q=block_q, block_n=block_n, block_d=block_d, sub=sub)
-    maxima = pl.pallas_call(
-        kernel,
-        grid=(q_pad // block_q, tiles),  # query tiles vary fastest: a key tile is read once from HBM
-        in_specs=[pl.BlockSpec((block_q, d_pad), lambda i, j: (i, 0)), _whole(keys), _whole(bias_p),
-                  _whole(row_bias)],
-        out_specs=pl.BlockSpec((block_q, block_n // sub), lambda i, j: (i, j)),
-        out_shape=jax.ShapeDtypeStruct((q_pad, tiles * (block_n // sub)), jnp.float32),
-        compiler_params=plt.CompilerParams(num_warps=8 if block_q >= 128 else 4, num_stages=3),
-        interpret=interpret,
-        name="efn_score_block_max",
-    )(qp, keys, bias_p, row_bias)
+    tile = dict(n=n, slot_len=slot_len, rollouts=rollouts, scale=float(scale), block_q=block_q, block_n=block_n,
+                sub=sub)
+    common = dict(in_specs=[pl.BlockSpec((block_q, d_pad), lambda i, j: (i, 0)), _whole(keys), _whole(bias_p),
+                            _whole(row_bias)],
+                  compiler_params=plt.CompilerParams(num_warps=8 if block_q >= 128 else 4,
+                                                     num_stages=2 if persistent else 3),
+                  interpret=interpret, name="efn_score_block_max")
+    if persistent:
+        if d_pad > 512:
+            raise ValueError(f"the persistent kernel keeps a [block_q, C] tile on chip: C={d} > 512")
+        steps = -(-tiles // persistent)
+        shape = jax.ShapeDtypeStruct((q_pad, persistent * steps * (block_n // sub)), jnp.float32)
+        kernel = functools.partial(_score_block_max_persistent_kernel, d=d, programs=persistent, steps=steps,
+                                   **tile)
+        maxima = pl.pallas_call(kernel, grid=(q_pad // block_q, persistent), out_shape=shape,
+                                out_specs=_whole(shape), **common)(qp, keys, bias_p, row_bias)
+    else:
+        kernel = functools.partial(_score_block_max_kernel, d=d, block_d=block_d, **tile)
+        maxima = pl.pallas_call(
+            kernel,
+            grid=(q_pad // block_q, tiles),  # query tiles vary fastest: a key tile is read once from HBM
+            out_specs=pl.BlockSpec((block_q, block_n // sub), lambda i, j: (i, j)),
+            out_shape=jax.ShapeDtypeStruct((q_pad, tiles * (block_n // sub)), jnp.float32), **common,
+        )(qp, keys, bias_p, row_bias)
     return maxima[:nq, : -(-n // sub)]
 
 
 def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 16, block_n: int = 128,
-                    interpret: bool = False):
-    """Exact top-k candidates (``lax.top_k`` order) with the scores of ``retrieval.dense_scores``: kernel block
-    maxima, the k best blocks (``topk``), and their ``sub`` rows rescored by XLA (``retrieval.scores_at``)."""
+                    persistent: int | None = None, interpret: bool = False):
+    """Top-k candidates (``lax.top_k`` order) with the scores of ``retrieval.scores_at``: kernel block maxima,
+    the k best blocks (``topk``), and their ``sub`` rows rescored by XLA. The selection is exact for the
+    kernel's scores; those differ from XLA's in the last bit of the dot product, so only near-ties (within
+    float32 rounding) can be resolved otherwise than by the XLA paths. Identical keys tie in both."""
     from efn_jax import retrieval
 
     n = bank.capacity
@@ -110,7 +152,7 @@ def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 1
     row_bias = jnp.where(bank.valid & (bank.successor >= 0), 0.0, -jnp.inf)
     scale = 1.0 if prior is None else config.lam
     maxima = score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale, sub=sub,
-                                block_n=block_n, interpret=interpret)
+                                block_n=block_n, persistent=persistent, interpret=interpret)
 
     def at(rows):
         # a multiply + sum XLA fuses with the gather (the gathered rows are never written out)

@@ -4,9 +4,12 @@ All queries are scored at once: one [Q, C] @ [C, N] matmul (bank-dtype inputs, f
 instruction filter and the efficiency prior broadcast from per-(query, rollout) terms, so XLA fuses them into
 the reduction that follows. The shortlist is the exact two-stage top-k of ``efn_jax.topk`` (``impl``
 "two_stage", the default); "plain" runs ``lax.top_k`` over all N rows of the same scores, "vmap" is the
-per-query path this module had before (``candidate_scores`` + ``lax.top_k`` under vmap), and "pallas" fuses
-the score matmul with the block maxima in a GPU kernel (``efn_jax.kernels``) so the [Q, N] scores never reach
-memory. All give the rows, order and probabilities of ``lax.top_k`` over ``candidate_scores``.
+per-query path this module had before (``candidate_scores`` + ``lax.top_k`` under vmap): these three compute
+the same score bits and return the same rows, order and probabilities. "pallas" fuses the score matmul with
+the block maxima in a GPU kernel (``efn_jax.kernels``) so the [Q, N] scores never reach memory, and rescores
+the surviving rows with XLA; its dot products round differently in the last bit, so only rows whose scores
+tie within float32 rounding (not exact ties) may be ordered differently. Off a GPU "pallas" runs
+"two_stage"; "pallas_interpret" runs the kernel in interpret mode (CPU tests).
 """
 from __future__ import annotations
 

@@ -172,7 +172,8 @@ def test_exp_method_falls_back_to_log_domain_for_small_eps(rng):
     y = rng.normal(size=(8, 16)).astype(np.float32)
     y[0] = -np.eye(16)[0]  # cos ~ -1 to every x token: e^(-2/0.01) underflows, the exp form would divide by 0
     _, ref_sim = ref_sinkhorn(x, y, eps_ot=0.01)
-    assert abs(float(sinkhorn_similarity(x, y, eps_ot=0.01, method="exp")) - ref_sim) < 1e-5
+    sim = jax.jit(sinkhorn_similarity, static_argnames=("eps_ot", "method"))
+    assert abs(float(sim(x, y, eps_ot=0.01, method="exp")) - ref_sim) < 1e-5
     with pytest.raises(ValueError, match="method"):
         sinkhorn_similarity(x, y, method="fast")
 

@@ -265,12 +265,13 @@ IMPL_CONFIGS = [RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, top_k_block=7),
 @pytest.mark.parametrize("cfg", IMPL_CONFIGS, ids=["filter+prior", "plain-cosine"])
 def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
     banks, queries, instr = impl_banks
+    impls = [i for i in IMPLS if i != "pallas" or jax.default_backend() == "gpu"]  # off a GPU it is two_stage
     outs = {impl: {name: retrieve_fn(b, queries, instr, jax.random.key(3), dataclasses.replace(cfg, impl=impl))
-                   for name, b in banks.items()} for impl in IMPLS}
-    assert set(IMPLS) >= {"plain", "vmap", "two_stage", "pallas_interpret"}
+                   for name, b in banks.items()} for impl in impls}
+    assert set(impls) >= {"plain", "vmap", "two_stage", "pallas_interpret"}
     for name, bank in banks.items():
         ref = outs["plain"][name]
-        for impl in IMPLS:
+        for impl in impls:
             out = outs[impl][name]
             np.testing.assert_array_equal(np.asarray(out.topk_rows), np.asarray(ref.topk_rows), err_msg=impl)
             for field in ("row", "successor", "valid"):
@@ -291,6 +292,28 @@ def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
         assert np.asarray(outs["two_stage"]["ties"].topk_rows[0, 0])[:4].tolist() == [0, 20, 40, 60]
 
 
+@pytest.mark.parametrize("persistent", [None, 3])
+def test_score_kernel_block_maxima_match_the_xla_scores(persistent):
+    """Kernel (interpret mode) block maxima of s = 0.9 q.k + bias[q, slot] + row_bias over 1000 rows (not a
+    multiple of the 128-row tile), 24 channels (not a power of two), some rollouts and rows filtered out."""
+    from efn_jax import kernels
+
+    rng = np.random.default_rng(5)
+    q, n, d, slot = 3, 1000, 24, 10
+    qv, keys = (rng.normal(size=s).astype(np.float32) for s in ((q, d), (n, d)))
+    bias = np.where(rng.random((q, n // slot)) < 0.5, -np.inf, rng.random((q, n // slot))).astype(np.float32)
+    row_bias = np.where(rng.random(n) < 0.2, -np.inf, 0.0).astype(np.float32)
+    got = kernels.score_block_maxima(qv, keys, bias, row_bias, slot_len=slot, scale=0.9, sub=16,
+                                     persistent=persistent, interpret=True)
+    scores = 0.9 * (qv.astype(np.float64) @ keys.T.astype(np.float64)) + np.repeat(bias, slot, 1) + row_bias
+    padded = np.concatenate([scores, np.full((q, 1008 - n), -np.inf)], axis=1)
+    ref = padded.reshape(q, 63, 16).max(-1)
+    assert got.shape == ref.shape
+    np.testing.assert_array_equal(np.isfinite(np.asarray(got)), np.isfinite(ref))
+    np.testing.assert_allclose(np.where(np.isfinite(ref), np.asarray(got), 0), np.where(np.isfinite(ref), ref, 0),
+                               atol=1e-5)
+
+
 def lowers_for_cuda(fn, *shapes):
     """True when ``fn`` lowers for CUDA with its Pallas kernels compiled to Triton IR (no GPU needed)."""
     from jax import export
@@ -300,12 +323,12 @@ def lowers_for_cuda(fn, *shapes):
     return "xla.gpu.triton" in exported.mlir_module()
 
 
-@pytest.mark.parametrize("q, d", [(256, 256), (1, 4096)])
-def test_score_kernel_lowers_to_triton_at_the_benchmark_shapes(q, d):
+@pytest.mark.parametrize("q, d, persistent", [(256, 256, None), (1, 4096, None), (256, 256, 132)])
+def test_score_kernel_lowers_to_triton_at_the_benchmark_shapes(q, d, persistent):
     from efn_jax import kernels
 
     n, slot = 1_000_000, 100
-    fn = functools.partial(kernels.score_block_maxima, slot_len=slot, scale=0.9)
+    fn = functools.partial(kernels.score_block_maxima, slot_len=slot, scale=0.9, persistent=persistent)
     shape = jax.ShapeDtypeStruct
     assert lowers_for_cuda(fn, shape((q, d), jnp.bfloat16), shape((n, d), jnp.bfloat16),
                            shape((q, n // slot), jnp.float32), shape((n,), jnp.float32))
