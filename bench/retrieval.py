@@ -28,8 +28,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from _util import copy_bandwidth_gbs, device_name, table, time_fn, write_json
-from efn_jax import RetrievalConfig, bank as bank_lib, kernels, retrieve
+from efn_jax import RetrievalConfig, bank as bank_lib, retrieve
 from efn_jax.retrieval import query_cosines, rollout_terms
+
+try:  # the Pallas path is optional: without it (no Triton backend in this jax) its columns stay empty
+    from efn_jax import kernels
+except ImportError as e:
+    kernels = None
+    print(f"efn_jax.kernels unavailable ({e}); the pallas columns stay empty")
 
 SLOT = 100
 D_L = 64
@@ -141,7 +147,8 @@ def main():
                     print(f"N={n_eff} d={d} {dtype.name} Q={q}", flush=True)
                     row = dict(N=n_eff, d=d, dtype=dtype.name, queries=q, read_floor_ms=read_ms,
                                matmul_floor_ms=mm_ms, floor_ms=floor)
-                    sweep = (on_gpu and n_eff >= 1_000_000 and d == 256 and q == 256) or (args.quick and q > 1)
+                    sweep = kernels is not None and ((on_gpu and n_eff >= 1_000_000 and d == 256 and q == 256)
+                                                     or (args.quick and q > 1))
                     row.update(run_case(bank, q, cfg, impls, jax.random.fold_in(rng, q),
                                         kernel_variants(cfg, interpret=not on_gpu) if sweep else None))
                     for impl in impls:
