@@ -1,0 +1,329 @@
+"""Pallas (Triton backend) GPU kernels for the two bandwidth-bound hot spots of issue 7. Optional: the XLA
+paths in ``retrieval`` and ``similarity`` are the defaults, and these kernels are used only on a GPU or
+when asked for in interpret mode (``interpret=True``, the CPU tests).
+
+* ``score_block_maxima``: retrieval scores s-tilde = lam cos(q, k_i) + (1 - lam) g(L) (Sec. 3.4), -inf off
+  the candidates, computed tile by tile on chip and reduced to maxima over blocks of ``sub`` rows, so the
+  [Q, N] score matrix never reaches memory. ``fused_shortlist`` finishes the exact two-stage top-k of
+  ``efn_jax.topk`` by rescoring the rows of the winning blocks with XLA.
+* ``sinkhorn_score``: sim(X, Y) of App. B.2 in two kernels. The first computes, per pair and block of rows,
+  S = X Y^T / (|x_i| |y_j|) with the norms accumulated from the same tiles (every input read once) and
+  writes the row-shifted kernel K = exp((S - max_j S) / eps) and the row maxima m. The second runs the
+  ``n_iter`` scaling iterations of ``similarity.sinkhorn_scalings`` per pair in ONE pass over K per
+  iteration: a block of rows gives its row sums, hence its u = a / (K v), and at once its share of K^T u.
+  Blocks are visited in alternating order so the ones read last are re-read first (cache reuse). The score
+  sum_ij u_i K_ij v_j S_ij recovers S = m + eps log K.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+from jax.experimental.pallas import triton as plt
+
+from efn_jax import topk
+
+
+def _pow2(n: int) -> int:
+    return 1 << max(int(n) - 1, 0).bit_length()
+
+
+def _whole(x):
+    """The whole array as one block: the kernel indexes it itself (masked loads, gathers)."""
+    return pl.BlockSpec(x.shape, lambda *_: (0,) * x.ndim)
+
+
+def _tile_maxima(acc, bias_ref, row_ref, qi, nj, *, n, slot_len, rollouts, scale, block_q, block_n, sub):
+    """Scores of one (query tile, row tile) from its dot products ``acc`` [block_q, block_n]: scale acc +
+    bias[q, slot] + row_bias[n] (-inf outside the bank), reduced to the total-order max of each ``sub`` rows."""
+    rows = nj * block_n + jnp.arange(block_n, dtype=jnp.int32)
+    in_bank = rows < n
+    slots = jnp.minimum(jax.lax.div(rows, jnp.int32(slot_len)), rollouts - 1)
+    qrows = qi * block_q + jnp.arange(block_q, dtype=jnp.int32)
+    bias = bias_ref[qrows[:, None] * rollouts + slots[None, :]]
+    row_bias = plt.load(row_ref.at[pl.ds(nj * block_n, block_n)], mask=in_bank, other=-jnp.inf)
+    score = jnp.where(in_bank[None, :], scale * acc + bias + row_bias[None, :], -jnp.inf)
+    return topk.total_order_max(score.reshape(block_q, block_n // sub, sub), axis=-1)
+
+
+def _score_block_max_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, d, block_d, **tile):
+    """One (query tile, row tile): acc = q k^T over d in chunks of ``block_d``, then ``_tile_maxima``."""
+    qi, nj = pl.program_id(0), pl.program_id(1)
+    block_n = tile["block_n"]
+    in_bank = nj * block_n + jnp.arange(block_n, dtype=jnp.int32) < tile["n"]
+
+    def body(c, acc):
+        cols = c * block_d + jnp.arange(block_d, dtype=jnp.int32)
+        qt = q_ref[:, pl.ds(c * block_d, block_d)]
+        mask = in_bank[:, None] & (cols[None, :] < d) if d % block_d else in_bank[:, None]
+        kt = plt.load(keys_ref.at[pl.ds(nj * block_n, block_n), pl.ds(c * block_d, block_d)], mask=mask,
+                      other=0.0)
+        return acc + jnp.dot(qt, kt.T, preferred_element_type=jnp.float32)
+
+    acc = jax.lax.fori_loop(0, q_ref.shape[-1] // block_d, body,
+                            jnp.zeros((tile["block_q"], block_n), jnp.float32))
+    out_ref[...] = _tile_maxima(acc, bias_ref, row_ref, qi, nj, **tile)
+
+
+def _score_block_max_persistent_kernel(q_ref, keys_ref, bias_ref, row_ref, out_ref, *, d, programs, steps,
+                                       **tile):
+    """A query tile loaded once, then row tiles pid, pid + programs, ... (``steps`` of them) against it."""
+    qi, pid = pl.program_id(0), pl.program_id(1)
+    block_q, block_n, sub = tile["block_q"], tile["block_n"], tile["sub"]
+    q = q_ref[...]
+    col_ok = jnp.arange(q.shape[-1], dtype=jnp.int32) < d
+
+    def body(t, carry):
+        nj = pid + t * programs
+        in_bank = nj * block_n + jnp.arange(block_n, dtype=jnp.int32) < tile["n"]
+        kt = plt.load(keys_ref.at[pl.ds(nj * block_n, block_n), pl.ds(0, q.shape[-1])],
+                      mask=in_bank[:, None] & col_ok[None, :], other=0.0)
+        acc = jnp.dot(q, kt.T, preferred_element_type=jnp.float32)
+        width = block_n // sub
+        out_ref[pl.ds(qi * block_q, block_q), pl.ds(nj * width, width)] = _tile_maxima(
+            acc, bias_ref, row_ref, qi, nj, **tile)
+        return carry
+
+    jax.lax.fori_loop(0, steps, body, jnp.int32(0))
+
+
+def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, sub: int = 16,
+                       block_n: int = 128, persistent: int | None = None, interpret: bool = False):
+    """Block maxima [Q, ceil(N / sub)] of s[q, i] = scale * (q_q . k_i) + bias[q, i // slot_len] + row_bias[i].
+
+    ``q`` [Q, C] (the bank's dtype), ``keys`` [N, C], ``bias`` [Q, R] float32 (-inf: rollout filtered out),
+    ``row_bias`` [N] float32 (-inf: no candidate). The maxima are those of ``topk.block_maxima`` over the
+    same scores up to the float32 rounding of the dot products. One program per (query tile, row tile), or
+    with ``persistent`` = P (C <= 512) P programs per query tile that keep it on chip and loop over the row
+    tiles (the query tile is then read once per program instead of once per row tile)."""
+    nq, d = q.shape
+    n = keys.shape[0]
+    rollouts = bias.shape[1]
+    block_q = min(128, max(16, _pow2(nq)))
+    block_d = min(64 if keys.dtype.itemsize <= 2 else 32, max(16, _pow2(d)))
+    q_pad = -(-nq // block_q) * block_q
+    d_pad = -(-d // block_d) * block_d if not persistent else max(16, _pow2(d))
+    qp = jnp.zeros((q_pad, d_pad), keys.dtype).at[:nq, :d].set(q.astype(keys.dtype))
+    bias_p = jnp.full((q_pad, rollouts), -jnp.inf, jnp.float32).at[:nq].set(bias).reshape(-1)
+    tiles = -(-n // block_n)
+    tile = dict(n=n, slot_len=slot_len, rollouts=rollouts, scale=float(scale), block_q=block_q, block_n=block_n,
+                sub=sub)
+    common = dict(in_specs=[pl.BlockSpec((block_q, d_pad), lambda i, j: (i, 0)), _whole(keys), _whole(bias_p),
+                            _whole(row_bias)],
+                  compiler_params=plt.CompilerParams(num_warps=8 if block_q >= 128 else 4,
+                                                     num_stages=2 if persistent else 3),
+                  interpret=interpret, name="efn_score_block_max")
+    if persistent:
+        if d_pad > 512:
+            raise ValueError(f"the persistent kernel keeps a [block_q, C] tile on chip: C={d} > 512")
+        steps = -(-tiles // persistent)
+        shape = jax.ShapeDtypeStruct((q_pad, persistent * steps * (block_n // sub)), jnp.float32)
+        kernel = functools.partial(_score_block_max_persistent_kernel, d=d, programs=persistent, steps=steps,
+                                   **tile)
+        maxima = pl.pallas_call(kernel, grid=(q_pad // block_q, persistent), out_shape=shape,
+                                out_specs=_whole(shape), **common)(qp, keys, bias_p, row_bias)
+    else:
+        kernel = functools.partial(_score_block_max_kernel, d=d, block_d=block_d, **tile)
+        maxima = pl.pallas_call(
+            kernel,
+            grid=(q_pad // block_q, tiles),  # query tiles vary fastest: a key tile is read once from HBM
+            out_specs=pl.BlockSpec((block_q, block_n // sub), lambda i, j: (i, j)),
+            out_shape=jax.ShapeDtypeStruct((q_pad, tiles * (block_n // sub)), jnp.float32), **common,
+        )(qp, keys, bias_p, row_bias)
+    return maxima[:nq, : -(-n // sub)]
+
+
+def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 16, block_n: int = 128,
+                    persistent: int | None = None, interpret: bool = False):
+    """Top-k candidates (``lax.top_k`` order) with the scores of ``retrieval.scores_at``: kernel block maxima,
+    the k best blocks (``topk``), and their ``sub`` rows rescored by XLA. The selection is exact for the
+    kernel's scores; those differ from XLA's in the last bit of the dot product, so only near-ties (within
+    float32 rounding) can be resolved otherwise than by the XLA paths. Identical keys tie in both."""
+    from efn_jax import retrieval
+
+    n = bank.capacity
+    if -(-n // sub) < k:
+        cos = retrieval.query_cosines(bank, query_keys)
+        return jax.lax.top_k(retrieval.dense_scores(bank, cos, ok, prior, config), k)
+    q = retrieval._unit(query_keys).astype(bank.keys.dtype)
+    bias = jnp.where(ok, 0.0 if prior is None else prior, -jnp.inf)
+    row_bias = jnp.where(bank.valid & (bank.successor >= 0), 0.0, -jnp.inf)
+    scale = 1.0 if prior is None else config.lam
+    maxima = score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale, sub=sub,
+                                block_n=block_n, persistent=persistent, interpret=interpret)
+
+    def at(rows):
+        # a multiply + sum XLA fuses with the gather (the gathered rows are never written out)
+        cos = jnp.sum(bank.keys[rows].astype(jnp.float32) * q[:, None, :].astype(jnp.float32), axis=-1)
+        return retrieval.scores_at(bank, cos, rows, ok, prior, config)
+
+    return topk.top_k_from_maxima(maxima, at, n, k, sub)
+
+
+def _pair_blocks(l1p: int, l2p: int, budget: int = 16384) -> int:
+    """Rows per block so that a [rows, L2] float32 block holds ``budget`` values (registers)."""
+    return max(1, min(l1p, budget // l2p))
+
+
+def _cosine_kernel_kernel(x_ref, y_ref, k_ref, m_ref, *, l1, l2, c, eps, block_m, block_c, l2p):
+    """Rows [i*block_m, +block_m) of pair p: S over C in chunks (norms from the same tiles), then K and m."""
+    i, p = pl.program_id(0), pl.program_id(1)
+    rows = i * block_m + jnp.arange(block_m, dtype=jnp.int32)
+    cols = jnp.arange(l2p, dtype=jnp.int32)
+
+    def body(t, carry):
+        acc, sx, sy = carry
+        ch = t * block_c + jnp.arange(block_c, dtype=jnp.int32)
+        xt = plt.load(x_ref.at[p, pl.ds(i * block_m, block_m), pl.ds(t * block_c, block_c)],
+                      mask=(rows < l1)[:, None] & (ch < c)[None, :], other=0.0).astype(jnp.float32)
+        yt = plt.load(y_ref.at[p, pl.ds(0, l2p), pl.ds(t * block_c, block_c)],
+                      mask=(cols < l2)[:, None] & (ch < c)[None, :], other=0.0).astype(jnp.float32)
+        acc = acc + jnp.dot(xt, yt.T, preferred_element_type=jnp.float32)
+        return acc, sx + jnp.sum(xt * xt, axis=1), sy + jnp.sum(yt * yt, axis=1)
+
+    init = (jnp.zeros((block_m, l2p), jnp.float32), jnp.zeros(block_m, jnp.float32), jnp.zeros(l2p, jnp.float32))
+    acc, sx, sy = jax.lax.fori_loop(0, -(-c // block_c), body, init)
+    s = acc / ((jnp.sqrt(sx) + 1e-6)[:, None] * (jnp.sqrt(sy) + 1e-6)[None, :])
+    valid = (rows < l1)[:, None] & (cols < l2)[None, :]
+    s = jnp.where(valid, s, -jnp.inf)
+    m = jnp.where(rows < l1, jnp.max(s, axis=1), 0.0)
+    k_ref[...] = jnp.where(valid, jnp.exp((s - m[:, None]) / eps), 0.0)
+    m_ref[...] = m
+
+
+def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
+    """K [P, L1p, L2p] = exp((S - m) / eps) (0 on the padding to powers of two) and m [P, L1p] for flat pairs
+    x [P, L1, C], y [P, L2, C], S the token cosine matrix (keys.token_cosine_matrix)."""
+    pairs, l1, c = x.shape
+    l2 = y.shape[1]
+    l1p, l2p = max(16, _pow2(l1)), max(16, _pow2(l2))
+    block_m = min(l1p, max(16, _pair_blocks(l1p, l2p, 32768)))  # 128 x 256: y re-read twice per pair
+    block_c = min(32, max(16, _pow2(c)))
+    kernel = functools.partial(_cosine_kernel_kernel, l1=l1, l2=l2, c=c, eps=float(eps), block_m=block_m,
+                               block_c=block_c, l2p=l2p)
+    return pl.pallas_call(
+        kernel,
+        grid=(l1p // block_m, pairs),  # row blocks of one pair vary fastest: its y tiles stay in cache
+        in_specs=[_whole(x), _whole(y)],
+        out_specs=[pl.BlockSpec((None, block_m, l2p), lambda i, p: (p, i, 0)),
+                   pl.BlockSpec((None, block_m), lambda i, p: (p, i))],
+        out_shape=[jax.ShapeDtypeStruct((pairs, l1p, l2p), jnp.float32),
+                   jax.ShapeDtypeStruct((pairs, l1p), jnp.float32)],
+        compiler_params=plt.CompilerParams(num_warps=8 if block_m * l2p >= 8192 else 4, num_stages=3),
+        interpret=interpret,
+        name="efn_sinkhorn_kernel",
+    )(x, y)
+
+
+def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident, l1p,
+                          l2p):
+    """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
+    sum_ij u_i K_ij v_j S_ij with S = m + eps log K. The first ``resident`` row blocks are loaded once and
+    stay on chip; the others are re-read every iteration, in alternating order."""
+    nb = l1p // block_r
+    streamed = nb - resident
+    col_ok = jnp.arange(l2p, dtype=jnp.int32) < l2
+    load = lambda r: k_ref[pl.ds(r * block_r, block_r), :]
+    kept = [load(r) for r in range(resident)]
+
+    def row_scaling(r, kb, v):
+        rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
+        rs = jnp.sum(kb * v[None, :], axis=1)
+        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0)
+
+    def col_share(r, kb, v):
+        return jnp.sum(kb * row_scaling(r, kb, v)[:, None], axis=0)
+
+    def iteration(t, carry):
+        v = carry[1]
+        col = jnp.zeros(l2p, jnp.float32)
+        for r, kb in enumerate(kept):
+            col = col + col_share(r, kb, v)
+
+        def block(j, col):
+            r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
+            return col + col_share(r, load(r), v)
+
+        col = jax.lax.fori_loop(0, streamed, block, col)
+        return v, jnp.where(col_ok, (1.0 / l2) / jnp.where(col_ok, col, 1.0), 0.0)
+
+    v0 = col_ok.astype(jnp.float32)
+    v_prev, v = jax.lax.fori_loop(0, n_iter, iteration, (v0, v0))
+
+    def score(r, kb, acc):
+        u = row_scaling(r, kb, v_prev)  # the u of the last iteration, recomputed bit for bit
+        u_ref[pl.ds(r * block_r, block_r)] = u
+        s = m_ref[pl.ds(r * block_r, block_r)][:, None] + eps * jnp.log(jnp.where(kb > 0, kb, 1.0))
+        return acc + jnp.sum(jnp.where(kb > 0, u[:, None] * kb * v[None, :] * s, 0.0))
+
+    total = jnp.float32(0.0)
+    for r, kb in enumerate(kept):
+        total = score(r, kb, total)
+    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, load(r), acc), total)
+    v_ref[...] = v
+    score_ref[...] = jnp.full((1,), total, jnp.float32)
+
+
+def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
+                        num_warps: int | None = None, resident: int | None = None):
+    """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m. A pair's K is cut in
+    row blocks of 16384 values; ``resident`` of them (default: all when there is one, else none) are kept
+    on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair."""
+    pairs, l1p, l2p = kernel.shape
+    block_r = _pair_blocks(l1p, l2p)
+    nb = l1p // block_r
+    resident = min(nb, (1 if nb == 1 else 0) if resident is None else resident)
+    warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
+    body = functools.partial(_sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
+                             block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
+    return pl.pallas_call(
+        body,
+        grid=(pairs,),
+        in_specs=[pl.BlockSpec((None, l1p, l2p), lambda p: (p, 0, 0)), pl.BlockSpec((None, l1p), lambda p: (p, 0))],
+        out_specs=[pl.BlockSpec((None, l1p), lambda p: (p, 0)), pl.BlockSpec((None, l2p), lambda p: (p, 0)),
+                   pl.BlockSpec((None, 1), lambda p: (p, 0))],
+        out_shape=[jax.ShapeDtypeStruct((pairs, l1p), jnp.float32), jax.ShapeDtypeStruct((pairs, l2p), jnp.float32),
+                   jax.ShapeDtypeStruct((pairs, 1), jnp.float32)],
+        compiler_params=plt.CompilerParams(num_warps=warps, num_stages=1),
+        interpret=interpret,
+        name="efn_sinkhorn_iterations",
+    )(kernel, m)
+
+
+def _flat_pairs(x, y):
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    lead = jnp.broadcast_shapes(x.shape[:-2], y.shape[:-2])
+    x = jnp.broadcast_to(x, lead + x.shape[-2:]).reshape((-1,) + x.shape[-2:])
+    y = jnp.broadcast_to(y, lead + y.shape[-2:]).reshape((-1,) + y.shape[-2:])
+    return x, y, lead
+
+
+def sinkhorn_score(x, y, eps: float, n_iter: int, *, interpret: bool = False, pair_chunk: int | None = None,
+                   num_warps: int | None = None, resident: int | None = None):
+    """sum_ij P_ij S_ij [...] for x [..., L1, C], y [..., L2, C] (broadcast leading dims), App. B.2.
+
+    ``pair_chunk`` runs the iteration kernel on that many pairs at a time, one launch after the other, so
+    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache; it, ``num_warps`` and
+    ``resident`` (see ``sinkhorn_iterations``) are tuning knobs."""
+    xf, yf, lead = _flat_pairs(x, y)
+    k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
+    it = functools.partial(sinkhorn_iterations, l1=xf.shape[1], l2=yf.shape[1], eps=eps, n_iter=n_iter,
+                           interpret=interpret, num_warps=num_warps, resident=resident)
+    pairs = k.shape[0]
+    chunk = pair_chunk or pairs
+    score = jnp.concatenate([it(k[c:c + chunk], m[c:c + chunk])[2] for c in range(0, pairs, chunk)])
+    return score[:, 0].reshape(lead)
+
+
+def sinkhorn_plan_and_cosine(x, y, eps: float, n_iter: int, *, interpret: bool = False):
+    """(P [..., L1, L2], S [..., L1, L2]) by the kernels (P = diag(u) K diag(v))."""
+    from efn_jax.keys import token_cosine_matrix
+
+    xf, yf, lead = _flat_pairs(x, y)
+    l1, l2 = xf.shape[1], yf.shape[1]
+    k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
+    u, v, _ = sinkhorn_iterations(k, m, l1, l2, eps, n_iter, interpret=interpret)
+    plan = (u[:, :, None] * k * v[:, None, :])[:, :l1, :l2]
+    return plan.reshape(lead + (l1, l2)), token_cosine_matrix(x, y)
