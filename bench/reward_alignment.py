@@ -56,9 +56,10 @@ def step_rewards(cfg, bank, policy, episodes, rng):
     s_next = sinkhorn_similarity(nxt_flat, bank.tokens[got.successor].astype(jnp.float32))
     s_cur = sinkhorn_similarity(flat, bank.tokens[got.row].astype(jnp.float32))
     s_stay = sinkhorn_similarity(nxt_flat, flat)
-    reward, _ = shaped_reward(s_next, s_cur, s_stay, cfg.reward)
+    reward, terms = shaped_reward(s_next, s_cur, s_stay, cfg.reward)
     valid = (jnp.arange(t - 1)[None, :] < episodes.steps[:, None] - 1) & got.valid.reshape(e, t - 1)
-    return reward.reshape(e, t - 1), valid
+    parts = dict(s_next=s_next, s_cur=s_cur, s_stay=s_stay, **{f"r_{k}": v for k, v in terms._asdict().items()})
+    return reward.reshape(e, t - 1), valid, {k: v.reshape(e, t - 1) for k, v in parts.items()}
 
 
 def auc(pos: np.ndarray, neg: np.ndarray) -> float:
@@ -68,7 +69,7 @@ def auc(pos: np.ndarray, neg: np.ndarray) -> float:
     return float(np.mean((diff > 0) + 0.5 * (diff == 0)))
 
 
-def summarize(name, episodes, reward, valid) -> dict:
+def summarize(name, episodes, reward, valid, parts) -> dict:
     success = np.asarray(episodes.success)
     r, v = np.asarray(reward), np.asarray(valid)
     per_ep = (r * v).sum(1) / np.maximum(v.sum(1), 1)
@@ -77,6 +78,7 @@ def summarize(name, episodes, reward, valid) -> dict:
                reward=float(per_ep.mean()), reward_success=float(per_ep[success].mean()) if success.any() else None,
                reward_failure=float(per_ep[~success].mean()) if (~success).any() else None,
                auc_success_vs_failure=auc(per_ep[success], per_ep[~success]))
+    row["terms"] = {k: float((np.asarray(x) * v).sum() / max(v.sum(), 1)) for k, x in parts.items()}
     return row, per_ep
 
 
@@ -90,8 +92,10 @@ def main(argv=None):
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     cfg = config_lib.default()
-    if args.rollouts_per_task:
-        cfg = cfg.replace(bank=dict(rollouts_per_task=args.rollouts_per_task))
+    if args.rollouts_per_task:  # keep training's ratio of filtered to stored rollouts per task (32 of 64)
+        ratio = cfg.retrieval.top_n_rollouts / cfg.bank.rollouts_per_task
+        cfg = cfg.replace(bank=dict(rollouts_per_task=args.rollouts_per_task),
+                          retrieval=dict(top_n_rollouts=max(1, round(ratio * args.rollouts_per_task))))
     n = args.num_envs or args.episodes
     bank, _ = train.offline_bank(cfg, args.suite, None, None)
     horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
@@ -105,19 +109,21 @@ def main(argv=None):
         collect = jax.jit(lambda rng, env=env, controller=controller: run_episodes(
             env, env.base_policy, controller, (), n, horizon, rng))
         score = jax.jit(lambda b, e, rng, policy=env.base_policy: step_rewards(cfg, b, policy, e, rng))
-        eps, rewards, valids = [], [], []
+        eps, rewards, valids, parts = [], [], [], []
         for wave in range(-(-args.episodes // n)):  # same reset keys for every controller
             key = jax.random.fold_in(jax.random.key(args.seed), wave)
             ep = collect(key)
-            r, v = score(bank, ep, jax.random.fold_in(key, 1))
-            eps.append(ep), rewards.append(r), valids.append(v)
+            r, v, part = score(bank, ep, jax.random.fold_in(key, 1))
+            eps.append(ep), rewards.append(r), valids.append(v), parts.append(part)
         cat = lambda xs: jnp.concatenate(xs)[:args.episodes]
         ep = eps[0]._replace(success=cat([e.success for e in eps]), steps=cat([e.steps for e in eps]))
-        row, _ = summarize(name, ep, cat(rewards), cat(valids))
+        joined = {k: cat([p[k] for p in parts]) for k in parts[0]}
+        row, _ = summarize(name, ep, cat(rewards), cat(valids), joined)
         rows.append(row)
         print(f"{name:<40s} success {row['success']:5.1f}%  reward/step {row['reward']:+.4f}  "
               f"(success {row['reward_success']}, failure {row['reward_failure']})  AUC {row['auc_success_vs_failure']:.3f}",
               flush=True)
+        print("    " + "  ".join(f"{k} {v:+.4f}" for k, v in row["terms"].items()), flush=True)
     device = jax.devices()[0]
     result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
                   bank_rollouts_per_task=cfg.bank.rollouts_per_task, seed=args.seed, rows=rows,

@@ -7,7 +7,7 @@
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
 
 Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,
-encoder_seed (env); action_dim, instruction_dim, controller (base policy, a `ControllerConfig`).
+encoder_seed, token_set (env); action_dim, instruction_dim, controller (base policy, a `ControllerConfig`).
 """
 from __future__ import annotations
 
@@ -23,9 +23,9 @@ __all__ = ["ENV_VERSION", "make", "make_batched", "list_suites", "list_tasks", "
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (train.bank_fingerprint).
-ENV_VERSION = 2  # 2: latent gain 4 (envs/codec.py)
+ENV_VERSION = 3  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py)
 
-_ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed")
+_ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set")
 _POLICY_KEYS = ("action_dim", "instruction_dim")
 
 

@@ -10,9 +10,17 @@ Under the cosine / Sinkhorn similarity the fine bank makes a 2 cm move of the gr
 clearly visible, the coarse bank keeps frames of the same phase of a task similar across layouts,
 and the identity part keeps the transport plan matching entity to entity.
 
-Base tokens (16): 0 gripper; 1-4 objects; 5-8 regions; 9-12 object relative to the gripper;
-13 fingers; 14 scene motion (object speeds and heights); 15 table (constant). With
-``num_tokens < 16`` the list is truncated, with more it is padded with constant tokens.
+Base tokens (16), ``token_set="relational"`` (default): 0 gripper; 1-4 objects (height, velocity, orientation;
+not their position on the table); 5-8 each object's xy offset from its nearest region and its height;
+9-12 object relative to the gripper; 13 fingers; 14 scene motion (object speeds and heights); 15 table
+(constant). ``token_set="absolute"`` (ENV_VERSION 2) has absolute object positions in 1-4 and the region
+positions in 5-8 instead. With ``num_tokens < 16`` the list is truncated, with more it is padded with constant
+tokens.
+
+Why relational: layouts are drawn per episode, so a retrieved frame comes from another layout. With absolute
+tokens the similarity of two frames is dominated by where things happen to stand, and the dense reward
+(Eq. 13) scored a perfect-perception controller LOWER than the biased base policy (bench/reward_alignment.py);
+relations (object to gripper, object to region) are what a successful rollout and ours share.
 """
 from __future__ import annotations
 
@@ -25,6 +33,7 @@ import numpy as np
 from envs import scene
 
 NUM_BASE_TOKENS = 16
+TOKEN_SETS = ("relational", "absolute")
 FEATURE_DIM = 12
 # Per-feature inverse length scales of the fine and coarse banks, by feature kind.
 _POS_SCALE = (1 / 0.02, 1 / 0.2)
@@ -42,8 +51,8 @@ def _scaled(parts, bank: int) -> jax.Array:
     return _pad(jnp.concatenate([v * s[bank] for v, s in parts], axis=-1))
 
 
-def _entity_features(data, bank: int) -> jax.Array:
-    """Raw scaled features of the 16 base tokens for one bank, [16, FEATURE_DIM]."""
+def _entity_features(data, bank: int, token_set: str = "relational") -> jax.Array:
+    """Raw scaled features of the 16 base tokens for one bank, [16, FEATURE_DIM] (see `TOKEN_SETS`)."""
     g = scene.gripper_pos(data)[None]
     gv = scene.gripper_vel(data)[None]
     fingers = scene.finger_closure(data)
@@ -55,15 +64,24 @@ def _entity_features(data, bank: int) -> jax.Array:
     reg = scene.region_pos(data)
     fvel = data.qvel[scene.FINGER_QPOS][None]
     gripper = _scaled([(g, _POS_SCALE), (gv, _VEL_SCALE), (opening, _FINGER_SCALE)], bank)
-    objects = _scaled([(pos, _POS_SCALE), (lin, _VEL_SCALE), (zax, _AXIS_SCALE), (xax, _AXIS_SCALE)], bank)
-    regions = _scaled([(reg, _POS_SCALE)], bank)
     rel = _scaled([(pos - g, _POS_SCALE), (lin - gv, _VEL_SCALE)], bank)
     finger = _scaled([(fingers[None], _FINGER_SCALE), (fvel, _VEL_SCALE)], bank)
     speed = jnp.linalg.norm(lin, axis=-1)[None]
     motion = _scaled([(speed, _VEL_SCALE), (pos[None, :, 2], _POS_SCALE),
                       (jnp.linalg.norm(ang, axis=-1)[None] * 0.05, _VEL_SCALE)], bank)
     table = jnp.zeros((1, FEATURE_DIM))
-    return jnp.concatenate([gripper, objects, regions, rel, finger, motion, table], axis=0)
+    if token_set == "absolute":
+        objects = _scaled([(pos, _POS_SCALE), (lin, _VEL_SCALE), (zax, _AXIS_SCALE), (xax, _AXIS_SCALE)], bank)
+        regions = _scaled([(reg, _POS_SCALE)], bank)
+        return jnp.concatenate([gripper, objects, regions, rel, finger, motion, table], axis=0)
+    # relational: object state without its table position, and each object's offset from its nearest region
+    height = pos[:, 2:3]
+    objects = _scaled([(height, _POS_SCALE), (lin, _VEL_SCALE), (zax, _AXIS_SCALE), (xax, _AXIS_SCALE)], bank)
+    offsets = pos[:, None, :2] - reg[None, :, :2]  # [objects, regions, 2]
+    nearest = jnp.argmin(jnp.sum(jnp.square(offsets), axis=-1), axis=-1)
+    to_region = jnp.take_along_axis(offsets, nearest[:, None, None], axis=1)[:, 0]
+    placement = _scaled([(to_region, _POS_SCALE), (height, _POS_SCALE)], bank)
+    return jnp.concatenate([gripper, objects, placement, rel, finger, motion, table], axis=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,8 +95,11 @@ class SceneEncoder:
     fine_weight: float = 0.75
     coarse_weight: float = 0.5
     identity_fraction: float = 0.25  # share of the channels holding the entity identity
+    token_set: str = "relational"  # or "absolute" (see the module docstring)
 
     def __post_init__(self):
+        if self.token_set not in TOKEN_SETS:
+            raise ValueError(f"unknown token_set {self.token_set!r}; valid: {', '.join(TOKEN_SETS)}")
         if self.num_tokens < 1 or self.token_dim < 8:
             raise ValueError(f"need num_tokens >= 1 and token_dim >= 8, got {self.num_tokens}, {self.token_dim}")
         rng = np.random.default_rng(self.seed)
@@ -100,13 +121,13 @@ class SceneEncoder:
 
     def __hash__(self):
         return hash((self.num_tokens, self.token_dim, self.seed, self.identity_weight,
-                     self.fine_weight, self.coarse_weight, self.identity_fraction))
+                     self.fine_weight, self.coarse_weight, self.identity_fraction, self.token_set))
 
     def encode(self, data) -> jax.Array:
         """Scene tokens [num_tokens, token_dim] (float32) of one (unbatched) MJX data."""
         p = self._params
-        fine = _rff(_entity_features(data, 0), p["w_fine"], p["b_fine"])
-        coarse = _rff(_entity_features(data, 1), p["w_coarse"], p["b_coarse"])
+        fine = _rff(_entity_features(data, 0, self.token_set), p["w_fine"], p["b_fine"])
+        coarse = _rff(_entity_features(data, 1, self.token_set), p["w_coarse"], p["b_coarse"])
         ident = p["identity"][:NUM_BASE_TOKENS]
         base = jnp.concatenate([self.identity_weight * ident, self.fine_weight * fine,
                                 self.coarse_weight * coarse], axis=-1)

@@ -72,6 +72,7 @@ class TabletopEnv(Env):
         action_tokens: int = 4,
         substeps: int = 4,
         encoder_seed: int = 0,
+        token_set: str = "relational",
         name: str = "",
     ):
         if len(task_ids) == 0:
@@ -80,7 +81,7 @@ class TabletopEnv(Env):
         self.scene = scene.load_model()
         self.task_table = tasks.build_table(tasks.TASKS, horizon)
         self.task_ids = np.asarray(task_ids, np.int32)
-        self.encoder = SceneEncoder(num_tokens=num_tokens, token_dim=token_dim, seed=encoder_seed)
+        self.encoder = SceneEncoder(num_tokens=num_tokens, token_dim=token_dim, seed=encoder_seed, token_set=token_set)
         self.action_tokens = int(action_tokens)
         self.substeps = int(substeps)
         self._template = mjx.make_data(self.scene.mjx_model)
