@@ -129,3 +129,89 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     one = functools.partial(_retrieve_one, config=config, deterministic=deterministic)
     out = jax.vmap(one, in_axes=(None, 0, 0, 0))(bank, flat_q, flat_l, rngs)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
+
+
+# ----------------------------------------------------------------------------- a row-sharded bank (issue 8)
+_ROLLOUT_FIELDS = ("rollout_instruction", "rollout_length", "rollout_success", "rollout_task", "rollout_valid",
+                   "rollout_uid", "rollout_inserted")
+
+
+def _shard_view(bank: ExperienceBank, rollout_ok, axis_name: str) -> ExperienceBank:
+    """This device's block of rows as a bank of its own slots: the per-rollout arrays (whole on every device)
+    cut to the slots the block holds, with ``rollout_ok`` (the global filter) as their valid mask."""
+    slots = bank.keys.shape[0] // bank.slot_len
+    start = jax.lax.axis_index(axis_name) * slots
+    cut = lambda x: jax.lax.dynamic_slice_in_dim(x, start, slots)
+    fields = {name: cut(getattr(bank, name)) for name in _ROLLOUT_FIELDS}
+    fields["rollout_valid"] = cut(rollout_ok)
+    return bank.replace(**fields)
+
+
+def _shard_candidates(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, axis_name: str):
+    """This shard's top-k for one query: (scores, global rows, their successors), each ``[min(k, local rows)]``.
+
+    The instruction filter and the reference length L-bar are global (computed over the whole per-rollout
+    arrays, as ``candidate_scores`` does); ``candidate_scores`` then scores the local rows only."""
+    rollout_ok = (instruction_filter(bank, instruction, config.top_n_rollouts) if config.use_instruction_filter
+                  else bank.rollout_valid)
+    local_config = dataclasses.replace(config, use_instruction_filter=False)
+    if config.use_efficiency_prior and config.ref_length is None:
+        lengths = bank.rollout_length.astype(jnp.float32)
+        ref = jnp.sum(jnp.where(rollout_ok, lengths, 0.0)) / jnp.maximum(jnp.sum(rollout_ok), 1)
+        local_config = dataclasses.replace(local_config, ref_length=jnp.maximum(ref, 1.0))  # a traced L-bar
+    view = _shard_view(bank, rollout_ok, axis_name)
+    scores = candidate_scores(view, query_key, instruction, local_config)
+    top_scores, top_rows = jax.lax.top_k(scores, min(config.k, view.capacity))
+    offset = jax.lax.axis_index(axis_name) * view.capacity
+    return top_scores, (top_rows + offset).astype(jnp.int32), bank.successor[top_rows].astype(jnp.int32)
+
+
+def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, deterministic: bool) -> Retrieved:
+    """The softmax(s-tilde / tau) draw over a merged shortlist, as ``_retrieve_one`` does over its own."""
+    finite = jnp.isfinite(top_scores)
+    valid = finite[0]
+    logits = jnp.where(finite, top_scores / config.temperature, -jnp.inf)
+    probs = jnp.where(valid, jax.nn.softmax(jnp.where(valid, logits, 0.0)), 0.0)
+    if deterministic:
+        choice = jnp.int32(0)
+    else:
+        choice = jax.random.categorical(rng, jnp.where(valid, logits, 0.0))
+    row = jnp.where(valid, top_rows[choice], 0).astype(jnp.int32)
+    successor = jnp.where(valid, top_successors[choice], 0).astype(jnp.int32)
+    return Retrieved(row, successor, probs[choice], top_rows, probs, top_scores, valid)
+
+
+def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
+                     deterministic: bool = False, axis_name: str = "data") -> Retrieved:
+    """``retrieve`` over a bank whose rows are split in equal contiguous blocks along the mesh axis ``axis_name``;
+    call it inside ``jax.shard_map``. Returns exactly what ``retrieve`` returns on the whole bank (same rows,
+    order, ties, probabilities and draws), for this device's queries.
+
+    ``bank``: the per-row arrays (keys, tokens, actions, rollout_id, step_idx, successor, valid) hold this
+    device's block of rows, which must be whole slots (``max_rollouts`` divisible by the number of devices);
+    the per-rollout arrays and scalars are whole on every device (``efn_jax.sharding.bank_specs``).
+    Every device scores every device's queries against its own rows (all-gather of the queries), keeps its
+    top-k per query, and sends each device the candidates of its queries (all-to-all); the global top-k of
+    the merged candidates, in shard order, breaks ties towards the lower row as ``lax.top_k`` does."""
+    query_key, instruction = jnp.asarray(query_key), jnp.asarray(instruction)
+    batch = query_key.shape[:-1]
+    if instruction.shape[:-1] != batch:
+        raise ValueError(f"query batch {batch} and instruction batch {instruction.shape[:-1]} differ")
+    flat_q = query_key.reshape((-1, query_key.shape[-1]))
+    flat_l = instruction.reshape((-1, instruction.shape[-1]))
+    q = flat_q.shape[0]
+    gather = lambda x: jax.lax.all_gather(x, axis_name, tiled=True)
+    local = functools.partial(_shard_candidates, config=config, axis_name=axis_name)
+    scores, rows, successors = jax.vmap(local, in_axes=(None, 0, 0))(bank, gather(flat_q), gather(flat_l))
+    shards = scores.shape[0] // q
+
+    def mine(x):  # [shards * q, k] by query owner -> [q, shards * k] by shard, for this device's queries
+        x = jax.lax.all_to_all(x.reshape((shards, q) + x.shape[1:]), axis_name, 0, 0)
+        return jnp.swapaxes(x, 0, 1).reshape((q, -1))
+
+    scores, rows, successors = mine(scores), mine(rows), mine(successors)
+    top_scores, index = jax.lax.top_k(scores, min(config.k, shards * bank.capacity))
+    take = lambda x: jnp.take_along_axis(x, index, axis=1)
+    one = functools.partial(_choose, config=config, deterministic=deterministic)
+    out = jax.vmap(one)(top_scores, take(rows), take(successors), jax.random.split(rng, q))
+    return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
