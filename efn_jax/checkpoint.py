@@ -66,14 +66,18 @@ def _keys_to_data(tree):
 
 
 def _abstract_storage(target):
-    """What ``_keys_to_data(target)`` would look like, as ``ShapeDtypeStruct`` leaves (nothing is allocated)."""
+    """What ``_keys_to_data(target)`` would look like, as ``ShapeDtypeStruct`` leaves (nothing is allocated),
+    with the target's shardings where it has them: a restore lands on the target's devices and layout (a
+    checkpoint written by a run over N devices restores into the same groups on any number of devices)."""
     def leaf(x):
         if _is_empty(x):
             return None
+        sharding = getattr(x, "sharding", None)
         if _is_key(x):
-            return jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(x.shape, x.dtype))
+            data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(x.shape, x.dtype))
+            return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
         x = jnp.asarray(x) if not hasattr(x, "shape") else x
-        return jax.ShapeDtypeStruct(x.shape, x.dtype)
+        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
     return jax.tree.map(leaf, target)
 
 

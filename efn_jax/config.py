@@ -111,6 +111,18 @@ class TrainConfig:
     eval_episodes: int = 1_024
     log_every: int = 1  # epochs
     checkpoint_every: int = 10  # epochs
+    # Data-parallel groups (efn_jax.parallel): each owns num_envs / groups envs, its replay buffer (capacity /
+    # groups) and samples batch_size / groups per gradient step; gradients are averaged over the groups.
+    # train.py sets it to the number of devices (--devices); it must be a multiple of them.
+    groups: int = 1
+    bank_placement: str = "auto"  # "auto" | "replicated" | "sharded" (rows split over the devices)
+    bank_replicate_fraction: float = 0.25  # auto: replicate while the bank takes <= this of one device's memory
+
+    def __post_init__(self):
+        if self.groups < 1 or self.num_envs % self.groups:
+            raise ValueError(f"groups ({self.groups}) must be >= 1 and divide num_envs ({self.num_envs})")
+        if self.bank_placement not in ("auto", "replicated", "sharded"):
+            raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -94,7 +94,11 @@ def init_training_state(config: EFNConfig, rng) -> TrainingState:
 # ----------------------------------------------------------------------------- reward normalisation
 def update_reward_norm(norm: RunningNorm, rewards, momentum: float) -> RunningNorm:
     """EMA of the batch mean and variance; the first batch initialises the statistics."""
-    m, v = jnp.mean(rewards), jnp.var(rewards)
+    return update_reward_norm_moments(norm, jnp.mean(rewards), jnp.var(rewards), momentum)
+
+
+def update_reward_norm_moments(norm: RunningNorm, m, v, momentum: float) -> RunningNorm:
+    """``update_reward_norm`` from the batch's mean ``m`` and variance ``v`` (data-parallel groups reduce them)."""
     mean = jnp.where(norm.initialised, (1 - momentum) * norm.mean + momentum * m, m)
     var = jnp.where(norm.initialised, (1 - momentum) * norm.var + momentum * v, v)
     return RunningNorm(mean, var, jnp.ones((), bool))
@@ -166,18 +170,30 @@ def polyak(target, online, tau: float):
 
 
 # ----------------------------------------------------------------------------- one gradient step
-def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Context, batch: Transition):
-    """Critic update, actor update, temperature update and the soft target update (Algorithm B.1)."""
+def _group_mean(x, axis_name):
+    """Mean over the data-parallel groups named by ``axis_name`` (identity for None)."""
+    return x if axis_name is None else jax.lax.pmean(x, axis_name)
+
+
+def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Context, batch: Transition,
+             axis_name=None):
+    """Critic update, actor update, temperature update and the soft target update (Algorithm B.1).
+
+    ``axis_name``: the data-parallel axes (``efn_jax.parallel``): each group computes its gradients on its own
+    batch, they are averaged over the groups before each optimizer update, and so are the metrics."""
     actor_opt, critic_opt, alpha_opt = optimizers(config)
+    mean = lambda x: _group_mean(x, axis_name)
     rng, target_rng, actor_rng = jax.random.split(state.rng, 3)
     target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng)
     (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.critic_params, config, ctx, batch.residual, target, batch.mask)
+    c_grads = mean(c_grads)
     c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state, state.critic_params)
     critic_params = optax.apply_updates(state.critic_params, c_updates)
 
     (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
         state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
+    a_grads = mean(a_grads)
     a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
     actor_params = optax.apply_updates(state.actor_params, a_updates)
 
@@ -185,6 +201,7 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
         al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
     else:
         al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config))
+        al_grad = mean(al_grad)
         al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, al_update)
 
@@ -195,4 +212,4 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
         log_alpha=log_alpha, rng=rng, grad_steps=state.grad_steps + 1)
     metrics = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=jnp.exp(log_alpha),
                    entropy=-jnp.mean(log_prob), mean_q=mean_q, target_q=jnp.mean(target))
-    return new_state, metrics
+    return new_state, jax.tree.map(mean, metrics)

@@ -9,6 +9,11 @@ reward (Eq. 13) -> replay insert -> ``updates_per_step`` SAC gradient steps.
 The library does not import ``envs``: ``env`` is any brax-style batched env with auto-reset whose ``obs`` are
 the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
 ``policy`` is the frozen base policy (``efn_jax.interface.BasePolicy``).
+
+Data-parallel groups (``efn_jax.parallel``) run these same methods once per group under ``vmap`` inside
+``shard_map``: with ``axis_name`` set, the gradients, the reward statistics, the update gate and the epoch
+metrics are reduced over all groups; with ``bank_axis`` set, the bank is row-sharded over that mesh axis. With
+neither (the default, one group) nothing here changes.
 """
 from __future__ import annotations
 
@@ -27,8 +32,9 @@ from efn_jax.collect import Episodes, run_episodes
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
 from efn_jax.networks import base_action, deterministic_residual
-from efn_jax.retrieval import Retrieved, retrieve
+from efn_jax.retrieval import Retrieved, retrieve, retrieve_sharded
 from efn_jax.reward import shaped_reward
+from efn_jax.sharding import take_rows
 from efn_jax.similarity import sinkhorn_similarity
 
 EXPLORATION_NOISE = 0.1  # w/o-SAC ablation: Gaussian noise (x residual_scale) on the deterministic residual
@@ -51,13 +57,17 @@ class Carry:
     replay: replay_buffers.ReplayBufferState
 
 
-def context(config: EFNConfig, bank: ExperienceBank, tokens, base, rows, prev_tokens, prev_action) -> sac.Context:
+def context(config: EFNConfig, bank: ExperienceBank, tokens, base, rows, prev_tokens, prev_action,
+            take=None) -> sac.Context:
     """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN), or with the frame
-    difference and the previous action (ResAct-style, ``use_retrieval=False``)."""
+    difference and the previous action (ResAct-style, ``use_retrieval=False``). ``take(array, rows)`` reads
+    bank rows (default ``array[rows]``; ``efn_jax.sharding.take_rows`` for a row-sharded bank)."""
     base = base_action(base, config)
     if config.sac.use_retrieval:
         rows = rows.astype(jnp.int32)
-        return sac.Context(tokens, base, bank.tokens[rows].astype(jnp.float32), bank.actions[rows])
+        if take is None:
+            return sac.Context(tokens, base, bank.tokens[rows].astype(jnp.float32), bank.actions[rows])
+        return sac.Context(tokens, base, take(bank.tokens, rows).astype(jnp.float32), take(bank.actions, rows))
     return sac.Context(tokens, base, tokens - prev_tokens, prev_action)
 
 
@@ -70,6 +80,8 @@ class Trainer:
     env: Any
     policy: Any
     num_envs: int
+    axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.parallel)
+    bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
 
     @property
     def replay_buffer(self):
@@ -82,6 +94,22 @@ class Trainer:
             next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
         return replay_buffers.UniformSamplingQueue(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
+    # ------------------------------------------------------------------ data-parallel reductions
+    def _sum(self, x):
+        """Sum over all groups (identity with one group)."""
+        return x if self.axis_name is None else jax.lax.psum(x, self.axis_name)
+
+    def _mean(self, x):
+        """Mean over all groups (identity with one group)."""
+        return x if self.axis_name is None else jax.lax.pmean(x, self.axis_name)
+
+    def _rows(self, array, rows):
+        """``array[rows]`` of a bank array, whole or row-sharded."""
+        return array[rows] if self.bank_axis is None else take_rows(array, rows, self.bank_axis)
+
+    def _take(self):
+        return None if self.bank_axis is None else self._rows
+
     # ------------------------------------------------------------------ env-side pieces
     def _observe(self, bank, env_state, rng, deterministic: bool):
         """Base latent action, instruction and retrieval for the frames in ``env_state``."""
@@ -89,8 +117,12 @@ class Trainer:
         base_rng, ret_rng = jax.random.split(rng)
         base = jax.vmap(self.policy.latent_action)(env_state, jax.random.split(base_rng, e))
         instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
-        retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
-                             deterministic=deterministic)
+        if self.bank_axis is None:
+            retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
+                                 deterministic=deterministic)
+        else:
+            retrieved = retrieve_sharded(bank, mean_max_key(env_state.obs), instruction, ret_rng,
+                                         self.config.retrieval, deterministic=deterministic, axis_name=self.bank_axis)
         return base, instruction, retrieved
 
     def _env_carry(self, bank, env_state, rng) -> EnvCarry:
@@ -109,8 +141,8 @@ class Trainer:
         obs, next_obs = ec.env_state.obs, next_state.obs
         done = next_state.done.astype(bool)
         success = done & next_state.info["last_success"].astype(bool)
-        s_next = sinkhorn_similarity(next_obs, bank.tokens[ec.retrieved.successor].astype(jnp.float32))
-        s_cur = sinkhorn_similarity(obs, bank.tokens[ec.retrieved.row].astype(jnp.float32))
+        s_next = sinkhorn_similarity(next_obs, self._rows(bank.tokens, ec.retrieved.successor).astype(jnp.float32))
+        s_cur = sinkhorn_similarity(obs, self._rows(bank.tokens, ec.retrieved.row).astype(jnp.float32))
         s_stay = sinkhorn_similarity(next_obs, obs)
         dense, terms = shaped_reward(s_next, s_cur, s_stay, cfg.reward, residual=residual)
         keep = ~done & ec.retrieved.valid if cfg.sac.use_retrieval else ~done
@@ -122,7 +154,9 @@ class Trainer:
             discount = jnp.ones_like(dense)
             mask = keep.astype(jnp.float32)
             reward = dense
-            if cfg.sac.normalize_reward:
+            if cfg.sac.normalize_reward and self.axis_name is not None:
+                norm = self._update_reward_norm_groups(norm, dense, keep)
+            elif cfg.sac.normalize_reward:
                 valid = jnp.where(keep, dense, jnp.nan)
                 batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
                 norm = jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, cfg.sac.norm_momentum),
@@ -134,11 +168,22 @@ class Trainer:
         logs = {k: jnp.sum(v * weights) / jnp.maximum(jnp.sum(weights), 1.0) for k, v in logs.items()}
         return reward, discount, mask, success, norm, logs
 
+    def _update_reward_norm_groups(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
+        """The one-group update over the envs of all groups together: the batch is every env's dense reward with
+        the non-kept ones replaced by the mean of the kept ones; its mean and variance update the statistics."""
+        kept = self._sum(jnp.sum(keep.astype(jnp.float32)))
+        fill = self._sum(jnp.sum(jnp.where(keep, dense, 0.0))) / jnp.maximum(kept, 1.0)
+        batch = jnp.where(keep, dense, fill)
+        mean = self._mean(jnp.mean(batch))
+        var = self._mean(jnp.mean(jnp.square(batch - mean)))
+        momentum = self.config.sac.norm_momentum
+        return jax.lax.cond(kept > 0, lambda: sac.update_reward_norm_moments(norm, mean, var, momentum), lambda: norm)
+
     def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
         cfg = self.config
         rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
         ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
-                      ec.prev_action)
+                      ec.prev_action, take=self._take())
         residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
         if cfg.sac.deterministic:
             scale = cfg.network.residual_scale
@@ -163,17 +208,17 @@ class Trainer:
             episode_steps=jnp.sum(jnp.where(done, next_state.info["last_steps"], 0)).astype(jnp.float32),
             residual_norm=jnp.mean(jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1)))),
             retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)))
-        ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self.num_envs)
+        ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self._sum(self.num_envs))
         return ts, next_ec, transition, logs
 
     # ------------------------------------------------------------------ learner-side pieces
     def _batch_contexts(self, bank, batch: sac.Transition):
         cfg = self.config
         ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
-                      batch.prev_action)
+                      batch.prev_action, take=self._take())
         executed = base_action(batch.base_action, cfg) + batch.residual
         next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
-                           batch.tokens, executed)
+                           batch.tokens, executed, take=self._take())
         return ctx, next_ctx
 
     def _updates(self, bank, ts: sac.TrainingState, replay_state):
@@ -183,7 +228,7 @@ class Trainer:
             ts, rb = carry
             rb, batch = buffer.sample(rb)
             ctx, next_ctx = self._batch_contexts(bank, batch)
-            ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch)
+            ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch, axis_name=self.axis_name)
             return (ts, rb), metrics
 
         (ts, replay_state), metrics = jax.lax.scan(one, (ts, replay_state), None,
@@ -196,6 +241,8 @@ class Trainer:
         replay_state = buffer.insert(carry.replay, transition)
         zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
         ready = buffer.size(replay_state) >= self.config.sac.batch_size
+        if self.axis_name is not None:  # every group stores as much; one gate for all (the updates reduce over them)
+            ready = jax.lax.pmin(ready.astype(jnp.int32), self.axis_name) > 0
         ts, replay_state, sgd_metrics = jax.lax.cond(
             ready, lambda: self._updates(bank, ts, replay_state), lambda: (ts, replay_state, zero_metrics))
         logs.update(sgd_metrics, updating=ready.astype(jnp.float32))
@@ -205,8 +252,8 @@ class Trainer:
         """``num_steps`` actor steps (each followed by its gradient steps) in one scan; returns epoch means/sums.
         Jit with ``static_argnums=2``."""
         carry, logs = jax.lax.scan(lambda c, _: self._train_step(bank, c), carry, None, length=num_steps)
-        summed = {k: jnp.sum(logs[k]) for k in ("episodes", "successes", "episode_steps")}
-        metrics = jax.tree.map(jnp.mean, logs)
+        summed = {k: self._sum(jnp.sum(logs[k])) for k in ("episodes", "successes", "episode_steps")}
+        metrics = jax.tree.map(lambda x: self._mean(jnp.mean(x)), logs)
         metrics.update(summed)
         metrics["success_rate"] = summed["successes"] / jnp.maximum(summed["episodes"], 1.0)
         metrics["episode_length"] = summed["episode_steps"] / jnp.maximum(summed["episodes"], 1.0)
