@@ -3,6 +3,8 @@
     python train.py --num_envs 256                       # default suite and preset
     python train.py --preset smoke --suite long          # tiny CPU run
     python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
+    python train.py --num_envs 8192                      # data-parallel over all local GPUs (--devices auto)
+    python train.py --distributed ...                    # several hosts (README.md, "Scaling out")
 
 Writes under the run directory: config.json, metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, full
 training state for exact resume), eval.json (EFN vs the frozen base policy) and policy/ (the exported policy
@@ -44,6 +46,20 @@ def parse_args(argv=None):
     p.add_argument("--eval_episodes", type=int, default=None, help="final evaluation episodes (EFN and base)")
     p.add_argument("--max_minutes", type=float, default=None,
                    help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
+    s = p.add_argument_group("scaling out (README.md, 'Scaling out')")
+    s.add_argument("--devices", default="auto", help="devices to train on: auto = all (every process's under "
+                   "--distributed), or a count (the first N local devices)")
+    s.add_argument("--groups", type=int, default=None, help="data-parallel groups G (default: the number of devices;"
+                   " a multiple of it). G groups train alike (to float rounding) on any number of devices")
+    s.add_argument("--bank_placement", choices=("auto", "replicated", "sharded"), default=None,
+                   help="experience bank on every device, or split by rows (auto: by its size)")
+    s.add_argument("--distributed", action="store_true", help="multi-host: jax.distributed.initialize first")
+    s.add_argument("--coordinator_address", default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
+                   help="host:port of process 0 (env JAX_COORDINATOR_ADDRESS; auto-detected on SLURM etc.)")
+    s.add_argument("--num_processes", type=int, default=_env_int("JAX_NUM_PROCESSES"),
+                   help="number of processes (env JAX_NUM_PROCESSES)")
+    s.add_argument("--process_id", type=int, default=_env_int("JAX_PROCESS_ID"),
+                   help="this process's index (env JAX_PROCESS_ID)")
     g = p.add_argument_group("ablations and baselines")
     g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual: no retrieval")
     g.add_argument("--reward", choices=("dense", "env"), default=None, help="env = sparse success (w/o dense)")
@@ -55,11 +71,19 @@ def parse_args(argv=None):
     g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
                    help="which base rollouts the offline bank keeps")
     args = p.parse_args(argv)
-    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "eval_episodes"):
+    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "eval_episodes",
+                 "groups"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             p.error(f"--{name} must be positive, got {value}")
+    if args.devices != "auto" and not (args.devices.isdigit() and int(args.devices) > 0):
+        p.error(f"--devices must be auto or a positive count, got {args.devices!r}")
     return args
+
+
+def _env_int(name: str) -> int | None:
+    value = os.environ.get(name)
+    return int(value) if value not in (None, "") else None
 
 
 def build_config(args):
@@ -72,6 +96,10 @@ def build_config(args):
     train = {k: getattr(args, k) for k in ("num_envs", "total_steps", "steps_per_epoch", "log_every",
                                            "checkpoint_every", "eval_episodes") if getattr(args, k) is not None}
     train["seed"] = args.seed
+    if getattr(args, "groups", None) is not None:
+        train["groups"] = args.groups
+    if getattr(args, "bank_placement", None) is not None:
+        train["bank_placement"] = args.bank_placement
     sac = {}
     if args.no_retrieval:
         sac.update(use_retrieval=False, reward_source="env")
@@ -88,7 +116,10 @@ def build_config(args):
         retrieval["use_efficiency_prior"] = False
     reward = dict(w_lazy=0.0, w_mot=0.0) if args.no_anti_idle else {}
     bank = {"admission": args.admission} if args.admission else {}
-    return cfg.replace(train=train, sac=sac, retrieval=retrieval, reward=reward, bank=bank)
+    try:
+        return cfg.replace(train=train, sac=sac, retrieval=retrieval, reward=reward, bank=bank)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def check_writable(path: str) -> None:
@@ -126,9 +157,10 @@ def bank_fingerprint(cfg, suite: str, tasks: str | None) -> str:
     return hashlib.sha1(key.encode()).hexdigest()[:10]
 
 
-def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None):
+def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write: bool = True):
     """The offline bank of base-policy rollouts (App. C.1): loaded from ``bank_dir`` when it matches the config,
-    else built once by rolling out the frozen base policy on every task of the suite and saved there."""
+    else built once by rolling out the frozen base policy on every task of the suite and saved there (unless
+    ``write`` is False: the processes other than 0 of a multi-host run build the same bank and do not save it)."""
     import jax
     import jax.numpy as jnp
 
@@ -170,7 +202,8 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None):
     bank = bank_lib.create(max_rollouts * horizon, s.token_shape, s.action_shape, s.instruction_dim, max_rollouts,
                            num_tasks=num_task_ids, retention=cfg.bank.retention, seed=cfg.train.seed)
     bank = jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, admit)
-    bank_lib.save(bank, bank_dir)
+    if write:
+        bank_lib.save(bank, bank_dir)
     rate = float(jnp.mean(episodes.success))
     print(f"bank: built {bank_dir} from {episodes_n} base rollouts (base success {100 * rate:.1f}%, "
           f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
@@ -195,6 +228,16 @@ class Interrupted:
 
     def __exit__(self, *exc):
         signal.signal(signal.SIGINT, self._old)
+
+
+class NullWriter:
+    """Stands in for the TensorBoard writer on the processes other than 0 of a multi-host run."""
+
+    def add_scalar(self, *args, **kwargs):
+        pass
+
+    def close(self):
+        pass
 
 
 def host_metrics(metrics) -> dict:
@@ -227,6 +270,27 @@ def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, se
     return results
 
 
+def parallel_trainer(cfg, args, bank):
+    """The trainer over ``args.num_devices`` devices with ``cfg.train.groups`` groups (plain with one group), and
+    the bank placed for it."""
+    from efn_jax.parallel import ParallelTrainer
+    from efn_jax.sharding import choose_bank_placement, make_mesh, tree_nbytes
+
+    t = cfg.train
+    mesh = make_mesh(args.num_devices)
+    env, policy, _, _ = make_env(args.suite, args.tasks, t.num_envs // t.groups)
+    try:
+        placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)
+        trainer = ParallelTrainer(cfg, env, policy, mesh, bank_sharded=placement == "sharded")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if t.groups > 1:
+        print(f"data parallel: {t.groups} groups of {t.num_envs // t.groups} envs (batch "
+              f"{cfg.sac.batch_size // t.groups} each) on {mesh.devices.size} device(s); bank "
+              f"{tree_nbytes(bank) / 2**20:.0f} MiB {placement}")
+    return trainer, trainer.place_bank(bank)
+
+
 def train_run(cfg, args, run_dir: str) -> int:
     import jax
     import numpy as np
@@ -234,16 +298,15 @@ def train_run(cfg, args, run_dir: str) -> int:
     from tqdm import tqdm
 
     from efn_jax import checkpoint
-    from efn_jax.training import Trainer
 
-    bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir)
-    env, policy, _, _ = make_env(args.suite, args.tasks, cfg.train.num_envs)
-    trainer = Trainer(cfg, env, policy, cfg.train.num_envs)
+    main = jax.process_index() == 0  # multi-host: process 0 writes logs, evaluates and exports
+    bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir, write=main)
+    trainer, train_bank = parallel_trainer(cfg, args, bank)
     t = cfg.train
     steps_per_epoch = t.steps_per_epoch
     epochs = max(1, math.ceil(t.total_steps / (t.num_envs * steps_per_epoch)))
     ckpt_dir = os.path.abspath(os.path.join(run_dir, "checkpoints"))
-    carry = jax.jit(trainer.init)(jax.random.key(t.seed), bank)
+    carry = jax.jit(trainer.init)(trainer.replicate(jax.random.key(t.seed)), train_bank)
     start_epoch = 0
     if args.resume:
         step = checkpoint.latest_step(ckpt_dir)
@@ -254,17 +317,17 @@ def train_run(cfg, args, run_dir: str) -> int:
         print(f"resumed from epoch {step} ({int(carry.train.env_steps)} env steps)")
     epoch_fn = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0)
     save = lambda epoch, c: checkpoint.save_checkpoint(ckpt_dir, epoch, c)
-    log_path = os.path.join(run_dir, "metrics.jsonl")
-    writer = SummaryWriter(os.path.join(run_dir, "tb"))
+    log_path = os.path.join(run_dir, "metrics.jsonl") if main else os.devnull
+    writer = SummaryWriter(os.path.join(run_dir, "tb")) if main else NullWriter()
     status = 0
     bar = tqdm(total=epochs * t.num_envs * steps_per_epoch, initial=start_epoch * t.num_envs * steps_per_epoch,
-               unit="step", unit_scale=True, dynamic_ncols=True, desc="train")
+               unit="step", unit_scale=True, dynamic_ncols=True, desc="train", disable=not main)
     started = time.time()
     with Interrupted() as interrupted, open(log_path, "a") as log:
         epoch = start_epoch
         while epoch < epochs:
             t0 = time.time()
-            carry, metrics = epoch_fn(carry, bank, steps_per_epoch)
+            carry, metrics = epoch_fn(carry, train_bank, steps_per_epoch)
             m = host_metrics(metrics)
             epoch += 1
             m.update(epoch=epoch, sps=t.num_envs * steps_per_epoch / (time.time() - t0), wall=time.time())
@@ -299,9 +362,9 @@ def train_run(cfg, args, run_dir: str) -> int:
                 break
     bar.close()
     writer.close()
-    if status:
+    if status or not main:
         return status
-    params = carry.train.actor_params
+    params = jax.device_get(carry.train.actor_params)  # off the mesh: evaluation runs on one device
     results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
     results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir)
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
@@ -315,10 +378,17 @@ def train_run(cfg, args, run_dir: str) -> int:
     return 0
 
 
+RESUME_MAY_CHANGE = ("total_steps", "bank_placement", "bank_replicate_fraction")  # length and bank placement
+
+
 def same_run(saved: dict, current: dict, args) -> bool:
-    """A resumed run must match the saved one in everything but its length (``--total_steps``)."""
-    strip = lambda c: {**c, "train": {k: v for k, v in c["train"].items() if k != "total_steps"}}
-    return (strip(saved["config"]) == strip(current) and saved["suite"] == args.suite
+    """A resumed run must match the saved one in everything but its length (``--total_steps``) and where its bank
+    lives (fields added since the run was saved take their defaults)."""
+    from efn_jax import config as config_lib
+
+    strip = lambda c: {**c, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
+    saved_config = config_lib.to_dict(config_lib.from_dict(saved["config"]))
+    return (strip(saved_config) == strip(current) and saved["suite"] == args.suite
             and saved.get("tasks") == args.tasks)
 
 
@@ -331,11 +401,42 @@ def main(argv=None) -> int:
         return 2
 
 
+def init_distributed(args) -> None:
+    """``jax.distributed.initialize`` from the flags (None where not given: JAX's cluster auto-detection)."""
+    import jax
+
+    try:
+        jax.distributed.initialize(coordinator_address=args.coordinator_address, num_processes=args.num_processes,
+                                   process_id=args.process_id)
+    except (RuntimeError, ValueError) as e:
+        raise UsageError(f"--distributed: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+
+
+def resolve_devices(args) -> None:
+    """``args.num_devices`` (the mesh size) from ``--devices`` and ``args.groups`` (default: one per device)."""
+    import jax
+
+    available = jax.device_count()  # every process's devices under --distributed
+    n = available if args.devices == "auto" else int(args.devices)
+    if n > available:
+        raise UsageError(f"--devices {n}: only {available} device(s) available")
+    if args.distributed and n != available:
+        raise UsageError(f"--distributed trains on all {available} devices of all processes; use --devices auto")
+    groups = args.groups or n
+    if groups % n:
+        raise UsageError(f"--groups {groups} must be a multiple of the number of devices ({n})")
+    args.num_devices, args.groups = n, groups
+
+
 def run(args) -> int:
-    cfg = build_config(args)
     # compiled programs are cached across runs (a second run of the same config skips most compilation)
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/efn-jax/xla"))
     import jax
+
+    if args.distributed:
+        init_distributed(args)
+    resolve_devices(args)
+    cfg = build_config(args)
 
     from efn_jax import config as config_lib
 
@@ -351,7 +452,9 @@ def run(args) -> int:
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
     check_writable(run_dir)
     device = jax.devices()[0]
-    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}".rstrip())
+    count = f" x {args.num_devices}" if args.num_devices > 1 else ""
+    procs = f" over {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}".rstrip() + count + procs)
     if device.platform == "cpu" and cfg.name != "smoke":
         print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
     saved_cfg_path = os.path.join(run_dir, "config.json")
@@ -360,11 +463,16 @@ def run(args) -> int:
             raise UsageError(f"--resume: no config.json in {run_dir!r} (nothing to resume)")
         with open(saved_cfg_path) as f:
             saved = json.load(f)
+        saved_groups = saved["config"].get("train", {}).get("groups", 1)
+        if saved_groups != cfg.train.groups:
+            raise UsageError(f"--resume: the run in {run_dir!r} trained {saved_groups} data-parallel group(s); pass "
+                             f"--groups {saved_groups} (on any number of devices that divides it)")
         if not same_run(saved, config_lib.to_dict(cfg), args):
             raise UsageError(f"--resume: the flags differ from the run saved in {run_dir!r}; pass the same flags "
                              "(only --total_steps may grow)")
-    with open(saved_cfg_path, "w") as f:
-        json.dump(dict(suite=args.suite, tasks=args.tasks, config=config_lib.to_dict(cfg)), f, indent=1)
+    if jax.process_index() == 0:
+        with open(saved_cfg_path, "w") as f:
+            json.dump(dict(suite=args.suite, tasks=args.tasks, config=config_lib.to_dict(cfg)), f, indent=1)
     return train_run(cfg, args, run_dir)
 
 

@@ -184,8 +184,10 @@ def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, 
 def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
                      deterministic: bool = False, axis_name: str = "data") -> Retrieved:
     """``retrieve`` over a bank whose rows are split in equal contiguous blocks along the mesh axis ``axis_name``;
-    call it inside ``jax.shard_map``. Returns exactly what ``retrieve`` returns on the whole bank (same rows,
-    order, ties, probabilities and draws), for this device's queries.
+    call it inside ``jax.shard_map``. Returns what ``retrieve`` returns on the whole bank for this device's queries:
+    the same rows, shortlist order (ties to the lower row), successors and draws; the scores and probabilities
+    to float rounding (a shard's score matmul has other shapes, and XLA may round its last bit otherwise, as it
+    does for ``retrieve`` itself between query batch sizes), so only candidates closer than that could swap.
 
     ``bank``: the per-row arrays (keys, tokens, actions, rollout_id, step_idx, successor, valid) hold this
     device's block of rows, which must be whole slots (``max_rollouts`` divisible by the number of devices);
