@@ -338,7 +338,7 @@ def train_run(cfg, args, run_dir: str) -> int:
             bar.update(t.num_envs * steps_per_epoch)
             bar.set_postfix(sps=f"{m['sps']:.0f}", success=f"{m['success_rate']:.2f}", r=f"{m['reward_raw']:.3f}",
                             q=f"{m['mean_q']:.2f}")
-            if epoch % t.log_every == 0:
+            if main and epoch % t.log_every == 0:
                 bar.write(f"epoch {epoch}/{epochs} steps {int(m['env_steps'])} sps {m['sps']:.0f} "
                           f"success {m['success_rate']:.3f} reward {m['reward_raw']:.4f} alpha {m['alpha']:.3g} "
                           f"critic {m['critic_loss']:.3g} residual {m['residual_norm']:.3f}")
@@ -387,7 +387,10 @@ def same_run(saved: dict, current: dict, args) -> bool:
     from efn_jax import config as config_lib
 
     strip = lambda c: {**c, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
-    saved_config = config_lib.to_dict(config_lib.from_dict(saved["config"]))
+    try:
+        saved_config = config_lib.to_dict(config_lib.from_dict(saved["config"]))
+    except (TypeError, ValueError) as e:
+        raise UsageError(f"--resume: the saved config.json cannot be read ({e})") from None
     return (strip(saved_config) == strip(current) and saved["suite"] == args.suite
             and saved.get("tasks") == args.tasks)
 

@@ -65,10 +65,18 @@ def choose_bank_placement(bank, mesh: Mesh, mode: str = "auto", replicate_fracti
         raise ValueError(f"a sharded bank needs max_rollouts ({bank.max_rollouts}) divisible by the {n} devices")
     if mode != "auto":
         return mode
-    limit = device_memory(mesh.devices.flat[0])
-    if n == 1 or bank.max_rollouts % n or limit is None:
+    return auto_placement(tree_nbytes(bank), n, bank.max_rollouts, device_memory(mesh.devices.flat[0]),
+                          replicate_fraction)
+
+
+def auto_placement(nbytes: int, devices: int, max_rollouts: int, device_bytes: int | None,
+                   replicate_fraction: float = 0.25) -> str:
+    """The ``auto`` rule: shard a bank of ``nbytes`` over ``devices`` only when it takes more than
+    ``replicate_fraction`` of one device's memory, the device says how much it has, and the rows split into
+    whole rollout slots; else replicate."""
+    if devices == 1 or max_rollouts % devices or device_bytes is None:
         return "replicated"
-    return "sharded" if tree_nbytes(bank) > replicate_fraction * limit else "replicated"
+    return "sharded" if nbytes > replicate_fraction * device_bytes else "replicated"
 
 
 def _is_key(x) -> bool:

@@ -292,6 +292,18 @@ def test_sharded_retrieval_equals_whole_bank(worker):
     np.testing.assert_array_equal(arrays["take_rows/sharded"], arrays["take_rows/whole"])
 
 
+def test_bank_placement_rule():
+    from efn_jax.sharding import auto_placement
+
+    gib = 2**30
+    assert auto_placement(4 * gib, 4, 4096, 80 * gib) == "replicated"  # the 1M-row default bank on H100s
+    assert auto_placement(30 * gib, 4, 4096, 80 * gib) == "sharded"
+    assert auto_placement(30 * gib, 4, 4096, 80 * gib, replicate_fraction=0.5) == "replicated"
+    assert auto_placement(30 * gib, 1, 4096, 80 * gib) == "replicated"  # one device
+    assert auto_placement(30 * gib, 3, 4096, 80 * gib) == "replicated"  # slots do not split in 3
+    assert auto_placement(30 * gib, 4, 4096, None) == "replicated"  # memory unknown (CPU)
+
+
 @pytest.mark.slow
 def test_sharded_bank_training_equals_replicated(tmp_path):
     arrays, _ = run_worker("sharded_bank_train", tmp_path)
