@@ -12,7 +12,8 @@ compilation cache of ``conftest.py``; it writes every array it compares to an ``
 * retrieval: ``retrieve_sharded`` over a bank split by rows on 4 devices returns exactly ``retrieve``'s rows,
   shortlists, scores, probabilities and draws on the whole bank (with cross-shard ties), and ``take_rows``
   exactly the rows of the whole array.
-* (slow) the epoch with the bank row-sharded over the 4 devices equals the 1-device replicated one.
+* (slow) the epoch with the bank row-sharded over the 4 devices equals the 1-device replicated one, and G = 8
+  (two vmapped groups per device) on 4 devices equals G = 8 on one.
 """
 import json
 import os
@@ -45,7 +46,7 @@ def _flat(tree) -> dict:
     return out
 
 
-def _setup():
+def _setup(groups=GROUPS):
     import jax
     import jax.numpy as jnp
 
@@ -54,8 +55,8 @@ def _setup():
     import train
     from efn_jax import bank as bank_lib, config as config_lib
 
-    cfg = config_lib.smoke().replace(train=dict(groups=GROUPS))
-    env, policy, _, _ = train.make_env(SUITE, None, cfg.train.num_envs // GROUPS)
+    cfg = config_lib.smoke().replace(train=dict(groups=groups))
+    env, policy, _, _ = train.make_env(SUITE, None, cfg.train.num_envs // groups)
     s = cfg.shapes
     ids = jnp.asarray(envs.tasks.task_ids(SUITE))
     rollouts, steps = 12, 10
@@ -189,13 +190,17 @@ def work_retrieval():
     return arrays, {}
 
 
-def work_sharded_bank_train(out_dir):
-    cfg, env, policy, bank = _setup()
+def work_slow_train(out_dir):
+    """G = 4 with the bank row-sharded over the 4 devices, and G = 8 (two vmapped groups per device), each against
+    the same G on one device."""
     arrays = {}
-    for name, devices, sharded in (("one", 1, False), ("sharded", DEVICES, True)):
-        run = _epoch_run(cfg, env, policy, bank, devices, sharded)
-        arrays.update({f"{name}/carry{k}": v for k, v in _flat(run[4]).items()})
-        arrays.update({f"{name}/metrics{k}": v for k, v in _flat(run[5]).items()})
+    for groups, runs in ((GROUPS, (("one", 1, False), ("sharded", DEVICES, True))),
+                         (2 * DEVICES, (("one8", 1, False), ("four8", DEVICES, False)))):
+        cfg, env, policy, bank = _setup(groups)
+        for name, devices, sharded in runs:
+            run = _epoch_run(cfg, env, policy, bank, devices, sharded)
+            arrays.update({f"{name}/carry{k}": v for k, v in _flat(run[4]).items()})
+            arrays.update({f"{name}/metrics{k}": v for k, v in _flat(run[5]).items()})
     return arrays, {}
 
 
@@ -209,7 +214,7 @@ def worker_main(mode, out_dir):
     for part in mode.split(","):
         t0 = time.time()
         a, i = {"train": lambda: work_train(out_dir), "retrieval": work_retrieval,
-                "sharded_bank_train": lambda: work_sharded_bank_train(out_dir)}[part]()
+                "slow_train": lambda: work_slow_train(out_dir)}[part]()
         arrays.update(a)
         info.update(i, **{f"seconds_{part}": time.time() - t0})
     np.savez(os.path.join(out_dir, "arrays.npz"), **arrays)
@@ -304,10 +309,22 @@ def test_bank_placement_rule():
     assert auto_placement(30 * gib, 4, 4096, None) == "replicated"  # memory unknown (CPU)
 
 
+@pytest.fixture(scope="module")
+def slow_worker(tmp_path_factory):
+    return run_worker("slow_train", tmp_path_factory.mktemp("parallel_slow"))
+
+
 @pytest.mark.slow
-def test_sharded_bank_training_equals_replicated(tmp_path):
-    arrays, _ = run_worker("sharded_bank_train", tmp_path)
+def test_sharded_bank_training_equals_replicated(slow_worker):
+    arrays, _ = slow_worker
     assert_trees_close(part(arrays, "one/"), part(arrays, "sharded/"))
+
+
+@pytest.mark.slow
+def test_two_groups_per_device_train_like_one_device(slow_worker):
+    arrays, _ = slow_worker
+    assert_trees_close(part(arrays, "one8/"), part(arrays, "four8/"))
+    assert part(arrays, "four8/metrics")["['env_steps']"] == 8 * 5
 
 
 if __name__ == "__main__":
