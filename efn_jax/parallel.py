@@ -6,8 +6,8 @@ temperature gradients are averaged over all groups before the one (replicated) o
 group holds the same parameters; the reward statistics and the metrics are reduced over all groups too.
 
 The program is ``shard_map`` over the mesh axis ``DATA`` of ``vmap`` (axis ``GROUP``) over the G / devices groups
-each device holds, around the unchanged ``Trainer`` methods (``Trainer.axis_name = (GROUP, DATA)`` turns their
-reductions on). The only difference between G groups on one device and on G devices is then the order in which
+each device holds (no vmap where a device holds one group), around the unchanged ``Trainer`` methods
+(``Trainer.axis_name = (GROUP, DATA)``, or ``(DATA,)``, turns their reductions on). The only difference between G groups on one device and on G devices is then the order in which
 the group means are summed (float rounding). With G = 1 every call goes to the plain ``Trainer``: the one-group
 numbers, carry layout and checkpoints are those of before.
 
