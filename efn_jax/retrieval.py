@@ -133,7 +133,7 @@ def rollout_terms(bank: ExperienceBank, instructions, config: RetrievalConfig):
         ref = jnp.sum(jnp.where(ok, lengths, 0.0), axis=-1, keepdims=True) / jnp.maximum(count, 1)
         ref = jnp.maximum(ref, 1.0)
     else:
-        ref = config.ref_length
+        ref = jnp.full((q, 1), config.ref_length, jnp.float32)  # [Q, 1], like the per-query mean above
     # materialised once, so every fusion that reads the prior reads the same bits
     return ok, jax.lax.optimization_barrier((1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta))
 

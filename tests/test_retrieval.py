@@ -64,7 +64,7 @@ def reference_scores(bank, query, instruction, cfg):
     cand = b.valid & (b.successor >= 0) & np.isin(slot, keep)
     cos = b.keys.astype(np.float64) @ unit(np.asarray(query, np.float64))
     if cfg.use_efficiency_prior and len(keep):
-        lbar = b.rollout_length[keep].astype(np.float64).mean()
+        lbar = b.rollout_length[keep].astype(np.float64).mean() if cfg.ref_length is None else cfg.ref_length
         prior = np.exp(-cfg.beta * b.rollout_length.astype(np.float64) / lbar)[slot]
         score = cfg.lam * cos + (1 - cfg.lam) * prior
     else:
@@ -259,10 +259,11 @@ def impl_banks():
 
 
 IMPL_CONFIGS = [RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, top_k_block=7),
-                RetrievalConfig(k=8, use_instruction_filter=False, use_efficiency_prior=False, top_k_block=4)]
+                RetrievalConfig(k=8, use_instruction_filter=False, use_efficiency_prior=False, top_k_block=4),
+                RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, ref_length=5.0, top_k_block=7)]
 
 
-@pytest.mark.parametrize("cfg", IMPL_CONFIGS, ids=["filter+prior", "plain-cosine"])
+@pytest.mark.parametrize("cfg", IMPL_CONFIGS, ids=["filter+prior", "plain-cosine", "fixed-ref-length"])
 def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
     banks, queries, instr = impl_banks
     impls = [i for i in IMPLS if i != "pallas" or jax.default_backend() == "gpu"]  # off a GPU it is two_stage
