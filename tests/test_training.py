@@ -171,25 +171,23 @@ def test_bad_flags_give_one_line_errors(tmp_path):
 
 
 def test_initial_exploration_is_small_in_control_units():
-    """SAC starts near its maximum entropy: the default preset's sampled residual, decoded by the suite's codec,
-    must perturb the executed control by far less than the control range (so that training-time episodes still
+    """SAC starts near its maximum entropy: the default preset's residual at init (mean ~0, std
+    exp(init_log_std); test_networks checks the near-zero mean head), decoded by the suite's codec, must
+    perturb the executed control by far less than the control range (so that training-time episodes still
     succeed) yet visibly (so that there is exploration). See envs/codec.py (LATENT_GAIN)."""
-    from efn_jax import sac
+    from efn_jax.networks import sample_residual
 
-    cfg = config_lib.default()
+    net = config_lib.default().network
     policy = envs.make("spatial").base_policy
-    e, s = 256, cfg.shapes
-    ks = jax.random.split(jax.random.key(0), 4)
-    controls = jax.random.uniform(ks[0], (e, s.action_tokens, 4), minval=-0.5, maxval=0.5)
+    shape = (256,) + policy.shapes.action_shape
+    controls = jax.random.uniform(jax.random.key(0), shape[:2] + (4,), minval=-0.5, maxval=0.5)
     base = policy.encode(controls)
-    ctx = sac.Context(jax.random.normal(ks[1], (e,) + s.token_shape), base,
-                      jax.random.normal(ks[2], (e,) + s.token_shape), base)
-    ts = sac.init_training_state(cfg, ks[3])
-    residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, jax.random.key(5))
+    residual, _ = sample_residual(jnp.zeros(shape), jnp.full(shape, net.init_log_std), jax.random.key(5),
+                                  net.residual_scale)
     delta = np.asarray(policy.decode(base + residual) - controls)
     rms = float(np.sqrt(np.mean(delta ** 2)))
     assert 0.01 < rms < 0.1, rms
     # a saturated residual can still move a control entry by a useful amount
     emb = policy.codec.embedding  # [T_a, ctrl, D_a]
-    reach = cfg.network.residual_scale * np.abs(emb).sum(-1) / policy.codec.scale
+    reach = net.residual_scale * np.abs(emb).sum(-1) / policy.codec.scale
     assert reach.min() > 0.25, reach.min()
