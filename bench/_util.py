@@ -11,6 +11,18 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CACHE_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), ".jax_cache")
+
+
+def add_cache_argument(parser) -> None:
+    parser.add_argument("--cache_dir", default=CACHE_DIR, help="persistent XLA compilation cache ('' to disable)")
+
+
+def use_compilation_cache(path: str, min_compile_secs: float = 2.0) -> None:
+    """Persist compiled programs under ``path`` (nothing when empty): a rerun skips the compiles."""
+    if path:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
 
 
 def device_name() -> str:

@@ -23,6 +23,7 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 import envs  # noqa: E402
+from _util import add_cache_argument, use_compilation_cache  # noqa: E402
 from efn_jax.metrics import wilson_interval  # noqa: E402
 
 
@@ -111,12 +112,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=10, help="decisions per jitted call")
     parser.add_argument("--out", default=None, help="JSON output path")
-    parser.add_argument("--cache_dir", default=os.path.join(ROOT, ".jax_cache"),
-                        help="persistent XLA compilation cache ('' to disable)")
+    add_cache_argument(parser)
     args = parser.parse_args()
-    if args.cache_dir:
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    use_compilation_cache(args.cache_dir)
 
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}", flush=True)

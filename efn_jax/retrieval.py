@@ -191,8 +191,9 @@ def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalC
     return topk.top_k_from_maxima(topk.block_maxima(scores, block), at, n, k, block)
 
 
-def _sample(top_scores, top_rows, rng, successor, config: RetrievalConfig, deterministic: bool):
-    """Softmax(s-tilde / tau) over one query's shortlist and the chosen row (Sec. 3.2)."""
+def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, deterministic: bool) -> Retrieved:
+    """Softmax(s-tilde / tau) over one query's shortlist (its rows and their successors) and the chosen row
+    (Sec. 3.2); the argmax when ``deterministic``."""
     finite = jnp.isfinite(top_scores)
     valid = finite[0]
     logits = jnp.where(finite, top_scores / config.temperature, -jnp.inf)
@@ -202,8 +203,8 @@ def _sample(top_scores, top_rows, rng, successor, config: RetrievalConfig, deter
     else:
         choice = jax.random.categorical(rng, jnp.where(valid, logits, 0.0))
     row = jnp.where(valid, top_rows[choice], 0).astype(jnp.int32)
-    succ = jnp.where(valid, successor[row], 0).astype(jnp.int32)
-    return Retrieved(row, succ, probs[choice], top_rows.astype(jnp.int32), probs, top_scores, valid)
+    successor = jnp.where(valid, top_successors[choice], 0).astype(jnp.int32)
+    return Retrieved(row, successor, probs[choice], top_rows, probs, top_scores, valid)
 
 
 def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
@@ -230,8 +231,9 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     flat_l = instruction.reshape((-1, instruction.shape[-1]))
     rngs = jax.random.split(rng, flat_q.shape[0])
     top_scores, top_rows = shortlist(bank, flat_q, flat_l, config)
-    sample = functools.partial(_sample, successor=bank.successor, config=config, deterministic=deterministic)
-    out = jax.vmap(sample)(top_scores, top_rows, rngs)
+    top_rows = top_rows.astype(jnp.int32)
+    choose = functools.partial(_choose, config=config, deterministic=deterministic)
+    out = jax.vmap(choose)(top_scores, top_rows, bank.successor[top_rows], rngs)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
@@ -268,21 +270,6 @@ def _shard_candidates(bank: ExperienceBank, query_key, instruction, config: Retr
     top_scores, top_rows = jax.lax.top_k(scores, min(config.k, view.capacity))
     offset = jax.lax.axis_index(axis_name) * view.capacity
     return top_scores, (top_rows + offset).astype(jnp.int32), bank.successor[top_rows].astype(jnp.int32)
-
-
-def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, deterministic: bool) -> Retrieved:
-    """The softmax(s-tilde / tau) draw over a merged shortlist, as ``_retrieve_one`` does over its own."""
-    finite = jnp.isfinite(top_scores)
-    valid = finite[0]
-    logits = jnp.where(finite, top_scores / config.temperature, -jnp.inf)
-    probs = jnp.where(valid, jax.nn.softmax(jnp.where(valid, logits, 0.0)), 0.0)
-    if deterministic:
-        choice = jnp.int32(0)
-    else:
-        choice = jax.random.categorical(rng, jnp.where(valid, logits, 0.0))
-    row = jnp.where(valid, top_rows[choice], 0).astype(jnp.int32)
-    successor = jnp.where(valid, top_successors[choice], 0).astype(jnp.int32)
-    return Retrieved(row, successor, probs[choice], top_rows, probs, top_scores, valid)
 
 
 def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
