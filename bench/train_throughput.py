@@ -68,6 +68,8 @@ def parse_args(argv=None):
     p.add_argument("--seconds", type=float, default=None, help="timing budget per measurement (default 10; quick 2)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU end-to-end check")
     p.add_argument("--preset", default=None, help="EFN preset (default: default; quick: smoke)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="override an EFN config field, as train.py --set (repeatable)")
     p.add_argument("--steps_per_epoch", type=int, default=None, help="EFN actor steps per jitted epoch "
                    "(default: the preset's; quick: 5)")
     p.add_argument("--replay_capacity", type=int, default=None, help="override the replay capacity (EFN and brax)")
@@ -142,7 +144,7 @@ def efn_config(args, n: int):
         train["steps_per_epoch"] = args.steps_per_epoch
     sac = dict(replay_capacity=args.replay_capacity) if args.replay_capacity else {}
     bank = dict(rollouts_per_task=args.rollouts_per_task) if args.rollouts_per_task else {}
-    return cfg.replace(train=train, sac=sac, bank=bank)
+    return config_lib.override(cfg.replace(train=train, sac=sac, bank=bank), args.set)
 
 
 # ----------------------------------------------------------------------------------------------- 1. raw

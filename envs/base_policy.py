@@ -27,6 +27,7 @@ import numpy as np
 from jax.scipy.special import ndtr
 
 from envs import scene, success, tasks
+from efn_jax.config import Shapes
 from envs.codec import LatentCodec
 
 INSTRUCTIONS_FILE = os.path.join(scene.ASSET_DIR, "instructions.npz")
@@ -38,23 +39,8 @@ OBJECT_OFFSET = np.array([[0.012, 0.004], [-0.014, 0.008], [0.010, -0.012], [-0.
 REGION_BIAS = np.array([[0.004, 0.006], [0.024, 0.0], [-0.006, -0.026], [-0.02, 0.018]], np.float32)
 
 
-@dataclasses.dataclass(frozen=True)
-class PolicyShapes:
-    """The latent interface shapes; field names and defaults match `efn_jax.config.Shapes`."""
-
-    num_tokens: int = 16
-    token_dim: int = 64
-    action_tokens: int = 4
-    action_dim: int = 16
-    instruction_dim: int = SENTENCE_DIM
-
-    @property
-    def token_shape(self) -> tuple[int, int]:
-        return (self.num_tokens, self.token_dim)
-
-    @property
-    def action_shape(self) -> tuple[int, int]:
-        return (self.action_tokens, self.action_dim)
+# The latent interface's shapes are the library's own (one definition of L, C, T_a, D_a, D_l).
+PolicyShapes = Shapes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,7 +91,7 @@ class BasePolicy:
         self.config = config
         self.encoder = env.encoder
         self.half_sizes = np.asarray(env.scene.object_half_sizes)
-        self.shapes = PolicyShapes(env.encoder.num_tokens, env.encoder.token_dim, env.action_tokens,
+        self.shapes = Shapes(env.encoder.num_tokens, env.encoder.token_dim, env.action_tokens,
                                    action_dim, instruction_dim)
         self.codec = LatentCodec(env.action_tokens, scene.CTRL_DIM, action_dim, seed=codec_seed)
         data = load_instructions()
