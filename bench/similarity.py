@@ -105,6 +105,8 @@ def main():
             if f"{name}_ms" in row:
                 row[f"{name}_x_floor"] = row[f"{name}_ms"] / row["floor_ms"]
         rows.append(row)
+        print(f"  {', '.join(f'{k} {v:.3g}' for k, v in row.items() if k.endswith('_ms'))}", flush=True)
+        write_json(args.out, dict(device=device_name(), copy_bandwidth_gbs=bw, rows=rows))  # a cut run keeps its rows
     fast = [n for n in names if n != "log"]
     cols = (["pairs", "L", "C", "floor_ms", "ott_ms"] + [f"{n}_ms" for n in names]
             + [f"ott_over_{n}" for n in fast] + [f"{n}_x_floor" for n in fast]
