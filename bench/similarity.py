@@ -113,8 +113,7 @@ def main():
             + [f"max_diff_{n}" for n in fast] + ["max_diff_ott"])
     text = (f"device: {device_name()}; copy bandwidth {bw:.0f} GB/s; 50 iterations, eps 0.05, float32; "
             f"max_diff_* = max |sim - sim_log|\n" + table(rows, cols))
-    print(text)
-    write_json(args.out, dict(device=device_name(), copy_bandwidth_gbs=bw, rows=rows))
+    print(text)  # the JSON already holds every row (written after each case)
     if args.out:
         with open(os.path.splitext(args.out)[0] + ".txt", "w") as f:
             f.write(text + "\n")

@@ -91,8 +91,8 @@ class BasePolicy:
         self.config = config
         self.encoder = env.encoder
         self.half_sizes = np.asarray(env.scene.object_half_sizes)
-        self.shapes = Shapes(env.encoder.num_tokens, env.encoder.token_dim, env.action_tokens,
-                                   action_dim, instruction_dim)
+        self.shapes = Shapes(env.encoder.num_tokens, env.encoder.token_dim, env.action_tokens, action_dim,
+                             instruction_dim)
         self.codec = LatentCodec(env.action_tokens, scene.CTRL_DIM, action_dim, seed=codec_seed)
         data = load_instructions()
         expected = [tasks.full_name(t) for t in tasks.TASKS]
