@@ -49,10 +49,15 @@ class ControllerConfig:
 
     hover_z: float = 0.14  # approach height (finger tips clear the tallest object)
     carry_z: float = 0.15  # transport height
-    align_tol: float = 0.006  # xy error below which the gripper descends onto the object
-    place_tol: float = 0.01  # xy error below which the held object is lowered onto the region
-    far_xy: float = 0.03  # xy error above which the approach runs at hover height
-    rise_xy: float = 0.012  # a gripper below hover height with a larger xy error rises first
+    # The phase gates below are coarse on purpose: the servo goal is always the believed point, so the base
+    # policy aligns itself exactly while it descends or lowers, and a residual can hold the gripper up to the
+    # gate's width away from that belief (towards the true point) without stalling the phase machine. With
+    # 6 mm / 1 cm gates a privileged corrective residual gained 8 points at most; with these it gains ~20
+    # (ENV_VERSION 4, bench/results/residual_ceiling.md).
+    align_tol: float = 0.02  # xy error below which the gripper descends onto the object
+    place_tol: float = 0.025  # xy error below which the held object is lowered onto the region
+    far_xy: float = 0.035  # xy error above which the approach runs at hover height
+    rise_xy: float = 0.03  # a gripper below hover height with a larger xy error rises first
     grasp_z_min: float = 0.03  # lowest grasp height (finger tips just above the table)
     release_clearance: float = 0.008  # object bottom height at which it is released
     grasp_noise: float = 0.012  # per-episode std of the grasp-point error (per axis)

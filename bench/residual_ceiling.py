@@ -1,0 +1,114 @@
+"""How much can a residual of the default range add to the frozen base policy? A check that needs no training.
+
+A privileged corrective residual knows the true position of the current stage's object (before the grasp) or
+region (while holding) and shifts the base policy's servo target from the believed point towards it: the
+correction (true - believed) is capped in norm (``GRASP_CAP/PLACE_CAP`` in m), spread evenly over the T_a
+control steps of the chunk, encoded with the frozen codec and clipped to the EFN's residual range
+(+-``network.residual_scale`` per latent entry). Success of the base policy and of each capped corrective
+residual on the same reset keys; the gap is an upper bound of what a learned residual can reach here.
+
+    python bench/residual_ceiling.py --suite spatial --episodes 128 --caps 0.012/0.02 0.018/0.024
+    python bench/residual_ceiling.py --suite spatial --controller align_tol=0.006 rise_xy=0.012 ...  # old gates
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+from envs import scene  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.collect import base_controller, run_episodes  # noqa: E402
+from efn_jax.metrics import wilson_interval  # noqa: E402
+
+
+def _cap_norm(x, cap):
+    norm = jnp.linalg.norm(x)
+    return x * jnp.minimum(1.0, cap / jnp.maximum(norm, 1e-9))
+
+
+def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_scale: float):
+    """A controller (efn_jax.collect) adding the privileged, capped correction to the base latent action."""
+    steps = policy.shapes.action_tokens
+
+    def residual(data, info):
+        belief = policy._perceive(data, info)
+        placed = policy._placed(data, info)
+        stage = jnp.where((info["target_obj"][1] >= 0) & placed[0], 1, 0)
+        obj = jnp.maximum(info["target_obj"][stage], 0)
+        reg = jnp.maximum(info["target_region"][stage], 0)
+        to_object = scene.object_pos(data)[obj][:2] - belief["p_hat"]
+        to_region = scene.region_pos(data)[reg, :2] - belief["r_hat"]
+        error = jnp.where(belief["held"], _cap_norm(to_region, place_cap), _cap_norm(to_object, grasp_cap))
+        moves = jnp.broadcast_to(error / (scene.MOVE_SCALE * steps), (steps, 2))
+        return policy.encode(jnp.concatenate([moves, jnp.zeros((steps, 2))], axis=-1))
+
+    def control(env_state, base, memory, rng):
+        delta = jnp.clip(jax.vmap(residual)(env_state.pipeline_state, env_state.info), -residual_scale, residual_scale)
+        return base + delta, memory, None
+
+    return control
+
+
+def parse_controller(items) -> envs.ControllerConfig:
+    fields = {f.name: f.type for f in dataclasses.fields(envs.ControllerConfig)}
+    kwargs = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise SystemExit(f"unknown controller field {name!r}; valid: {', '.join(fields)}")
+        kwargs[name] = float(value)
+    return envs.ControllerConfig(**kwargs)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--suite", default="spatial")
+    p.add_argument("--episodes", type=int, default=128, help="one wave of this many envs")
+    p.add_argument("--caps", nargs="*", default=["0.012/0.02"], help="GRASP_CAP/PLACE_CAP in m")
+    p.add_argument("--controller", nargs="*", default=[], metavar="FIELD=VALUE", help="ControllerConfig overrides")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", default=None, help="write the rows as JSON")
+    args = p.parse_args(argv)
+    controller = parse_controller(args.controller)
+    env = envs.make_batched(args.suite, args.episodes, controller=controller)
+    policy = env.base_policy
+    scale = config_lib.default().network.residual_scale
+    horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
+    runs = [("base", base_controller)]
+    for cap in args.caps:
+        grasp, place = (float(x) for x in cap.split("/"))
+        runs.append((f"corrective {grasp * 1e3:g} mm / {place * 1e3:g} mm", corrective_controller(policy, grasp, place, scale)))
+    rows = []
+    for name, control in runs:
+        started = time.time()
+        collect = jax.jit(lambda rng, control=control: run_episodes(env, policy, control, (), args.episodes, horizon, rng,
+                                                                   record=False))
+        ep = collect(jax.random.key(args.seed))
+        success = np.asarray(ep.success)
+        lo, hi = wilson_interval(int(success.sum()), len(success))
+        steps = float(np.asarray(ep.steps)[success].mean()) if success.any() else float("nan")
+        rows.append(dict(controller=name, success=100 * success.mean(), ci=[100 * lo, 100 * hi], steps=steps))
+        print(f"{args.suite} {name:<30s} success {100 * success.mean():5.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  "
+              f"steps {steps:5.1f}  ({time.time() - started:.0f} s)", flush=True)
+    device = jax.devices()[0]
+    result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
+                  seed=args.seed, controller=dataclasses.asdict(controller), residual_scale=scale, rows=rows)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=1)
+    return result
+
+
+if __name__ == "__main__":
+    main()
