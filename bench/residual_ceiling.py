@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -25,11 +24,13 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.collect import base_controller, run_episodes  # noqa: E402
 from efn_jax.metrics import wilson_interval  # noqa: E402
+from _util import write_json  # noqa: E402
 
 
 def _cap_norm(x, cap):
@@ -58,6 +59,16 @@ def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_s
         return base + delta, memory, None
 
     return control
+
+
+def success_row(name: str, ep, prefix: str = "") -> dict:
+    """Success % with its 95% Wilson interval and the mean steps of the successful episodes; printed too."""
+    success = np.asarray(ep.success)
+    lo, hi = wilson_interval(int(success.sum()), len(success))
+    steps = float(np.asarray(ep.steps)[success].mean()) if success.any() else float("nan")
+    print(f"{prefix}{name:<32s} success {100 * success.mean():5.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  steps {steps:5.1f}",
+          flush=True)
+    return dict(controller=name, success=100 * success.mean(), ci=[100 * lo, 100 * hi], steps=steps)
 
 
 def parse_controller(items) -> envs.ControllerConfig:
@@ -94,19 +105,12 @@ def main(argv=None):
         started = time.time()
         collect = jax.jit(lambda rng, control=control: run_episodes(env, policy, control, (), args.episodes, horizon, rng,
                                                                    record=False))
-        ep = collect(jax.random.key(args.seed))
-        success = np.asarray(ep.success)
-        lo, hi = wilson_interval(int(success.sum()), len(success))
-        steps = float(np.asarray(ep.steps)[success].mean()) if success.any() else float("nan")
-        rows.append(dict(controller=name, success=100 * success.mean(), ci=[100 * lo, 100 * hi], steps=steps))
-        print(f"{args.suite} {name:<30s} success {100 * success.mean():5.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  "
-              f"steps {steps:5.1f}  ({time.time() - started:.0f} s)", flush=True)
+        rows.append(success_row(name, collect(jax.random.key(args.seed)), prefix=f"{args.suite} "))
+        print(f"    ({time.time() - started:.0f} s)", flush=True)
     device = jax.devices()[0]
     result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
                   seed=args.seed, controller=dataclasses.asdict(controller), residual_scale=scale, rows=rows)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+    write_json(args.out, result)
     return result
 
 

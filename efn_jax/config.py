@@ -67,10 +67,12 @@ class SACConfig:
     batch_size: int = 256
     updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
     replay_capacity: int = 200_000
-    # Running reward normaliser (the authors' beta code: momentum 0.002, gain 8, clip 4).
+    # Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
+    # 0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (the runs in
+    # bench/results used gain 1) and gain 8 is one --set away.
     normalize_reward: bool = True
     norm_momentum: float = 0.002
-    norm_gain: float = 8.0
+    norm_gain: float = 1.0
     norm_clip: float = 4.0
     # Ablation / baseline switches.
     reward_source: str = "dense"  # "dense" (Eq. 13) or "env" (sparse success; w/o dense, ResAct, R2A)

@@ -104,9 +104,9 @@ def update_reward_norm_moments(norm: RunningNorm, m, v, momentum: float) -> Runn
     return RunningNorm(mean, var, jnp.ones((), bool))
 
 
-def normalize_reward(norm: RunningNorm, rewards, clip: float):
-    """(r - mean) / std, clipped to +-clip: raw Sinkhorn rewards have a high mean and a tiny variance."""
-    return jnp.clip((rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)
+def normalize_reward(norm: RunningNorm, rewards, clip: float, gain: float = 1.0):
+    """gain * (r - mean) / std, clipped to +-clip: raw Sinkhorn rewards have a high mean and a tiny variance."""
+    return jnp.clip(gain * (rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)
 
 
 # ----------------------------------------------------------------------------- policy

@@ -161,7 +161,8 @@ class Trainer:
                 batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
                 norm = jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, cfg.sac.norm_momentum),
                                     lambda: norm)
-                reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip)
+            if cfg.sac.normalize_reward:
+                reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip, cfg.sac.norm_gain)
         logs = dict(reward_raw=dense, reward_train=reward, s_next=s_next, s_cur=s_cur, s_stay=s_stay,
                     **{f"r_{k}": v for k, v in terms._asdict().items()})
         weights = keep.astype(jnp.float32)

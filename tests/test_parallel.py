@@ -263,6 +263,10 @@ def test_four_devices_train_like_one_device(worker):
     assert_trees_close(one, four)
     m = part(one, "metrics")
     assert m["['env_steps']"] == 8 * 5 and m["['grad_steps']"] == 2  # 4 groups x 2 envs; updates from step 4 on
+    # The groups' dense reward is normalised as the one-group one is (the raw reward sits near -0.1, the
+    # normalised one near 0 with its statistics fitted to these very steps).
+    raw, trained = float(m["['reward_raw']"]), float(m["['reward_train']"])
+    assert abs(trained - raw) > 0.05 and abs(trained) < 1.0, (raw, trained)
     params = part(one, "carry.train.actor_params")
     assert all(np.all(np.isfinite(v)) for v in params.values())
 

@@ -1,0 +1,148 @@
+"""Can the EFN actor represent the corrective residual from its own inputs? Behaviour cloning, no RL.
+
+Rolls out the privileged corrective residual of ``bench/residual_ceiling.py`` (it reads the true object and
+region positions), records the EFN's inputs at every decision (tokens F_t, base action a0_t, the bank row that
+deterministic retrieval returns) with the corrective residual as the target, fits the actor's squashed mean
+``scale * tanh(mu)`` to it by mean squared error (Adam), and evaluates the cloned actor through
+``efn_jax.act`` (the frozen evaluation path) against the base policy on fresh reset keys. The actor sees only
+what EFN sees: if the clone recovers most of the corrective gap, the inputs and the network suffice and what is
+missing is the RL signal; if it does not, the inputs or the network are the bottleneck.
+
+    python bench/residual_bc.py --suite spatial --episodes 256 --eval_episodes 256 --steps 3000
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+ROOT = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(ROOT))
+sys.path.insert(0, ROOT)
+import envs  # noqa: E402
+import train  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.act import act  # noqa: E402
+from efn_jax.collect import base_controller, run_episodes  # noqa: E402
+from efn_jax.keys import mean_max_key  # noqa: E402
+from efn_jax.networks import Actor, deterministic_residual, init_actor  # noqa: E402
+from efn_jax.retrieval import retrieve  # noqa: E402
+from _util import write_json  # noqa: E402
+from residual_ceiling import corrective_controller, success_row  # noqa: E402
+
+
+def recording_controller(cfg, bank, policy, corrective):
+    """The corrective controller, also returning the EFN inputs and the target residual of every decision."""
+    def control(env_state, base, memory, rng):
+        executed, memory, _ = corrective(env_state, base, memory, rng)
+        instruction = jax.vmap(policy.instruction)(env_state.info["task_id"])
+        found = retrieve(bank, mean_max_key(env_state.obs), instruction, rng, cfg.retrieval, deterministic=True)
+        return executed, memory, dict(tokens=env_state.obs, base=base, row=found.row, valid=found.valid,
+                                      target=executed - base)
+    return control
+
+
+def efn_controller(cfg, bank, policy, params):
+    def control(env_state, base, memory, rng):
+        instruction = jax.vmap(policy.instruction)(env_state.info["task_id"])
+        executed, _ = act(params, bank, env_state.obs, base, instruction, rng, cfg)
+        return executed, memory, None
+    return control
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--suite", default="spatial")
+    p.add_argument("--episodes", type=int, default=256, help="corrective episodes recorded (one wave)")
+    p.add_argument("--eval_episodes", type=int, default=256, help="evaluation episodes (one wave)")
+    p.add_argument("--caps", default="0.012/0.02", help="GRASP_CAP/PLACE_CAP of the corrective residual (m)")
+    p.add_argument("--steps", type=int, default=3000, help="Adam steps")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--rollouts_per_task", type=int, default=16, help="offline bank size (train.py's bank recipe)")
+    p.add_argument("--seed", type=int, default=3, help="data seed; evaluation uses seed + 1")
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    cfg = config_lib.default()
+    ratio = cfg.retrieval.top_n_rollouts / cfg.bank.rollouts_per_task  # keep training's filtered share (32 of 64)
+    cfg = cfg.replace(bank=dict(rollouts_per_task=args.rollouts_per_task),
+                      retrieval=dict(top_n_rollouts=max(1, round(ratio * args.rollouts_per_task))))
+    started = time.time()
+    bank, _ = train.offline_bank(cfg, args.suite, None, None)
+    horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
+    grasp, place = (float(x) for x in args.caps.split("/"))
+
+    env = envs.make_batched(args.suite, args.episodes)
+    policy = env.base_policy
+    corrective = corrective_controller(policy, grasp, place, cfg.network.residual_scale)
+    record = jax.jit(lambda b, rng: run_episodes(env, policy, recording_controller(cfg, b, policy, corrective), (),
+                                                 args.episodes, horizon, rng, record=False))
+    ep = record(bank, jax.random.key(args.seed))
+    info = jax.tree.map(lambda x: np.asarray(jnp.swapaxes(x, 0, 1)), ep.info)  # [E, T, ...]
+    taken = np.arange(horizon)[None, :] < np.asarray(ep.steps)[:, None]
+    keep = taken & info["valid"]
+    data = {k: v[keep] for k, v in info.items() if k != "valid"}
+    n = len(data["row"])
+    print(f"recorded {n} decisions from {args.episodes} corrective episodes "
+          f"({100 * float(np.mean(ep.success)):.1f}% success) in {time.time() - started:.0f} s", flush=True)
+
+    order = np.random.default_rng(args.seed).permutation(n)
+    held = order[: n // 10]
+    fit = order[n // 10:]
+    scale = cfg.network.residual_scale
+    actor = Actor(cfg)
+
+    def predict(params, batch):
+        rows = batch["row"]
+        mean, _ = actor.apply(params, batch["tokens"], batch["base"], bank.tokens[rows].astype(jnp.float32),
+                              bank.actions[rows].astype(jnp.float32))
+        return deterministic_residual(mean, scale)
+
+    def loss(params, batch):
+        return jnp.mean(jnp.square(predict(params, batch) - batch["target"]))
+
+    params = init_actor(cfg, jax.random.key(args.seed))
+    opt = optax.adam(args.lr)
+    opt_state = opt.init(params)
+
+    @jax.jit
+    def step(params, opt_state, batch):
+        value, grads = jax.value_and_grad(loss)(params, batch)
+        updates, opt_state = opt.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, value
+
+    take = lambda idx: {k: v[idx] for k, v in data.items()}
+    held_batch = take(held)
+    held_loss = jax.jit(loss)
+    zero_mse = float(np.mean(np.square(held_batch["target"])))
+    rng = np.random.default_rng(args.seed + 7)
+    for i in range(args.steps):
+        params, opt_state, value = step(params, opt_state, take(rng.choice(fit, args.batch)))
+        if (i + 1) % max(1, args.steps // 5) == 0:
+            print(f"  step {i + 1}: train mse {float(value):.2e}  held-out mse "
+                  f"{float(held_loss(params, held_batch)):.2e}  (predicting zero: {zero_mse:.2e})", flush=True)
+    held_mse = float(held_loss(params, held_batch))
+
+    eval_env = envs.make_batched(args.suite, args.eval_episodes)
+    rows = []
+    for name, control in [("base", base_controller),
+                          (f"corrective {args.caps}", corrective_controller(eval_env.base_policy, grasp, place, scale)),
+                          ("EFN actor cloned", efn_controller(cfg, bank, eval_env.base_policy, params))]:
+        run = jax.jit(lambda rng, control=control: run_episodes(eval_env, eval_env.base_policy, control, (),
+                                                               args.eval_episodes, horizon, rng, record=False))
+        rows.append(success_row(name, run(jax.random.key(args.seed + 1))))
+    device = jax.devices()[0]
+    result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, args=vars(args),
+                  decisions=n, held_out_mse=held_mse, zero_mse=zero_mse, rows=rows, wall_s=time.time() - started)
+    write_json(args.out, result)
+    return result
+
+
+if __name__ == "__main__":
+    main()
