@@ -52,8 +52,8 @@ class ControllerConfig:
     # The phase gates below are coarse on purpose: the servo goal is always the believed point, so the base
     # policy aligns itself exactly while it descends or lowers, and a residual can hold the gripper up to the
     # gate's width away from that belief (towards the true point) without stalling the phase machine. With
-    # 6 mm / 1 cm gates a privileged corrective residual gained 8 points at most; with these it gains ~20
-    # (ENV_VERSION 4, bench/results/residual_ceiling.md).
+    # 6 mm / 1 cm gates a privileged corrective residual gained 8 points at most; with these ~19 (spatial)
+    # and ~29 (long) (ENV_VERSION 4, bench/results/residual_ceiling.md).
     align_tol: float = 0.02  # xy error below which the gripper descends onto the object
     place_tol: float = 0.025  # xy error below which the held object is lowered onto the region
     far_xy: float = 0.035  # xy error above which the approach runs at hover height

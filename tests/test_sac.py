@@ -115,9 +115,12 @@ def test_reward_normaliser_tracks_mean_and_variance(rng):
     assert abs(np.sqrt(float(norm.var)) - 0.02) < 0.004
     z = np.asarray(sac.normalize_reward(norm, jnp.asarray([0.7, 0.72, 10.0]), 4.0))
     assert abs(z[0]) < 0.3 and 0.6 < z[1] < 1.4 and z[2] == 4.0
-    std = np.sqrt(float(norm.var) + 1e-8)
-    z8 = np.asarray(sac.normalize_reward(norm, jnp.asarray([0.7, 0.705, -10.0]), 4.0, gain=8.0))
-    np.testing.assert_allclose(z8[:2], 8.0 * (np.array([0.7, 0.705]) - float(norm.mean)) / std, rtol=1e-5)
+    # float64 reference on the float32 inputs (near the mean, r - mean loses the digits 0.7 has in float64)
+    rewards = np.array([0.7, 0.705, -10.0], np.float32)
+    z8 = np.asarray(sac.normalize_reward(norm, jnp.asarray(rewards), 4.0, gain=8.0))
+    std = np.sqrt(np.float64(norm.var) + 1e-8)
+    expected = 8.0 * (rewards[:2].astype(np.float64) - np.float64(norm.mean)) / std
+    np.testing.assert_allclose(z8[:2], expected, rtol=1e-5)
     assert z8[2] == -4.0
 
 
