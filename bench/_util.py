@@ -64,15 +64,8 @@ def table(rows: list[dict], columns: list[str]) -> str:
 
 
 def write_json(path: str | None, payload: dict) -> None:
+    """Writes ``payload`` as indented JSON to ``path`` (nothing when it is None or empty)."""
     if path:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(path, "w") as f:
             json.dump(payload, f, indent=1)
-
-
-def write_json(path: str | None, result: dict) -> None:
-    """Writes ``result`` as indented JSON to ``path`` (nothing when it is None or empty)."""
-    if path:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(result, f, indent=1)

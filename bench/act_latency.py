@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import functools
 import gc
-import json
 import math
 import os
 import statistics
@@ -45,6 +44,9 @@ from efn_jax import config as cfglib  # noqa: E402
 from efn_jax import networks as nets  # noqa: E402
 from efn_jax.act import act  # noqa: E402
 from efn_jax.bank import ExperienceBank  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _util import write_json  # noqa: E402
 
 PAPER = {"bare_policy_ms": 1.944, "param_mb": 208.17, "peak_activation_mb": 2.59,
          "policy_critic_2layer_ms": 48.96, "policy_2layer_ms": 27.89, "policy_1layer_ms": 26.01,
@@ -286,13 +288,6 @@ def parse_args(argv=None) -> Options:
     return opts
 
 
-def write_json(result: dict, path: str | None) -> None:
-    if path:
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        with open(path, "w") as f:
-            json.dump(result, f, indent=1)
-
-
 def main(argv=None) -> dict:
     opts = parse_args(argv)
     cfg = cfglib.get_preset(opts.preset)
@@ -303,7 +298,7 @@ def main(argv=None) -> dict:
               "preset": cfg.name, "dtype": cfg.network.dtype, "warmup": opts.warmup, "iters": opts.iters,
               "params": param_report(cfg), "paper": PAPER, "cases": []}
     print(f"{result['device']}: preset {cfg.name}, dtype {cfg.network.dtype}", flush=True)
-    opts.sink = lambda row: (result["cases"].append(row), write_json(result, opts.out))  # partial results survive
+    opts.sink = lambda row: (result["cases"].append(row), write_json(opts.out, result))  # partial results survive
     if not opts.skip_networks:
         network_cases(cfg, opts)
     if not opts.skip_act:
@@ -314,7 +309,7 @@ def main(argv=None) -> dict:
         result["peak_device_mb"] = stats["peak_bytes_in_use"] / MB
     text = table(result)
     print("\n" + text)
-    write_json(result, opts.out)
+    write_json(opts.out, result)
     if opts.md:
         os.makedirs(os.path.dirname(os.path.abspath(opts.md)), exist_ok=True)
         with open(opts.md, "w") as f:

@@ -28,11 +28,11 @@ sys.path.insert(0, ROOT)
 import envs  # noqa: E402
 import train  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.act import act  # noqa: E402
 from efn_jax.collect import base_controller, run_episodes  # noqa: E402
 from efn_jax.keys import mean_max_key  # noqa: E402
 from efn_jax.networks import Actor, deterministic_residual, init_actor  # noqa: E402
 from efn_jax.retrieval import retrieve  # noqa: E402
+from efn_jax.training import Trainer  # noqa: E402
 from _util import write_json  # noqa: E402
 from residual_ceiling import corrective_controller, success_row  # noqa: E402
 
@@ -45,14 +45,6 @@ def recording_controller(cfg, bank, policy, corrective):
         found = retrieve(bank, mean_max_key(env_state.obs), instruction, rng, cfg.retrieval, deterministic=True)
         return executed, memory, dict(tokens=env_state.obs, base=base, row=found.row, valid=found.valid,
                                       target=executed - base)
-    return control
-
-
-def efn_controller(cfg, bank, policy, params):
-    def control(env_state, base, memory, rng):
-        instruction = jax.vmap(policy.instruction)(env_state.info["task_id"])
-        executed, _ = act(params, bank, env_state.obs, base, instruction, rng, cfg)
-        return executed, memory, None
     return control
 
 
@@ -130,10 +122,11 @@ def main(argv=None):
     held_mse = float(held_loss(params, held_batch))
 
     eval_env = envs.make_batched(args.suite, args.eval_episodes)
+    efn = Trainer(cfg, eval_env, eval_env.base_policy, args.eval_episodes)  # its frozen controller: efn_jax.act
     rows = []
     for name, control in [("base", base_controller),
                           (f"corrective {args.caps}", corrective_controller(eval_env.base_policy, grasp, place, scale)),
-                          ("EFN actor cloned", efn_controller(cfg, bank, eval_env.base_policy, params))]:
+                          ("EFN actor cloned", efn.controller(params, bank))]:
         run = jax.jit(lambda rng, control=control: run_episodes(eval_env, eval_env.base_policy, control, (),
                                                                args.eval_episodes, horizon, rng, record=False))
         rows.append(success_row(name, run(jax.random.key(args.seed + 1))))

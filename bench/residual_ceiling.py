@@ -43,13 +43,9 @@ def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_s
     steps = policy.shapes.action_tokens
 
     def residual(data, info):
-        belief = policy._perceive(data, info)
-        placed = policy._placed(data, info)
-        stage = jnp.where((info["target_obj"][1] >= 0) & placed[0], 1, 0)
-        obj = jnp.maximum(info["target_obj"][stage], 0)
-        reg = jnp.maximum(info["target_region"][stage], 0)
-        to_object = scene.object_pos(data)[obj][:2] - belief["p_hat"]
-        to_region = scene.region_pos(data)[reg, :2] - belief["r_hat"]
+        belief = policy._perceive(data, info)  # the current stage's object and region, and where it believes them
+        to_object = scene.object_pos(data)[belief["obj"]][:2] - belief["p_hat"]
+        to_region = scene.region_pos(data)[belief["reg"], :2] - belief["r_hat"]
         error = jnp.where(belief["held"], _cap_norm(to_region, place_cap), _cap_norm(to_object, grasp_cap))
         moves = jnp.broadcast_to(error / (scene.MOVE_SCALE * steps), (steps, 2))
         return policy.encode(jnp.concatenate([moves, jnp.zeros((steps, 2))], axis=-1))
@@ -72,7 +68,7 @@ def success_row(name: str, ep, prefix: str = "") -> dict:
 
 
 def parse_controller(items) -> envs.ControllerConfig:
-    fields = {f.name: f.type for f in dataclasses.fields(envs.ControllerConfig)}
+    fields = [f.name for f in dataclasses.fields(envs.ControllerConfig)]
     kwargs = {}
     for item in items:
         name, _, value = item.partition("=")

@@ -154,20 +154,23 @@ class Trainer:
             discount = jnp.ones_like(dense)
             mask = keep.astype(jnp.float32)
             reward = dense
-            if cfg.sac.normalize_reward and self.axis_name is not None:
-                norm = self._update_reward_norm_groups(norm, dense, keep)
-            elif cfg.sac.normalize_reward:
-                valid = jnp.where(keep, dense, jnp.nan)
-                batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
-                norm = jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, cfg.sac.norm_momentum),
-                                    lambda: norm)
             if cfg.sac.normalize_reward:
+                norm = self._update_reward_norm(norm, dense, keep)
                 reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip, cfg.sac.norm_gain)
         logs = dict(reward_raw=dense, reward_train=reward, s_next=s_next, s_cur=s_cur, s_stay=s_stay,
                     **{f"r_{k}": v for k, v in terms._asdict().items()})
         weights = keep.astype(jnp.float32)
         logs = {k: jnp.sum(v * weights) / jnp.maximum(jnp.sum(weights), 1.0) for k, v in logs.items()}
         return reward, discount, mask, success, norm, logs
+
+    def _update_reward_norm(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
+        """The running statistics after this step's kept dense rewards (over all groups when there are several)."""
+        if self.axis_name is not None:
+            return self._update_reward_norm_groups(norm, dense, keep)
+        valid = jnp.where(keep, dense, jnp.nan)
+        batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
+        momentum = self.config.sac.norm_momentum
+        return jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, momentum), lambda: norm)
 
     def _update_reward_norm_groups(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
         """The one-group update over the envs of all groups together: the batch is every env's dense reward with

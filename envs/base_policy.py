@@ -169,7 +169,7 @@ class BasePolicy:
         near = (jnp.linalg.norm(p[:2] - g[:2]) < 0.03) & (jnp.abs(p[2] - g[2]) < 0.04)
         held = (closure > 0.008) & (closure < scene.FINGER_MAX - 0.004) & near
         return dict(
-            g=g, hold=data.ctrl[:3], closure=closure, held=held,
+            obj=obj, reg=reg, g=g, hold=data.ctrl[:3], closure=closure, held=held,
             finished=placed[stage] & ~held,
             premature=(stage == 1) & (ndtr(n[4]) < cfg.premature_prob),
             p_hat=p[:2] + cfg.systematic_errors * jnp.asarray(OBJECT_OFFSET)[obj] + cfg.grasp_noise * n[0:2],
