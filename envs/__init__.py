@@ -23,8 +23,9 @@ __all__ = ["ENV_VERSION", "make", "make_batched", "list_suites", "list_tasks", "
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (train.bank_fingerprint).
-ENV_VERSION = 4  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
-# 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig)
+ENV_VERSION = 5  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
+# 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig); 5: one codec embedding shared
+# by all action tokens (envs/codec.py)
 
 _ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set")
 _POLICY_KEYS = ("action_dim", "instruction_dim")

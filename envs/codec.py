@@ -1,10 +1,16 @@
 """Frozen latent-action codec: env control chunks (T_a, ctrl_dim) <-> latent tokens (T_a, D_a).
 
-Each of the T_a control steps gets its own fixed orthonormal embedding E_t [ctrl_dim, D_a]
-(rows orthonormal, fixed seed): encode(a)_t = scale * a_t E_t, decode(z)_t = clip(z_t E_t^T / scale,
--1, 1). decode(encode(a)) == a for controls in [-1, 1]; latent directions orthogonal to the
-embedding (D_a - ctrl_dim of them per token) do not change the control, as with an action head
-that maps many latents to one action. Norms scale exactly: |z_t| = scale * |a_t|.
+All T_a control steps share one fixed embedding E [ctrl_dim, D_a] (rows orthonormal, fixed seed), as the
+positions of a VLA's latent-action tokens share one codebook: encode(a)_t = scale * a_t E,
+decode(z)_t = clip(z_t E^T / scale, -1, 1). decode(encode(a)) == a for controls in [-1, 1]; latent
+directions orthogonal to the embedding (D_a - ctrl_dim of them per token) do not change the control, as with
+an action head that maps many latents to one action. Norms scale exactly: |z_t| = scale * |a_t|.
+
+Sharing E matters to the learner: the paper's critic sees the action tokens mean-pooled over T_a (App. B.3),
+and with a shared E that pooled vector holds the chunk's mean control exactly (mean_t z_t E^T / scale). With
+one random E_t per step (ENV_VERSION <= 4) the pooled vector explained only ~25% of the variance of the mean
+control of a random residual, and the critic's action gradient, identical for every token, decoded into
+unrelated controls at the four steps.
 
 The default gain ``LATENT_GAIN = 4`` sets the units of the latent space, and with them what a residual of a
 given size does to the robot: SAC explores with a residual that is near-uniform over its tanh range early on
@@ -39,16 +45,16 @@ class LatentCodec:
         if self.action_dim < self.ctrl_dim:
             raise ValueError(f"action_dim ({self.action_dim}) must be >= ctrl_dim ({self.ctrl_dim})")
         rng = np.random.default_rng(self.seed)
-        mats = [np.linalg.qr(rng.standard_normal((self.action_dim, self.ctrl_dim)))[0].T
-                for _ in range(self.action_tokens)]
-        object.__setattr__(self, "_embed", np.stack(mats).astype(np.float32))  # [T_a, ctrl, D_a]
+        shared = np.linalg.qr(rng.standard_normal((self.action_dim, self.ctrl_dim)))[0].T  # [ctrl, D_a]
+        embed = np.broadcast_to(shared, (self.action_tokens,) + shared.shape)
+        object.__setattr__(self, "_embed", np.ascontiguousarray(embed, np.float32))  # [T_a, ctrl, D_a]
 
     def __hash__(self):
         return hash((self.action_tokens, self.ctrl_dim, self.action_dim, self.scale, self.seed))
 
     @property
     def embedding(self) -> np.ndarray:
-        """The fixed embeddings E [T_a, ctrl_dim, D_a] (rows orthonormal per token)."""
+        """The fixed embedding E repeated per token, [T_a, ctrl_dim, D_a] (rows orthonormal, equal for all t)."""
         return self._embed
 
     def encode(self, action: jax.Array) -> jax.Array:

@@ -245,6 +245,20 @@ def test_codec_round_trip_and_scale(suite_envs):
     assert np.all(np.abs(np.asarray(policy.decode(10.0 * z))) <= 1.0)
 
 
+def test_codec_pooled_latent_holds_mean_control(suite_envs):
+    """The critic mean-pools the action tokens (App. B.3): with the shared embedding, the pooled latent of any
+    latent chunk (null directions included) projects exactly onto the chunk's mean control (float64 reference)."""
+    policy = suite_envs["goal"].base_policy
+    emb = np.asarray(policy.codec.embedding, np.float64)  # [T_a, ctrl, D_a]
+    np.testing.assert_array_equal(emb, np.broadcast_to(emb[0], emb.shape))
+    np.testing.assert_allclose(emb[0] @ emb[0].T, np.eye(emb.shape[1]), atol=1e-6)
+    z = 0.1 * np.asarray(jax.random.normal(jax.random.key(3), (128,) + policy.shapes.action_shape), np.float64)
+    controls = np.einsum("btd,cd->btc", z, emb[0]) / policy.codec.scale  # within [-1, 1]: no clipping
+    pooled = z.mean(axis=1) @ emb[0].T / policy.codec.scale
+    np.testing.assert_allclose(pooled, controls.mean(axis=1), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(policy.decode(jnp.asarray(z, jnp.float32))), controls, atol=1e-5)
+
+
 def test_instruction_embeddings(suite_envs):
     policy = suite_envs["goal"].base_policy
     emb = np.stack([np.asarray(policy.instruction(i)) for i in range(tasks.NUM_TASKS)])
