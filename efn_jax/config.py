@@ -74,6 +74,9 @@ class SACConfig:
     norm_momentum: float = 0.002
     norm_gain: float = 1.0
     norm_clip: float = 4.0
+    # Added to the training reward of a transition that ends an episode successfully, which then counts as a true
+    # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
+    success_bonus: float = 0.0
     # Ablation / baseline switches.
     reward_source: str = "dense"  # "dense" (Eq. 13) or "env" (sparse success; w/o dense, ResAct, R2A)
     use_retrieval: bool = True  # False: ResAct-style inputs (tokens, their difference, previous action)

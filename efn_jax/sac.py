@@ -109,6 +109,21 @@ def normalize_reward(norm: RunningNorm, rewards, clip: float, gain: float = 1.0)
     return jnp.clip(gain * (rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)
 
 
+def episode_ends(config: EFNConfig, reward, keep, success):
+    """(reward, discount, mask) of one actor step's transitions. ``keep``: the step did not end an episode (and,
+    with retrieval, had a valid retrieved row); ``success``: it ended one successfully.
+
+    Env reward: a success is a true terminal (discount 0, kept). Dense reward: every episode end is cut out of the
+    loss (mask 0; its next frame already belongs to the reset episode), unless ``sac.success_bonus`` > 0, which
+    makes a success a kept terminal whose reward is the bonus."""
+    success = success.astype(bool)
+    if config.sac.reward_source == "env" or config.sac.success_bonus > 0:
+        if config.sac.reward_source == "dense":
+            reward = jnp.where(success, config.sac.success_bonus, reward)
+        return reward, 1.0 - success.astype(jnp.float32), (keep | success).astype(jnp.float32)
+    return reward, jnp.ones_like(reward), keep.astype(jnp.float32)
+
+
 # ----------------------------------------------------------------------------- policy
 def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
     """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t)."""

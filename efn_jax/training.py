@@ -148,15 +148,13 @@ class Trainer:
         keep = ~done & ec.retrieved.valid if cfg.sac.use_retrieval else ~done
         norm = ts.reward_norm
         if cfg.sac.reward_source == "env":
-            reward, discount = next_state.reward.astype(jnp.float32), 1.0 - success.astype(jnp.float32)
-            mask = (keep | success).astype(jnp.float32)
+            reward = next_state.reward.astype(jnp.float32)
         else:
-            discount = jnp.ones_like(dense)
-            mask = keep.astype(jnp.float32)
             reward = dense
             if cfg.sac.normalize_reward:
                 norm = self._update_reward_norm(norm, dense, keep)
                 reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip, cfg.sac.norm_gain)
+        reward, discount, mask = sac.episode_ends(cfg, reward, keep, success)
         logs = dict(reward_raw=dense, reward_train=reward, s_next=s_next, s_cur=s_cur, s_stay=s_stay,
                     **{f"r_{k}": v for k, v in terms._asdict().items()})
         weights = keep.astype(jnp.float32)

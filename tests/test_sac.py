@@ -124,6 +124,24 @@ def test_reward_normaliser_tracks_mean_and_variance(rng):
     assert z8[2] == -4.0
 
 
+@pytest.mark.parametrize("source,bonus", [("dense", 0.0), ("dense", 5.0), ("env", 0.0)])
+def test_episode_ends_set_reward_discount_and_mask(source, bonus):
+    # steps: running, truncated (time limit), success, running with an invalid retrieved row
+    keep = jnp.array([True, False, False, False])
+    success = jnp.array([False, False, True, False])
+    reward = jnp.array([0.3, -0.2, 0.7, 0.1])
+    cfg = CFG.replace(sac=dict(reward_source=source, success_bonus=bonus))
+    r, discount, mask = (np.asarray(x) for x in sac.episode_ends(cfg, reward, keep, success))
+    if source == "dense" and bonus == 0:  # the paper's: every episode end is cut out, nothing is terminal
+        np.testing.assert_array_equal(mask, [1, 0, 0, 0])
+        np.testing.assert_array_equal(discount, [1, 1, 1, 1])
+        np.testing.assert_allclose(r, reward)
+    else:  # a success is a kept true terminal; truncations stay cut out
+        np.testing.assert_array_equal(mask, [1, 0, 1, 0])
+        np.testing.assert_array_equal(discount, [1, 1, 0, 1])
+        np.testing.assert_allclose(r, [0.3, -0.2, bonus if source == "dense" else 0.7, 0.1])
+
+
 def test_sgd_step_updates_every_part(rng, state):
     ctx, next_ctx = random_ctx(rng), random_ctx(rng)
     batch = sac.Transition(
