@@ -205,7 +205,7 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
     if cfg.bank.admission == "success":
         admit = admit & episodes.success
     elif cfg.bank.admission == "success_near":
-        admit = admit & (episodes.success | (episodes.steps >= 0))  # TODO near-success from env progress
+        admit = admit & (episodes.success | episodes.near_success())
     max_rollouts = max(cfg.bank.max_rollouts, episodes_n)
     bank = bank_lib.create(max_rollouts * horizon, s.token_shape, s.action_shape, s.instruction_dim, max_rollouts,
                            num_tasks=num_task_ids, retention=cfg.bank.retention, seed=cfg.train.seed)

@@ -25,6 +25,12 @@ class Episodes(NamedTuple):
     finished: jax.Array  # [E] bool: the episode ended within the collected steps
     task_id: jax.Array  # [E] int32
     info: Any  # per-step controller info, [T, E, ...] (or None)
+    progress: jax.Array | None = None  # [E] float32: the most of its present sub-goals met at once, in [0, 1]
+
+    def near_success(self) -> jax.Array:
+        """[E] bool: failed, but at some step had sub-goals met (an object resting in its region): App. C.1's
+        "near-successful" rollouts, e.g. a long task whose first stage was done, or a placement never released."""
+        return self.finished & ~self.success & (self.progress > 0)
 
 
 def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_steps: int, rng,
@@ -36,7 +42,7 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
     task_id = env_state.info["task_id"]
 
     def step(carry, step_rng):
-        env_state, memory, finished, success, steps = carry
+        env_state, memory, finished, success, steps, progress = carry
         base_rng, ctrl_rng = jax.random.split(step_rng)
         base = jax.vmap(policy.latent_action)(env_state, jax.random.split(base_rng, num_envs))
         executed, memory, info = controller(env_state, base, memory, ctrl_rng)
@@ -44,16 +50,20 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
         done = next_state.done.astype(bool) & ~finished
         success = jnp.where(done, next_state.info["last_success"].astype(bool), success)
         steps = jnp.where(done, next_state.info["last_steps"].astype(jnp.int32), steps)
+        # the wrapper's metrics describe the step just taken, also when it ended the episode
+        progress = jnp.where(finished, progress, jnp.maximum(progress, next_state.metrics["subgoals"]))
         frame = (env_state.obs, base) if record else None
-        return (next_state, memory, finished | done, success, steps), (frame, info)
+        return (next_state, memory, finished | done, success, steps, progress), (frame, info)
 
-    init = (env_state, memory, jnp.zeros(num_envs, bool), jnp.zeros(num_envs, bool), jnp.zeros(num_envs, jnp.int32))
-    (_, _, finished, success, steps), (frames, info) = jax.lax.scan(step, init, jax.random.split(rng, num_steps))
+    zeros = lambda dtype: jnp.zeros(num_envs, dtype)
+    init = (env_state, memory, zeros(bool), zeros(bool), zeros(jnp.int32), zeros(jnp.float32))
+    (_, _, finished, success, steps, progress), (frames, info) = jax.lax.scan(
+        step, init, jax.random.split(rng, num_steps))
     steps = jnp.where(finished, steps, num_steps)
     tokens = base_actions = None
     if record:
         tokens, base_actions = (jnp.swapaxes(x, 0, 1) for x in frames)
-    return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info)
+    return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info, progress)
 
 
 def base_controller(env_state, base, memory, rng):

@@ -350,3 +350,28 @@ def test_wrapper_step_matches_its_parts(step_fn):
         np.testing.assert_allclose(np.asarray(a.pipeline_state.qpos), np.asarray(b.pipeline_state.qpos), atol=1e-5)
     assert np.all(np.asarray(a.info["last_steps"]) == 3)  # horizon 3 reached, then a fresh episode
     assert np.all(np.asarray(a.info["steps"]) == 1)
+
+
+def test_episode_progress_and_near_success_on_long():
+    """run_episodes' sub-goal progress on the two-stage suite: a fraction of the 2 stages, 1 for a success, never
+    below what the controller saw at the start of any decision of that episode."""
+    from efn_jax.collect import run_episodes
+
+    n = 8
+    env = envs.make_batched("long", n)
+    horizon = int(np.max(env.unwrapped.task_table.horizon))
+
+    def seen(env_state, base, memory, rng):  # the base policy, reporting the sub-goals met before each decision
+        return base, memory, jnp.mean(env_state.info["subgoals"].astype(jnp.float32), axis=-1)
+
+    eps = jax.jit(lambda r: run_episodes(env, env.base_policy, seen, (), n, horizon, r, record=False))(
+        jax.random.key(4))
+    progress, success, finished = (np.asarray(x) for x in (eps.progress, eps.success, eps.finished))
+    assert progress.shape == (n,) and progress.dtype == np.float32
+    assert set(np.unique(progress)) <= {0.0, 0.5, 1.0}
+    assert np.all(progress[success] == 1.0)
+    np.testing.assert_array_equal(np.asarray(eps.near_success()), finished & ~success & (progress > 0))
+    before = np.asarray(eps.info)  # [T, E]; the first episode of env e spans its first steps[e] decisions
+    first = np.arange(horizon)[:, None] < np.asarray(eps.steps)[None, :]
+    reference = np.where(first, before, 0.0).max(axis=0)
+    assert np.all(reference <= progress)
