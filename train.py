@@ -474,6 +474,9 @@ def run(args) -> int:
             raise UsageError(f"--resume: no config.json in {run_dir!r} (nothing to resume)")
         with open(saved_cfg_path) as f:
             saved = json.load(f)
+        if saved.get("env_version") != envs.ENV_VERSION:
+            raise UsageError(f"--resume: the run in {run_dir!r} was trained on ENV_VERSION "
+                             f"{saved.get('env_version', '< 5')}; these envs are ENV_VERSION {envs.ENV_VERSION}")
         saved_groups = saved["config"].get("train", {}).get("groups", 1)
         if saved_groups != cfg.train.groups:
             raise UsageError(f"--resume: the run in {run_dir!r} trained {saved_groups} data-parallel group(s); pass "
@@ -483,7 +486,8 @@ def run(args) -> int:
                              "(only --total_steps may grow)")
     if jax.process_index() == 0:
         with open(saved_cfg_path, "w") as f:
-            json.dump(dict(suite=args.suite, tasks=args.tasks, config=config_lib.to_dict(cfg)), f, indent=1)
+            json.dump(dict(suite=args.suite, tasks=args.tasks, env_version=envs.ENV_VERSION,
+                           config=config_lib.to_dict(cfg)), f, indent=1)
     return train_run(cfg, args, run_dir)
 
 

@@ -50,7 +50,7 @@ evalcli = _load_eval_module()
 def _write_run(run_dir, cfg, params, bank):
     os.makedirs(run_dir, exist_ok=True)
     with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(dict(suite=SUITE, tasks=None, config=config_lib.to_dict(cfg)), f)
+        json.dump(dict(suite=SUITE, tasks=None, env_version=envs.ENV_VERSION, config=config_lib.to_dict(cfg)), f)
     export_policy(os.path.join(run_dir, "policy"), params, cfg, bank)
 
 
@@ -375,6 +375,14 @@ def test_mismatched_checkpoint_is_a_one_line_error(setup, tmp_path):
     os.remove(broken / "policy" / "actor_params.npz")
     line = _one_error_line(run_eval("--checkpoint", str(broken)))
     assert "actor_params.npz" in line
+    # a run trained on other envs (here: a config.json from before the version was recorded)
+    older = tmp_path / "older"
+    shutil.copytree(run, older)
+    saved = json.loads((older / "config.json").read_text())
+    del saved["env_version"]
+    (older / "config.json").write_text(json.dumps(saved))
+    line = _one_error_line(run_eval("--checkpoint", str(older)))
+    assert "ENV_VERSION before 5" in line and f"ENV_VERSION {envs.ENV_VERSION}" in line
 
 
 def test_checkpoint_checks_in_process(setup, tmp_path):
