@@ -152,19 +152,12 @@ def read_run(path: str) -> dict:
             raise UsageError(f"{run_config!r} is not valid JSON ({e})") from None
         if isinstance(saved, dict) and "suite" in saved:
             suite, tasks = saved.get("suite"), saved.get("tasks")
-            check_env_version(path, saved.get("env_version"))
+            import envs
+
+            why = envs.version_mismatch(saved.get("env_version"))
+            if why:
+                raise UsageError(f"{path!r} {why} (retrain it with train.py)")
     return dict(path=path, policy=policy, suite=suite, tasks=tasks)
-
-
-def check_env_version(path: str, version) -> None:
-    """A run trained on other envs (scene, tokens, codec or base policy; ``envs.ENV_VERSION``) is a UsageError:
-    its actor would read different latent coordinates. Runs saved before the version was recorded are older than 5."""
-    import envs
-
-    if version != envs.ENV_VERSION:
-        trained = f"ENV_VERSION {version}" if version is not None else "an ENV_VERSION before 5 (not recorded)"
-        raise UsageError(f"{path!r} was trained on {trained}; these envs are ENV_VERSION {envs.ENV_VERSION} "
-                         f"(retrain it with train.py)")
 
 
 def _is_policy(file: str) -> bool:

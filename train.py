@@ -474,9 +474,9 @@ def run(args) -> int:
             raise UsageError(f"--resume: no config.json in {run_dir!r} (nothing to resume)")
         with open(saved_cfg_path) as f:
             saved = json.load(f)
-        if saved.get("env_version") != envs.ENV_VERSION:
-            raise UsageError(f"--resume: the run in {run_dir!r} was trained on ENV_VERSION "
-                             f"{saved.get('env_version', '< 5')}; these envs are ENV_VERSION {envs.ENV_VERSION}")
+        why = envs.version_mismatch(saved.get("env_version"))
+        if why:
+            raise UsageError(f"--resume: the run in {run_dir!r} {why}")
         saved_groups = saved["config"].get("train", {}).get("groups", 1)
         if saved_groups != cfg.train.groups:
             raise UsageError(f"--resume: the run in {run_dir!r} trained {saved_groups} data-parallel group(s); pass "

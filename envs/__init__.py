@@ -19,13 +19,23 @@ from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
 __all__ = ["ENV_VERSION", "make", "make_batched", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
-           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper"]
+           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "version_mismatch"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (train.bank_fingerprint).
 ENV_VERSION = 5  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
 # 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig); 5: one codec embedding shared
 # by all action tokens (envs/codec.py)
+
+
+def version_mismatch(version) -> str | None:
+    """None when a run recorded ``version`` == ENV_VERSION (its ``config.json``'s ``env_version``), else a phrase
+    saying what it was trained on: a run trained on other envs reads other tokens or latent coordinates."""
+    if version == ENV_VERSION:
+        return None
+    trained = f"ENV_VERSION {version}" if version is not None else "an ENV_VERSION before 5 (not recorded)"
+    return f"was trained on {trained}; these envs are ENV_VERSION {ENV_VERSION}"
+
 
 _ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set")
 _POLICY_KEYS = ("action_dim", "instruction_dim")

@@ -166,6 +166,13 @@ def test_bad_flags_give_one_line_errors(tmp_path):
     assert out.returncode == 2 and "unknown suite" in out.stderr and "Traceback" not in out.stderr
     out = run_train("--run_dir", str(tmp_path / "y"), "--resume")
     assert out.returncode == 2 and "nothing to resume" in out.stderr
+    old_run = tmp_path / "old"  # a run saved on other envs (config.json with an older env_version)
+    old_run.mkdir()
+    (old_run / "config.json").write_text(json.dumps(dict(suite="spatial", tasks=None, env_version=envs.ENV_VERSION - 1,
+                                                         config=config_lib.to_dict(config_lib.default()))))
+    out = run_train("--run_dir", str(old_run), "--resume")
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    assert f"trained on ENV_VERSION {envs.ENV_VERSION - 1}" in out.stderr
     out = run_train("--preset", "huge", "--run_dir", str(tmp_path / "z"))
     assert out.returncode == 2 and "unknown preset" in out.stderr
 
