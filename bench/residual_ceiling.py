@@ -20,7 +20,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -29,7 +28,7 @@ import envs  # noqa: E402
 from envs import scene  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.collect import base_controller, run_episodes  # noqa: E402
-from efn_jax.metrics import wilson_interval  # noqa: E402
+from efn_jax.metrics import summarize  # noqa: E402
 from _util import write_json  # noqa: E402
 
 
@@ -59,12 +58,10 @@ def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_s
 
 def success_row(name: str, ep, prefix: str = "") -> dict:
     """Success % with its 95% Wilson interval and the mean steps of the successful episodes; printed too."""
-    success = np.asarray(ep.success)
-    lo, hi = wilson_interval(int(success.sum()), len(success))
-    steps = float(np.asarray(ep.steps)[success].mean()) if success.any() else float("nan")
-    print(f"{prefix}{name:<32s} success {100 * success.mean():5.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]  steps {steps:5.1f}",
-          flush=True)
-    return dict(controller=name, success=100 * success.mean(), ci=[100 * lo, 100 * hi], steps=steps)
+    s = summarize(ep.success, ep.steps)
+    print(f"{prefix}{name:<32s} success {s['success']:5.1f}% [{s['ci_low']:.1f}, {s['ci_high']:.1f}]  "
+          f"steps {s['steps']:5.1f}", flush=True)
+    return dict(controller=name, success=s["success"], ci=[s["ci_low"], s["ci_high"]], steps=s["steps"])
 
 
 def parse_controller(items) -> envs.ControllerConfig:
