@@ -2,6 +2,7 @@
 
     python train.py --num_envs 256                       # default suite and preset
     python train.py --preset smoke --suite long          # tiny CPU run
+    python train.py --preset fast --num_envs 1024 --max_minutes 4.6 --suite long   # the GPU learning check
     python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
     python train.py --num_envs 8192                      # data-parallel over all local GPUs (--devices auto)
     python train.py --distributed ...                    # several hosts (README.md, "Scaling out")
@@ -34,7 +35,7 @@ def parse_args(argv=None):
     p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
-    p.add_argument("--preset", default="default", help="smoke | default | paper")
+    p.add_argument("--preset", default="default", help="smoke | default | fast | paper")
     p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
     p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
     p.add_argument("--seed", type=int, default=0)

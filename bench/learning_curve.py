@@ -32,7 +32,8 @@ def main():
             r = ev[name]
             ax.axhline(r["success"], linestyle=style, color="k" if name == "base" else "C3",
                        label=f"{name} eval {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}]")
-        ax.set_title(f"{ev.get('suite', os.path.basename(run))}: {ev['efn']['episodes']} eval episodes")
+        ax.set_title(f"{os.path.basename(os.path.normpath(run))} ({ev.get('suite', '?')}): "
+                     f"{ev['efn']['episodes']} eval episodes", fontsize=9)
         ax.set_xlabel("env decision steps (M)")
         ax.set_ylabel("success %")
         ax.legend(fontsize=7, loc="lower right")

@@ -256,7 +256,18 @@ def paper() -> EFNConfig:
     )
 
 
-PRESETS = {"smoke": smoke, "default": default, "paper": paper}
+def fast() -> EFNConfig:
+    """``default`` with the SAC settings of the GPU learning check (bench/results/learning/README.md, session 6),
+    for a few minutes of wall time at ~1024 envs: 32 gradient steps of batch 512 per actor step, a success bonus
+    of 5 (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for
+    actor and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of
+    <= 13k gradient steps beat the base policy; this preset did on spatial and long in one device command each.
+    Which of the five changes matters has not been measured."""
+    return EFNConfig(name="fast", sac=SACConfig(batch_size=512, updates_per_step=32, success_bonus=5.0, tau=0.02,
+                                                actor_lr=1e-3, critic_lr=1e-3, init_alpha=0.01))
+
+
+PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast}
 
 
 def get_preset(name: str) -> EFNConfig:

@@ -162,3 +162,13 @@ def test_sgd_step_updates_every_part(rng, state):
         + 0.005 * np.asarray(jax.tree.leaves(new.critic_params)[0]), rtol=1e-5, atol=1e-7)
     assert int(new.grad_steps) == 1
     assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_fast_preset_is_default_with_the_learning_check_overrides():
+    """bench/results/learning (session 6) ran the default preset with these --set flags; ``--preset fast`` must be
+    the same config, and ``default`` must keep App. B.2's SAC values."""
+    flags = ["sac.updates_per_step=32", "sac.batch_size=512", "sac.success_bonus=5", "sac.tau=0.02",
+             "sac.actor_lr=1e-3", "sac.critic_lr=1e-3", "sac.init_alpha=0.01"]
+    assert config_lib.override(config_lib.default(), flags).replace(name="fast") == config_lib.get_preset("fast")
+    s = config_lib.default().sac
+    assert (s.tau, s.gamma, s.actor_lr, s.critic_lr, s.alpha_lr, s.success_bonus) == (0.005, 0.98, 3e-4, 3e-4, 3e-4, 0)
