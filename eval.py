@@ -24,7 +24,9 @@ checkpoint defaults to the sibling ``<checkpoint's parent>/resact-{suite}`` (tra
 ``train.py --no_retrieval --suite S --run_dir runs/resact-S``); override with ``--baseline_checkpoints
 resact=PATH`` ({suite} allowed). A missing or unusable baseline checkpoint skips that row with a one-line
 reason; a missing or mismatched main checkpoint is an error (exit 2). To let the bank fill towards Vol before
-anything is scored, add ``--warmup_waves N`` (growth-only waves on their own key stream). Output (default ``<checkpoint>/eval``,
+anything is scored, add ``--warmup_waves N`` (growth-only waves on their own key stream). ``--jobs N`` evaluates
+up to N suites at once in worker processes (each suite's rollout program compiles on its own; the table is the
+same as one process gives). Output (default ``<checkpoint>/eval``,
 or ``<parent>/<name with {suite} -> all>/eval`` for a template): results.md, results.json, plots/*.png.
 """
 from __future__ import annotations
@@ -82,8 +84,13 @@ def parse_args(argv=None):
     p.add_argument("--baseline_checkpoints", default=None,
                    help="comma list of name=path ({suite} allowed); name: resact (default: <checkpoint's parent>/resact-{suite})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="evaluate up to this many suites at once, one worker process each (their compiles run in "
+                        "parallel; each worker gets 0.9/jobs of the GPU memory unless XLA_PYTHON_CLIENT_MEM_FRACTION "
+                        "is set; default: %(default)s)")
+    p.add_argument("--part", default=None, help=argparse.SUPPRESS)  # worker of --jobs: write the suites here
     args = p.parse_args(argv)
-    for name in ("episodes_per_task", "wave_envs", "min_waves"):
+    for name in ("episodes_per_task", "wave_envs", "min_waves", "jobs"):
         if getattr(args, name) <= 0:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
     if args.warmup_waves < 0:
@@ -545,21 +552,15 @@ def run(args) -> int:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"output directory {out_dir!r} cannot be created: {e.strerror}") from None
-    import warnings
-
-    warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-    import jax
-
     t0 = time.time()
-    device = jax.devices()[0]
-    kind = getattr(device, "device_kind", "")
-    device_name = device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
-    log = lambda msg: print(msg, file=sys.stderr)
-    suites = {}
-    for suite, run_info in plan:
-        t_suite = time.time()
-        suites[suite] = evaluate_suite(suite, run_info, args, methods, vols, out_dir, log)
-        suites[suite]["wall_s"] = round(time.time() - t_suite, 1)
+    if args.jobs > 1 and len(plan) > 1:
+        suites, device_name = run_workers(args, [suite for suite, _ in plan], out_dir)
+    else:
+        suites, device_name = evaluate_suites(args, plan, methods, vols, out_dir)
+    if args.part:
+        with open(args.part, "w") as f:
+            json.dump(dict(device=device_name, suites=suites), f, default=lambda x: x.tolist())  # NaN kept
+        return 0
     keys = []
     for s in suites.values():
         keys += [k for k in s["rows"] if k not in keys]
@@ -585,6 +586,65 @@ def run(args) -> int:
     print(f"wrote {os.path.join(out_dir, 'results.md')}, results.json and {sum(len(s['plots']) for s in suites.values())}"
           f" plots in {results['wall_s']:.0f}s")
     return 0
+
+
+def evaluate_suites(args, plan, methods, vols, out_dir: str) -> tuple[dict, str]:
+    """({suite: results}, device name), one suite after the other in this process."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+    import jax
+
+    device = jax.devices()[0]
+    kind = getattr(device, "device_kind", "")
+    device_name = device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
+    log = lambda msg: print(msg, file=sys.stderr)
+    suites = {}
+    for suite, run_info in plan:
+        t_suite = time.time()
+        suites[suite] = evaluate_suite(suite, run_info, args, methods, vols, out_dir, log)
+        suites[suite]["wall_s"] = round(time.time() - t_suite, 1)
+    return suites, device_name
+
+
+def worker_argv(args, suite: str, out_dir: str, part: str) -> list[str]:
+    """The command line of the --jobs worker for ``suite``: this run's arguments with the suite, the output
+    directory (shared: plot names carry the suite) and the part file appended (argparse keeps the last)."""
+    return [*args.argv, "--suites", suite, "--out", out_dir, "--jobs", "1", "--part", part]
+
+
+def run_workers(args, suites: list[str], out_dir: str) -> tuple[dict, str]:
+    """Evaluates the suites in up to ``args.jobs`` worker processes; ({suite: results} in suite order, device).
+    This process never touches the accelerator (the workers need its memory)."""
+    import subprocess
+    import tempfile
+
+    env = dict(os.environ)
+    env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / min(args.jobs, len(suites)):.3f}")
+    parts_dir = tempfile.mkdtemp(prefix="parts-", dir=out_dir)
+    parts = {s: os.path.join(parts_dir, f"{s}.json") for s in suites}
+    pending, running, failed = list(suites), {}, []
+    while pending or running:
+        while pending and len(running) < args.jobs:
+            s = pending.pop(0)
+            cmd = [sys.executable, os.path.abspath(__file__), *worker_argv(args, s, out_dir, parts[s])]
+            running[s] = subprocess.Popen(cmd, env=env)
+        time.sleep(0.5)
+        for s, proc in list(running.items()):
+            if proc.poll() is not None:
+                del running[s]
+                if proc.returncode != 0:
+                    failed.append(f"{s} (status {proc.returncode})")
+    if failed:
+        raise UsageError(f"--jobs: the worker of suite(s) {', '.join(failed)} failed; see its messages above")
+    results, device = {}, ""
+    for s in suites:
+        with open(parts[s]) as f:
+            part = json.load(f)
+        results[s], device = part["suites"][s], part["device"]
+        os.remove(parts[s])
+    os.rmdir(parts_dir)
+    return results, device
 
 
 def _jsonable(x):

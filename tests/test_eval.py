@@ -435,3 +435,41 @@ def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
     for rel in plots.values():
         png = out / rel
         assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_jobs_worker_command_line_keeps_the_run_and_names_one_suite():
+    args = evalcli.parse_args(["--checkpoint", "runs/efn-{suite}", "--vol", "300", "--seed", "3", "--jobs", "4",
+                               "--suites", "spatial,long"])
+    args.argv = ["--checkpoint", "runs/efn-{suite}", "--vol", "300", "--seed", "3", "--jobs", "4",
+                 "--suites", "spatial,long"]
+    worker = evalcli.parse_args(evalcli.worker_argv(args, "long", "out/dir", "out/dir/parts/long.json"))
+    assert (worker.suites, worker.out, worker.jobs, worker.part) == ("long", "out/dir", 1, "out/dir/parts/long.json")
+    same = {k: v for k, v in vars(args).items() if k not in ("suites", "out", "jobs", "part", "argv")}
+    assert same == {k: v for k, v in vars(worker).items() if k in same}
+    with pytest.raises(SystemExit):
+        evalcli.parse_args(["--checkpoint", "x", "--jobs", "0"])
+
+
+def test_jobs_gives_the_table_of_one_process(setup, tmp_path):
+    """Two suites in two worker processes give exactly the sequential results (the object run reuses the spatial
+    checkpoint under another suite name: no object rows in its bank, so EFN falls back to the base action)."""
+    base_dir = tmp_path / "runs"
+    shutil.copytree(setup["base_dir"], base_dir)
+    shutil.copytree(base_dir / "efn-spatial", base_dir / "efn-object")
+    saved = json.loads((base_dir / "efn-object" / "config.json").read_text())
+    (base_dir / "efn-object" / "config.json").write_text(json.dumps(dict(saved, suite="object")))
+    common = ["--checkpoint", str(base_dir / "efn-{suite}"), "--suites", "spatial,object", "--methods", "base,efn",
+              "--vol", "2", "--episodes_per_task", "1", "--wave_envs", str(E), "--no_plots"]
+    results = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"out{jobs}"
+        proc = run_eval(*common, "--jobs", str(jobs), "--out", str(out), timeout=1500)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        results[jobs] = json.loads((out / "results.json").read_text())
+        assert sorted(os.listdir(out)) == ["results.json", "results.md"]
+    strip = lambda r: {s: {k: v for k, v in d.items() if k != "wall_s"} for s, d in r["suites"].items()}
+    for r in results.values():
+        for m in (m for s in r["suites"].values() for m in s["methods"].values()):
+            m.pop("wall_s")
+    assert list(results[2]["suites"]) == ["spatial", "object"]
+    assert strip(results[2]) == strip(results[1]) and results[2]["table"] == results[1]["table"]
