@@ -249,6 +249,12 @@ class NullWriter:
         pass
 
 
+def command_line(args) -> str:
+    import shlex
+
+    return "python train.py " + " ".join(shlex.quote(a) for a in getattr(args, "argv", []))
+
+
 def host_metrics(metrics) -> dict:
     return {k: float(v) for k, v in metrics.items()}
 
@@ -309,7 +315,9 @@ def train_run(cfg, args, run_dir: str) -> int:
     from efn_jax import checkpoint
 
     main = jax.process_index() == 0  # multi-host: process 0 writes logs, evaluates and exports
+    t_start = time.time()
     bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir, write=main)
+    wall = dict(bank_s=round(time.time() - t_start, 1))
     trainer, train_bank = parallel_trainer(cfg, args, bank)
     t = cfg.train
     steps_per_epoch = t.steps_per_epoch
@@ -371,11 +379,15 @@ def train_run(cfg, args, run_dir: str) -> int:
                 break
     bar.close()
     writer.close()
+    wall["train_s"] = round(time.time() - started, 1)  # every epoch of this process, compile included
     if status or not main:
         return status
+    t_eval = time.time()
     params = jax.device_get(carry.train.actor_params)  # off the mesh: evaluation runs on one device
     results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
-    results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir)
+    wall.update(eval_s=round(time.time() - t_eval, 1), total_s=round(time.time() - t_start, 1))
+    results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir,
+                   command=command_line(args), device=args.device_name, wall=wall)
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
         json.dump(results, f, indent=1)
     for name in ("base", "efn"):
@@ -406,6 +418,7 @@ def same_run(saved: dict, current: dict, args) -> bool:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     try:
         return run(args)
     except UsageError as e:
@@ -466,7 +479,9 @@ def run(args) -> int:
     device = jax.devices()[0]
     count = f" x {args.num_devices}" if args.num_devices > 1 else ""
     procs = f" over {jax.process_count()} processes" if jax.process_count() > 1 else ""
-    print(f"device: {device.platform} {getattr(device, 'device_kind', '')}".rstrip() + count + procs)
+    kind = getattr(device, "device_kind", "")
+    args.device_name = (device.platform if kind in ("", device.platform) else f"{device.platform} {kind}") + count + procs
+    print(f"device: {args.device_name}")
     if device.platform == "cpu" and cfg.name != "smoke":
         print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
     saved_cfg_path = os.path.join(run_dir, "config.json")
@@ -488,7 +503,8 @@ def run(args) -> int:
     if jax.process_index() == 0:
         with open(saved_cfg_path, "w") as f:
             json.dump(dict(suite=args.suite, tasks=args.tasks, env_version=envs.ENV_VERSION,
-                           config=config_lib.to_dict(cfg)), f, indent=1)
+                           config=config_lib.to_dict(cfg), command=command_line(args), device=args.device_name),
+                      f, indent=1)
     return train_run(cfg, args, run_dir)
 
 

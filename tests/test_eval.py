@@ -430,6 +430,12 @@ def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
     assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in md
     assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+EFN (Vol=2)",
                                                         "+EFN (Vol=4)"]
+    results_md = tmp_path / "RESULTS.md"
+    assert _results_md().main(["--eval", str(out / "results.json"), "--train", str(base_dir / "efn-spatial"),
+                               "--out", str(results_md)]) == 0
+    text = results_md.read_text()
+    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in text
+    assert "not ours" in text and "| +EFN (Vol=1000) | 89.9 | 109.0 |" in text and "`efn_vol4`:" in text
     plots = results["suites"][SUITE]["plots"]
     assert set(plots) == {"growth", "reward", "topk", "residual_pca"}
     for rel in plots.values():
@@ -473,3 +479,35 @@ def test_jobs_gives_the_table_of_one_process(setup, tmp_path):
             m.pop("wall_s")
     assert list(results[2]["suites"]) == ["spatial", "object"]
     assert strip(results[2]) == strip(results[1]) and results[2]["table"] == results[1]["table"]
+
+
+def _results_md():
+    spec = importlib.util.spec_from_file_location("results_md", os.path.join(ROOT, "bench", "results_md.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_results_md_checks_the_bar_cell_by_cell():
+    def summary(success, half, steps):
+        return dict(summary=dict(success=success, ci_low=success - half, ci_high=success + half, steps=steps))
+
+    def results(efn_long):
+        suites = {"spatial": dict(methods=dict(base=summary(70.0, 3.0, 23.0), efn_vol300=summary(88.0, 2.0, 21.0))),
+                  "long": dict(methods=dict(base=summary(51.0, 3.0, 55.0), efn_vol300=efn_long))}
+        average = {k: dict(success=sum(s["methods"][k]["summary"]["success"] for s in suites.values()) / 2,
+                           steps=sum(s["methods"][k]["summary"]["steps"] for s in suites.values()) / 2,
+                           complete=True) for k in ("base", "efn_vol300")}
+        return dict(suites=suites, average=average)
+
+    bar = _results_md().check_bar(results(summary(72.0, 3.0, 49.0)))["efn_vol300"]
+    assert bar["met"] and bar["suites"]["long"]["overlap_free"] and bar["average_gain"] == pytest.approx(19.5)
+    # long +4 with half-widths 3: each half-width is cleared, the intervals overlap; the average gains 11 points
+    bar = _results_md().check_bar(results(summary(55.0, 3.0, 49.0)))["efn_vol300"]
+    assert bar["suites"]["long"]["beats"] and not bar["suites"]["long"]["overlap_free"] and bar["met"]
+    # long +2: not above the base policy there, so the bar fails although the average gains 10 points
+    bar = _results_md().check_bar(results(summary(53.0, 3.0, 49.0)))["efn_vol300"]
+    assert not bar["suites"]["long"]["beats"] and bar["average_gain"] == pytest.approx(10.0) and not bar["met"]
+    # more steps on average: not met
+    bar = _results_md().check_bar(results(summary(72.0, 3.0, 70.0)))["efn_vol300"]
+    assert bar["suites"]["long"]["beats"] and not bar["fewer_steps"] and not bar["met"]

@@ -144,6 +144,12 @@ def test_train_py_resumes_then_writes_metrics_eval_and_export(interrupted_then_r
     assert (run / "config.json").exists() and (run / "tb").is_dir() and any((run / "tb").iterdir())
     ev = json.loads((run / "eval.json").read_text())
     assert ev["efn"]["episodes"] == ev["base"]["episodes"] == CFG.train.eval_episodes
+    # what RESULTS.md needs: the exact command, the device and the wall time of each step
+    saved = json.loads((run / "config.json").read_text())
+    assert ev["command"] == saved["command"] and ev["command"].startswith("python train.py ")
+    assert "--resume" in ev["command"] and ev["device"] == saved["device"] == "cpu"
+    w = ev["wall"]
+    assert all(w[k] >= 0 for k in ("bank_s", "train_s", "eval_s")) and w["total_s"] >= w["train_s"] + w["eval_s"]
     from efn_jax import load_policy
 
     policy = load_policy(str(run / "policy"))

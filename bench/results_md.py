@@ -1,0 +1,163 @@
+"""Writes RESULTS.md (issue 6) from one eval.py results.json and the train.py runs it evaluated: our Table 1, the
+issue's bar checked cell by cell, the paper's OpenVLA rows for reference, and every command, seed, card and wall
+time that produced the numbers.
+
+    python bench/results_md.py --eval runs/efn-all/eval/results.json --train runs/efn-all --train runs/resact-all \\
+        --out RESULTS.md
+
+The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
+(``efn_jax.metrics.gap_outside_intervals``: larger than each half-width; the stricter "intervals do not overlap" is
+reported too), and on the average by at least 8 points of success with fewer steps.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, REPO)
+
+AVERAGE_GAIN = 8.0  # points of average success EFN must add over the base policy
+SUITES = ("spatial", "object", "goal", "long")
+# The paper's Table 1, block "Base: OpenVLA" (LIBERO; success %, steps), in the suite order above + Average.
+# These are the paper's numbers on LIBERO with OpenVLA, not ours.
+PAPER_OPENVLA = {
+    "OpenVLA": (84.7, 119.5, 88.4, 163.7, 79.2, 121.5, 53.7, 275.9, 76.5, 160.2),
+    "+kNN-RAG": (82.3, 125.1, 85.6, 171.2, 74.8, 128.3, 50.1, 282.7, 73.2, 166.4),
+    "+ResAct": (86.1, 117.3, 89.7, 160.5, 82.5, 119.7, 58.4, 271.5, 79.2, 158.6),
+    "+R2A": (87.5, 114.8, 91.1, 157.2, 84.6, 116.9, 63.2, 265.3, 81.6, 156.3),
+    "+GC-TTT": (85.2, 121.9, 87.9, 165.8, 80.7, 123.6, 55.9, 277.1, 77.4, 162.8),
+    "+EFN (Vol=300)": (88.5, 115.4, 91.3, 158.8, 85.7, 117.0, 72.1, 267.2, 84.4, 160.0),
+    "+EFN (Vol=1000)": (89.9, 109.0, 92.2, 156.1, 89.2, 115.2, 76.5, 261.9, 87.0, 156.7),
+}
+
+
+def _num(x) -> float:
+    """results.json stores NaN (no successful episode) as null."""
+    return float("nan") if x is None else float(x)
+
+
+def _summary(suite_results: dict, key: str) -> dict | None:
+    entry = suite_results["methods"].get(key)
+    return entry.get("summary") if entry else None
+
+
+def check_bar(results: dict) -> dict:
+    """{efn row key: {"suites": {suite: {gap, half_widths, overlap_free}}, "average_gain", "fewer_steps", "met"}}
+    from an eval.py results dict."""
+    from efn_jax.metrics import gap_outside_intervals
+
+    suites = results["suites"]
+    efn_keys = [k for k in results["average"] if k.startswith("efn")]
+    base_avg = results["average"].get("base")
+    out = {}
+    for key in efn_keys:
+        per_suite, ok = {}, True
+        for name, s in suites.items():
+            e, b = _summary(s, key), _summary(s, "base")
+            if e is None or b is None:
+                per_suite[name], ok = None, False
+                continue
+            beats = gap_outside_intervals(e, b)
+            per_suite[name] = dict(gap=e["success"] - b["success"], beats=beats,
+                                   overlap_free=e["ci_low"] > b["ci_high"])
+            ok &= beats
+        avg = results["average"][key] or {}
+        gain = _num(avg.get("success")) - _num(base_avg["success"]) if base_avg else float("nan")
+        fewer = bool(base_avg and _num(avg.get("steps")) < _num(base_avg["steps"]))
+        complete = bool(avg.get("complete") and base_avg and base_avg["complete"])
+        out[key] = dict(suites=per_suite, average_gain=gain, fewer_steps=fewer,
+                        met=bool(ok and complete and gain >= AVERAGE_GAIN and fewer))
+    return out
+
+
+def paper_table() -> str:
+    header = "| Method (paper, OpenVLA on LIBERO) | " + " | ".join(
+        f"{s.capitalize()} Succ. ↑ | {s.capitalize()} Step ↓" for s in (*SUITES, "average")) + " |"
+    lines = [header, "|:---|" + "---:|" * 10]
+    lines += [f"| {name} | " + " | ".join(f"{v:.1f}" for v in row) + " |" for name, row in PAPER_OPENVLA.items()]
+    return "\n".join(lines)
+
+
+def _load_eval_cli():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("eval_cli", os.path.join(REPO, "eval.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _train_lines(run_dir: str) -> list[str]:
+    with open(os.path.join(run_dir, "config.json")) as f:
+        saved = json.load(f)
+    ev_path = os.path.join(run_dir, "eval.json")
+    ev = json.load(open(ev_path)) if os.path.exists(ev_path) else {}
+    wall = ev.get("wall", {})
+    cfg = saved["config"]
+    lines = [f"- `{run_dir}` (suite {saved['suite']}, preset {cfg['name']}, seed {cfg['train']['seed']}, "
+             f"{cfg['train']['num_envs']} envs, env version {saved.get('env_version')}) on {ev.get('device') or saved.get('device', '?')}:",
+             f"  `{ev.get('command') or saved.get('command', '(command not recorded)')}`"]
+    if wall:
+        lines.append(f"  wall time: bank {wall.get('bank_s')} s, training {wall.get('train_s')} s (compile included), "
+                     f"final evaluation {wall.get('eval_s')} s, total {wall.get('total_s')} s; "
+                     f"{ev.get('env_steps', 0):,} env steps")
+    return lines
+
+
+def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str) -> str:
+    cli = _load_eval_cli()
+    bar = check_bar(results)
+    settings = results["settings"]
+    met = bool(bar) and all(b["met"] for b in bar.values())
+    lines = ["# Results: EFN on the MJX tabletop suites", "",
+             f"**Issue 6's bar {'is met' if met else 'is NOT met'}** (every EFN row above the base policy on every "
+             f"suite with the gap outside both 95% intervals, and +{AVERAGE_GAIN:g} points of average success with "
+             "fewer steps). Measured by `eval.py` on "
+             f"{results['device']}, evaluation seed {settings['seed']}; written by `bench/results_md.py` from "
+             f"`{os.path.relpath(eval_path, os.path.dirname(os.path.abspath(out_path)))}`.", "",
+             "## Our table (Table 1 layout)", "",
+             "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes "
+             "(decisions of our MJX suites: not comparable with the paper's Step column).", "",
+             cli.format_markdown(results["table"]), "", "## The bar, cell by cell", ""]
+    for key, b in bar.items():
+        cells = []
+        for suite, c in b["suites"].items():
+            cells.append(f"{suite} " + ("missing" if c is None else
+                                        f"{c['gap']:+.1f} ({'beats' if c['beats'] else 'does not beat'} base"
+                                        f"{', intervals disjoint' if c['overlap_free'] else ''})"))
+        lines.append(f"- `{key}`: " + "; ".join(cells) + f"; average {b['average_gain']:+.1f} points, "
+                     f"{'fewer' if b['fewer_steps'] else 'not fewer'} steps: **{'met' if b['met'] else 'not met'}**")
+    lines += ["", "## The paper's numbers, for reference only", "",
+              "Copied from the paper's Table 1 (block \"Base: OpenVLA\"): **the paper's results on LIBERO with "
+              "OpenVLA, not ours**; our suites, base policy and step unit differ.", "", paper_table(), "",
+              "## How these numbers were made", "", "Training runs:"]
+    for run_dir in train_dirs:
+        lines += _train_lines(run_dir)
+    lines += ["", "Evaluation:", f"- `{results['command']}` on {results['device']}, total {results.get('wall_s')} s"]
+    for suite, s in results["suites"].items():
+        lines.append(f"  - {suite}: {s.get('wall_s')} s, checkpoint `{s['checkpoint']}`, offline bank "
+                     f"{s['offline_bank']['rollouts']} rollouts")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--eval", required=True, help="eval.py results.json")
+    ap.add_argument("--train", action="append", default=[], help="train.py run directory (repeat)")
+    ap.add_argument("--out", default=os.path.join(REPO, "RESULTS.md"))
+    args = ap.parse_args(argv)
+    with open(args.eval) as f:
+        results = json.load(f)
+    text = render(results, args.train, args.eval, args.out)
+    with open(args.out, "w") as f:
+        f.write(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
