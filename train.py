@@ -269,6 +269,7 @@ def first_nonfinite(metrics: dict) -> str | None:
 def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, seed: int) -> dict:
     """EFN (frozen, deterministic) and the frozen base policy on the same reset keys, one episode per env."""
     import jax
+    import jax.numpy as jnp
 
     from efn_jax.metrics import gap_outside_intervals, summarize
     from efn_jax.training import Trainer
@@ -276,10 +277,10 @@ def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, se
     env, policy, _, horizon = make_env(suite, tasks, episodes)
     trainer = Trainer(cfg, env, policy, episodes)
     rng = jax.random.key(seed + 20_000)
+    run = jax.jit(lambda p, b, r, u: trainer.evaluate(p, b, r, horizon, use_residual=u))  # one compile for both
     results = {}
     for name, use_residual in (("efn", True), ("base", False)):
-        run = jax.jit(lambda p, b, r, u=use_residual: trainer.evaluate(p, b, r, horizon, use_residual=u))
-        eps = run(params, bank, rng)
+        eps = run(params, bank, rng, jnp.asarray(use_residual))
         results[name] = summarize(eps.success, eps.steps, eps.finished)
     results["efn_beats_base"] = gap_outside_intervals(results["efn"], results["base"])
     return results

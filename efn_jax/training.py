@@ -288,9 +288,26 @@ class Trainer:
 
         return control
 
-    def evaluate(self, actor_params, bank: ExperienceBank, rng, num_steps: int, use_residual: bool = True) -> Episodes:
-        """The first episode of every env under the frozen controller (nothing recorded)."""
+    def switchable_controller(self, actor_params, bank: ExperienceBank, use_residual):
+        """``controller`` with ``use_residual`` a traced bool (``lax.cond``): one compiled program, and one compile
+        of the env step, serves both EFN and the base policy."""
+        residual = self.controller(actor_params, bank, use_residual=True)
+
+        def control(env_state, base, memory, rng):
+            def on(m):
+                executed, new, _ = residual(env_state, base, m, rng)
+                return executed.astype(jnp.float32), jax.tree.map(lambda x, old: x.astype(old.dtype), new, m)
+
+            executed, memory = jax.lax.cond(use_residual, on, lambda m: (base.astype(jnp.float32), m), memory)
+            return executed, memory, None
+
+        return control
+
+    def evaluate(self, actor_params, bank: ExperienceBank, rng, num_steps: int, use_residual=True) -> Episodes:
+        """The first episode of every env under the frozen controller (nothing recorded). ``use_residual``: a
+        Python bool, or a traced one (see ``switchable_controller``)."""
         e, shapes = self.num_envs, self.config.shapes
         memory = (jnp.zeros((e,) + shapes.token_shape), jnp.zeros((e,) + shapes.action_shape), jnp.zeros((), bool))
-        return run_episodes(self.env, self.policy, self.controller(actor_params, bank, use_residual), memory, e,
-                            num_steps, rng, record=False)
+        control = (self.controller(actor_params, bank, use_residual) if isinstance(use_residual, bool)
+                   else self.switchable_controller(actor_params, bank, use_residual))
+        return run_episodes(self.env, self.policy, control, memory, e, num_steps, rng, record=False)

@@ -35,6 +35,19 @@ def setup(tmp_path_factory):
     return dict(trainer=trainer, bank=bank, epoch=epoch, before=carry, after=after, metrics=metrics, horizon=horizon)
 
 
+def test_one_compiled_evaluation_switches_between_efn_and_the_base_policy(setup):
+    """train.py's final evaluation runs EFN and the base policy through one program (a traced use_residual). Its EFN
+    episodes must be exactly those of the EFN-only program, and its base run starts from the same reset keys."""
+    trainer, bank, horizon = setup["trainer"], setup["bank"], setup["horizon"]
+    params, rng = setup["after"].train.actor_params, jax.random.key(3)
+    switched = jax.jit(lambda u: trainer.evaluate(params, bank, rng, horizon, use_residual=u))
+    own = jax.jit(lambda: trainer.evaluate(params, bank, rng, horizon, use_residual=True))()
+    got, base = switched(jnp.asarray(True)), switched(jnp.asarray(False))
+    for field in ("success", "steps", "finished", "task_id"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, field)), np.asarray(getattr(own, field)))
+    np.testing.assert_array_equal(np.asarray(base.task_id), np.asarray(own.task_id))
+
+
 def test_offline_bank_holds_the_base_rollouts(setup):
     bank = setup["bank"]
     n = CFG.bank.rollouts_per_task * len(envs.list_tasks(SUITE))
