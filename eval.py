@@ -616,6 +616,7 @@ def worker_argv(args, suite: str, out_dir: str, part: str) -> list[str]:
 def run_workers(args, suites: list[str], out_dir: str) -> tuple[dict, str]:
     """Evaluates the suites in up to ``args.jobs`` worker processes; ({suite: results} in suite order, device).
     This process never touches the accelerator (the workers need its memory)."""
+    import shutil
     import subprocess
     import tempfile
 
@@ -624,27 +625,31 @@ def run_workers(args, suites: list[str], out_dir: str) -> tuple[dict, str]:
     parts_dir = tempfile.mkdtemp(prefix="parts-", dir=out_dir)
     parts = {s: os.path.join(parts_dir, f"{s}.json") for s in suites}
     pending, running, failed = list(suites), {}, []
-    while pending or running:
-        while pending and len(running) < args.jobs:
-            s = pending.pop(0)
-            cmd = [sys.executable, os.path.abspath(__file__), *worker_argv(args, s, out_dir, parts[s])]
-            running[s] = subprocess.Popen(cmd, env=env)
-        time.sleep(0.5)
-        for s, proc in list(running.items()):
-            if proc.poll() is not None:
-                del running[s]
-                if proc.returncode != 0:
-                    failed.append(f"{s} (status {proc.returncode})")
-    if failed:
-        raise UsageError(f"--jobs: the worker of suite(s) {', '.join(failed)} failed; see its messages above")
-    results, device = {}, ""
-    for s in suites:
-        with open(parts[s]) as f:
-            part = json.load(f)
-        results[s], device = part["suites"][s], part["device"]
-        os.remove(parts[s])
-    os.rmdir(parts_dir)
-    return results, device
+    try:
+        while pending or running:
+            while pending and len(running) < args.jobs:
+                s = pending.pop(0)
+                cmd = [sys.executable, os.path.abspath(__file__), *worker_argv(args, s, out_dir, parts[s])]
+                running[s] = subprocess.Popen(cmd, env=env)
+            time.sleep(0.5)
+            for s, proc in list(running.items()):
+                if proc.poll() is not None:
+                    del running[s]
+                    if proc.returncode != 0:
+                        oom = ", killed: out of memory?" if proc.returncode == -9 else ""
+                        failed.append(f"{s} (status {proc.returncode}{oom})")
+        if failed:
+            raise UsageError(f"--jobs: the worker of suite(s) {', '.join(failed)} failed; see its messages above")
+        results, device = {}, ""
+        for s in suites:
+            with open(parts[s]) as f:
+                part = json.load(f)
+            results[s], device = part["suites"][s], part["device"]
+        return results, device
+    finally:
+        for proc in running.values():  # interrupted: stop the workers still running
+            proc.terminate()
+        shutil.rmtree(parts_dir, ignore_errors=True)
 
 
 def _jsonable(x):
