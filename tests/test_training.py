@@ -35,6 +35,7 @@ def setup(tmp_path_factory):
     return dict(trainer=trainer, bank=bank, epoch=epoch, before=carry, after=after, metrics=metrics, horizon=horizon)
 
 
+@pytest.mark.slow  # two more compiles (~60 s on CI); train.py's end-to-end tests run the switched program
 def test_one_compiled_evaluation_switches_between_efn_and_the_base_policy(setup):
     """train.py's final evaluation runs EFN and the base policy through one program (a traced use_residual). Its EFN
     episodes must be exactly those of the EFN-only program, and its base run starts from the same reset keys."""
