@@ -35,9 +35,10 @@ import argparse
 import json
 import math
 import os
-import shlex
 import sys
 import time
+
+import train  # its module level is stdlib only: JAX loads inside the functions that need it
 
 SUITES = ("spatial", "object", "goal", "long")
 METHOD_ORDER = ("base", "knn_rag", "resact", "efn")
@@ -307,7 +308,6 @@ def evaluate_suite(suite: str, run_info: dict, args, methods, vols, out_dir: str
     from tqdm import tqdm
 
     import envs
-    import train
     from efn_jax import bank as bank_lib
     from efn_jax import growth
 
@@ -564,7 +564,7 @@ def run(args) -> int:
     keys = []
     for s in suites.values():
         keys += [k for k in s["rows"] if k not in keys]
-    results = dict(command="python eval.py " + " ".join(shlex.quote(a) for a in args.argv), device=device_name,
+    results = dict(command=train.command_line("eval.py", args.argv), device=device_name,
                    settings=dict(seed=args.seed, episodes_per_task=args.episodes_per_task, wave_envs=args.wave_envs,
                                  min_waves=args.min_waves, warmup_waves=args.warmup_waves, admit=args.admit,
                                  retention=args.retention,
@@ -595,9 +595,7 @@ def evaluate_suites(args, plan, methods, vols, out_dir: str) -> tuple[dict, str]
     warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
     import jax
 
-    device = jax.devices()[0]
-    kind = getattr(device, "device_kind", "")
-    device_name = device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
+    device_name = train.device_name(jax.devices()[0])
     log = lambda msg: print(msg, file=sys.stderr)
     suites = {}
     for suite, run_info in plan:

@@ -249,10 +249,17 @@ class NullWriter:
         pass
 
 
-def command_line(args) -> str:
+def command_line(script: str, argv) -> str:
+    """The command that ran ``script`` (train.py, eval.py) with ``argv``, quoted for a shell."""
     import shlex
 
-    return "python train.py " + " ".join(shlex.quote(a) for a in getattr(args, "argv", []))
+    return f"python {script} " + " ".join(shlex.quote(a) for a in argv)
+
+
+def device_name(device) -> str:
+    """'gpu NVIDIA H100 80GB HBM3', or just 'cpu' where the kind repeats the platform."""
+    kind = getattr(device, "device_kind", "")
+    return device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
 
 
 def host_metrics(metrics) -> dict:
@@ -388,7 +395,7 @@ def train_run(cfg, args, run_dir: str) -> int:
     results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
     wall.update(eval_s=round(time.time() - t_eval, 1), total_s=round(time.time() - t_start, 1))
     results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir,
-                   command=command_line(args), device=args.device_name, wall=wall)
+                   command=args.command, device=args.device_name, wall=wall)
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
         json.dump(results, f, indent=1)
     for name in ("base", "efn"):
@@ -480,8 +487,8 @@ def run(args) -> int:
     device = jax.devices()[0]
     count = f" x {args.num_devices}" if args.num_devices > 1 else ""
     procs = f" over {jax.process_count()} processes" if jax.process_count() > 1 else ""
-    kind = getattr(device, "device_kind", "")
-    args.device_name = (device.platform if kind in ("", device.platform) else f"{device.platform} {kind}") + count + procs
+    args.device_name = device_name(device) + count + procs
+    args.command = command_line("train.py", getattr(args, "argv", []))
     print(f"device: {args.device_name}")
     if device.platform == "cpu" and cfg.name != "smoke":
         print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
@@ -504,7 +511,7 @@ def run(args) -> int:
     if jax.process_index() == 0:
         with open(saved_cfg_path, "w") as f:
             json.dump(dict(suite=args.suite, tasks=args.tasks, env_version=envs.ENV_VERSION,
-                           config=config_lib.to_dict(cfg), command=command_line(args), device=args.device_name),
+                           config=config_lib.to_dict(cfg), command=args.command, device=args.device_name),
                       f, indent=1)
     return train_run(cfg, args, run_dir)
 

@@ -94,7 +94,10 @@ def _train_lines(run_dir: str) -> list[str]:
     with open(os.path.join(run_dir, "config.json")) as f:
         saved = json.load(f)
     ev_path = os.path.join(run_dir, "eval.json")
-    ev = json.load(open(ev_path)) if os.path.exists(ev_path) else {}
+    ev = {}
+    if os.path.exists(ev_path):
+        with open(ev_path) as f:
+            ev = json.load(f)
     wall = ev.get("wall", {})
     cfg = saved["config"]
     lines = [f"- `{run_dir}` (suite {saved['suite']}, preset {cfg['name']}, seed {cfg['train']['seed']}, "
