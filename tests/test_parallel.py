@@ -4,10 +4,10 @@ The pytest process has already initialised JAX with one CPU device, so the work 
 file run as a script) with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` and the persistent
 compilation cache of ``conftest.py``; it writes every array it compares to an ``.npz`` that the tests read.
 
-* train: the smoke preset with G = 4 groups, one epoch from the same key on a mesh of 1 device (the 4 groups
+* (slow) train: the smoke preset with G = 4 groups, one epoch from the same key on a mesh of 1 device (the 4 groups
   vmapped on it) and on a mesh of 4 devices (one group each): parameters, optimizer states, env states, replay
   and metrics agree to float rounding (the only difference is the order in which the group means are summed).
-* checkpoint: the 4-device carry saved with orbax restores bit-exactly into the 1-device layout, and the next
+* (slow) checkpoint: the 4-device carry saved with orbax restores bit-exactly into the 1-device layout, and the next
   epoch there matches the next epoch on 4 devices.
 * retrieval: ``retrieve_sharded`` over a bank split by rows on 4 devices returns exactly ``retrieve``'s rows,
   shortlists, scores, probabilities and draws on the whole bank (with cross-shard ties), and ``take_rows``
@@ -238,7 +238,13 @@ def run_worker(mode, out_dir):
 
 @pytest.fixture(scope="module")
 def worker(tmp_path_factory):
-    return run_worker("train,retrieval", tmp_path_factory.mktemp("parallel"))
+    return run_worker("retrieval", tmp_path_factory.mktemp("parallel"))
+
+
+@pytest.fixture(scope="module")
+def train_worker(tmp_path_factory):
+    """Slow: compiling the 1- and 4-device epochs took 290 s of a fresh clone's 2-core CI budget."""
+    return run_worker("train", tmp_path_factory.mktemp("parallel_train"))
 
 
 def part(arrays, prefix):
@@ -255,8 +261,9 @@ def assert_trees_close(a: dict, b: dict, exact=False):
             np.testing.assert_allclose(a[k], b[k], rtol=RTOL, atol=ATOL + RTOL * scale, err_msg=k)
 
 
-def test_four_devices_train_like_one_device(worker):
-    arrays, info = worker
+@pytest.mark.slow
+def test_four_devices_train_like_one_device(train_worker):
+    arrays, info = train_worker
     assert "'data': 1" in info["shardings"]["one"] and "'data': 4" in info["shardings"]["four"]
     assert "P('data',)" in info["shardings"]["four"] and "P()" in info["shardings"]["params_four"]
     one, four = part(arrays, "one/"), part(arrays, "four/")
@@ -271,8 +278,9 @@ def test_four_devices_train_like_one_device(worker):
     assert all(np.all(np.isfinite(v)) for v in params.values())
 
 
-def test_four_device_checkpoint_resumes_on_one_device(worker):
-    arrays, info = worker
+@pytest.mark.slow
+def test_four_device_checkpoint_resumes_on_one_device(train_worker):
+    arrays, info = train_worker
     assert "'data': 1" in info["restored_sharding"]
     assert_trees_close(part(arrays, "four/carry"), part(arrays, "restored/carry"), exact=True)
     assert_trees_close(part(arrays, "next_four/"), part(arrays, "resumed_one/"))
