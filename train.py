@@ -44,7 +44,8 @@ def parse_args(argv=None):
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
     p.add_argument("--log_every", type=int, default=None, help="epochs between log lines")
     p.add_argument("--checkpoint_every", type=int, default=None, help="epochs between checkpoints")
-    p.add_argument("--eval_episodes", type=int, default=None, help="final evaluation episodes (EFN and base)")
+    p.add_argument("--eval_episodes", type=int, default=None,
+                   help="final evaluation episodes (EFN and base); 0 skips it (eval.py evaluates the export)")
     p.add_argument("--max_minutes", type=float, default=None,
                    help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
@@ -74,11 +75,12 @@ def parse_args(argv=None):
     g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
                    help="which base rollouts the offline bank keeps")
     args = p.parse_args(argv)
-    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "eval_episodes",
-                 "groups"):
+    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups"):
         value = getattr(args, name)
         if value is not None and value <= 0:
             p.error(f"--{name} must be positive, got {value}")
+    if args.eval_episodes is not None and args.eval_episodes < 0:
+        p.error(f"--eval_episodes must be >= 0 (0 skips the final evaluation), got {args.eval_episodes}")
     if args.devices != "auto" and not (args.devices.isdigit() and int(args.devices) > 0):
         p.error(f"--devices must be auto or a positive count, got {args.devices!r}")
     return args
@@ -392,14 +394,17 @@ def train_run(cfg, args, run_dir: str) -> int:
         return status
     t_eval = time.time()
     params = jax.device_get(carry.train.actor_params)  # off the mesh: evaluation runs on one device
-    results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
+    if t.eval_episodes:
+        results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
+    else:
+        results = dict(skipped="--eval_episodes 0")
     wall.update(eval_s=round(time.time() - t_eval, 1), total_s=round(time.time() - t_start, 1))
     results.update(suite=args.suite, env_steps=int(carry.train.env_steps), bank_dir=bank_dir,
                    command=args.command, device=args.device_name, wall=wall)
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
         json.dump(results, f, indent=1)
     labels = dict(base="base", efn="efn" if cfg.sac.use_retrieval else "resact")  # the JSON key stays "efn"
-    for name, label in labels.items():
+    for name, label in labels.items() if t.eval_episodes else ():
         r = results[name]
         print(f"eval {label:>6}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "
               f"{r['episodes']} episodes, {r['steps']:.1f} steps when successful")

@@ -195,6 +195,21 @@ def test_bad_flags_give_one_line_errors(tmp_path):
     assert f"trained on ENV_VERSION {envs.ENV_VERSION - 1}" in out.stderr
     out = run_train("--preset", "huge", "--run_dir", str(tmp_path / "z"))
     assert out.returncode == 2 and "unknown preset" in out.stderr
+    out = run_train("--eval_episodes", "-1", "--run_dir", str(tmp_path / "w"))
+    assert out.returncode == 2 and "--eval_episodes must be >= 0" in out.stderr
+
+
+def test_eval_episodes_zero_skips_the_final_evaluation_and_still_exports(tmp_path):
+    out = run_train("--suite", SUITE, "--run_dir", str(tmp_path / "run"), "--bank_dir", str(tmp_path / "bank"),
+                    "--eval_episodes", "0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    ev = json.loads((tmp_path / "run" / "eval.json").read_text())
+    assert ev["skipped"] == "--eval_episodes 0" and "efn" not in ev and "base" not in ev
+    assert ev["env_steps"] == CFG.train.total_steps and ev["wall"]["train_s"] > 0
+    assert "eval " not in out.stdout and "exported policy" in out.stdout
+    from efn_jax import load_policy
+
+    assert load_policy(str(tmp_path / "run" / "policy")).config.shapes == CFG.shapes
 
 
 def test_initial_exploration_is_small_in_control_units():
