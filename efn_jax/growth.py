@@ -125,9 +125,14 @@ def suite_counts(bank: ExperienceBank, task_ids) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------- controllers
 
 def knn_rag_action(bank: ExperienceBank, tokens, base, instruction, rng, config: RetrievalConfig):
-    """kNN-RAG (App. B.4): retrieve the nearest bank step deterministically (the same scoring as EFN: cosine of
-    mean-max keys, instruction filter, efficiency prior; argmax) and execute its stored latent action exactly;
-    fall back to the base action ``base`` where there is no candidate. Returns (executed, Retrieved)."""
+    """kNN-RAG (App. B.4): the single nearest bank step by cosine of the mean-max keys (EFN's keys and instruction
+    filter, the stand-in for the paper's joint visual-language key; argmax), whose stored latent action is
+    executed exactly; the base action ``base`` where there is no candidate. Returns (executed, Retrieved).
+
+    The efficiency prior is off: App. B.4 selects the nearest neighbour by cosine alone. Copying is brittle here
+    as in the paper: an episode that drifts off the stored states retrieves the same early step again and again
+    and stalls until the horizon."""
+    config = dataclasses.replace(config, use_efficiency_prior=False)
     found = retrieve(bank, mean_max_key(tokens), instruction, rng, config, deterministic=True)
     executed = jnp.where(found.valid[..., None, None], bank.actions[found.row], jnp.asarray(base, jnp.float32))
     return executed, found

@@ -5,6 +5,7 @@ offline bank of 8 real base-policy rollouts) and compiles the one rollout progra
 end-to-end test runs eval.py on it in a subprocess with the same shapes, so the subprocess loads that program
 from the persistent compilation cache (tests/conftest.py) instead of compiling it again.
 """
+import dataclasses
 import importlib.util
 import json
 import os
@@ -228,10 +229,11 @@ def test_knn_rag_executes_exactly_the_stored_action_of_the_nearest_row(setup):
     assert info.valid[live].all()  # the bank has candidates for every task's instruction
     actions = np.asarray(start.actions)
     np.testing.assert_array_equal(info.executed[live], actions[info.row[live]])  # bitwise: copied, not decoded
-    # the row is the argmax of the shared retrieval score (cosine + instruction filter + efficiency prior)
+    # the row is the nearest by cosine among the instruction filter's rollouts (App. B.4: no efficiency prior)
     tokens, task = np.asarray(eps.tokens), np.asarray(eps.task_id)
     t_idx, e_idx = np.nonzero(live)
-    scores_of = jax.jit(lambda b, f, l: candidate_scores(b, mean_max_key(f), l, CFG.retrieval))
+    cosine_only = dataclasses.replace(CFG.retrieval, use_efficiency_prior=False)
+    scores_of = jax.jit(lambda b, f, l: candidate_scores(b, mean_max_key(f), l, cosine_only))
     for i in np.linspace(0, len(t_idx) - 1, 6).astype(int):
         t, e = t_idx[i], e_idx[i]
         scores = scores_of(start, tokens[e, t], policy.instruction(int(task[e])))
