@@ -404,10 +404,11 @@ def train_run(cfg, args, run_dir: str) -> int:
     with open(os.path.join(run_dir, "eval.json"), "w") as f:
         json.dump(results, f, indent=1)
     labels = dict(base="base", efn="efn" if cfg.sac.use_retrieval else "resact")  # the JSON key stays "efn"
-    for name, label in labels.items() if t.eval_episodes else ():
-        r = results[name]
-        print(f"eval {label:>6}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "
-              f"{r['episodes']} episodes, {r['steps']:.1f} steps when successful")
+    for name, label in labels.items():
+        if name in results:
+            r = results[name]
+            print(f"eval {label:>6}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "
+                  f"{r['episodes']} episodes, {r['steps']:.1f} steps when successful")
     checkpoint.export_policy(os.path.join(run_dir, "policy"), params, cfg, bank, overwrite=True)
     print(f"exported policy to {os.path.join(run_dir, 'policy')}")
     return 0
