@@ -6,7 +6,7 @@
 # the card (memory split 0.55 / 0.35), each under its own --max_minutes (compile included), with the final
 # evaluation skipped (--eval_episodes 0: eval.py evaluates the exports). ResAct gets its own bank directory so the
 # two processes never write one bank at once. The runs live in /tmp/runs, which a warm machine keeps between
-# calls; their logs, metrics and configs are copied to $OUT.
+# calls; learning.sh copies their logs, metrics and configs to $OUT.
 # eval: eval.py's defaults (base, kNN-RAG, ResAct, EFN Vol=300 and 1000; 150 episodes per task; seed 0), one worker
 # per suite, then bench/results_md.py writes $OUT/RESULTS.md.
 # TRAIN_FLAGS / EVAL_FLAGS are appended to the train.py / eval.py commands (the last value of a flag wins), e.g. a
@@ -22,7 +22,6 @@ case "${1:-}" in
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 bash bench/learning.sh "$resact_minutes" resact-all all --preset fast \
       --no_retrieval --eval_episodes 0 --bank_dir /tmp/banks/resact-all ${TRAIN_FLAGS:-}
     wait
-    for run in efn-all resact-all; do cp "/tmp/runs/$run/config.json" "$OUT/config_$run.json"; done
     ;;
   eval)
     python3 eval.py --checkpoint /tmp/runs/efn-all --baseline_checkpoints resact=/tmp/runs/resact-all --jobs 4 \
