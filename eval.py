@@ -35,6 +35,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import sys
 import time
 
@@ -614,7 +615,6 @@ def worker_argv(args, suite: str, out_dir: str, part: str) -> list[str]:
 def run_workers(args, suites: list[str], out_dir: str) -> tuple[dict, str]:
     """Evaluates the suites in up to ``args.jobs`` worker processes; ({suite: results} in suite order, device).
     This process never touches the accelerator (the workers need its memory)."""
-    import shutil
     import subprocess
     import tempfile
 
