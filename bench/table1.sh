@@ -1,26 +1,31 @@
 #!/usr/bin/env bash
-# Issue 6's GPU runs (RESULTS.md) in two device calls on one warm machine, each well inside the 10-minute limit:
-#   bash bench/gpu.sh 'train:560:bash bench/table1.sh train 5 4'   # EFN and ResAct on every suite, at once
-#   bash bench/gpu.sh 'eval:560:bash bench/table1.sh eval'         # eval.py (all suites, all methods) + RESULTS.md
-# train MIN_EFN MIN_RESACT: train.py --preset fast --suite all at 1024 envs, EFN and the ResAct baseline sharing
-# the card (memory split 0.55 / 0.35), each under its own --max_minutes (compile included), with the final
-# evaluation skipped (--eval_episodes 0: eval.py evaluates the exports). ResAct gets its own bank directory so the
-# two processes never write one bank at once. The runs live in /tmp/runs, which a warm machine keeps between
-# calls; learning.sh copies their logs, metrics and configs to $OUT.
+# Issue 6's GPU runs (RESULTS.md) on one warm machine (the runs live in /tmp/runs, which it keeps between calls):
+#   bash bench/gpu.sh 'efn:560:bash bench/table1.sh efn 6.5'                                 # call 1: EFN alone
+#   bash bench/gpu.sh 'resact:230:bash bench/table1.sh resact 3' 'eval:330:bash bench/table1.sh eval'   # call 2
+# or, with the two learners sharing the card (memory split 0.55 / 0.35; each gets about half the card's time):
+#   bash bench/gpu.sh 'train:560:bash bench/table1.sh train 6 5' && bash bench/gpu.sh 'eval:560:bash bench/table1.sh eval'
+# efn MIN / resact MIN: train.py --preset fast --suite all at 1024 envs (bench/learning.sh) under --max_minutes MIN
+# (compile included, bank build not), the final evaluation skipped (--eval_episodes 0: eval.py evaluates the
+# exports). Run one after the other, ResAct reuses EFN's offline bank (/tmp/banks); run at once (train), ResAct
+# builds its own, so that two processes never write one bank. learning.sh copies logs, metrics and configs to $OUT.
 # eval: eval.py's defaults (base, kNN-RAG, ResAct, EFN Vol=300 and 1000; 150 episodes per task; seed 0), one worker
 # per suite, then bench/results_md.py writes $OUT/RESULTS.md.
 # TRAIN_FLAGS / EVAL_FLAGS are appended to the train.py / eval.py commands (the last value of a flag wins), e.g. a
 # CPU check: TRAIN_FLAGS="--preset smoke --num_envs 16" EVAL_FLAGS="--episodes_per_task 4 --wave_envs 16 --jobs 2"
 set -u
 OUT=${OUT:-/tmp/out}
+train() {  # train NAME MINUTES BANK_DIR [train.py flags ...]
+  local name=$1 minutes=$2 bank=$3; shift 3
+  bash bench/learning.sh "$minutes" "$name" all --preset fast --eval_episodes 0 --bank_dir "$bank" "$@" ${TRAIN_FLAGS:-}
+}
 case "${1:-}" in
+  efn) train efn-all "${2:?minutes}" /tmp/banks/all ;;
+  resact) train resact-all "${2:?minutes}" /tmp/banks/all --no_retrieval ;;
   train)
     efn_minutes=${2:?minutes for EFN}; resact_minutes=${3:?minutes for ResAct}
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 bash bench/learning.sh "$efn_minutes" efn-all all --preset fast \
-      --eval_episodes 0 ${TRAIN_FLAGS:-} &
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.55 train efn-all "$efn_minutes" /tmp/banks/all &
     sleep 1
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 bash bench/learning.sh "$resact_minutes" resact-all all --preset fast \
-      --no_retrieval --eval_episodes 0 --bank_dir /tmp/banks/resact-all ${TRAIN_FLAGS:-}
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.35 train resact-all "$resact_minutes" /tmp/banks/resact-all --no_retrieval
     wait
     ;;
   eval)
@@ -30,5 +35,5 @@ case "${1:-}" in
       --train /tmp/runs/resact-all --out "$OUT/RESULTS.md"
     ;;
   *)
-    echo "usage: bash bench/table1.sh train MIN_EFN MIN_RESACT | eval" >&2; exit 2 ;;
+    echo "usage: bash bench/table1.sh efn MIN | resact MIN | train MIN_EFN MIN_RESACT | eval" >&2; exit 2 ;;
 esac
