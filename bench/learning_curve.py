@@ -27,13 +27,14 @@ def main():
         with open(os.path.join(run, "eval.json")) as f:
             ev = json.load(f)
         steps = [r["env_steps"] / 1e6 for r in rows]
-        ax.plot(steps, [100 * r["success_rate"] for r in rows], label="EFN training episodes (stochastic)")
+        ax.plot(steps, [100 * r["success_rate"] for r in rows], label="training episodes (stochastic policy)")
         for name, style in (("base", "--"), ("efn", "-.")):
-            r = ev[name]
-            ax.axhline(r["success"], linestyle=style, color="k" if name == "base" else "C3",
-                       label=f"{name} eval {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}]")
-        ax.set_title(f"{os.path.basename(os.path.normpath(run))} ({ev.get('suite', '?')}): "
-                     f"{ev['efn']['episodes']} eval episodes", fontsize=9)
+            r = ev.get(name)  # absent when train.py skipped its final evaluation (--eval_episodes 0)
+            if r:
+                ax.axhline(r["success"], linestyle=style, color="k" if name == "base" else "C3",
+                           label=f"{name} eval {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}]")
+        evaluated = f"{ev['efn']['episodes']} eval episodes" if "efn" in ev else "final evaluation skipped"
+        ax.set_title(f"{os.path.basename(os.path.normpath(run))} ({ev.get('suite', '?')}): {evaluated}", fontsize=9)
         ax.set_xlabel("env decision steps (M)")
         ax.set_ylabel("success %")
         ax.legend(fontsize=7, loc="lower right")

@@ -3,9 +3,9 @@ issue's bar checked cell by cell, the paper's OpenVLA rows for reference, and ev
 time that produced the numbers.
 
     python bench/results_md.py --eval runs/efn-all/eval/results.json --train runs/efn-all --train runs/resact-all \\
-        --out RESULTS.md
+        --out RESULTS.md [--notes NOTES.md]
 
-The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
+``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run). The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
 (``efn_jax.metrics.gap_outside_intervals``: larger than each half-width; the stricter "intervals do not overlap" is
 reported too), and on the average by at least 8 points of success with fewer steps.
 """
@@ -73,6 +73,61 @@ def check_bar(results: dict) -> dict:
     return out
 
 
+def efn_keys_by_vol(results: dict) -> list[str]:
+    """The EFN row keys of results.json, smallest --vol first."""
+    vols = {k: results["suites"][next(iter(results["suites"]))]["methods"].get(k, {}).get("vol") or 0
+            for k in results["average"] if k.startswith("efn")}
+    return sorted(vols, key=vols.get)
+
+
+def check_order(results: dict) -> list[dict]:
+    """The paper's expected order of the average success (Sec. 4): EFN (larger Vol) >= EFN (smaller Vol) >
+    ResAct > base > kNN-RAG. One entry per adjacent pair present: {hi, lo, op, hi_success, lo_success, held}."""
+    efn = efn_keys_by_vol(results)
+    pairs = [(hi, lo, ">=") for lo, hi in zip(efn, efn[1:])]
+    pairs += [(efn[0], "resact", ">")] if efn else []
+    pairs += [("resact", "base", ">"), ("base", "knn_rag", ">")]
+    out = []
+    for hi, lo, op in pairs:
+        a, b = results["average"].get(hi), results["average"].get(lo)
+        if not a or not b:
+            continue
+        x, y = _num(a["success"]), _num(b["success"])
+        out.append(dict(hi=hi, lo=lo, op=op, hi_success=x, lo_success=y, held=bool(x >= y if op == ">=" else x > y)))
+    return out
+
+
+def caps_never_bound(curve: list) -> bool:
+    """True when a growth curve shows every offered rollout admitted without replacing one (stored count grows by
+    the admitted count) in every wave but the last: the per-task cap had no effect on any scored episode."""
+    for w, nxt in zip(curve, curve[1:]):
+        if w["admitted"] != w["offered"] or nxt["stored_rollouts"] != w["stored_rollouts"] + w["admitted"]:
+            return False
+    return True
+
+
+def vol_lines(results: dict) -> list[str]:
+    """Why EFN rows with different caps agree (or not), from their growth curves."""
+    efn = efn_keys_by_vol(results)
+    if len(efn) < 2:
+        return []
+    labels = {k: results["suites"][next(iter(results["suites"]))]["methods"][k]["label"] for k in efn}
+    unbound = all(caps_never_bound(s["methods"][k]["curve"]) for s in results["suites"].values() for k in efn
+                  if k in s["methods"])
+    if not unbound:
+        return [f"- The caps of {', '.join(labels.values())} took effect during scoring on at least one suite."]
+    finals = "; ".join(f"{name}: " + ", ".join(
+        f"{labels[k].split('(')[-1].rstrip(')')} max {max(s['methods'][k]['final_bank']['per_task'].values())}"
+        for k in efn if k in s["methods"]) for name, s in results["suites"].items())
+    waves = "; ".join(f"{name}: " + " → ".join(str(w["stored_rollouts"]) for w in s["methods"][efn[0]]["curve"])
+                      for name, s in results["suites"].items())
+    return [f"- **{' and '.join(labels.values())} have identical episodes** on every suite: in every wave before the "
+            "last, each admitted every successful rollout without replacing one, so no cap had any effect on a "
+            f"scored episode. Stored rollouts at the start of each wave: {waves}. The caps first differ in the "
+            f"banks after the last wave (largest rollouts per task: {finals}). Separating the rows needs more "
+            "growth before scoring (`eval.py --warmup_waves N`)."]
+
+
 def paper_table() -> str:
     header = "| Method (paper, OpenVLA on LIBERO) | " + " | ".join(
         f"{s.capitalize()} Succ. ↑ | {s.capitalize()} Step ↓" for s in (*SUITES, "average")) + " |"
@@ -106,11 +161,20 @@ def _train_lines(run_dir: str) -> list[str]:
     if wall:
         lines.append(f"  wall time: bank {wall.get('bank_s')} s, training {wall.get('train_s')} s (compile included), "
                      f"final evaluation {wall.get('eval_s')} s, total {wall.get('total_s')} s; "
-                     f"{ev.get('env_steps', 0):,} env steps")
+                     f"{ev.get('env_steps', 0):,} env steps" + _grad_steps(run_dir))
     return lines
 
 
-def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str) -> str:
+def _grad_steps(run_dir: str) -> str:
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return ""
+    with open(path) as f:
+        rows = [line for line in f if line.strip()]
+    return f", {int(json.loads(rows[-1]).get('grad_steps', 0)):,} gradient steps" if rows else ""
+
+
+def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "") -> str:
     cli = _load_eval_cli()
     bar = check_bar(results)
     settings = results["settings"]
@@ -133,6 +197,26 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str) 
                                         f"{', intervals disjoint' if c['overlap_free'] else ''})"))
         lines.append(f"- `{key}`: " + "; ".join(cells) + f"; average {b['average_gain']:+.1f} points, "
                      f"{'fewer' if b['fewer_steps'] else 'not fewer'} steps: **{'met' if b['met'] else 'not met'}**")
+    lines += ["", "## Reading the table", ""]
+    symbols = {">": "above", ">=": "at or above"}
+    labels = {**cli.LABELS, **{k: results["suites"][next(iter(results["suites"]))]["methods"][k]["label"]
+                               for k in efn_keys_by_vol(results)}}
+    for o in check_order(results):
+        lines.append(f"- The paper's order, {labels.get(o['hi'], o['hi'])} {symbols[o['op']]} "
+                     f"{labels.get(o['lo'], o['lo'])} on average: {o['hi_success']:.1f} vs {o['lo_success']:.1f}, "
+                     f"**{'held' if o['held'] else 'not held'}**")
+    lines += vol_lines(results)
+    if notes:
+        lines += ["", "## Notes", "", notes.strip()]
+    lines += ["", "## Figures", "", "Per suite, from `eval.py` (EFN with the largest Vol): success vs stored rollouts "
+              "during live growth; the Eq. 13 reward terms along one rollout; base vs corrected latent actions "
+              "(2-D PCA); top-k scores vs sampling probability.", ""]
+    eval_dir = os.path.dirname(os.path.abspath(eval_path))
+    for suite, s in results["suites"].items():
+        links = [f"[{kind}]({os.path.relpath(os.path.join(eval_dir, rel), os.path.dirname(os.path.abspath(out_path)))})"
+                 for kind, rel in s.get("plots", {}).items()]
+        if links:
+            lines.append(f"- {suite}: " + ", ".join(links))
     lines += ["", "## The paper's numbers, for reference only", "",
               "Copied from the paper's Table 1 (block \"Base: OpenVLA\"): **the paper's results on LIBERO with "
               "OpenVLA, not ours**; our suites, base policy and step unit differ.", "", paper_table(), "",
@@ -152,10 +236,15 @@ def main(argv=None) -> int:
     ap.add_argument("--eval", required=True, help="eval.py results.json")
     ap.add_argument("--train", action="append", default=[], help="train.py run directory (repeat)")
     ap.add_argument("--out", default=os.path.join(REPO, "RESULTS.md"))
+    ap.add_argument("--notes", default=None, help="a Markdown file of hand-written notes, included as a section")
     args = ap.parse_args(argv)
     with open(args.eval) as f:
         results = json.load(f)
-    text = render(results, args.train, args.eval, args.out)
+    notes = ""
+    if args.notes:
+        with open(args.notes) as f:
+            notes = f.read()
+    text = render(results, args.train, args.eval, args.out, notes)
     with open(args.out, "w") as f:
         f.write(text)
     print(text)

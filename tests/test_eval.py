@@ -513,3 +513,31 @@ def test_results_md_checks_the_bar_cell_by_cell():
     # more steps on average: not met
     bar = _results_md().check_bar(results(summary(72.0, 3.0, 70.0)))["efn_vol300"]
     assert bar["suites"]["long"]["beats"] and not bar["fewer_steps"] and not bar["met"]
+
+
+def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
+    md = _results_md()
+
+    def wave(stored, offered, admitted):
+        return dict(stored_rollouts=stored, offered=offered, admitted=admitted, warmup=False)
+
+    assert md.caps_never_bound([wave(64, 30, 30), wave(94, 28, 28), wave(122, 30, 12)])  # the last wave may hit it
+    assert not md.caps_never_bound([wave(64, 30, 20), wave(84, 28, 28)])  # a refusal before the last wave
+    assert not md.caps_never_bound([wave(64, 30, 30), wave(90, 28, 28)])  # 4 admitted rollouts replaced others
+    curve_small = [wave(64, 30, 30), wave(94, 28, 28)]
+    methods = dict(base={}, knn_rag={}, resact={},
+                   efn_vol300=dict(vol=300, label="+EFN (Vol=300)", curve=curve_small,
+                                   final_bank=dict(per_task={"a": 100, "b": 80})),
+                   efn_vol1000=dict(vol=1000, label="+EFN (Vol=1000)", curve=curve_small,
+                                    final_bank=dict(per_task={"a": 100, "b": 81})))
+    average = {k: dict(success=s) for k, s in
+               dict(base=60.0, knn_rag=62.0, resact=70.0, efn_vol300=80.0, efn_vol1000=79.0).items()}
+    results = dict(suites={"spatial": dict(methods=methods)}, average=average)
+    assert md.efn_keys_by_vol(results) == ["efn_vol300", "efn_vol1000"]
+    order = {(o["hi"], o["lo"]): o["held"] for o in md.check_order(results)}
+    assert order == {("efn_vol1000", "efn_vol300"): False, ("efn_vol300", "resact"): True,
+                     ("resact", "base"): True, ("base", "knn_rag"): False}
+    (line,) = md.vol_lines(results)
+    assert "identical episodes" in line and "64 → 94" in line and "Vol=1000 max 100" in line
+    methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
+    assert "took effect" in md.vol_lines(results)[0]
