@@ -5,7 +5,9 @@ time that produced the numbers.
     python bench/results_md.py --eval runs/efn-all/eval/results.json --train runs/efn-all --train runs/resact-all \\
         --out RESULTS.md [--notes NOTES.md]
 
-``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run). The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
+``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run).
+
+The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
 (``efn_jax.metrics.gap_outside_intervals``: larger than each half-width; the stricter "intervals do not overlap" is
 reported too), and on the average by at least 8 points of success with fewer steps.
 """
