@@ -16,7 +16,7 @@ set -u
 OUT=${OUT:-/tmp/out}
 train() {  # train NAME MINUTES BANK_DIR [train.py flags ...]
   local name=$1 minutes=$2 bank=$3; shift 3
-  bash bench/learning.sh "$minutes" "$name" all --preset fast --eval_episodes 0 --bank_dir "$bank" "$@" ${TRAIN_FLAGS:-}
+  EVAL_EPISODES=0 bash bench/learning.sh "$minutes" "$name" all --preset fast --bank_dir "$bank" "$@" ${TRAIN_FLAGS:-}
 }
 case "${1:-}" in
   efn) train efn-all "${2:?minutes}" /tmp/banks/all ;;
