@@ -75,10 +75,14 @@ def check_bar(results: dict) -> dict:
     return out
 
 
+def _methods(results: dict) -> dict:
+    """The method entries (label, vol, curve, ...) of the first suite; every suite has the same methods."""
+    return next(iter(results["suites"].values()))["methods"]
+
+
 def efn_keys_by_vol(results: dict) -> list[str]:
     """The EFN row keys of results.json, smallest --vol first."""
-    vols = {k: results["suites"][next(iter(results["suites"]))]["methods"].get(k, {}).get("vol") or 0
-            for k in results["average"] if k.startswith("efn")}
+    vols = {k: _methods(results).get(k, {}).get("vol") or 0 for k in results["average"] if k.startswith("efn")}
     return sorted(vols, key=vols.get)
 
 
@@ -113,7 +117,7 @@ def vol_lines(results: dict) -> list[str]:
     efn = efn_keys_by_vol(results)
     if len(efn) < 2:
         return []
-    labels = {k: results["suites"][next(iter(results["suites"]))]["methods"][k]["label"] for k in efn}
+    labels = {k: _methods(results)[k]["label"] for k in efn}
     unbound = all(caps_never_bound(s["methods"][k]["curve"]) for s in results["suites"].values() for k in efn
                   if k in s["methods"])
     if not unbound:
@@ -201,8 +205,7 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
                      f"{'fewer' if b['fewer_steps'] else 'not fewer'} steps: **{'met' if b['met'] else 'not met'}**")
     lines += ["", "## Reading the table", ""]
     symbols = {">": "above", ">=": "at or above"}
-    labels = {**cli.LABELS, **{k: results["suites"][next(iter(results["suites"]))]["methods"][k]["label"]
-                               for k in efn_keys_by_vol(results)}}
+    labels = {**cli.LABELS, **{k: _methods(results)[k]["label"] for k in efn_keys_by_vol(results)}}
     for o in check_order(results):
         lines.append(f"- The paper's order, {labels.get(o['hi'], o['hi'])} {symbols[o['op']]} "
                      f"{labels.get(o['lo'], o['lo'])} on average: {o['hi_success']:.1f} vs {o['lo_success']:.1f}, "
