@@ -441,10 +441,10 @@ def average(suites: dict, key: str) -> dict | None:
             if key in s["methods"] and "summary" in s["methods"][key]]
     if not vals:
         return None
-    steps = [v["steps"] for v in vals if v["steps"] == v["steps"]]
+    steps = [v["steps"] for v in vals if v["steps"] == v["steps"]]  # a suite without a success has no steps
     return dict(success=sum(v["success"] for v in vals) / len(vals),
                 steps=sum(steps) / len(steps) if steps else float("nan"), suites=len(vals),
-                complete=len(vals) == len(suites))
+                complete=len(vals) == len(suites), steps_complete=len(steps) == len(suites))
 
 
 def table(results: dict) -> dict:
@@ -470,8 +470,8 @@ def table(results: dict) -> dict:
             cells += ["—", "—"]
         else:
             mark = "" if avg["complete"] else "*"
-            cells += [f"{avg['success']:.1f}{mark}", _steps(avg["steps"]) + (mark if avg["steps"] == avg["steps"]
-                                                                              else "")]
+            step_mark = "" if avg.get("steps_complete", avg["complete"]) or avg["steps"] != avg["steps"] else "*"
+            cells += [f"{avg['success']:.1f}{mark}", _steps(avg["steps"]) + step_mark]
         rows.append(cells)
     return dict(columns=[s.capitalize() for s in suites] + ["Average"], rows=rows)
 
@@ -516,7 +516,7 @@ def results_markdown(results: dict, tab: dict) -> str:
            f"flag), retention {s['retention']}, Vol {s['vol']} rollouts per task; retrieval "
            f"{'argmax' if not s['retrieval_temperature'] else 'sampled at T=%g' % s['retrieval_temperature']}.",
            "", "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes. "
-           "Average: mean of the suite columns (* = not every suite).", "", format_markdown(tab), ""]
+           "Average: mean of the suite columns (* = not every suite; for Step, of the suites with a success).", "", format_markdown(tab), ""]
     for suite, r in results["suites"].items():
         skipped = [(v["label"], v["skipped"]) for v in r["methods"].values() if "skipped" in v]
         out += [f"## {suite}", "", f"Checkpoint `{r['checkpoint']}`; offline bank {r['offline_bank']['rollouts']} "

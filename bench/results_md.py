@@ -134,6 +134,17 @@ def vol_lines(results: dict) -> list[str]:
             "growth before scoring (`eval.py --warmup_waves N`)."]
 
 
+def recomputed(results: dict, cli) -> dict:
+    """``results`` with its averages and table cells computed again by this eval.py from the per-suite summaries
+    (NaN restored where results.json holds null), so a results.json written before a table fix gets its marks."""
+    suites = {name: dict(s, methods={k: dict(m, summary={f: _num(v) if f in ("steps", "success") else v
+                                                          for f, v in m["summary"].items()}) if "summary" in m else m
+                                     for k, m in s["methods"].items()})
+              for name, s in results["suites"].items()}
+    out = dict(results, suites=suites, average={k: cli.average(suites, k) for k in results["average"]})
+    return dict(out, table=cli.table(out))
+
+
 def paper_table() -> str:
     header = "| Method (paper, OpenVLA on LIBERO) | " + " | ".join(
         f"{s.capitalize()} Succ. ↑ | {s.capitalize()} Step ↓" for s in (*SUITES, "average")) + " |"
@@ -182,6 +193,7 @@ def _grad_steps(run_dir: str) -> str:
 
 def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "") -> str:
     cli = _load_eval_cli()
+    results = recomputed(results, cli)
     bar = check_bar(results)
     settings = results["settings"]
     met = bool(bar) and all(b["met"] for b in bar.values())
@@ -193,7 +205,8 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
              f"`{os.path.relpath(eval_path, os.path.dirname(os.path.abspath(out_path)))}`.", "",
              "## Our table (Table 1 layout)", "",
              "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes "
-             "(decisions of our MJX suites: not comparable with the paper's Step column).", "",
+             "(decisions of our MJX suites: not comparable with the paper's Step column). Average: mean of the suite "
+             "columns (* = not every suite; for Step, of the suites with a success).", "",
              cli.format_markdown(results["table"]), "", "## The bar, cell by cell", ""]
     for key, b in bar.items():
         cells = []

@@ -292,6 +292,17 @@ def test_per_task_summary_and_table_cells():
     rows = evalcli.table(results)["rows"]
     assert rows[1] == ["+ResAct", "skipped", "—", "—", "—", "—", "—"]
     assert rows[2][0] == "+EFN (Vol=300)" and rows[2][3:5] == ["—", "—"] and rows[2][5:] == ["75.0*", "20.0*"]
+    # every suite scored, one without a success: the success average is whole, the steps average is marked
+    none = evalcli.summarize_run(growth.MethodRun(success=np.zeros(4, bool), steps=np.array([50, 50, 50, 50]),
+                                                  finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]),
+                                                  curve=[]), [0, 1], {0: "a", 1: "b"})
+    suites["object"]["methods"]["knn_rag"] = dict(label="+kNN-RAG", **none)
+    suites["spatial"]["methods"]["knn_rag"] = dict(label="+kNN-RAG", **s)
+    suites["spatial"]["rows"].append("knn_rag")
+    avg = evalcli.average(suites, "knn_rag")
+    assert avg["complete"] and not avg["steps_complete"] and avg["success"] == 37.5 and avg["steps"] == 20.0
+    results["average"]["knn_rag"] = avg
+    assert evalcli.table(results)["rows"][3][5:] == ["37.5", "20.0*"]
 
 
 def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
