@@ -45,6 +45,7 @@ SUITES = ("spatial", "object", "goal", "long")
 METHOD_ORDER = ("base", "knn_rag", "resact", "efn")
 LABELS = {"base": "Base", "knn_rag": "+kNN-RAG", "resact": "+ResAct"}
 BASELINES = ("resact",)
+AVERAGE_LEGEND = "Average: mean of the suite columns (* = not every suite; for Step, of the suites with a success)."
 DEFAULT_SIMILARITY_THRESHOLD = 0.9  # efn_jax.growth.DEFAULT_SIMILARITY_THRESHOLD (kept here: no JAX import)
 
 
@@ -470,7 +471,7 @@ def table(results: dict) -> dict:
             cells += ["—", "—"]
         else:
             mark = "" if avg["complete"] else "*"
-            step_mark = "" if avg.get("steps_complete", avg["complete"]) or avg["steps"] != avg["steps"] else "*"
+            step_mark = "" if avg["steps_complete"] or avg["steps"] != avg["steps"] else "*"
             cells += [f"{avg['success']:.1f}{mark}", _steps(avg["steps"]) + step_mark]
         rows.append(cells)
     return dict(columns=[s.capitalize() for s in suites] + ["Average"], rows=rows)
@@ -516,7 +517,7 @@ def results_markdown(results: dict, tab: dict) -> str:
            f"flag), retention {s['retention']}, Vol {s['vol']} rollouts per task; retrieval "
            f"{'argmax' if not s['retrieval_temperature'] else 'sampled at T=%g' % s['retrieval_temperature']}.",
            "", "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes. "
-           "Average: mean of the suite columns (* = not every suite; for Step, of the suites with a success).", "", format_markdown(tab), ""]
+           + AVERAGE_LEGEND, "", format_markdown(tab), ""]
     for suite, r in results["suites"].items():
         skipped = [(v["label"], v["skipped"]) for v in r["methods"].values() if "skipped" in v]
         out += [f"## {suite}", "", f"Checkpoint `{r['checkpoint']}`; offline bank {r['offline_bank']['rollouts']} "

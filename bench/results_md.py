@@ -123,7 +123,7 @@ def vol_lines(results: dict) -> list[str]:
     if not unbound:
         return [f"- The caps of {', '.join(labels.values())} took effect during scoring on at least one suite."]
     finals = "; ".join(f"{name}: " + ", ".join(
-        f"{labels[k].split('(')[-1].rstrip(')')} max {max(s['methods'][k]['final_bank']['per_task'].values())}"
+        f"Vol={s['methods'][k]['vol']} max {max(s['methods'][k]['final_bank']['per_task'].values())}"
         for k in efn if k in s["methods"]) for name, s in results["suites"].items())
     waves = "; ".join(f"{name}: " + " → ".join(str(w["stored_rollouts"]) for w in s["methods"][efn[0]]["curve"])
                       for name, s in results["suites"].items())
@@ -137,9 +137,8 @@ def vol_lines(results: dict) -> list[str]:
 def recomputed(results: dict, cli) -> dict:
     """``results`` with its averages and table cells computed again by this eval.py from the per-suite summaries
     (NaN restored where results.json holds null), so a results.json written before a table fix gets its marks."""
-    suites = {name: dict(s, methods={k: dict(m, summary={f: _num(v) if f in ("steps", "success") else v
-                                                          for f, v in m["summary"].items()}) if "summary" in m else m
-                                     for k, m in s["methods"].items()})
+    suites = {name: dict(s, methods={k: dict(m, summary=dict(m["summary"], steps=_num(m["summary"]["steps"])))
+                                     if "summary" in m else m for k, m in s["methods"].items()})
               for name, s in results["suites"].items()}
     out = dict(results, suites=suites, average={k: cli.average(suites, k) for k in results["average"]})
     return dict(out, table=cli.table(out))
@@ -205,8 +204,7 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
              f"`{os.path.relpath(eval_path, os.path.dirname(os.path.abspath(out_path)))}`.", "",
              "## Our table (Table 1 layout)", "",
              "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes "
-             "(decisions of our MJX suites: not comparable with the paper's Step column). Average: mean of the suite "
-             "columns (* = not every suite; for Step, of the suites with a success).", "",
+             "(decisions of our MJX suites: not comparable with the paper's Step column). " + cli.AVERAGE_LEGEND, "",
              cli.format_markdown(results["table"]), "", "## The bar, cell by cell", ""]
     for key, b in bar.items():
         cells = []
