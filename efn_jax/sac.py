@@ -199,18 +199,23 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
     actor_opt, critic_opt, alpha_opt = optimizers(config)
     mean = lambda x: _group_mean(x, axis_name)
     rng, target_rng, actor_rng = jax.random.split(state.rng, 3)
-    target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng)
-    (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic_params, config, ctx, batch.residual, target, batch.mask)
-    c_grads = mean(c_grads)
-    c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state, state.critic_params)
-    critic_params = optax.apply_updates(state.critic_params, c_updates)
+    with jax.named_scope("critic_target"):
+        target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng)
+    with jax.named_scope("critic_update"):
+        (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+            state.critic_params, config, ctx, batch.residual, target, batch.mask)
+        c_grads = mean(c_grads)
+        with jax.named_scope("optimizer"):
+            c_updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state, state.critic_params)
+            critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-    (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-        state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
-    a_grads = mean(a_grads)
-    a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
-    actor_params = optax.apply_updates(state.actor_params, a_updates)
+    with jax.named_scope("actor_update"):
+        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+            state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
+        a_grads = mean(a_grads)
+        with jax.named_scope("optimizer"):
+            a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
+            actor_params = optax.apply_updates(state.actor_params, a_updates)
 
     if config.sac.deterministic:
         al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
@@ -220,9 +225,11 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
         al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, al_update)
 
+    with jax.named_scope("target_update"):
+        target_critic_params = polyak(state.target_critic_params, critic_params, config.sac.tau)
     new_state = state.replace(
         actor_params=actor_params, critic_params=critic_params,
-        target_critic_params=polyak(state.target_critic_params, critic_params, config.sac.tau),
+        target_critic_params=target_critic_params,
         actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state,
         log_alpha=log_alpha, rng=rng, grad_steps=state.grad_steps + 1)
     metrics = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=jnp.exp(log_alpha),

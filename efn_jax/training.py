@@ -115,14 +115,17 @@ class Trainer:
         """Base latent action, instruction and retrieval for the frames in ``env_state``."""
         e = self.num_envs
         base_rng, ret_rng = jax.random.split(rng)
-        base = jax.vmap(self.policy.latent_action)(env_state, jax.random.split(base_rng, e))
-        instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
-        if self.bank_axis is None:
-            retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
-                                 deterministic=deterministic)
-        else:
-            retrieved = retrieve_sharded(bank, mean_max_key(env_state.obs), instruction, ret_rng,
-                                         self.config.retrieval, deterministic=deterministic, axis_name=self.bank_axis)
+        with jax.named_scope("base_policy"):
+            base = jax.vmap(self.policy.latent_action)(env_state, jax.random.split(base_rng, e))
+            instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
+        with jax.named_scope("retrieval"):
+            if self.bank_axis is None:
+                retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
+                                     deterministic=deterministic)
+            else:
+                retrieved = retrieve_sharded(bank, mean_max_key(env_state.obs), instruction, ret_rng,
+                                             self.config.retrieval, deterministic=deterministic,
+                                             axis_name=self.bank_axis)
         return base, instruction, retrieved
 
     def _env_carry(self, bank, env_state, rng) -> EnvCarry:
@@ -184,17 +187,20 @@ class Trainer:
     def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
         cfg = self.config
         rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
-        ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
-                      ec.prev_action, take=self._take())
-        residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
-        if cfg.sac.deterministic:
-            scale = cfg.network.residual_scale
-            noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
-            residual = jnp.clip(residual + noise, -scale, scale)
-        executed = ctx.base_action + residual
-        next_state = self.env.step(ec.env_state, jax.vmap(self.policy.decode)(executed))
+        with jax.named_scope("actor"):
+            ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
+                          ec.prev_action, take=self._take())
+            residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
+            if cfg.sac.deterministic:
+                scale = cfg.network.residual_scale
+                noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
+                residual = jnp.clip(residual + noise, -scale, scale)
+            executed = ctx.base_action + residual
+        with jax.named_scope("env_step"):
+            next_state = self.env.step(ec.env_state, jax.vmap(self.policy.decode)(executed))
         next_base, next_instruction, next_retrieved = self._observe(bank, next_state, obs_rng, deterministic=False)
-        reward, discount, mask, success, norm, logs = self._rewards(bank, ts, ec, next_state, residual)
+        with jax.named_scope("reward"):
+            reward, discount, mask, success, norm, logs = self._rewards(bank, ts, ec, next_state, residual)
         transition = sac.Transition(
             tokens=ec.env_state.obs, next_tokens=next_state.obs, base_action=ec.base_action,
             next_base_action=next_base, residual=residual, prev_tokens=ec.prev_tokens, prev_action=ec.prev_action,
@@ -228,8 +234,9 @@ class Trainer:
 
         def one(carry, _):
             ts, rb = carry
-            rb, batch = buffer.sample(rb)
-            ctx, next_ctx = self._batch_contexts(bank, batch)
+            with jax.named_scope("replay_sample"):
+                rb, batch = buffer.sample(rb)
+                ctx, next_ctx = self._batch_contexts(bank, batch)
             ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch, axis_name=self.axis_name)
             return (ts, rb), metrics
 
@@ -240,13 +247,15 @@ class Trainer:
     def _train_step(self, bank, carry: Carry):
         ts, ec, transition, logs = self._actor_step(bank, carry.train, carry.env)
         buffer = self.replay_buffer
-        replay_state = buffer.insert(carry.replay, transition)
+        with jax.named_scope("replay_insert"):
+            replay_state = buffer.insert(carry.replay, transition)
         zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
         ready = buffer.size(replay_state) >= self.config.sac.batch_size
         if self.axis_name is not None:  # every group stores as much; one gate for all (the updates reduce over them)
             ready = jax.lax.pmin(ready.astype(jnp.int32), self.axis_name) > 0
-        ts, replay_state, sgd_metrics = jax.lax.cond(
-            ready, lambda: self._updates(bank, ts, replay_state), lambda: (ts, replay_state, zero_metrics))
+        with jax.named_scope("grad_steps"):
+            ts, replay_state, sgd_metrics = jax.lax.cond(
+                ready, lambda: self._updates(bank, ts, replay_state), lambda: (ts, replay_state, zero_metrics))
         logs.update(sgd_metrics, updating=ready.astype(jnp.float32))
         return Carry(ts, ec, replay_state), logs
 
