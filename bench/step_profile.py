@@ -43,6 +43,8 @@ def parse_args(argv=None):
     p.add_argument("--traced_epochs", type=int, default=2)
     p.add_argument("--bank_dir", default=None)
     p.add_argument("--trace_dir", default=None, help="where the profiler writes (default: a temporary dir)")
+    p.add_argument("--compare_stream", type=int, default=None, help="also run the same epochs with this "
+                   "train.learner_stream (e.g. 0) from the same start: its step time and the parameter difference")
     p.add_argument("--quick", action="store_true", help="smoke preset, 8 envs (CPU check)")
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None)
@@ -79,7 +81,7 @@ def part_of(op_name: str) -> str:
 
 
 def kernel_events(trace: dict):
-    """(name, hlo_op, ts, dur) of the kernels on the GPU streams of a Chrome-format trace."""
+    """(name, hlo_op, ts, dur, stream) of the kernels on the GPU streams of a Chrome-format trace."""
     procs, threads = {}, {}
     for ev in trace.get("traceEvents", []):
         if ev.get("ph") == "M" and ev.get("name") == "process_name":
@@ -94,14 +96,15 @@ def kernel_events(trace: dict):
         if not threads.get((ev["pid"], ev.get("tid")), "").startswith("Stream"):
             continue
         args = ev.get("args", {})
-        out.append((ev.get("name", ""), args.get("hlo_op", ""), float(ev["ts"]), float(ev.get("dur", 0.0))))
+        out.append((ev.get("name", ""), args.get("hlo_op", ""), float(ev["ts"]), float(ev.get("dur", 0.0)),
+                    threads.get((ev["pid"], ev.get("tid")), "")))
     return out, sorted(set(procs.values())), sorted(set(threads.values()))
 
 
 def busy_time(events) -> float:
     """Length of the union of the kernels' intervals (us)."""
     total, end = 0.0, -1e30
-    for _, _, ts, dur in sorted(events, key=lambda e: e[2]):
+    for _, _, ts, dur, _ in sorted(events, key=lambda e: e[2]):
         if ts >= end:
             total += dur
             end = ts + dur
@@ -115,7 +118,10 @@ def summarise(events, names: dict, actor_steps: int) -> dict:
     parts = collections.defaultdict(lambda: [0, 0.0])
     kernels = collections.defaultdict(lambda: [0, 0.0, ""])
     unmatched = 0
-    for name, hlo_op, _, dur in events:
+    streams = collections.defaultdict(lambda: [0, 0.0])
+    for name, hlo_op, _, dur, stream in events:
+        streams[stream][0] += 1
+        streams[stream][1] += dur
         op = names.get(hlo_op) or names.get(name)
         if op is None:
             unmatched += 1
@@ -131,6 +137,7 @@ def summarise(events, names: dict, actor_steps: int) -> dict:
     return dict(
         kernels_per_step=per(len(events)), kernel_ms_per_step=per(sum(e[3] for e in events)) / 1e3,
         busy_ms_per_step=per(busy_time(events)) / 1e3, unmatched_kernels=unmatched,
+        streams={k: dict(kernels=per(c), ms=per(t) / 1e3) for k, (c, t) in sorted(streams.items())},
         parts={p: dict(kernels=per(c), ms=per(t) / 1e3) for p, (c, t) in sorted(parts.items(), key=lambda kv: -kv[1][1])},
         top_kernels=[dict(name=n, part=v[2], calls_per_step=per(v[0]), ms_per_step=per(v[1]) / 1e3)
                      for n, v in sorted(kernels.items(), key=lambda kv: -kv[1][1])[:40]])
@@ -169,8 +176,27 @@ def measure(args) -> dict:
     hlo = epoch.as_text()
     names = op_names(hlo)
     if args.trace_dir:
+        os.makedirs(args.trace_dir, exist_ok=True)
         with gzip.open(os.path.join(args.trace_dir, "epoch_hlo.txt.gz"), "wt") as f:
             f.write(hlo)
+    trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="efn-trace-")
+    carry, metrics, step_ms, traced_step_ms = run_epochs(args, epoch, carry, bank, trace_dir)
+    events, procs, threads = kernel_events(load_trace(trace_dir))
+    out = dict(device=device_name(), num_envs=n, preset=args.preset, overrides=args.set, steps_per_epoch=steps,
+               batch_size=cfg.sac.batch_size, updates_per_step=cfg.sac.updates_per_step, compile_s=compile_s,
+               step_ms=step_ms, traced_step_ms=traced_step_ms, updating=float(metrics["updating"]),
+               trace_processes=procs, trace_threads=threads[:20], xla_flags=os.environ.get("XLA_FLAGS", ""))
+    out.update(summarise(events, names, args.traced_epochs * steps))
+    if args.compare_stream is not None:
+        out["compare"] = compare_stream(args, cfg, env, policy, bank, carry, metrics)
+    return out
+
+
+def run_epochs(args, epoch, carry, bank, trace_dir=None):
+    """Warm-up, timed and (with ``trace_dir``) traced epochs: (carry, metrics, ms per actor step untraced, traced)."""
+    import jax
+
+    steps = args.steps_per_epoch
     for _ in range(args.warmup_epochs):
         carry, metrics = epoch(carry, bank)
     jax.block_until_ready(metrics)
@@ -179,20 +205,44 @@ def measure(args) -> dict:
         carry, metrics = epoch(carry, bank)
         jax.device_get(metrics)
     step_ms = 1e3 * (time.perf_counter() - t0) / (args.timed_epochs * steps)
-    trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="efn-trace-")
     t0 = time.perf_counter()
-    with jax.profiler.trace(trace_dir):
+    if trace_dir is None:
         for _ in range(args.traced_epochs):
             carry, metrics = epoch(carry, bank)
-            jax.device_get(metrics)
-    traced_step_ms = 1e3 * (time.perf_counter() - t0) / (args.traced_epochs * steps)
-    events, procs, threads = kernel_events(load_trace(trace_dir))
-    out = dict(device=device_name(), num_envs=n, preset=args.preset, overrides=args.set, steps_per_epoch=steps,
-               batch_size=cfg.sac.batch_size, updates_per_step=cfg.sac.updates_per_step, compile_s=compile_s,
-               step_ms=step_ms, traced_step_ms=traced_step_ms, updating=float(metrics["updating"]),
-               trace_processes=procs, trace_threads=threads[:20], xla_flags=os.environ.get("XLA_FLAGS", ""))
-    out.update(summarise(events, names, args.traced_epochs * steps))
-    return out
+        jax.device_get(metrics)
+    else:
+        with jax.profiler.trace(trace_dir):
+            for _ in range(args.traced_epochs):
+                carry, metrics = epoch(carry, bank)
+                jax.device_get(metrics)
+    return carry, metrics, step_ms, 1e3 * (time.perf_counter() - t0) / (args.traced_epochs * steps)
+
+
+def compare_stream(args, cfg, env, policy, bank, carry, metrics) -> dict:
+    """The same epochs from the same initial state with ``train.learner_stream = args.compare_stream``: its wall
+    time per actor step, and how far its final parameters and metrics are from the profiled program's (the two
+    differ only in where the gradient steps run, so they must agree to float rounding)."""
+    import jax
+    import numpy as np
+
+    from efn_jax.training import Trainer
+
+    other_cfg = cfg.replace(train=dict(learner_stream=args.compare_stream))
+    trainer = Trainer(other_cfg, env, policy, args.num_envs)
+    other = jax.jit(trainer.init)(jax.random.key(cfg.train.seed), bank)
+    epoch = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0).lower(other, bank, args.steps_per_epoch).compile()
+    other, other_metrics, step_ms, _ = run_epochs(args, epoch, other, bank)
+
+    params = {}
+    for name in ("actor_params", "critic_params", "target_critic_params"):
+        mine, theirs = (jax.tree.leaves(getattr(c.train, name)) for c in (carry, other))
+        diff = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b)))) for a, b in zip(mine, theirs))
+        scale = max(float(np.max(np.abs(np.asarray(b)))) for b in theirs)
+        params[name] = diff / scale  # the largest difference, relative to the largest parameter of that tree
+    return dict(learner_stream=args.compare_stream, step_ms=step_ms, max_rel_diff=params,
+                grad_steps=(int(carry.train.grad_steps), int(other.train.grad_steps)),
+                metrics={k: (float(metrics[k]), float(other_metrics[k])) for k in
+                         ("critic_loss", "actor_loss", "mean_q", "success_rate", "reward_raw")})
 
 
 def markdown(r: dict) -> str:
@@ -201,8 +251,17 @@ def markdown(r: dict) -> str:
              f"- wall per actor step {r['step_ms']:.2f} ms untraced ({r['traced_step_ms']:.2f} traced); kernels "
              f"{r['kernels_per_step']:.0f} per step, {r['kernel_ms_per_step']:.2f} ms summed, "
              f"{r['busy_ms_per_step']:.2f} ms GPU busy ({100 * r['busy_ms_per_step'] / r['traced_step_ms']:.0f}% of "
-             f"the traced wall); kernels not matched to an op name: {r['unmatched_kernels']}", "",
-             "| part | kernels / step | ms / step | % of kernel time | us / kernel |", "|---|---|---|---|---|"]
+             f"the traced wall); kernels not matched to an op name: {r['unmatched_kernels']}",
+             "- kernels per stream: " + "; ".join(f"{k}: {v['kernels']:.0f} kernels, {v['ms']:.2f} ms"
+                                                  for k, v in r["streams"].items()), ""]
+    if "compare" in r:
+        c = r["compare"]
+        lines += [f"- the same epochs with `train.learner_stream={c['learner_stream']}` from the same start: "
+                  f"{c['step_ms']:.2f} ms per actor step (this program: {r['step_ms']:.2f} ms); largest relative "
+                  "parameter difference after them: " + ", ".join(f"{k} {v:.1e}" for k, v in c["max_rel_diff"].items())
+                  + "; metrics (this, that): " + ", ".join(f"{k} {a:.4g}/{b:.4g}" for k, (a, b) in c["metrics"].items()),
+                  ""]
+    lines += ["| part | kernels / step | ms / step | % of kernel time | us / kernel |", "|---|---|---|---|---|"]
     total = max(r["kernel_ms_per_step"], 1e-12)
     for part, v in r["parts"].items():
         lines.append(f"| {part} | {v['kernels']:.1f} | {v['ms']:.3f} | {100 * v['ms'] / total:.1f} | "

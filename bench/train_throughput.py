@@ -245,6 +245,7 @@ def measure_efn(args, n: int, split: bool, raw: dict | None = None) -> dict:
                compile_s=compile_s, init_s=init_s, actor_step_ms=1e3 * total / (epochs * steps),
                batch_size=cfg.sac.batch_size, updates_per_step=cfg.sac.updates_per_step,
                replay_capacity=cfg.sac.replay_capacity, replay_size_end=int(buffer.size(carry.replay)),
+               learner_stream=cfg.train.learner_stream,
                updating_fraction=last["updating"], grad_steps=last["grad_steps"], env_steps=last["env_steps"],
                success_rate=last["success_rate"], retrieval_valid=last["retrieval_valid"],
                physics_per_decision=env.unwrapped.action_tokens * env.unwrapped.substeps)
@@ -549,6 +550,9 @@ def tables(result: dict) -> str:
         notes.append(f"- Both learners: batch {e['batch_size']}, {e['updates_per_step']} gradient steps per actor "
                      f"step, replay capacity {e['replay_capacity']:,}"
                      + (" (reduced via --replay_capacity)" if result["args"].get("replay_capacity") else "") + ".")
+        if "learner_stream" in e:
+            notes.append("- EFN's gradient steps run " + (f"on GPU stream {e['learner_stream']}, beside the actor step "
+                         "(`train.learner_stream`)" if e["learner_stream"] else "on the actor step's stream") + ".")
     if b and "error" not in b:
         notes.append(f"- Offline bank: {b['rollouts']} base rollouts ({b['rollouts_per_task']} per task), "
                      f"{b['rows_filled']:,} of {b['rows_capacity']:,} rows filled (retrieval scores every row).")

@@ -123,12 +123,17 @@ class TrainConfig:
     groups: int = 1
     bank_placement: str = "auto"  # "auto" | "replicated" | "sharded" (rows split over the devices)
     bank_replicate_fraction: float = 0.25  # auto: replicate while the bank takes <= this of one device's memory
+    # The GPU stream the gradient steps of an actor step run on, beside the actor step itself (they are independent:
+    # both read the same parameters; see Trainer._train_step). 0: one stream. Ignored off GPU and with groups > 1.
+    learner_stream: int = 1
 
     def __post_init__(self):
         if self.groups < 1 or self.num_envs % self.groups:
             raise ValueError(f"groups ({self.groups}) must be >= 1 and divide num_envs ({self.num_envs})")
         if self.bank_placement not in ("auto", "replicated", "sharded"):
             raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
+        if self.learner_stream < 0:
+            raise ValueError(f"learner_stream must be >= 0 (0: one stream), got {self.learner_stream}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,6 +23,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.training import replay_buffers
+from jax.experimental.compute_on import compute_on
 from flax import struct
 
 from efn_jax import sac
@@ -230,33 +231,56 @@ class Trainer:
         return ctx, next_ctx
 
     def _updates(self, bank, ts: sac.TrainingState, replay_state):
+        """``updates_per_step`` gradient steps, each on a fresh batch; returns (state, the replay's next sampling
+        key, mean metrics). Only the key leaves: passing the whole buffer through would make XLA copy it."""
         buffer = self.replay_buffer
 
         def one(carry, _):
-            ts, rb = carry
+            ts, key = carry
             with jax.named_scope("replay_sample"):
-                rb, batch = buffer.sample(rb)
+                sampled, batch = buffer.sample(replay_state.replace(key=key))
                 ctx, next_ctx = self._batch_contexts(bank, batch)
             ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch, axis_name=self.axis_name)
-            return (ts, rb), metrics
+            return (ts, sampled.key), metrics
 
-        (ts, replay_state), metrics = jax.lax.scan(one, (ts, replay_state), None,
-                                                   length=self.config.sac.updates_per_step)
-        return ts, replay_state, jax.tree.map(jnp.mean, metrics)
+        (ts, key), metrics = jax.lax.scan(one, (ts, replay_state.key), None, length=self.config.sac.updates_per_step)
+        return ts, key, jax.tree.map(jnp.mean, metrics)
 
-    def _train_step(self, bank, carry: Carry):
-        ts, ec, transition, logs = self._actor_step(bank, carry.train, carry.env)
-        buffer = self.replay_buffer
-        with jax.named_scope("replay_insert"):
-            replay_state = buffer.insert(carry.replay, transition)
-        zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
-        ready = buffer.size(replay_state) >= self.config.sac.batch_size
+    def _learn(self, bank, ts: sac.TrainingState, replay_state):
+        """The gradient steps of one actor step, once the replay holds a batch: (state, sampling key, metrics)."""
+        ready = self.replay_buffer.size(replay_state) >= self.config.sac.batch_size
         if self.axis_name is not None:  # every group stores as much; one gate for all (the updates reduce over them)
             ready = jax.lax.pmin(ready.astype(jnp.int32), self.axis_name) > 0
+        zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
+        ts, key, metrics = jax.lax.cond(ready, lambda: self._updates(bank, ts, replay_state),
+                                        lambda: (ts, replay_state.key, zero_metrics))
+        return ts, key, dict(metrics, updating=ready.astype(jnp.float32))
+
+    def _learner(self):
+        """``_learn``, on its own GPU stream (``train.learner_stream``) when it runs beside the actor step."""
+        stream = self.config.train.learner_stream
+        if not stream or self.axis_name is not None or self.bank_axis is not None:
+            return self._learn
+        learn = jax.jit(self._learn)
+
+        def on_stream(*args):
+            with compute_on(f"gpu_stream:{stream}"):
+                return learn(*args)
+
+        return on_stream
+
+    def _train_step(self, bank, carry: Carry):
+        """One actor step and its gradient steps. The gradient steps learn from the replay as it stands before this
+        actor step's transitions arrive, so that both depend only on the current parameters and the GPU can run
+        them side by side; the new transitions are sampled from the next actor step on."""
+        learn_rng, act_rng = jax.random.split(carry.train.rng)
         with jax.named_scope("grad_steps"):
-            ts, replay_state, sgd_metrics = jax.lax.cond(
-                ready, lambda: self._updates(bank, ts, replay_state), lambda: (ts, replay_state, zero_metrics))
-        logs.update(sgd_metrics, updating=ready.astype(jnp.float32))
+            learned, replay_key, sgd_metrics = self._learner()(bank, carry.train.replace(rng=learn_rng), carry.replay)
+        acted, ec, transition, logs = self._actor_step(bank, carry.train.replace(rng=act_rng), carry.env)
+        with jax.named_scope("replay_insert"):
+            replay_state = self.replay_buffer.insert(carry.replay.replace(key=replay_key), transition)
+        ts = learned.replace(rng=acted.rng, reward_norm=acted.reward_norm, env_steps=acted.env_steps)
+        logs.update(sgd_metrics)
         return Carry(ts, ec, replay_state), logs
 
     def epoch(self, carry: Carry, bank: ExperienceBank, num_steps: int):

@@ -269,7 +269,7 @@ def test_four_devices_train_like_one_device(train_worker):
     one, four = part(arrays, "one/"), part(arrays, "four/")
     assert_trees_close(one, four)
     m = part(one, "metrics")
-    assert m["['env_steps']"] == 8 * 5 and m["['grad_steps']"] == 2  # 4 groups x 2 envs; updates from step 4 on
+    assert m["['env_steps']"] == 8 * 5 and m["['grad_steps']"] == 1  # 4 groups x 2 envs; 32 stored before step 5
     # The groups' dense reward is normalised as the one-group one is (the raw reward sits near -0.1, the
     # normalised one near 0 with its statistics fitted to these very steps).
     raw, trained = float(m["['reward_raw']"]), float(m["['reward_train']"])
@@ -284,7 +284,7 @@ def test_four_device_checkpoint_resumes_on_one_device(train_worker):
     assert "'data': 1" in info["restored_sharding"]
     assert_trees_close(part(arrays, "four/carry"), part(arrays, "restored/carry"), exact=True)
     assert_trees_close(part(arrays, "next_four/"), part(arrays, "resumed_one/"))
-    assert part(arrays, "next_four/metrics")["['grad_steps']"] == 2 + 5
+    assert part(arrays, "next_four/metrics")["['grad_steps']"] == 1 + 5
 
 
 def test_sharded_retrieval_equals_whole_bank(worker):

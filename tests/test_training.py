@@ -63,8 +63,8 @@ def test_offline_bank_holds_the_base_rollouts(setup):
 def test_epoch_runs_and_changes_parameters(setup):
     before, after, m = setup["before"], setup["after"], setup["metrics"]
     assert int(after.train.env_steps) == CFG.train.steps_per_epoch * E
-    # updates start once one batch (32) is stored: 8 envs store 40 transitions by the 5th step
-    assert int(after.train.grad_steps) == 2 * CFG.sac.updates_per_step
+    # updates start once one batch (32) is stored before the actor step: 8 envs have stored 32 by the 5th step
+    assert int(after.train.grad_steps) == 1 * CFG.sac.updates_per_step
     leaves = lambda t: jax.tree.leaves(t)
     assert any(not np.array_equal(a, b) for a, b in zip(leaves(before.train.actor_params),
                                                         leaves(after.train.actor_params)))
