@@ -4,7 +4,10 @@ One jitted ``epoch`` is a ``lax.scan`` over actor steps. Each actor step: the fr
 action a0_t for every env -> the retrieval for the current frame (computed at the end of the previous step)
 -> residual Delta a_t ~ pi(. | c_t) -> env step with decode(a0_t + Delta a_t) -> a0_{t+1} and the retrieval for
 the new frame -> the three Sinkhorn similarities against the retrieved row and its successor -> the shaped
-reward (Eq. 13) -> replay insert -> ``updates_per_step`` SAC gradient steps.
+reward (Eq. 13) -> replay insert. Beside it, ``updates_per_step`` SAC gradient steps on batches from the replay
+as it stood before this actor step. Both read the same parameters, so on a GPU the gradient steps run on a second
+stream (``train.learner_stream``) while the env steps. Algorithm B.1 runs them after the insert; here the new
+transitions become samplable one actor step later.
 
 The library does not import ``envs``: ``env`` is any brax-style batched env with auto-reset whose ``obs`` are
 the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
