@@ -69,10 +69,10 @@ def op_names(hlo_text: str) -> dict[str, str]:
 def part_of(op_name: str) -> str:
     """The step part a kernel belongs to, from the named scopes in its op name."""
     words = set(re.findall(r"\w+", op_name))
+    for part in GRAD_PARTS:  # the gradient steps on their own stream are traced apart: no grad_steps scope above
+        if part in words:
+            return f"grad_steps/{part}" + ("/optimizer" if "optimizer" in words else "")
     if "grad_steps" in words:
-        for part in GRAD_PARTS:
-            if part in words:
-                return f"grad_steps/{part}" + ("/optimizer" if "optimizer" in words else "")
         return "grad_steps/other"
     for part in STEP_PARTS:
         if part in words:

@@ -26,7 +26,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.training import replay_buffers
-from jax.experimental.compute_on import compute_on
+from jax.experimental import compute_on as compute_on_lib
 from flax import struct
 
 from efn_jax import sac
@@ -42,6 +42,13 @@ from efn_jax.sharding import take_rows
 from efn_jax.similarity import sinkhorn_similarity
 
 EXPLORATION_NOISE = 0.1  # w/o-SAC ablation: Gaussian noise (x residual_scale) on the deterministic residual
+
+
+def on_gpu_stream(fn, stream: int):
+    """``fn`` as one computation on GPU stream ``stream`` (XLA's stream annotation; other backends ignore it).
+    jax 0.10 names this form of ``compute_on`` ``compute_on2``; jax 0.11 calls it ``compute_on``."""
+    wrap = getattr(compute_on_lib, "compute_on2", compute_on_lib.compute_on)
+    return wrap(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=jax.memory.Space.Device)
 
 
 @struct.dataclass
@@ -86,6 +93,7 @@ class Trainer:
     num_envs: int
     axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.parallel)
     bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
+    platform: str | None = None  # what the epoch is compiled for (None: jax.default_backend()); see _learner
 
     @property
     def replay_buffer(self):
@@ -235,7 +243,7 @@ class Trainer:
 
     def _updates(self, bank, ts: sac.TrainingState, replay_state):
         """``updates_per_step`` gradient steps, each on a fresh batch; returns (state, the replay's next sampling
-        key, mean metrics). Only the key leaves: passing the whole buffer through would make XLA copy it."""
+        key, mean metrics). Only the key leaves: the buffer stays a read-only input of the learner's computation."""
         buffer = self.replay_buffer
 
         def one(carry, _):
@@ -260,17 +268,13 @@ class Trainer:
         return ts, key, dict(metrics, updating=ready.astype(jnp.float32))
 
     def _learner(self):
-        """``_learn``, on its own GPU stream (``train.learner_stream``) when it runs beside the actor step."""
+        """``_learn``, on its own GPU stream (``train.learner_stream``) when it runs beside the actor step. Only on
+        GPU: elsewhere the separate call would only keep XLA from optimising across it."""
         stream = self.config.train.learner_stream
-        if not stream or self.axis_name is not None or self.bank_axis is not None:
+        on_gpu = (self.platform or jax.default_backend()) == "gpu"
+        if not stream or not on_gpu or self.axis_name is not None or self.bank_axis is not None:
             return self._learn
-        learn = jax.jit(self._learn)
-
-        def on_stream(*args):
-            with compute_on(f"gpu_stream:{stream}"):
-                return learn(*args)
-
-        return on_stream
+        return on_gpu_stream(self._learn, stream)
 
     def _train_step(self, bank, carry: Carry):
         """One actor step and its gradient steps. The gradient steps learn from the replay as it stands before this
@@ -287,7 +291,7 @@ class Trainer:
         return Carry(ts, ec, replay_state), logs
 
     def epoch(self, carry: Carry, bank: ExperienceBank, num_steps: int):
-        """``num_steps`` actor steps (each followed by its gradient steps) in one scan; returns epoch means/sums.
+        """``num_steps`` actor steps (each with its gradient steps) in one scan; returns epoch means/sums.
         Jit with ``static_argnums=2``."""
         carry, logs = jax.lax.scan(lambda c, _: self._train_step(bank, c), carry, None, length=num_steps)
         summed = {k: self._sum(jnp.sum(logs[k])) for k in ("episodes", "successes", "episode_steps")}

@@ -75,6 +75,59 @@ def test_epoch_runs_and_changes_parameters(setup):
     assert 0.0 <= float(m["s_next"]) <= 1.0 and 0.0 <= float(m["retrieval_valid"]) <= 1.0
 
 
+def _equations(jaxpr):
+    """Every equation of a jaxpr and of the jaxprs nested in its equations' parameters."""
+    for eqn in jaxpr.eqns:
+        yield eqn
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (list, tuple)) else [value]:
+                if isinstance(sub, jax.extend.core.ClosedJaxpr):
+                    yield from _equations(sub.jaxpr)
+                elif isinstance(sub, jax.extend.core.Jaxpr):
+                    yield from _equations(sub)
+
+
+def test_gradient_steps_alone_run_on_the_learner_stream(setup):
+    """On GPU, train.learner_stream = 1 puts the gradient steps, and nothing of the actor step, in one computation
+    for stream 1; 0 puts nothing on another stream, and neither does any setting off GPU. Read from the epoch's
+    jaxpr (the named scopes of training.py), staged for a GPU here on the CPU."""
+    bank = setup["bank"]
+    env, policy = setup["trainer"].env, setup["trainer"].policy
+    scopes = lambda eqns: {part for e in eqns for part in str(e.source_info.name_stack).split("/")}
+    for stream, platform in ((1, "gpu"), (0, "gpu"), (1, "cpu")):
+        trainer = Trainer(CFG.replace(train=dict(learner_stream=stream)), env, policy, E, platform=platform)
+        carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
+        jaxpr = jax.make_jaxpr(trainer.epoch, static_argnums=2)(carry, bank, 1).jaxpr
+        placed = [e for e in _equations(jaxpr) if e.primitive.name == "compute_on"]
+        if (stream, platform) != (1, "gpu"):
+            assert not placed
+            continue
+        assert len(placed) == 1 and placed[0].params["compute_type"] == "gpu_stream:1"
+        inside = scopes(_equations(placed[0].params["jaxpr"].jaxpr))
+        assert {"replay_sample", "critic_target", "critic_update", "actor_update", "target_update"} <= inside
+        assert not inside & {"env_step", "base_policy", "retrieval", "actor", "reward", "replay_insert"}
+        assert {"env_step", "retrieval", "reward"} <= scopes(_equations(jaxpr))
+
+
+@pytest.mark.slow  # two more compiles of the smoke epoch
+def test_learner_stream_does_not_change_what_is_learned(setup):
+    """The GPU program with the gradient steps in their own computation for stream 1 (run here on the CPU, which
+    ignores the stream) learns what the one-stream program learns from the same start, to float rounding."""
+    trainer, bank = setup["trainer"], setup["bank"]
+    gpu_program = Trainer(CFG, trainer.env, trainer.policy, E, platform="gpu")  # the stream-1 program; runs on CPU
+    carry = jax.jit(gpu_program.init)(jax.random.key(1), bank)
+    streamed, _ = jax.jit(gpu_program.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
+    one_stream = Trainer(CFG.replace(train=dict(learner_stream=0)), trainer.env, trainer.policy, E)
+    carry = jax.jit(one_stream.init)(jax.random.key(1), bank)
+    after, _ = jax.jit(one_stream.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
+    assert int(after.train.grad_steps) == int(streamed.train.grad_steps) > 0
+    for name in ("actor_params", "critic_params", "target_critic_params"):
+        got, want = (jax.tree.leaves(getattr(c.train, name)) for c in (after, streamed))
+        scale = max(float(np.max(np.abs(w))) for w in want)
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=0, atol=1e-5 * scale, err_msg=name)
+
+
 def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
     trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
     size = int(trainer.replay_buffer.size(after.replay))
