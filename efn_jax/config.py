@@ -125,7 +125,8 @@ class TrainConfig:
     bank_replicate_fraction: float = 0.25  # auto: replicate while the bank takes <= this of one device's memory
     # The GPU stream the gradient steps of an actor step run on, beside the actor step itself (they are independent:
     # both read the same parameters; see Trainer._train_step). 0: one stream. Ignored off GPU and with groups > 1.
-    learner_stream: int = 1
+    # Opt-in (1) until its speed and results are measured on a GPU (bench/step_profile.py --compare_stream 0).
+    learner_stream: int = 0
 
     def __post_init__(self):
         if self.groups < 1 or self.num_envs % self.groups:

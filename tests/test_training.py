@@ -114,7 +114,8 @@ def test_learner_stream_does_not_change_what_is_learned(setup):
     """The GPU program with the gradient steps in their own computation for stream 1 (run here on the CPU, which
     ignores the stream) learns what the one-stream program learns from the same start, to float rounding."""
     trainer, bank = setup["trainer"], setup["bank"]
-    gpu_program = Trainer(CFG, trainer.env, trainer.policy, E, platform="gpu")  # the stream-1 program; runs on CPU
+    gpu_program = Trainer(CFG.replace(train=dict(learner_stream=1)), trainer.env, trainer.policy, E,
+                          platform="gpu")  # the stream-1 program; runs on CPU
     carry = jax.jit(gpu_program.init)(jax.random.key(1), bank)
     streamed, _ = jax.jit(gpu_program.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
     one_stream = Trainer(CFG.replace(train=dict(learner_stream=0)), trainer.env, trainer.policy, E)
