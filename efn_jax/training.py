@@ -5,8 +5,8 @@ action a0_t for every env -> the retrieval for the current frame (computed at th
 -> residual Delta a_t ~ pi(. | c_t) -> env step with decode(a0_t + Delta a_t) -> a0_{t+1} and the retrieval for
 the new frame -> the three Sinkhorn similarities against the retrieved row and its successor -> the shaped
 reward (Eq. 13) -> replay insert. Beside it, ``updates_per_step`` SAC gradient steps on batches from the replay
-as it stood before this actor step. Both read the same parameters, so on a GPU the gradient steps run on a second
-stream (``train.learner_stream``) while the env steps. Algorithm B.1 runs them after the insert; here the new
+as it stood before this actor step. Both read the same parameters, so on a GPU the gradient steps can run on a
+second stream while the env steps (opt-in: ``train.learner_stream``). Algorithm B.1 runs them after the insert; here the new
 transitions become samplable one actor step later.
 
 The library does not import ``envs``: ``env`` is any brax-style batched env with auto-reset whose ``obs`` are
@@ -26,8 +26,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from brax.training import replay_buffers
-from jax.experimental import compute_on as compute_on_lib
 from flax import struct
+from jax.experimental import compute_on as compute_on_lib
 
 from efn_jax import sac
 from efn_jax.act import act
