@@ -109,18 +109,16 @@ def test_gradient_steps_alone_run_on_the_learner_stream(setup):
         assert {"env_step", "retrieval", "reward"} <= scopes(_equations(jaxpr))
 
 
-@pytest.mark.slow  # two more compiles of the smoke epoch
+@pytest.mark.slow  # one more compile of the smoke epoch
 def test_learner_stream_does_not_change_what_is_learned(setup):
     """The GPU program with the gradient steps in their own computation for stream 1 (run here on the CPU, which
-    ignores the stream) learns what the one-stream program learns from the same start, to float rounding."""
-    trainer, bank = setup["trainer"], setup["bank"]
+    ignores the stream) learns what the one-stream program learns from the same start, to float rounding. The
+    one-stream epoch is the fixture's: the same key and steps, and off GPU no stream is ever placed."""
+    trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
     gpu_program = Trainer(CFG.replace(train=dict(learner_stream=1)), trainer.env, trainer.policy, E,
                           platform="gpu")  # the stream-1 program; runs on CPU
     carry = jax.jit(gpu_program.init)(jax.random.key(1), bank)
     streamed, _ = jax.jit(gpu_program.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
-    one_stream = Trainer(CFG.replace(train=dict(learner_stream=0)), trainer.env, trainer.policy, E)
-    carry = jax.jit(one_stream.init)(jax.random.key(1), bank)
-    after, _ = jax.jit(one_stream.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
     assert int(after.train.grad_steps) == int(streamed.train.grad_steps) > 0
     for name in ("actor_params", "critic_params", "target_critic_params"):
         got, want = (jax.tree.leaves(getattr(c.train, name)) for c in (after, streamed))
