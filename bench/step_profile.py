@@ -1,7 +1,7 @@
 """Where one EFN training actor step spends its GPU time: a profiler trace of whole jitted training epochs
 (``Trainer.epoch``, the default preset, as bench/train_throughput.py times it), its kernels summed per part of
 the step. The parts are the ``jax.named_scope`` names of ``efn_jax.training`` and ``efn_jax.sac`` (base_policy,
-retrieval, actor, env_step, reward, replay_insert; grad_steps split into replay_sample, critic_target,
+retrieval, actor, env_step, reward, replay_insert; grad_steps split into replay_sample, policy_forward, critic_target,
 critic_update, actor_update, target_update, with their optimizer updates apart), read from each kernel's XLA
 op name in the compiled program.
 
@@ -28,7 +28,7 @@ sys.path.insert(0, REPO)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 STEP_PARTS = ("base_policy", "retrieval", "actor", "env_step", "reward", "replay_insert")
-GRAD_PARTS = ("replay_sample", "critic_target", "critic_update", "actor_update", "target_update")
+GRAD_PARTS = ("replay_sample", "policy_forward", "critic_target", "critic_update", "actor_update", "target_update")
 
 
 def parse_args(argv=None):

@@ -134,8 +134,14 @@ def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None,
 
 def sample_action(config: EFNConfig, actor_params, ctx: Context, rng, train: bool = False):
     """(Delta a, log pi). The w/o-SAC ablation uses the squashed mean with log pi = 0."""
-    drop_rng, noise_rng = jax.random.split(rng)
-    mean, log_std = policy_distribution(config, actor_params, ctx, drop_rng, train)
+    drop_rng, _ = jax.random.split(rng)
+    return squash(config, policy_distribution(config, actor_params, ctx, drop_rng, train), rng)
+
+
+def squash(config: EFNConfig, distribution, rng):
+    """``sample_action`` from the actor's output ``(mean, log_std)``; ``rng`` is the key ``sample_action`` takes."""
+    mean, log_std = distribution
+    _, noise_rng = jax.random.split(rng)
     scale = config.network.residual_scale
     if config.sac.deterministic:
         return deterministic_residual(mean, scale), jnp.zeros(mean.shape[:-2], jnp.float32)
@@ -149,9 +155,14 @@ def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
 
 
 # ----------------------------------------------------------------------------- losses (Sec. 3.3)
-def critic_target(config: EFNConfig, state: TrainingState, next_ctx: Context, reward, discount, rng):
-    """y_t = r_t + gamma * discount * (min_i Q_target_i(c_{t+1}, a0_{t+1} + Delta a') - alpha log pi(Delta a'))."""
-    next_residual, next_log_prob = sample_action(config, state.actor_params, next_ctx, rng)
+def critic_target(config: EFNConfig, state: TrainingState, next_ctx: Context, reward, discount, rng,
+                  next_distribution=None):
+    """y_t = r_t + gamma * discount * (min_i Q_target_i(c_{t+1}, a0_{t+1} + Delta a') - alpha log pi(Delta a')).
+
+    ``next_distribution``: the actor's ``(mean, log_std)`` at ``next_ctx`` when the caller already has it."""
+    if next_distribution is None:
+        next_distribution = policy_distribution(config, state.actor_params, next_ctx)
+    next_residual, next_log_prob = squash(config, next_distribution, rng)
     next_q = jnp.min(q_values(config, state.target_critic_params, next_ctx, next_residual), axis=0)
     alpha = 0.0 if config.sac.deterministic else jnp.exp(state.log_alpha)
     soft_value = next_q - alpha * next_log_prob
@@ -168,7 +179,14 @@ def critic_loss(critic_params, config: EFNConfig, ctx: Context, residual, target
 
 def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng):
     """L_actor = E[alpha log pi(Delta a | c) - min_i Q_i(c, a0 + Delta a)], Delta a reparameterised."""
-    residual, log_prob = sample_action(config, actor_params, ctx, rng, train=True)
+    drop_rng, _ = jax.random.split(rng)
+    distribution = policy_distribution(config, actor_params, ctx, drop_rng, train=True)
+    return actor_loss_of_distribution(distribution, config, critic_params, log_alpha, ctx, rng)
+
+
+def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng):
+    """``actor_loss`` as a function of the actor's output ``(mean, log_std)`` at ``ctx``."""
+    residual, log_prob = squash(config, distribution, rng)
     min_q = jnp.min(q_values(config, critic_params, ctx, residual), axis=0)
     alpha = 0.0 if config.sac.deterministic else jnp.exp(log_alpha)
     return jnp.mean(alpha * log_prob - min_q), log_prob
@@ -185,6 +203,26 @@ def polyak(target, online, tau: float):
 
 
 # ----------------------------------------------------------------------------- one gradient step
+def shared_policy_forward(config: EFNConfig, actor_params, ctx: Context, next_ctx: Context):
+    """One actor forward over ``ctx`` and ``next_ctx`` stacked on the batch axis, for a gradient step whose actor
+    loss (at ``ctx``) and critic target (at ``next_ctx``) both read the actor before its update: half the actor's
+    kernels of two forwards. Only without dropout, where the loss's train-mode forward equals the target's.
+
+    Returns ``(distribution at ctx, distribution at next_ctx (no gradient), pullback)``: ``pullback(g)`` maps the
+    loss's cotangent ``g`` on the first distribution to the gradient with respect to ``actor_params``."""
+    n = ctx.tokens.shape[0]
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), ctx, next_ctx)
+
+    def forward(params):
+        mean, log_std = policy_distribution(config, params, both)
+        return (mean[:n], log_std[:n]), (mean[n:], log_std[n:])
+
+    (distribution, next_distribution), vjp = jax.vjp(forward, actor_params)
+    no_cotangent = jax.tree.map(jnp.zeros_like, next_distribution)
+    pullback = lambda g: vjp((g, no_cotangent))[0]
+    return distribution, jax.lax.stop_gradient(next_distribution), pullback
+
+
 def _group_mean(x, axis_name):
     """Mean over the data-parallel groups named by ``axis_name`` (identity for None)."""
     return x if axis_name is None else jax.lax.pmean(x, axis_name)
@@ -199,8 +237,14 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
     actor_opt, critic_opt, alpha_opt = optimizers(config)
     mean = lambda x: _group_mean(x, axis_name)
     rng, target_rng, actor_rng = jax.random.split(state.rng, 3)
+    shared = config.network.dropout == 0
+    next_distribution = None
+    if shared:
+        with jax.named_scope("policy_forward"):
+            distribution, next_distribution, actor_pullback = shared_policy_forward(
+                config, state.actor_params, ctx, next_ctx)
     with jax.named_scope("critic_target"):
-        target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng)
+        target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng, next_distribution)
     with jax.named_scope("critic_update"):
         (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, config, ctx, batch.residual, target, batch.mask)
@@ -210,8 +254,13 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
             critic_params = optax.apply_updates(state.critic_params, c_updates)
 
     with jax.named_scope("actor_update"):
-        (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
+        if shared:
+            (a_loss, log_prob), g = jax.value_and_grad(actor_loss_of_distribution, has_aux=True)(
+                distribution, config, critic_params, state.log_alpha, ctx, actor_rng)
+            a_grads = actor_pullback(g)
+        else:
+            (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+                state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
         a_grads = mean(a_grads)
         with jax.named_scope("optimizer"):
             a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)

@@ -77,6 +77,35 @@ def test_actor_loss_is_alpha_logp_minus_min_q(rng, state, sample_and_q):
     np.testing.assert_allclose(np.asarray(logp), np.asarray(logp_ref), rtol=1e-6)
 
 
+def test_shared_policy_forward_gives_both_distributions_and_the_actor_gradient(rng, state):
+    """sgd_step's one actor forward over [ctx; next_ctx] (dropout 0) against two separate forwards and the
+    gradient of actor_loss itself."""
+    ctx, next_ctx = random_ctx(rng), random_ctx(rng)
+    key = jax.random.key(7)
+    critic, log_alpha = state.critic_params, state.log_alpha
+
+    @jax.jit
+    def shared(params):
+        dist, next_dist, pullback = sac.shared_policy_forward(CFG, params, ctx, next_ctx)
+        g = jax.grad(lambda d: sac.actor_loss_of_distribution(d, CFG, critic, log_alpha, ctx, key)[0])(dist)
+        return dist, next_dist, pullback(g)
+
+    @jax.jit
+    def separate(params):
+        dists = [sac.policy_distribution(CFG, params, c) for c in (ctx, next_ctx)]
+        return dists, jax.grad(lambda p: sac.actor_loss(p, CFG, critic, log_alpha, ctx, key)[0])(params)
+
+    dist, next_dist, grads = shared(state.actor_params)
+    (want, want_next), want_grads = separate(state.actor_params)
+    for got, ref in zip(jax.tree.leaves((dist, next_dist)), jax.tree.leaves((want, want_next))):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
+    assert CFG.network.dropout == 0  # the case sgd_step shares the forward in
+    scale = max(float(np.max(np.abs(w))) for w in jax.tree.leaves(want_grads))
+    assert scale > 0
+    for got, ref in zip(jax.tree.leaves(grads), jax.tree.leaves(want_grads)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-4, atol=1e-5 * scale)
+
+
 @pytest.mark.parametrize("entropy_above_target", [True, False])
 def test_alpha_moves_toward_target_entropy(entropy_above_target):
     h_target = sac.target_entropy(CFG)
