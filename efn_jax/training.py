@@ -37,6 +37,7 @@ from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
 from efn_jax.networks import base_action, deterministic_residual
 from efn_jax.retrieval import Retrieved, retrieve, retrieve_sharded
+from efn_jax.replay import RingReplay
 from efn_jax.reward import shaped_reward
 from efn_jax.sharding import take_rows
 from efn_jax.similarity import sinkhorn_similarity
@@ -102,9 +103,14 @@ class Trainer:
         dummy = sac.Transition(
             tokens=zeros(s.token_shape), next_tokens=zeros(s.token_shape), base_action=zeros(s.action_shape),
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
-            prev_tokens=zeros(s.token_shape), prev_action=zeros(s.action_shape), row=zeros(()),
+            prev_tokens=zeros(self._prev_tokens_shape), prev_action=zeros(s.action_shape), row=zeros(()),
             next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
-        return replay_buffers.UniformSamplingQueue(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
+        return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
+
+    @property
+    def _prev_tokens_shape(self):
+        """F_{t-1} is an input of the ResAct-style baseline only; with retrieval the replay stores none of it."""
+        return self.config.shapes.token_shape if not self.config.sac.use_retrieval else (0,)
 
     # ------------------------------------------------------------------ data-parallel reductions
     def _sum(self, x):
@@ -215,7 +221,9 @@ class Trainer:
             reward, discount, mask, success, norm, logs = self._rewards(bank, ts, ec, next_state, residual)
         transition = sac.Transition(
             tokens=ec.env_state.obs, next_tokens=next_state.obs, base_action=ec.base_action,
-            next_base_action=next_base, residual=residual, prev_tokens=ec.prev_tokens, prev_action=ec.prev_action,
+            next_base_action=next_base, residual=residual,
+            prev_tokens=jnp.zeros((self.num_envs, *self._prev_tokens_shape)) if cfg.sac.use_retrieval
+            else ec.prev_tokens, prev_action=ec.prev_action,
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32))
         done = next_state.done.astype(bool)
