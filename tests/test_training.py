@@ -140,6 +140,20 @@ def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
     np.testing.assert_array_equal(np.asarray(ctx.ret_action), np.asarray(bank.actions)[rows.astype(int)])
 
 
+def test_only_the_resact_replay_stores_the_previous_frame(setup):
+    """EFN's replay rows hold no F_{t-1} (only the ResAct-style inputs read it); ResAct's hold all of it. The
+    ResAct epoch is traced, not compiled: its insert must accept the rows its actor step builds."""
+    trainer, bank = setup["trainer"], setup["bank"]
+    resact = Trainer(CFG.replace(sac=dict(use_retrieval=False, reward_source="env")), trainer.env, trainer.policy, E)
+    width = lambda t: t.replay_buffer._data_shape[1]
+    assert width(resact) - width(trainer) == CFG.shapes.num_tokens * CFG.shapes.token_dim
+    carry = jax.eval_shape(resact.init, jax.random.key(0), bank)
+    after, _ = jax.eval_shape(lambda c, b: resact.epoch(c, b, 1), carry, bank)
+    assert after.replay.data.shape == (CFG.sac.replay_capacity, width(resact))
+    _, batch = jax.eval_shape(resact.replay_buffer.sample, after.replay)
+    assert batch.prev_tokens.shape == (CFG.sac.batch_size, *CFG.shapes.token_shape)
+
+
 def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
     from efn_jax import checkpoint
 
