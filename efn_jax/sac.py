@@ -205,8 +205,9 @@ def polyak(target, online, tau: float):
 # ----------------------------------------------------------------------------- one gradient step
 def shared_policy_forward(config: EFNConfig, actor_params, ctx: Context, next_ctx: Context):
     """One actor forward over ``ctx`` and ``next_ctx`` stacked on the batch axis, for a gradient step whose actor
-    loss (at ``ctx``) and critic target (at ``next_ctx``) both read the actor before its update: half the actor's
-    kernels of two forwards. Only without dropout, where the loss's train-mode forward equals the target's.
+    loss (at ``ctx``) and critic target (at ``next_ctx``) both read the actor before its update. One forward's kernels
+    instead of two (a gradient step is bound by its kernel count); the backward then runs over both halves, the
+    second with a zero cotangent. Only without dropout, where the loss's train-mode forward equals the target's.
 
     Returns ``(distribution at ctx, distribution at next_ctx (no gradient), pullback)``: ``pullback(g)`` maps the
     loss's cotangent ``g`` on the first distribution to the gradient with respect to ``actor_params``."""
