@@ -5,8 +5,8 @@ whole buffer, then writes at its end) against efn_jax.replay.RingReplay (overwri
     python bench/replay_insert.py --quick      # CPU check of the script
 
 Floor: reading the batch and writing its rows once, 2 x n_envs x row bytes / the measured device-to-device
-bandwidth (bench/_util.copy_bandwidth_gbs, which counts bytes read plus written). Each insert is jitted with the buffer donated, as in the
-training epoch.
+bandwidth (bench/_util.copy_bandwidth_gbs, which counts bytes read plus written). Each insert is jitted with the
+buffer donated, as in the training epoch.
 """
 from __future__ import annotations
 

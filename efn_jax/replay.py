@@ -22,10 +22,13 @@ from brax.training import replay_buffers
 class RingReplay(replay_buffers.UniformSamplingQueue):
     """``UniformSamplingQueue`` whose full inserts overwrite the oldest rows in place (module docstring)."""
 
-    def insert_internal(self, buffer_state: replay_buffers.ReplayBufferState, samples):
+    def _check_shape(self, buffer_state: replay_buffers.ReplayBufferState):
         if buffer_state.data.shape != self._data_shape:
             raise ValueError(f"replay data shape {buffer_state.data.shape} does not match the buffer's "
                              f"{self._data_shape}")
+
+    def insert_internal(self, buffer_state: replay_buffers.ReplayBufferState, samples):
+        self._check_shape(buffer_state)
         update = self._flatten_fn(samples)
         capacity, n = self._data_shape[0], update.shape[0]
         held = buffer_state.insert_position
@@ -38,9 +41,7 @@ class RingReplay(replay_buffers.UniformSamplingQueue):
                                     sample_position=cursor_after)
 
     def sample_internal(self, buffer_state: replay_buffers.ReplayBufferState):
-        if buffer_state.data.shape != self._data_shape:
-            raise ValueError(f"replay data shape {buffer_state.data.shape} does not match the buffer's "
-                             f"{self._data_shape}")
+        self._check_shape(buffer_state)
         key, sample_key = jax.random.split(buffer_state.key)
         idx = jax.random.randint(sample_key, (self._sample_batch_size,), minval=0,
                                  maxval=buffer_state.insert_position)

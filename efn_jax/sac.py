@@ -34,7 +34,7 @@ class Transition(NamedTuple):
     base_action: jax.Array  # a0_t
     next_base_action: jax.Array  # a0_{t+1}
     residual: jax.Array  # Delta a_t
-    prev_tokens: jax.Array  # F_{t-1} (ResAct inputs; [..., 0] in EFN's replay, which does not need it)
+    prev_tokens: jax.Array  # F_{t-1} (ResAct inputs; [..., L, 0] in EFN's replay, which does not need it)
     prev_action: jax.Array  # a_{t-1} executed (ResAct inputs)
     row: jax.Array  # bank row retrieved at t (float in the replay, exact below 2^24)
     next_row: jax.Array  # bank row retrieved at t+1

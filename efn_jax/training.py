@@ -103,14 +103,14 @@ class Trainer:
         dummy = sac.Transition(
             tokens=zeros(s.token_shape), next_tokens=zeros(s.token_shape), base_action=zeros(s.action_shape),
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
-            prev_tokens=zeros(self._prev_tokens_shape), prev_action=zeros(s.action_shape), row=zeros(()),
+            prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape), row=zeros(()),
             next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
-    @property
-    def _prev_tokens_shape(self):
-        """F_{t-1} is an input of the ResAct-style baseline only; with retrieval the replay stores none of it."""
-        return self.config.shapes.token_shape if not self.config.sac.use_retrieval else (0,)
+    def _replay_prev_tokens(self, prev_tokens):
+        """F_{t-1} as the replay stores it: whole for the ResAct-style baseline, the only one that reads it; with
+        retrieval none of it (the channel axis cut to 0)."""
+        return prev_tokens[..., :0] if self.config.sac.use_retrieval else prev_tokens
 
     # ------------------------------------------------------------------ data-parallel reductions
     def _sum(self, x):
@@ -222,8 +222,7 @@ class Trainer:
         transition = sac.Transition(
             tokens=ec.env_state.obs, next_tokens=next_state.obs, base_action=ec.base_action,
             next_base_action=next_base, residual=residual,
-            prev_tokens=jnp.zeros((self.num_envs, *self._prev_tokens_shape)) if cfg.sac.use_retrieval
-            else ec.prev_tokens, prev_action=ec.prev_action,
+            prev_tokens=self._replay_prev_tokens(ec.prev_tokens), prev_action=ec.prev_action,
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32))
         done = next_state.done.astype(bool)
