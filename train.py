@@ -316,6 +316,14 @@ def parallel_trainer(cfg, args, bank):
     return trainer, trainer.place_bank(bank)
 
 
+def jit_epoch(trainer):
+    """The compiled training epoch: ``epoch_fn(carry, bank, steps_per_epoch)``. The carry is donated, so its
+    replay buffer is updated in place. Tests compile the same program (and so share the persistent cache)."""
+    import jax
+
+    return jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0)
+
+
 def train_run(cfg, args, run_dir: str) -> int:
     import jax
     import numpy as np
@@ -342,7 +350,7 @@ def train_run(cfg, args, run_dir: str) -> int:
         carry = checkpoint.restore_checkpoint(ckpt_dir, carry, step)
         start_epoch = step
         print(f"resumed from epoch {step} ({int(carry.train.env_steps)} env steps)")
-    epoch_fn = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0)
+    epoch_fn = jit_epoch(trainer)
     save = lambda epoch, c: checkpoint.save_checkpoint(ckpt_dir, epoch, c)
     log_path = os.path.join(run_dir, "metrics.jsonl") if main else os.devnull
     writer = SummaryWriter(os.path.join(run_dir, "tb")) if main else NullWriter()

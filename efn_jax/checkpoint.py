@@ -82,10 +82,17 @@ def _abstract_storage(target):
 
 
 def _data_to_keys(restored, target):
-    """Re-wrap key data as typed keys with the implementation of the matching target leaf."""
+    """Re-wrap key data as typed keys with the implementation of the matching target leaf, placed as that leaf.
+
+    orbax returns arrays committed to a device. Where the target's leaf is an uncommitted array (a jit output on
+    one device, as ``train.py``'s fresh state), the restored leaf is made uncommitted too: jit compiles separate
+    programs for committed and uncommitted arguments, and a resumed run must run (and find in the persistent
+    compilation cache) the program of the run it continues."""
     def leaf(ref, data):
         if data is None:  # a zero-size leaf, not stored
             return jnp.zeros(ref.shape, ref.dtype)
+        if isinstance(ref, jax.Array) and not ref.committed:
+            data = jnp.asarray(np.asarray(data))
         if _is_key(ref):
             return jax.random.wrap_key_data(data, impl=jax.random.key_impl(jnp.zeros((), ref.dtype)))
         return data

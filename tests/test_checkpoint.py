@@ -92,6 +92,23 @@ def test_exact_resume(tmp_path):
     _assert_bitwise_equal(_run(restored, 4), reference)
 
 
+def test_restore_places_leaves_as_the_target_so_jit_reuses_its_program(tmp_path):
+    """A restored state is placed like its target: uncommitted where the target is (jit outputs on one device),
+    committed to the target's device where it is. So the program jit compiled for the fresh state runs the
+    restored one without a second compile (a resumed train.py then finds its program in the persistent cache)."""
+    step = jax.jit(_train_step.__wrapped__)
+    fresh = step(_init_state(0))
+    save_checkpoint(tmp_path, 1, fresh)
+    restored = restore_checkpoint(tmp_path, step(_init_state(5)))
+    as_data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    assert all(not as_data(x).committed for x in jax.tree.leaves(restored))
+    compiled = step._cache_size()
+    _assert_bitwise_equal(step(restored), step(fresh))
+    assert step._cache_size() == compiled
+    pinned = jax.device_put(fresh, jax.devices()[0])
+    assert all(as_data(x).committed for x in jax.tree.leaves(restore_checkpoint(tmp_path, pinned)))
+
+
 def test_keep_latest_and_step_selection(tmp_path):
     state = _init_state(0)
     for step in range(1, 6):

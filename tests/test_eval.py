@@ -469,6 +469,7 @@ def test_jobs_worker_command_line_keeps_the_run_and_names_one_suite():
         evalcli.parse_args(["--checkpoint", "x", "--jobs", "0"])
 
 
+@pytest.mark.slow  # 3.5-4.5 min on a 2-core CPU (three eval.py processes, a second suite's compile)
 def test_jobs_gives_the_table_of_one_process(setup, tmp_path):
     """Two suites in two worker processes give exactly the sequential results (the object run reuses the spatial
     checkpoint under another suite name: no object rows in its bank, so EFN falls back to the base action)."""

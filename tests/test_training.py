@@ -26,13 +26,19 @@ E = CFG.train.num_envs
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     # the same builders (and so the same compiled programs, via JAX's persistent cache) as train.py's smoke runs
-    bank, _ = train.offline_bank(CFG, SUITE, None, str(tmp_path_factory.mktemp("bank") / "bank"))
+    bank_dir = str(tmp_path_factory.mktemp("bank") / "bank")  # train.py's runs below reuse this offline bank
+    bank, _ = train.offline_bank(CFG, SUITE, None, bank_dir)
     env, policy, _, horizon = train.make_env(SUITE, None, E)
     trainer = Trainer(CFG, env, policy, E)
     carry = jax.jit(trainer.init)(jax.random.key(1), bank)
-    epoch = jax.jit(trainer.epoch, static_argnums=2)
-    after, metrics = epoch(carry, bank, CFG.train.steps_per_epoch)
-    return dict(trainer=trainer, bank=bank, epoch=epoch, before=carry, after=after, metrics=metrics, horizon=horizon)
+    epoch = train.jit_epoch(trainer)  # donates its carry: pass copies of states a test reads again
+    after, metrics = epoch(copy(carry), bank, CFG.train.steps_per_epoch)
+    return dict(trainer=trainer, bank=bank, bank_dir=bank_dir, epoch=epoch, before=carry, after=after,
+                metrics=metrics, horizon=horizon)
+
+
+def copy(tree):
+    return jax.tree.map(jnp.copy, tree)
 
 
 @pytest.mark.slow  # two more compiles (~60 s on CI); train.py's end-to-end tests run the switched program
@@ -159,7 +165,7 @@ def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
 
     trainer, bank, epoch = setup["trainer"], setup["bank"], setup["epoch"]
     steps = CFG.train.steps_per_epoch
-    straight, straight_metrics = epoch(setup["after"], bank, steps)
+    straight, straight_metrics = epoch(copy(setup["after"]), bank, steps)
     checkpoint.save_checkpoint(str(tmp_path / "ckpt"), 1, setup["after"])
     template = jax.jit(trainer.init)(jax.random.key(99), bank)  # a different state of the same structure
     restored = checkpoint.restore_checkpoint(str(tmp_path / "ckpt"), template)
@@ -184,10 +190,10 @@ def read_metrics(run_dir):
 
 
 @pytest.fixture(scope="module")
-def interrupted_then_resumed(tmp_path_factory):
-    """train.py stopped by Ctrl-C after its first epoch, then resumed to one epoch more, as a user would."""
-    base = tmp_path_factory.mktemp("cli")
-    run_dir, bank_dir = base / "run", base / "bank"
+def interrupted_then_resumed(setup, tmp_path_factory):
+    """train.py stopped by Ctrl-C after its first epoch, then resumed to one epoch more, as a user would (on the
+    fixture's offline bank, which both runs find matching and reuse)."""
+    run_dir, bank_dir = tmp_path_factory.mktemp("cli") / "run", setup["bank_dir"]
     per_epoch = CFG.train.steps_per_epoch * E
     proc = subprocess.Popen(train_cmd(run_dir, bank_dir, "--total_steps", str(10_000 * per_epoch),
                                       "--checkpoint_every", "10000"),
@@ -265,8 +271,8 @@ def test_bad_flags_give_one_line_errors(tmp_path):
     assert out.returncode == 2 and "--eval_episodes must be >= 0" in out.stderr
 
 
-def test_eval_episodes_zero_skips_the_final_evaluation_and_still_exports(tmp_path):
-    out = run_train("--suite", SUITE, "--run_dir", str(tmp_path / "run"), "--bank_dir", str(tmp_path / "bank"),
+def test_eval_episodes_zero_skips_the_final_evaluation_and_still_exports(setup, tmp_path):
+    out = run_train("--suite", SUITE, "--run_dir", str(tmp_path / "run"), "--bank_dir", setup["bank_dir"],
                     "--eval_episodes", "0")
     assert out.returncode == 0, out.stderr[-3000:]
     ev = json.loads((tmp_path / "run" / "eval.json").read_text())
