@@ -73,9 +73,13 @@ def _run(state, n):
     return state
 
 
+def _key_data(x):
+    """A typed key's raw data; any other array as it is."""
+    return jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+
+
 def _assert_bitwise_equal(a, b):
-    as_data = lambda t: jax.tree.map(
-        lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x, t)
+    as_data = lambda t: jax.tree.map(_key_data, t)
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for x, y in zip(jax.tree.leaves(as_data(a)), jax.tree.leaves(as_data(b))):
         assert x.dtype == y.dtype and x.shape == y.shape
@@ -100,13 +104,12 @@ def test_restore_places_leaves_as_the_target_so_jit_reuses_its_program(tmp_path)
     fresh = step(_init_state(0))
     save_checkpoint(tmp_path, 1, fresh)
     restored = restore_checkpoint(tmp_path, step(_init_state(5)))
-    as_data = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
-    assert all(not as_data(x).committed for x in jax.tree.leaves(restored))
+    assert all(not _key_data(x).committed for x in jax.tree.leaves(restored))
     compiled = step._cache_size()
     _assert_bitwise_equal(step(restored), step(fresh))
     assert step._cache_size() == compiled
     pinned = jax.device_put(fresh, jax.devices()[0])
-    assert all(as_data(x).committed for x in jax.tree.leaves(restore_checkpoint(tmp_path, pinned)))
+    assert all(_key_data(x).committed for x in jax.tree.leaves(restore_checkpoint(tmp_path, pinned)))
 
 
 def test_keep_latest_and_step_selection(tmp_path):
