@@ -65,19 +65,27 @@ def _keys_to_data(tree):
     return jax.tree.map(leaf, tree)
 
 
+def _is_uncommitted(x) -> bool:
+    return isinstance(x, jax.Array) and not x.committed
+
+
 def _abstract_storage(target):
     """What ``_keys_to_data(target)`` would look like, as ``ShapeDtypeStruct`` leaves (nothing is allocated),
     with the target's shardings where it has them: a restore lands on the target's devices and layout (a
-    checkpoint written by a run over N devices restores into the same groups on any number of devices)."""
+    checkpoint written by a run over N devices restores into the same groups on any number of devices).
+    Where the target's leaf is uncommitted, the leaf is an unfilled host array instead: orbax then reads it to
+    the host, and ``_data_to_keys`` makes one uncommitted device copy of it."""
     def leaf(x):
         if _is_empty(x):
             return None
         sharding = getattr(x, "sharding", None)
         if _is_key(x):
             data = jax.eval_shape(jax.random.key_data, jax.ShapeDtypeStruct(x.shape, x.dtype))
-            return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
-        x = jnp.asarray(x) if not hasattr(x, "shape") else x
-        return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
+        else:
+            data = jnp.asarray(x) if not hasattr(x, "shape") else x
+        if _is_uncommitted(x):
+            return np.empty(data.shape, data.dtype)  # pages untouched until orbax writes them
+        return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
     return jax.tree.map(leaf, target)
 
 
@@ -85,14 +93,14 @@ def _data_to_keys(restored, target):
     """Re-wrap key data as typed keys with the implementation of the matching target leaf, placed as that leaf.
 
     orbax returns arrays committed to a device. Where the target's leaf is an uncommitted array (a jit output on
-    one device, as ``train.py``'s fresh state), the restored leaf is made uncommitted too: jit compiles separate
-    programs for committed and uncommitted arguments, and a resumed run must run (and find in the persistent
-    compilation cache) the program of the run it continues."""
+    one device, as ``train.py``'s fresh state), the restored leaf is made uncommitted too (from the host array
+    orbax read it into): jit compiles separate programs for committed and uncommitted arguments, and a resumed
+    run must run (and find in the persistent compilation cache) the program of the run it continues."""
     def leaf(ref, data):
         if data is None:  # a zero-size leaf, not stored
             return jnp.zeros(ref.shape, ref.dtype)
-        if isinstance(ref, jax.Array) and not ref.committed:
-            data = jnp.asarray(np.asarray(data))
+        if _is_uncommitted(ref):
+            data = jnp.asarray(data)
         if _is_key(ref):
             return jax.random.wrap_key_data(data, impl=jax.random.key_impl(jnp.zeros((), ref.dtype)))
         return data
