@@ -7,6 +7,10 @@ op name in the compiled program.
 
     python bench/step_profile.py --num_envs 256 --out $OUT/profile.json --md $OUT/profile.md --trace_dir $OUT/trace
     python bench/step_profile.py --quick          # CPU check of the script (no GPU kernels to count)
+    # both train.learner_stream settings from one start, then the faster one (0 if the run failed) for what follows
+    python bench/step_profile.py --set train.learner_stream=1 --compare_stream 0 --out $OUT/prof.json
+    python bench/train_throughput.py --set train.learner_stream=$(python bench/step_profile.py \
+        --pick_stream $OUT/prof.json || echo 0) ...
 
 Reported per actor step: the untraced wall time, the kernels launched, their summed time (GPU busy), and per part
 kernels and time. Kernel time below the wall time is GPU idle (launch gaps, host work).
@@ -45,6 +49,8 @@ def parse_args(argv=None):
     p.add_argument("--trace_dir", default=None, help="where the profiler writes (default: a temporary dir)")
     p.add_argument("--compare_stream", type=int, default=None, help="also run the same epochs with this "
                    "train.learner_stream (e.g. 0) from the same start: its step time and the parameter difference")
+    p.add_argument("--pick_stream", default=None, metavar="RESULT_JSON", help="only print the train.learner_stream "
+                   "to use, from the --out of a --compare_stream run (see faster_stream), and exit")
     p.add_argument("--quick", action="store_true", help="smoke preset, 8 envs (CPU check)")
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None)
@@ -272,8 +278,23 @@ def markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def faster_stream(result: dict, max_rel_diff: float = 1e-3) -> int:
+    """The ``train.learner_stream`` a --compare_stream result says to use: the compared setting unless the
+    profiled one took less wall time per actor step AND learned the same parameters (largest relative difference
+    below ``max_rel_diff``). Lets one device call measure both settings and go on with the faster one."""
+    compared = result["compare"]
+    mine = next((int(o.split("=", 1)[1]) for o in result.get("overrides", [])
+                 if o.startswith("train.learner_stream=")), 0)
+    agree = max(compared["max_rel_diff"].values()) < max_rel_diff
+    return mine if agree and result["step_ms"] < compared["step_ms"] else compared["learner_stream"]
+
+
 def main(argv=None):
     args = parse_args(argv)
+    if args.pick_stream:
+        with open(args.pick_stream) as f:
+            print(faster_stream(json.load(f)))
+        return
     from _util import write_json
 
     result = measure(args)

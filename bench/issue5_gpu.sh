@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The GPU runs still open for issue 5 (throughput table) and issue 7 (end to end), in the order they matter, through
+# bench/gpu.sh (device machine, repo root; carry [".whl"]). Each part fits one device call (timeout_s 580):
+#   bash bench/issue5_gpu.sh small     # learner stream 1 vs 0 at 256 envs, then train_throughput 256 and 1024 with
+#                                      # the faster one (results.tgz: prof256.*, tt.json, tt.md)
+#   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0)
+# Compiles go to /tmp/jaxcache, so on one warm machine the profile's programs are reused by the 256-env row.
+set -u
+PICK='$(python3 bench/step_profile.py --pick_stream $OUT/prof256.json || echo 0)'
+TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
+case "${1:-}" in
+  small)
+    bash bench/gpu.sh \
+      "prof:200:python3 bench/step_profile.py --num_envs 256 --bank_dir /tmp/bank --steps_per_epoch 50 \
+--set train.learner_stream=1 --compare_stream 0 --timed_epochs 2 --traced_epochs 1 --out \$OUT/prof256.json --md \$OUT/prof256.md" \
+      "tt256:105:$TT --num_envs 256 --set train.learner_stream=$PICK --out \$OUT/tt.json --md \$OUT/tt.md" \
+      "tt1024:215:$TT --num_envs 1024 --append --set train.learner_stream=$PICK --out \$OUT/tt.json --md \$OUT/tt.md" \
+      "ins:25:python3 bench/replay_insert.py --num_envs 256,1024 --out \$OUT/replay_insert.json --md \$OUT/replay_insert.md" ;;
+  large)
+    bash bench/gpu.sh "tt4096:540:$TT --num_envs 4096 --set train.learner_stream=${STREAM:-0} --out \$OUT/tt4096.json \
+--md \$OUT/tt4096.md" ;;
+  *)
+    echo "usage: bash bench/issue5_gpu.sh small | large" >&2; exit 2 ;;
+esac
