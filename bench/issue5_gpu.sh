@@ -4,7 +4,8 @@
 #   bash bench/issue5_gpu.sh small     # learner stream 1 vs 0 at 256 envs, then train_throughput 256 and 1024 with
 #                                      # the faster one (results.tgz: prof256.*, tt.json, tt.md)
 #   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0)
-# Compiles go to /tmp/jaxcache, so on one warm machine the profile's programs are reused by the 256-env row.
+# Compiles go to /tmp/jaxcache, where the 256-env row can find the profile's programs (same jit, 50 steps per
+# epoch; whether it does is not checked).
 set -u
 PICK='$(python3 bench/step_profile.py --pick_stream $OUT/prof256.json || echo 0)'
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"

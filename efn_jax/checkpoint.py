@@ -73,8 +73,8 @@ def _abstract_storage(target):
     """What ``_keys_to_data(target)`` would look like, as ``ShapeDtypeStruct`` leaves (nothing is allocated),
     with the target's shardings where it has them: a restore lands on the target's devices and layout (a
     checkpoint written by a run over N devices restores into the same groups on any number of devices).
-    Where the target's leaf is uncommitted, the leaf is an unfilled host array instead: orbax then reads it to
-    the host, and ``_data_to_keys`` makes one uncommitted device copy of it."""
+    Where the target's leaf is uncommitted, the leaf is an empty NumPy array instead, only a template: orbax then
+    restores that leaf into a new host array, and ``_data_to_keys`` makes one uncommitted device copy of it."""
     def leaf(x):
         if _is_empty(x):
             return None
@@ -84,7 +84,7 @@ def _abstract_storage(target):
         else:
             data = jnp.asarray(x) if not hasattr(x, "shape") else x
         if _is_uncommitted(x):
-            return np.empty(data.shape, data.dtype)  # pages untouched until orbax writes them
+            return np.empty(data.shape, data.dtype)  # never written (orbax returns its own array): no pages touched
         return jax.ShapeDtypeStruct(data.shape, data.dtype, sharding=sharding)
     return jax.tree.map(leaf, target)
 
