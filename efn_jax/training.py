@@ -52,6 +52,12 @@ def on_gpu_stream(fn, stream: int):
     return wrap(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=jax.memory.Space.Device)
 
 
+def _where(pred, on_true, on_false):
+    """``on_true`` where the scalar ``pred`` holds, else ``on_false``, leaf by leaf. For cheap branches in place of
+    ``lax.cond``: an unbatched cond makes XLA's GPU runtime copy the predicate to the host and wait for the GPU."""
+    return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
 @struct.dataclass
 class EnvCarry:
     env_state: Any  # batched brax State
@@ -189,7 +195,7 @@ class Trainer:
         valid = jnp.where(keep, dense, jnp.nan)
         batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
         momentum = self.config.sac.norm_momentum
-        return jax.lax.cond(jnp.any(keep), lambda: sac.update_reward_norm(norm, batch, momentum), lambda: norm)
+        return _where(jnp.any(keep), sac.update_reward_norm(norm, batch, momentum), norm)
 
     def _update_reward_norm_groups(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
         """The one-group update over the envs of all groups together: the batch is every env's dense reward with
@@ -200,7 +206,7 @@ class Trainer:
         mean = self._mean(jnp.mean(batch))
         var = self._mean(jnp.mean(jnp.square(batch - mean)))
         momentum = self.config.sac.norm_momentum
-        return jax.lax.cond(kept > 0, lambda: sac.update_reward_norm_moments(norm, mean, var, momentum), lambda: norm)
+        return _where(kept > 0, sac.update_reward_norm_moments(norm, mean, var, momentum), norm)
 
     def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
         cfg = self.config
