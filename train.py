@@ -39,6 +39,8 @@ def parse_args(argv=None):
     p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
     p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--physics", choices=("jax", "warp"), default="jax",
+                   help="MJX backend of the env's physics step (warp needs warp-lang: pip install -e '.[warp]')")
     p.add_argument("--run_dir", default=None, help="default: runs/<suite>-<preset>-s<seed>")
     p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if it matches)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
@@ -143,35 +145,39 @@ def check_writable(path: str) -> None:
 
 
 # ----------------------------------------------------------------------------- envs + efn_jax glue
-def make_env(suite: str, tasks: str | None, num_envs: int):
-    """(batched auto-resetting env, its frozen base policy, number of task ids, longest horizon)."""
+def make_env(suite: str, tasks: str | None, num_envs: int, physics: str = "jax"):
+    """(batched auto-resetting env, its frozen base policy, number of task ids, longest horizon). ``physics``: the
+    MJX backend ("jax" or "warp")."""
     import envs
 
     name = suite if not tasks else f"{suite}/{tasks}"
     try:
-        env = envs.make_batched(name, num_envs)
-    except ValueError as e:
+        env = envs.make_batched(name, num_envs, impl=physics)
+    except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
     names = envs.list_tasks(suite) if not tasks else [name]
     horizon = max(t.horizon for t in envs.tasks.TASKS if envs.tasks.full_name(t) in names)
     return env, env.base_policy, len(envs.tasks.TASKS), horizon
 
 
-def bank_fingerprint(cfg, suite: str, tasks: str | None) -> str:
+def bank_fingerprint(cfg, suite: str, tasks: str | None, physics: str = "jax") -> str:
     import hashlib
 
     import envs
 
-    key = json.dumps(dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, shapes=dataclasses.asdict(cfg.shapes),
-                          rollouts=cfg.bank.rollouts_per_task, admission=cfg.bank.admission, seed=cfg.train.seed),
-                     sort_keys=True)
+    fields = dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, shapes=dataclasses.asdict(cfg.shapes),
+                  rollouts=cfg.bank.rollouts_per_task, admission=cfg.bank.admission, seed=cfg.train.seed)
+    if physics != "jax":  # the JAX backend's banks keep the names they had before the choice existed
+        fields["physics"] = physics
+    key = json.dumps(fields, sort_keys=True)
     return hashlib.sha1(key.encode()).hexdigest()[:10]
 
 
-def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write: bool = True):
+def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write: bool = True, physics: str = "jax"):
     """The offline bank of base-policy rollouts (App. C.1): loaded from ``bank_dir`` when it matches the config,
-    else built once by rolling out the frozen base policy on every task of the suite and saved there (unless
-    ``write`` is False: the processes other than 0 of a multi-host run build the same bank and do not save it)."""
+    else built once by rolling out the frozen base policy on every task of the suite (MJX backend ``physics``) and
+    saved there (unless ``write`` is False: the processes other than 0 of a multi-host run build the same bank and
+    do not save it)."""
     import jax
     import jax.numpy as jnp
 
@@ -179,7 +185,7 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
     from efn_jax.collect import append_episodes, base_controller, run_episodes
 
     explicit = bank_dir is not None
-    bank_dir = bank_dir or os.path.join("runs", "banks", f"{suite}-{bank_fingerprint(cfg, suite, tasks)}")
+    bank_dir = bank_dir or os.path.join("runs", "banks", f"{suite}-{bank_fingerprint(cfg, suite, tasks, physics)}")
     s = cfg.shapes
     if os.path.exists(os.path.join(bank_dir, "meta.json")):
         try:
@@ -200,7 +206,7 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
 
     num_tasks = len(envs.list_tasks(suite)) if not tasks else 1
     episodes_n = cfg.bank.rollouts_per_task * num_tasks
-    env, policy, num_task_ids, horizon = make_env(suite, tasks, episodes_n)
+    env, policy, num_task_ids, horizon = make_env(suite, tasks, episodes_n, physics)
     t0 = time.time()
     episodes = jax.jit(lambda rng: run_episodes(env, policy, base_controller, (), episodes_n, horizon, rng))(
         jax.random.key(cfg.train.seed + 10_000))
@@ -275,7 +281,7 @@ def first_nonfinite(metrics: dict) -> str | None:
     return None
 
 
-def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, seed: int) -> dict:
+def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, seed: int, physics: str = "jax") -> dict:
     """EFN (frozen, deterministic) and the frozen base policy on the same reset keys, one episode per env."""
     import jax
     import jax.numpy as jnp
@@ -283,7 +289,7 @@ def evaluate(cfg, suite: str, tasks: str | None, bank, params, episodes: int, se
     from efn_jax.metrics import gap_outside_intervals, summarize
     from efn_jax.training import Trainer
 
-    env, policy, _, horizon = make_env(suite, tasks, episodes)
+    env, policy, _, horizon = make_env(suite, tasks, episodes, physics)
     trainer = Trainer(cfg, env, policy, episodes)
     rng = jax.random.key(seed + 20_000)
     run = jax.jit(lambda p, b, r, u: trainer.evaluate(p, b, r, horizon, use_residual=u))  # one compile for both
@@ -302,8 +308,10 @@ def parallel_trainer(cfg, args, bank):
     from efn_jax.sharding import choose_bank_placement, make_mesh, tree_nbytes
 
     t = cfg.train
+    if args.physics == "warp" and t.groups > 1:  # Warp's shared contact arrays cannot be split into groups
+        raise UsageError(f"--physics warp trains one group on one device; got {t.groups} groups (pass --devices 1)")
     mesh = make_mesh(args.num_devices)
-    env, policy, _, _ = make_env(args.suite, args.tasks, t.num_envs // t.groups)
+    env, policy, _, _ = make_env(args.suite, args.tasks, t.num_envs // t.groups, args.physics)
     try:
         placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)
         trainer = ParallelTrainer(cfg, env, policy, mesh, bank_sharded=placement == "sharded")
@@ -334,7 +342,7 @@ def train_run(cfg, args, run_dir: str) -> int:
 
     main = jax.process_index() == 0  # multi-host: process 0 writes logs, evaluates and exports
     t_start = time.time()
-    bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir, write=main)
+    bank, bank_dir = offline_bank(cfg, args.suite, args.tasks, args.bank_dir, write=main, physics=args.physics)
     wall = dict(bank_s=round(time.time() - t_start, 1))
     trainer, train_bank = parallel_trainer(cfg, args, bank)
     t = cfg.train
@@ -403,7 +411,7 @@ def train_run(cfg, args, run_dir: str) -> int:
     t_eval = time.time()
     params = jax.device_get(carry.train.actor_params)  # off the mesh: evaluation runs on one device
     if t.eval_episodes:
-        results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed)
+        results = evaluate(cfg, args.suite, args.tasks, bank, params, t.eval_episodes, t.seed, args.physics)
     else:
         results = dict(skipped="--eval_episodes 0")
     wall.update(eval_s=round(time.time() - t_eval, 1), total_s=round(time.time() - t_start, 1))
@@ -525,7 +533,7 @@ def run(args) -> int:
                              "(only --total_steps may grow)")
     if jax.process_index() == 0:
         with open(saved_cfg_path, "w") as f:
-            json.dump(dict(suite=args.suite, tasks=args.tasks, env_version=envs.ENV_VERSION,
+            json.dump(dict(suite=args.suite, tasks=args.tasks, env_version=envs.ENV_VERSION, physics=args.physics,
                            config=config_lib.to_dict(cfg), command=args.command, device=args.device_name),
                       f, indent=1)
     return train_run(cfg, args, run_dir)

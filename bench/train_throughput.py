@@ -86,6 +86,8 @@ def parse_args(argv=None):
     p.add_argument("--skip_split", action="store_true", help="skip the EFN actor-step time split")
     p.add_argument("--cache_dir", default=os.path.join(REPO, ".jax_cache"), help="persistent compilation cache")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--physics", choices=("jax", "warp"), default="jax",
+                   help="MJX backend of the raw and EFN rows' env step (brax SAC's row always runs on jax)")
     p.add_argument("--out", default=None, help="JSON results path")
     p.add_argument("--md", default=None, help="also write the Markdown tables here")
     p.add_argument("--append", action="store_true", help="keep the rows already in --out (same card only) for "
@@ -153,7 +155,7 @@ def measure_raw(args, n: int) -> dict:
 
     import envs
 
-    env = envs.make_batched(args.suite, n)
+    env = envs.make_batched(args.suite, n, impl=args.physics)
     policy, inner = env.base_policy, env.unwrapped
     physics_per_decision = inner.action_tokens * inner.substeps
     t_len = args.raw_decisions
@@ -201,7 +203,7 @@ def get_bank(args):
     if bank_dir is None and args.quick:
         bank_dir = os.path.join(tempfile.mkdtemp(prefix="efn-bench-bank-"), "bank")
     t0 = time.perf_counter()
-    bank, used_dir = train.offline_bank(cfg, args.suite, None, bank_dir)
+    bank, used_dir = train.offline_bank(cfg, args.suite, None, bank_dir, physics=args.physics)
     jax.block_until_ready(bank.keys)
     info = dict(dir=used_dir, seconds=time.perf_counter() - t0, rows_capacity=int(bank.capacity),
                 max_rollouts=int(bank.max_rollouts), rows_filled=int(bank_lib.num_rows(bank)),
@@ -219,7 +221,7 @@ def measure_efn(args, n: int, split: bool, raw: dict | None = None) -> dict:
 
     cfg = efn_config(args, n)
     bank, _ = get_bank(args)
-    env, policy, _, _ = train.make_env(args.suite, None, n)
+    env, policy, _, _ = train.make_env(args.suite, None, n, args.physics)
     trainer = Trainer(cfg, env, policy, n)
     steps = cfg.train.steps_per_epoch
     t0 = time.perf_counter()
@@ -499,7 +501,9 @@ def fmt(v, digits=3):
 def tables(result: dict) -> str:
     rows = result["rows"]
     lines = [f"**Training throughput** — {result['device']} (`{result['device_kind']}`), jax {result['jax']}, "
-             f"brax {result['brax']}, suite `{result['suite']}`, EFN preset `{result['preset']}`",
+             f"brax {result['brax']}, suite `{result['suite']}`, EFN preset `{result['preset']}`"
+             + (f", physics `{result['physics']}` for raw and EFN (brax SAC: `jax`)"
+                if result.get("physics", "jax") != "jax" else ""),
              "",
              "| num_envs | raw decision steps/s | raw physics steps/s | EFN training SPS | brax SAC SPS | EFN/brax "
              "| EFN/raw | goal EFN ≥ brax/1.5 | EFN compile s | brax compile s (est.) |",
@@ -582,18 +586,18 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     result = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
                   device_kind=getattr(dev, "device_kind", dev.platform), jax=jax.__version__, brax=brax.__version__,
-                  suite=args.suite, preset=args.preset, args=vars(args), rows=[], bank=None, shims=[],
-                  cache_note=cache_note)
+                  suite=args.suite, preset=args.preset, physics=args.physics, args=vars(args), rows=[], bank=None,
+                  shims=[], cache_note=cache_note)
     if args.append and args.out and os.path.exists(args.out):
         import json
 
         with open(args.out) as f:
             prev = json.load(f)
-        if (prev.get("device_kind"), prev.get("jax"), prev.get("suite"), prev.get("preset")) != (
-                result["device_kind"], result["jax"], result["suite"], result["preset"]):
+        same = ("device_kind", "jax", "suite", "preset", "physics")
+        if tuple(prev.get(k, "jax" if k == "physics" else None) for k in same) != tuple(result[k] for k in same):
             print(f"train_throughput.py: error: --append: {args.out} was measured on {prev.get('device_kind')} "
-                  f"(jax {prev.get('jax')}, suite {prev.get('suite')}, preset {prev.get('preset')}); not mixing",
-                  file=sys.stderr)
+                  f"(jax {prev.get('jax')}, suite {prev.get('suite')}, preset {prev.get('preset')}, physics "
+                  f"{prev.get('physics', 'jax')}); not mixing", file=sys.stderr)
             return 2
         result["rows"] = [r for r in prev.get("rows", []) if r["num_envs"] not in args.num_envs]
         for key in ("bank", "shims", "physics_per_decision"):

@@ -55,15 +55,13 @@ def start_states(suite: str, num_envs: int):
     return env.unwrapped.scene, jax.jit(first)(jax.random.key(0))
 
 
-def as_warp_data(mj_model, data, num_envs: int):
-    """The same states as Warp-backend ``mjx.Data``, with the JAX backend's per-world budgets."""
-    nefc = int(data._impl.efc_J.shape[1])
-    ncon = int(data._impl.contact.dist.shape[1])
-    fresh = jax.vmap(lambda _: mjx.make_data(mj_model, impl="warp", naconmax=ncon * num_envs, njmax=nefc))(
-        jnp.arange(num_envs))
+def as_warp_data(num_envs: int, data):
+    """The same states as Warp-backend ``mjx.Data`` with the envs' budgets (``envs.scene.make_data``), and those."""
+    template = envs.scene.make_data(envs.scene.load_model(impl="warp"), num_envs)
+    fresh = jax.vmap(lambda _: template)(jnp.arange(num_envs))
     fields = ("qpos", "qvel", "act", "ctrl", "mocap_pos", "mocap_quat", "time", "qacc_warmstart")
     return jax.jit(lambda f, d: f.replace(**{k: getattr(d, k) for k in fields}))(fresh, data), dict(
-        njmax=nefc, naconmax=ncon * num_envs)
+        njmax=template._impl.njmax, naconmax=template._impl.naconmax)
 
 
 def rollout(model, steps: int):
@@ -91,8 +89,8 @@ def measure(suite: str, num_envs: int, physics_steps: int, repeats: int, warp_mi
     row = dict(num_envs=num_envs, physics_steps=physics_steps, jax_sps=n / best, jax_compile_s=first - best)
     if warp_missing:
         return dict(row, warp=warp_missing)
-    warp_model = mjx.put_model(scene.mj_model, impl="warp")
-    warp_data, budgets = as_warp_data(scene.mj_model, data, num_envs)
+    warp_model = envs.scene.load_model(impl="warp").mjx_model  # as the envs run it (no overflow printf)
+    warp_data, budgets = as_warp_data(num_envs, data)
     first, best, out_warp = timed(rollout(warp_model, physics_steps), warp_data, repeats)
     return dict(row, **budgets, warp_sps=n / best, warp_compile_s=first - best, warp_over_jax=n / best / row["jax_sps"],
                 max_qpos_diff=float(jnp.max(jnp.abs(out_warp.qpos - out_jax.qpos))))

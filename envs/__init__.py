@@ -7,7 +7,9 @@
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
 
 Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,
-encoder_seed, token_set (env); action_dim, instruction_dim, controller (base policy, a `ControllerConfig`).
+encoder_seed, token_set, impl, num_worlds (env); action_dim, instruction_dim, controller (base policy, a
+`ControllerConfig`). ``impl="warp"`` steps the physics with MJX's Warp backend (warp-lang, the [warp] extra);
+`make_batched` sizes its shared contact budget from ``num_envs``.
 """
 from __future__ import annotations
 
@@ -37,7 +39,8 @@ def version_mismatch(version) -> str | None:
     return f"was trained on {trained}; these envs are ENV_VERSION {ENV_VERSION}"
 
 
-_ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set")
+_ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set", "impl",
+             "num_worlds")
 _POLICY_KEYS = ("action_dim", "instruction_dim")
 
 
@@ -90,4 +93,5 @@ def make(task_or_suite: str, controller: ControllerConfig | None = None, **overr
 
 def make_batched(task_or_suite: str, num_envs: int, **overrides) -> FreshAutoResetWrapper:
     """`make` + brax's `VmapWrapper` + `FreshAutoResetWrapper`; ``reset`` takes one key."""
+    overrides.setdefault("num_worlds", num_envs)
     return FreshAutoResetWrapper(VmapWrapper(make(task_or_suite, **overrides)), num_envs=num_envs)

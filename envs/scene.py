@@ -41,13 +41,17 @@ WORKSPACE_HI = np.array([0.35, 0.3, 0.35], np.float32)
 REGION_Z = 0.0008
 
 
+IMPLS = ("jax", "warp")  # MJX backends the envs run on; "warp" needs warp-lang (the project's [warp] extra)
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneModel:
-    """The compiled scene: the host MjModel, its MJX copy, and static per-object data."""
+    """The compiled scene: the host MjModel, its MJX copy for backend ``impl``, and static per-object data."""
 
     mj_model: mujoco.MjModel
     mjx_model: mjx.Model
     object_half_sizes: np.ndarray  # [NUM_OBJECTS, 3] box half extents (m)
+    impl: str = "jax"
 
     def __hash__(self):  # identity hash: the model is static, frozen data
         return id(self)
@@ -71,12 +75,46 @@ def _check_layout(m: mujoco.MjModel) -> None:
 
 
 @functools.lru_cache(maxsize=None)
-def load_model(xml_path: str = SCENE_XML) -> SceneModel:
-    """Loads and checks the scene once per process; returns the cached `SceneModel`."""
+def load_model(xml_path: str = SCENE_XML, impl: str = "jax") -> SceneModel:
+    """Loads and checks the scene once per process and backend; returns the cached `SceneModel`."""
+    if impl not in IMPLS:
+        raise ValueError(f"unknown MJX backend {impl!r}; valid: {', '.join(IMPLS)}")
+    if impl == "warp":
+        _check_warp()
     m = mujoco.MjModel.from_xml_path(xml_path)
     _check_layout(m)
     half = np.stack([m.geom_size[m.geom(obj).id] for obj in OBJECTS]).astype(np.float32)
-    return SceneModel(mj_model=m, mjx_model=mjx.put_model(m, impl="jax"), object_half_sizes=half)
+    return SceneModel(mj_model=m, mjx_model=_put_model(m, impl), object_half_sizes=half, impl=impl)
+
+
+def _put_model(m: mujoco.MjModel, impl: str) -> mjx.Model:
+    model = mjx.put_model(m, impl=impl)
+    if impl == "warp":  # the solver's iteration cap is a speed budget here (both backends stop there); without this,
+        # Warp's kernels printf a warning for every world that reaches it
+        model = model.replace(opt=model.opt.replace(_impl=model.opt._impl.replace(warn_overflow=0)))
+    return model
+
+
+def _check_warp() -> None:
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        raise ImportError("the Warp backend needs warp-lang: pip install -e '.[warp]'") from None
+
+
+def make_data(model: SceneModel, num_worlds: int | None = None):
+    """One world's blank ``mjx.Data`` for ``model``'s backend (a template the env's reset fills in).
+
+    Warp allocates contacts for all worlds together and constraints per world, up to fixed budgets; they are
+    what the JAX backend allocates for this scene (its contact count per world x ``num_worlds``, its constraint
+    count), so Warp never drops a contact or a constraint the JAX backend would keep."""
+    if model.impl == "jax":
+        return mjx.make_data(model.mjx_model)
+    if not num_worlds:
+        raise ValueError("the Warp backend needs num_worlds (the number of batched envs) to size its contact budget")
+    jax_data = mjx.make_data(model.mj_model, impl="jax")
+    ncon, nefc = int(jax_data._impl.contact.dist.shape[0]), int(jax_data._impl.efc_J.shape[0])
+    return mjx.make_data(model.mj_model, impl="warp", naconmax=ncon * num_worlds, njmax=nefc)
 
 
 def gripper_pos(data) -> jax.Array:

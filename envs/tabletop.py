@@ -74,17 +74,19 @@ class TabletopEnv(Env):
         encoder_seed: int = 0,
         token_set: str = "relational",
         name: str = "",
+        impl: str = "jax",
+        num_worlds: int | None = None,
     ):
         if len(task_ids) == 0:
             raise ValueError("an env needs at least one task")
         self.name = name
-        self.scene = scene.load_model()
+        self.scene = scene.load_model(impl=impl)
         self.task_table = tasks.build_table(tasks.TASKS, horizon)
         self.task_ids = np.asarray(task_ids, np.int32)
         self.encoder = SceneEncoder(num_tokens=num_tokens, token_dim=token_dim, seed=encoder_seed, token_set=token_set)
         self.action_tokens = int(action_tokens)
         self.substeps = int(substeps)
-        self._template = mjx.make_data(self.scene.mjx_model)
+        self._template = scene.make_data(self.scene, num_worlds)
 
     # ---- brax Env interface -------------------------------------------------------------------
     @property
@@ -165,7 +167,7 @@ class TabletopEnv(Env):
 
         new = jax.lax.scan(control, data, action_chunk)[0]
         ok = _finite(new)
-        return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, data), ~ok
+        return new.where(~ok, data), ~ok  # Data.where: Warp's contacts are shared by all worlds, not per env
 
     def is_success(self, data, target_obj, target_region) -> jax.Array:
         """Physical success check of a (single) state; see `envs.success.is_success`."""

@@ -25,11 +25,16 @@ _BOOK = ("last_success", "last_steps", "last_task_id", "episode_done")
 
 
 def _where_done(done, new, old):
-    """Per-env select: `new` where done, else `old` (done broadcast over trailing dims)."""
+    """Per-env select: `new` where done, else `old` (done broadcast over trailing dims). The MJX data goes through
+    ``mjx.Data.where``, per env: with the Warp backend some of its arrays are shared by all envs."""
     def pick(n, o):
         d = jnp.reshape(done, done.shape + (1,) * (n.ndim - done.ndim))
         return jnp.where(d, n, o)
-    return jax.tree.map(pick, new, old)
+    merge = lambda d, n, o: o.where(d, n)
+    data = merge(done, new.pipeline_state, old.pipeline_state) if done.ndim == 0 else jax.vmap(merge)(
+        done, new.pipeline_state, old.pipeline_state)
+    rest = jax.tree.map(pick, new.replace(pipeline_state=None), old.replace(pipeline_state=None))
+    return rest.replace(pipeline_state=data)
 
 
 def _split_chain(keys):
