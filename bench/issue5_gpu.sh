@@ -23,7 +23,8 @@ EV="python3 bench/env_throughput.py --num_envs 256 --loops raw --decisions 10 --
 CB="$EV --out \$OUT/cb_off.json && XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $EV --out \$OUT/cb_on.json"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 PROF="prof:200:python3 bench/step_profile.py --num_envs 256 --bank_dir /tmp/bank --steps_per_epoch 50 \
---set train.learner_stream=1 --compare_stream 0 --timed_epochs 2 --traced_epochs 1 --out \$OUT/prof256.json --md \$OUT/prof256.md"
+--set train.learner_stream=1 --compare_stream 0 --timed_epochs 2 --traced_epochs 1 --out \$OUT/prof256.json --md \$OUT/prof256.md \
+--hlo \$OUT/prof256_hlo.txt.gz"
 tt256() { echo "tt256:105:$TT --num_envs 256 --set train.learner_stream=$1 --out \$OUT/tt.json --md \$OUT/tt.md"; }
 case "${1:-}" in
   small)

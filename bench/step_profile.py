@@ -46,7 +46,10 @@ def parse_args(argv=None):
     p.add_argument("--timed_epochs", type=int, default=5, help="untraced timed epochs (wall time per actor step)")
     p.add_argument("--traced_epochs", type=int, default=2)
     p.add_argument("--bank_dir", default=None)
-    p.add_argument("--trace_dir", default=None, help="where the profiler writes (default: a temporary dir)")
+    p.add_argument("--trace_dir", default=None, help="where the profiler writes (default: a temporary dir); the "
+                   "compiled epoch's HLO goes there too, as epoch_hlo.txt.gz")
+    p.add_argument("--hlo", default=None, metavar="PATH.txt.gz", help="also write the compiled epoch's HLO here "
+                   "(what the unnamed kernels, e.g. command-buffer copies, come from can be read off it later)")
     p.add_argument("--compare_stream", type=int, default=None, help="also run the same epochs with this "
                    "train.learner_stream (e.g. 0) from the same start: its step time and the parameter difference")
     p.add_argument("--pick_stream", default=None, metavar="RESULT_JSON", help="only print the train.learner_stream "
@@ -181,10 +184,11 @@ def measure(args) -> dict:
     compile_s = time.perf_counter() - t0
     hlo = epoch.as_text()
     names = op_names(hlo)
-    if args.trace_dir:
-        os.makedirs(args.trace_dir, exist_ok=True)
-        with gzip.open(os.path.join(args.trace_dir, "epoch_hlo.txt.gz"), "wt") as f:
-            f.write(hlo)
+    for path in ([os.path.join(args.trace_dir, "epoch_hlo.txt.gz")] if args.trace_dir else []) + [args.hlo]:
+        if path:
+            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+            with gzip.open(path, "wt") as f:
+                f.write(hlo)
     trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="efn-trace-")
     carry, metrics, step_ms, traced_step_ms = run_epochs(args, epoch, carry, bank, trace_dir)
     events, procs, threads = kernel_events(load_trace(trace_dir))
