@@ -87,6 +87,8 @@ def parse_args(argv=None):
     p.add_argument("--baseline_checkpoints", default=None,
                    help="comma list of name=path ({suite} allowed); name: resact (default: <checkpoint's parent>/resact-{suite})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--physics", choices=("jax", "warp"), default="jax",
+                   help="MJX backend of the env's physics step (warp needs warp-lang; default: %(default)s)")
     p.add_argument("--jobs", type=int, default=1,
                    help="evaluate up to this many suites at once, one worker process each (their compiles run in "
                         "parallel; each worker gets 0.9/jobs of the GPU memory unless XLA_PYTHON_CLIENT_MEM_FRACTION "
@@ -315,7 +317,7 @@ def evaluate_suite(suite: str, run_info: dict, args, methods, vols, out_dir: str
 
     main = load_main(run_info, suite, methods)
     try:
-        env, policy, _, horizon = train.make_env(suite, run_info["tasks"], args.wave_envs)
+        env, policy, _, horizon = train.make_env(suite, run_info["tasks"], args.wave_envs, args.physics)
     except train.UsageError as e:
         raise UsageError(str(e)) from None
     check_shapes(main.config, policy, f"checkpoint {run_info['path']!r}")

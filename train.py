@@ -444,7 +444,7 @@ def same_run(saved: dict, current: dict, args) -> bool:
     except (TypeError, ValueError) as e:
         raise UsageError(f"--resume: the saved config.json cannot be read ({e})") from None
     return (strip(saved_config) == strip(current) and saved["suite"] == args.suite
-            and saved.get("tasks") == args.tasks)
+            and saved.get("tasks") == args.tasks and saved.get("physics", "jax") == args.physics)
 
 
 def main(argv=None) -> int:
