@@ -48,7 +48,7 @@ def multiplicities(comps, entry):
     """How often each non-fusion computation runs per entry call, and the while loops of unknown trip count."""
     runs, unknown = collections.Counter(), []
 
-    def visit(name, times, where):
+    def visit(name, times):
         runs[name] += times
         for opcode, line in comps.get(name, ()):
             if opcode == "fusion":
@@ -67,9 +67,9 @@ def multiplicities(comps, entry):
                         unknown.append(op.group(1) if op else callee)
                 elif opcode == "while" and role == "condition":
                     n = times * ((int(trip.group(1)) + 1) if trip else 1)
-                visit(callee, n, line)
+                visit(callee, n)
 
-    visit(entry, 1, None)
+    visit(entry, 1)
     return runs, unknown
 
 
@@ -80,8 +80,8 @@ def copies(text: str, per: float = 1.0, top: int = 20) -> dict:
     for name, times in runs.items():
         found = [line for opcode, line in comps.get(name, ()) if opcode in ("copy", "copy-start")]
         if found:
-            names = collections.Counter((OP_NAME.search(line).group(1).rsplit("/", 1)[0] if OP_NAME.search(line)
-                                         else "(no op name)") for line in found)
+            ops = (OP_NAME.search(line) for line in found)
+            names = collections.Counter(op.group(1).rsplit("/", 1)[0] if op else "(no op name)" for op in ops)
             rows.append(dict(computation=name, copies=len(found), runs=times, per_call=len(found) * times / per,
                              op_names=names.most_common(3)))
     rows.sort(key=lambda r: -r["per_call"])
