@@ -11,7 +11,9 @@ the cosine matmul alone; at N=1e6, d=256, Q=256 the kernel is also timed with ot
 ``pallas_persist``: one program per SM and query tile that keeps its query tile on chip).
 Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
 every key once, or the matmul at peak. Every path's shortlist rows are compared with ``plain`` (and ``vmap``)
-on the device: ``rows_ok`` counts the paths whose rows are identical for every query.
+on the device: ``rows_ok`` counts the paths whose rows are identical for every query. For Q < 16 the matmul is
+also timed with the queries padded to 8 and 16 rows (does a matrix-matrix product beat XLA's matrix-vector one?),
+with whether its cosines keep their bits. ``--sizes/--dims/--queries`` pick a subset of the cases.
 
 The bank is keys-only: tokens are stored with shape (1, 1) because retrieval never reads them (a 1e6-row bank
 with 4096-channel tokens would not fit). Rollouts are 100 steps long, each with its own random instruction;
@@ -97,6 +99,12 @@ def run_case(bank, q, cfg, impls, rng, variants=None):
     instr = bank.rollout_instruction[jax.random.randint(kl, (q,), 0, bank.max_rollouts)]
     row, outs = {}, {}
     row["matmul_ms"] = time_fn(jax.jit(query_cosines), bank, query)
+    if q < 16:  # is a matrix-vector product faster as a matrix-matrix one (queries padded with zero rows)?
+        cos = jax.device_get(query_cosines(bank, query))
+        for rows_to in (8, 16):
+            padded = jax.jit(lambda b, qq, r=rows_to: query_cosines(b, jnp.pad(qq, ((0, r - q), (0, 0))))[:q])
+            row[f"matmul_pad{rows_to}_ms"] = time_fn(padded, bank, query)
+            row[f"matmul_pad{rows_to}_bits_eq"] = bool(np.array_equal(jax.device_get(padded(bank, query)), cos))
     for impl in impls:
         fn = jax.jit(lambda b, qq, ll, kk, c=dataclasses.replace(cfg, impl=impl): retrieve(b, qq, ll, kk, c))
         out = _attempt(row, impl, fn, bank, query, instr, ks)
@@ -125,10 +133,14 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check")
     ap.add_argument("--out", default=None, help="JSON path; the table goes next to it as .txt")
     ap.add_argument("--dtypes", default="bfloat16", help="comma-separated key dtypes, e.g. bfloat16,float32")
+    ap.add_argument("--sizes", default=None, help="comma-separated bank rows (default 100000,1000000)")
+    ap.add_argument("--dims", default=None, help="comma-separated key dims (default 256,4096)")
+    ap.add_argument("--queries", default=None, help="comma-separated query counts (default 1,256)")
     args = ap.parse_args()
-    sizes = [20_000] if args.quick else [100_000, 1_000_000]
-    dims = [64] if args.quick else [256, 4096]
-    queries_list = [1, 4] if args.quick else [1, 256]
+    ints = lambda text, default: [int(v) for v in text.split(",")] if text else default
+    sizes = ints(args.sizes, [20_000] if args.quick else [100_000, 1_000_000])
+    dims = ints(args.dims, [64] if args.quick else [256, 4096])
+    queries_list = ints(args.queries, [1, 4] if args.quick else [1, 256])
     on_gpu = jax.default_backend() == "gpu"
     impls = ["vmap", "plain", "two_stage", "pallas" if on_gpu else "pallas_interpret"]
     bw = copy_bandwidth_gbs(1 << 26 if args.quick else 1 << 31)
@@ -168,6 +180,10 @@ def main():
     text += "".join(f"\nkernel tile sweep at N={r['N']} d={r['d']} Q={r['queries']}: "
                     + ", ".join(f"{k} {v:.3g}" for k, v in s.items()) for r, s in zip(rows, sweep)
                     if len(s) > 1)
+    pads = [r for r in rows if "matmul_pad8_ms" in r]
+    text += "".join(f"\nmatmul at N={r['N']} d={r['d']} Q={r['queries']} padded to 8 / 16 query rows: "
+                    f"{r['matmul_pad8_ms']:.3g} / {r['matmul_pad16_ms']:.3g} ms (unpadded {r['matmul_ms']:.3g}); "
+                    f"same bits {r['matmul_pad8_bits_eq']} / {r['matmul_pad16_bits_eq']}" for r in pads)
     print(text)
     errors = {f"{r['N']}/{r['d']}/{r['queries']}/{k}": v for r in rows for k, v in r.items() if k.endswith("_error")}
     if errors:

@@ -7,7 +7,9 @@ same fixed iterations on the same inputs, and against the floor.
 Methods: ``log`` (log-domain, the reference), ``exp`` (scaling form on the row-shifted kernel, XLA, the
 default), ``pallas`` (the two GPU kernels of efn_jax.kernels; ``pallas_interpret`` under --quick), and for the
 first case the pallas variants ``pallas_c128`` (the iteration kernel on 128 pairs per launch, so that K fits
-the L2 cache), ``pallas_r2w16`` (2 of the 4 row blocks of K kept in registers, 16 warps per pair) and both.
+the L2 cache), ``pallas_r2w16`` (2 of the 4 row blocks of K kept in registers, 16 warps per pair), both, and
+``pallas_bf16*`` (the iterations on K rounded to bfloat16, packed two to a register: all 4 blocks on chip with 8
+or 16 warps, or 2 of them with 16). ``--first_only`` runs the first case alone.
 Floor = max(reading both inputs once at the measured
 copy bandwidth, the S matmuls at peak TF32). ``max_diff_*`` is the largest |sim - sim_log| over the batch;
 ott-jax (dev extra) is skipped with a note when it is not installed.
@@ -53,7 +55,9 @@ def methods(quick: bool, first: bool):
     out = {m: jax.jit(functools.partial(sinkhorn_similarity, method=m)) for m in ("log", "exp", pallas)}
     if first and not quick and kernels is not None:
         for name, kw in (("pallas_c128", dict(pair_chunk=128)), ("pallas_r2w16", dict(resident=2, num_warps=16)),
-                         ("pallas_c128_r2w16", dict(pair_chunk=128, resident=2, num_warps=16))):
+                         ("pallas_c128_r2w16", dict(pair_chunk=128, resident=2, num_warps=16)),
+                         ("pallas_bf16", dict(bf16=True)), ("pallas_bf16w16", dict(bf16=True, num_warps=16)),
+                         ("pallas_bf16r2w16", dict(bf16=True, resident=2, num_warps=16))):
             score = functools.partial(kernels.sinkhorn_score, eps=0.05, n_iter=50, **kw)
             out[name] = jax.jit(lambda x, y, f=score: 0.5 * (jnp.clip(f(x, y), -1.0, 1.0) + 1.0))
     return out
@@ -63,8 +67,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None, help="JSON path; the table goes next to it as .txt")
+    ap.add_argument("--first_only", action="store_true", help="only the 256 pairs of 256 x 4096 tokens")
     args = ap.parse_args()
     cases = [(8, 16, 64)] if args.quick else [(256, 256, 4096), (256, 16, 64), (1024, 16, 64), (1024, 64, 128)]
+    cases = cases[:1] if args.first_only else cases
     bw = copy_bandwidth_gbs(1 << 26 if args.quick else 1 << 31)
     try:
         import ott  # noqa: F401

@@ -266,17 +266,96 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
     score_ref[...] = jnp.full((1,), total, jnp.float32)
 
 
+def _bf16_bits(k):
+    """float32 >= 0 -> the bits of its nearest bfloat16 (ties to even) in the high half of a uint32."""
+    b = jax.lax.bitcast_convert_type(k, jnp.uint32)
+    return (b + 0x7FFF + ((b >> 16) & 1)) & jnp.uint32(0xFFFF0000)
+
+
+def _pack_bf16(lo, hi):
+    """Two float32 blocks -> one uint32 block holding both as bfloat16 (``hi`` in the high halves)."""
+    return _bf16_bits(hi) | (_bf16_bits(lo) >> 16)
+
+
+def _unpack_bf16(packed):
+    """``_pack_bf16``'s inverse, exact for bfloat16 values: (lo, hi) float32."""
+    as_f32 = lambda bits: jax.lax.bitcast_convert_type(bits, jnp.float32)
+    return as_f32(packed << 16), as_f32(packed & jnp.uint32(0xFFFF0000))
+
+
+def _sinkhorn_iter_bf16_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident,
+                               l1p, l2p):
+    """``_sinkhorn_iter_kernel`` on K rounded to bfloat16, held as its two column halves packed in pairs into
+    uint32 [block_r, L2p / 2]: half the registers of float32 K, so all four row blocks of a 256 x 256 pair stay on
+    chip (``resident``) and the iterations never read K from memory. The score is sum_ij u_i K_ij v_j S_ij with
+    the bfloat16 K the iterations balanced and S = m + eps log K from the float32 K."""
+    h = l2p // 2
+    nb = l1p // block_r
+    streamed = nb - resident
+    ok_lo, ok_hi = jnp.arange(h, dtype=jnp.int32) < l2, h + jnp.arange(h, dtype=jnp.int32) < l2
+    f32_halves = lambda r: (k_ref[pl.ds(r * block_r, block_r), pl.ds(0, h)],
+                            k_ref[pl.ds(r * block_r, block_r), pl.ds(h, h)])
+    load = lambda r: _unpack_bf16(_pack_bf16(*f32_halves(r)))
+    kept = [_pack_bf16(*f32_halves(r)) for r in range(resident)]
+
+    def row_scaling(r, lo, hi, v_lo, v_hi):
+        rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
+        rs = jnp.sum(lo * v_lo[None, :], axis=1) + jnp.sum(hi * v_hi[None, :], axis=1)
+        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0)
+
+    def add_col_share(r, lo, hi, v, col):
+        u = row_scaling(r, lo, hi, *v)[:, None]
+        return col[0] + jnp.sum(lo * u, axis=0), col[1] + jnp.sum(hi * u, axis=0)
+
+    def iteration(t, carry):
+        v = carry[2:]
+        col = (jnp.zeros(h, jnp.float32), jnp.zeros(h, jnp.float32))
+        for r in range(resident):
+            col = add_col_share(r, *_unpack_bf16(kept[r]), v, col)
+
+        def streamed_block(j, col):
+            r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
+            return add_col_share(r, *load(r), v, col)
+
+        col = jax.lax.fori_loop(0, streamed, streamed_block, col)
+        scale = lambda c, ok: jnp.where(ok, (1.0 / l2) / jnp.where(ok, c, 1.0), 0.0)
+        return v + (scale(col[0], ok_lo), scale(col[1], ok_hi))
+
+    v0 = (ok_lo.astype(jnp.float32), ok_hi.astype(jnp.float32))
+    carry = jax.lax.fori_loop(0, n_iter, iteration, v0 + v0)
+    v_prev, v = carry[:2], carry[2:]
+
+    def score(r, lo, hi, acc):
+        u = row_scaling(r, lo, hi, *v_prev)  # the u of the last iteration, recomputed bit for bit
+        u_ref[pl.ds(r * block_r, block_r)] = u
+        m = m_ref[pl.ds(r * block_r, block_r)][:, None]
+        for k16, k32, vh in zip((lo, hi), f32_halves(r), v):
+            s = m + eps * jnp.log(jnp.where(k32 > 0, k32, 1.0))
+            acc = acc + jnp.sum(jnp.where(k32 > 0, u[:, None] * k16 * vh[None, :] * s, 0.0))
+        return acc
+
+    total = jnp.float32(0.0)
+    for r in range(resident):
+        total = score(r, *_unpack_bf16(kept[r]), total)
+    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, *load(r), acc), total)
+    v_ref[pl.ds(0, h)] = v[0]
+    v_ref[pl.ds(h, h)] = v[1]
+    score_ref[...] = jnp.full((1,), total, jnp.float32)
+
+
 def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
-                        num_warps: int | None = None, resident: int | None = None):
+                        num_warps: int | None = None, resident: int | None = None, bf16: bool = False):
     """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m. A pair's K is cut in
     row blocks of 16384 values; ``resident`` of them (default: all when there is one, else none) are kept
-    on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair."""
+    on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair. ``bf16`` iterates
+    on K rounded to bfloat16 (``_sinkhorn_iter_bf16_kernel``; there ``resident`` defaults to all blocks)."""
     pairs, l1p, l2p = kernel.shape
     block_r = _pair_blocks(l1p, l2p)
     nb = l1p // block_r
-    resident = min(nb, (1 if nb == 1 else 0) if resident is None else resident)
+    default = nb if bf16 or nb == 1 else 0
+    resident = min(nb, default if resident is None else resident)
     warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
-    body = functools.partial(_sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
+    body = functools.partial(_sinkhorn_iter_bf16_kernel if bf16 else _sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
                              block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
     return pl.pallas_call(
         body,
@@ -301,16 +380,16 @@ def _flat_pairs(x, y):
 
 
 def sinkhorn_score(x, y, eps: float, n_iter: int, *, interpret: bool = False, pair_chunk: int | None = None,
-                   num_warps: int | None = None, resident: int | None = None):
+                   num_warps: int | None = None, resident: int | None = None, bf16: bool = False):
     """sum_ij P_ij S_ij [...] for x [..., L1, C], y [..., L2, C] (broadcast leading dims), App. B.2.
 
     ``pair_chunk`` runs the iteration kernel on that many pairs at a time, one launch after the other, so
-    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache; it, ``num_warps`` and
-    ``resident`` (see ``sinkhorn_iterations``) are tuning knobs."""
+    that the K read by one launch (pairs * L1 * L2 * 4 bytes) can stay in the L2 cache; it, ``num_warps``,
+    ``resident`` and ``bf16`` (see ``sinkhorn_iterations``) are tuning knobs."""
     xf, yf, lead = _flat_pairs(x, y)
     k, m = shifted_cosine_kernel(xf, yf, eps, interpret=interpret)
     it = functools.partial(sinkhorn_iterations, l1=xf.shape[1], l2=yf.shape[1], eps=eps, n_iter=n_iter,
-                           interpret=interpret, num_warps=num_warps, resident=resident)
+                           interpret=interpret, num_warps=num_warps, resident=resident, bf16=bf16)
     pairs = k.shape[0]
     chunk = pair_chunk or pairs
     score = jnp.concatenate([it(k[c:c + chunk], m[c:c + chunk])[2] for c in range(0, pairs, chunk)])

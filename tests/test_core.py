@@ -180,20 +180,23 @@ def test_exp_method_falls_back_to_log_domain_for_small_eps(rng):
 
 def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
     """A pair too large for one block of the iteration kernel (130 x 70 tokens: two row blocks), with none or
-    one block kept on chip and one pair per launch: the same similarity as the float64 reference."""
+    one block kept on chip and one pair per launch, and the same on K rounded to bfloat16 (packed in pairs;
+    all, none or one block on chip): the same similarity as the float64 reference."""
     from efn_jax import kernels
 
     x = rng.normal(size=(2, 130, 48)).astype(np.float32)
     y = (x[:, :70] + 0.5 * rng.normal(size=(2, 70, 48))).astype(np.float32)
     ref = [ref_sinkhorn(x[i], y[i])[1] for i in range(2)]
-    for kw in (dict(resident=0), dict(resident=1, pair_chunk=1)):
+    for kw in (dict(resident=0), dict(resident=1, pair_chunk=1), dict(bf16=True), dict(bf16=True, resident=0),
+               dict(bf16=True, resident=1, pair_chunk=1)):
         fn = jax.jit(lambda a, b: kernels.sinkhorn_score(a, b, 0.05, 50, interpret=True, **kw))
         got = 0.5 * (np.clip(np.asarray(fn(x, y)), -1, 1) + 1)
         np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=str(kw))
 
 
-@pytest.mark.parametrize("pairs, length, channels", [(256, 256, 4096), (256, 16, 64), (3, 12, 20)])
-def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels):
+@pytest.mark.parametrize("pairs, length, channels, bf16", [(256, 256, 4096, False), (256, 256, 4096, True),
+                                                            (256, 16, 64, False), (3, 12, 20, False)])
+def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels, bf16):
     """The Pallas path lowers for CUDA (Triton IR) at the benchmark shapes, without a GPU."""
     from jax import export
 
@@ -201,7 +204,7 @@ def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels):
 
     checks = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     shape = jax.ShapeDtypeStruct((pairs, length, channels), jnp.float32)
-    fn = jax.jit(lambda x, y: kernels.sinkhorn_score(x, y, 0.05, 50))
+    fn = jax.jit(lambda x, y: kernels.sinkhorn_score(x, y, 0.05, 50, bf16=bf16))
     exported = export.export(fn, platforms=["cuda"], disabled_checks=checks)(shape, shape)
     assert exported.mlir_module().count("xla.gpu.triton") == 2  # the kernel matrix and the iterations
 
