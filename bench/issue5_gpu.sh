@@ -9,6 +9,7 @@
 #   bash bench/issue5_gpu.sh row       # the 256-env row with learner_stream=1, and the command-buffer check (160)
 #   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0), then
 #                                      # the ring replay's insert time
+#   bash bench/issue5_gpu.sh low       # for ~430 s: the 256-env row with learner_stream=1, issue7's Sinkhorn part, the profile
 #   bash bench/issue5_gpu.sh issue7    # issue 7 (~190 s): Sinkhorn at 256 pairs of 256 x 4096 with the bfloat16-resident
 #                                      # iteration kernels, then retrieval at N=1e6, d=256 with the padded-query matmul
 #   bash bench/issue5_gpu.sh warp      # issue 7: raw stepping and EFN training at 256 envs on MJX's Warp backend,
@@ -27,6 +28,7 @@ TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxc
 PROF="prof:200:python3 bench/step_profile.py --num_envs 256 --bank_dir /tmp/bank --steps_per_epoch 50 \
 --set train.learner_stream=1 --compare_stream 0 --timed_epochs 2 --traced_epochs 1 --out \$OUT/prof256.json --md \$OUT/prof256.md \
 --hlo \$OUT/prof256_hlo.txt.gz"
+SIM="sim:100:python3 bench/similarity.py --first_only --out \$OUT/sim.json"
 tt256() { echo "tt256:105:$TT --num_envs 256 --set train.learner_stream=$1 --out \$OUT/tt.json --md \$OUT/tt.md"; }
 case "${1:-}" in
   small)
@@ -43,13 +45,14 @@ case "${1:-}" in
     bash bench/gpu.sh "tt4096:540:$TT --num_envs 4096 --set train.learner_stream=${STREAM:-0} --out \$OUT/tt4096.json \
 --md \$OUT/tt4096.md" \
       "ins:25:python3 bench/replay_insert.py --num_envs 256,1024 --out \$OUT/replay_insert.json --md \$OUT/replay_insert.md" ;;
+  low)  # for ~430 s: the 256-env row with the learner stream on, the bfloat16 Sinkhorn kernels, then the profile
+    bash bench/gpu.sh "$(tt256 1)" "$SIM" "$PROF" ;;
   issue7)
-    bash bench/gpu.sh "sim:110:python3 bench/similarity.py --first_only --out \$OUT/sim.json" \
-      "ret:70:python3 bench/retrieval.py --sizes 1000000 --dims 256 --out \$OUT/ret.json" ;;
+    bash bench/gpu.sh "$SIM" "ret:70:python3 bench/retrieval.py --sizes 1000000 --dims 256 --out \$OUT/ret.json" ;;
   warp)  # Warp's first compile builds its CUDA kernels (101 s on an H100), hence the longer limit
     bash bench/gpu.sh "winst:40:bash bench/warp_wheel.sh install" \
       "ttwarp:300:$TT --num_envs 256 --skip_brax --physics warp --out \$OUT/tt_warp.json --md \$OUT/tt_warp.md" \
       "ttjax:150:$TT --num_envs 256 --skip_brax --out \$OUT/tt_jax.json --md \$OUT/tt_jax.md" ;;
   *)
-    echo "usage: bash bench/issue5_gpu.sh small | mid | prof | row | large | issue7 | warp" >&2; exit 2 ;;
+    echo "usage: bash bench/issue5_gpu.sh small | mid | prof | row | low | large | issue7 | warp" >&2; exit 2 ;;
 esac
