@@ -12,7 +12,8 @@ when asked for in interpret mode (``interpret=True``, the CPU tests).
   ``n_iter`` scaling iterations of ``similarity.sinkhorn_scalings`` per pair in ONE pass over K per
   iteration: a block of rows gives its row sums, hence its u = a / (K v), and at once its share of K^T u.
   Blocks are visited in alternating order so the ones read last are re-read first (cache reuse). The score
-  sum_ij u_i K_ij v_j S_ij recovers S = m + eps log K.
+  sum_ij u_i K_ij v_j S_ij recovers S = m + eps log K. With ``bf16=True`` the iterations run on K rounded to
+  bfloat16, two values packed per 32-bit word, so that a 256 x 256 pair's K stays on chip (opt-in until timed).
 """
 from __future__ import annotations
 
@@ -355,8 +356,8 @@ def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *,
     default = nb if bf16 or nb == 1 else 0
     resident = min(nb, default if resident is None else resident)
     warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
-    body = functools.partial(_sinkhorn_iter_bf16_kernel if bf16 else _sinkhorn_iter_kernel, l1=l1, l2=l2, eps=float(eps), n_iter=int(n_iter),
-                             block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
+    body = functools.partial(_sinkhorn_iter_bf16_kernel if bf16 else _sinkhorn_iter_kernel, l1=l1, l2=l2,
+                             eps=float(eps), n_iter=int(n_iter), block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
     return pl.pallas_call(
         body,
         grid=(pairs,),

@@ -194,6 +194,23 @@ def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
         np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=str(kw))
 
 
+def test_bf16_packing_rounds_to_nearest_even_and_unpacks_exactly(rng):
+    """The bfloat16 pairs of the Sinkhorn kernel: rounding equals ml_dtypes' (ties to even, including exact ties
+    and values that round up to the next binade), and unpacking returns both halves exactly."""
+    import ml_dtypes
+
+    from efn_jax import kernels
+
+    x = np.concatenate([rng.uniform(0, 1, 4000), np.exp(rng.uniform(-80, 0, 4000)), [0.0, 1.0]]).astype(np.float32)
+    bits = x.view(np.uint32)
+    ties = ((bits & 0xFFFF0000) | 0x8000).view(np.float32)  # exactly halfway between two bfloat16 values
+    top = ((bits | 0xFFFF) & ~np.uint32(0x8000)).view(np.float32)  # just below halfway
+    x = np.concatenate([x, ties, top, [1.0 - 2.0 ** -9, 1.0 - 2.0 ** -10]]).astype(np.float32).reshape(2, -1)
+    lo, hi = jax.jit(lambda a, b: kernels._unpack_bf16(kernels._pack_bf16(a, b)))(x[0], x[1])
+    for got, want in zip((lo, hi), x):
+        np.testing.assert_array_equal(np.asarray(got), want.astype(ml_dtypes.bfloat16).astype(np.float32))
+
+
 @pytest.mark.parametrize("pairs, length, channels, bf16", [(256, 256, 4096, False), (256, 256, 4096, True),
                                                             (256, 16, 64, False), (3, 12, 20, False)])
 def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels, bf16):
