@@ -194,6 +194,17 @@ def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
         np.testing.assert_allclose(got, ref, atol=1e-5, err_msg=str(kw))
 
 
+def test_sinkhorn_bf16_kernel_keeps_a_256_token_pair_on_chip(rng):
+    """The benchmark's pair size (256 x 256 tokens: four row blocks, all held packed through the iterations)."""
+    from efn_jax import kernels
+
+    x = rng.normal(size=(1, 256, 32)).astype(np.float32)
+    y = (x + 0.7 * rng.normal(size=x.shape)).astype(np.float32)
+    fn = jax.jit(lambda a, b: kernels.sinkhorn_score(a, b, 0.05, 50, interpret=True, bf16=True))
+    got = 0.5 * (np.clip(np.asarray(fn(x, y)), -1, 1) + 1)
+    assert abs(float(got[0]) - ref_sinkhorn(x[0], y[0])[1]) < 1e-5
+
+
 def test_bf16_packing_rounds_to_nearest_even_and_unpacks_exactly(rng):
     """The bfloat16 pairs of the Sinkhorn kernel: rounding equals ml_dtypes' (ties to even, including exact ties
     and values that round up to the next binade), and unpacking returns both halves exactly."""
