@@ -9,6 +9,7 @@ import dataclasses
 import importlib.util
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -553,3 +554,22 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     assert "identical episodes" in line and "64 → 94" in line and "Vol=1000 max 100" in line
     methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
     assert "took effect" in md.vol_lines(results)[0]
+
+
+def test_every_script_offers_exactly_the_mjx_backends_of_envs(capsys, monkeypatch):
+    """train.py, eval.py and bench/train_throughput.py spell the --physics choices out (they parse flags before
+    importing the envs); they must stay envs.scene.IMPLS."""
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the bench script prepends its folder; undone afterwards
+    spec = importlib.util.spec_from_file_location("train_throughput", os.path.join(ROOT, "bench", "train_throughput.py"))
+    throughput = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(throughput)
+    parsers = {"train.py": lambda a: train.parse_args(a),
+               "eval.py": lambda a: evalcli.parse_args(["--checkpoint", "x"] + a),
+               "bench/train_throughput.py": lambda a: throughput.parse_args(a)}
+    for script, parse in parsers.items():
+        for impl in envs.scene.IMPLS:
+            assert parse(["--physics", impl]).physics == impl, script
+        with pytest.raises(SystemExit):
+            parse(["--physics", "mujoco"])
+        listed = re.search(r"invalid choice: 'mujoco' \(choose from (.*)\)", capsys.readouterr().err).group(1)
+        assert [c.strip(" '") for c in listed.split(",")] == list(envs.scene.IMPLS), script
