@@ -560,7 +560,8 @@ def test_every_script_offers_exactly_the_mjx_backends_of_envs(capsys, monkeypatc
     """train.py, eval.py and bench/train_throughput.py spell the --physics choices out (they parse flags before
     importing the envs); they must stay envs.scene.IMPLS."""
     monkeypatch.setattr(sys, "path", list(sys.path))  # the bench script prepends its folder; undone afterwards
-    spec = importlib.util.spec_from_file_location("train_throughput", os.path.join(ROOT, "bench", "train_throughput.py"))
+    path = os.path.join(ROOT, "bench", "train_throughput.py")
+    spec = importlib.util.spec_from_file_location("train_throughput", path)
     throughput = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(throughput)
     parsers = {"train.py": lambda a: train.parse_args(a),
