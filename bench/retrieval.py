@@ -98,9 +98,10 @@ def run_case(bank, q, cfg, impls, rng, variants=None):
     query = jax.random.normal(kq, (q, bank.keys.shape[1]))
     instr = bank.rollout_instruction[jax.random.randint(kl, (q,), 0, bank.max_rollouts)]
     row, outs = {}, {}
-    row["matmul_ms"] = time_fn(jax.jit(query_cosines), bank, query)
+    matmul = jax.jit(query_cosines)
+    row["matmul_ms"] = time_fn(matmul, bank, query)
     if q < 16:  # is a matrix-vector product faster as a matrix-matrix one (queries padded with zero rows)?
-        cos = jax.device_get(query_cosines(bank, query))
+        cos = jax.device_get(matmul(bank, query))  # jitted like the padded form, so only the padding differs
         for rows_to in (8, 16):
             padded = jax.jit(lambda b, qq, r=rows_to: query_cosines(b, jnp.pad(qq, ((0, r - q), (0, 0))))[:q])
             row[f"matmul_pad{rows_to}_ms"] = time_fn(padded, bank, query)
