@@ -18,6 +18,7 @@ when asked for in interpret mode (``interpret=True``, the CPU tests).
 from __future__ import annotations
 
 import functools
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -218,55 +219,6 @@ def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
     )(x, y)
 
 
-def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident, l1p,
-                          l2p):
-    """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
-    sum_ij u_i K_ij v_j S_ij with S = m + eps log K. The first ``resident`` row blocks are loaded once and
-    stay on chip; the others are re-read every iteration, in alternating order."""
-    nb = l1p // block_r
-    streamed = nb - resident
-    col_ok = jnp.arange(l2p, dtype=jnp.int32) < l2
-    load = lambda r: k_ref[pl.ds(r * block_r, block_r), :]
-    kept = [load(r) for r in range(resident)]
-
-    def row_scaling(r, kb, v):
-        rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
-        rs = jnp.sum(kb * v[None, :], axis=1)
-        return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0)
-
-    def col_share(r, kb, v):
-        return jnp.sum(kb * row_scaling(r, kb, v)[:, None], axis=0)
-
-    def iteration(t, carry):
-        v = carry[1]
-        col = jnp.zeros(l2p, jnp.float32)
-        for r, kb in enumerate(kept):
-            col = col + col_share(r, kb, v)
-
-        def block(j, col):
-            r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
-            return col + col_share(r, load(r), v)
-
-        col = jax.lax.fori_loop(0, streamed, block, col)
-        return v, jnp.where(col_ok, (1.0 / l2) / jnp.where(col_ok, col, 1.0), 0.0)
-
-    v0 = col_ok.astype(jnp.float32)
-    v_prev, v = jax.lax.fori_loop(0, n_iter, iteration, (v0, v0))
-
-    def score(r, kb, acc):
-        u = row_scaling(r, kb, v_prev)  # the u of the last iteration, recomputed bit for bit
-        u_ref[pl.ds(r * block_r, block_r)] = u
-        s = m_ref[pl.ds(r * block_r, block_r)][:, None] + eps * jnp.log(jnp.where(kb > 0, kb, 1.0))
-        return acc + jnp.sum(jnp.where(kb > 0, u[:, None] * kb * v[None, :] * s, 0.0))
-
-    total = jnp.float32(0.0)
-    for r, kb in enumerate(kept):
-        total = score(r, kb, total)
-    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, load(r), acc), total)
-    v_ref[...] = v
-    score_ref[...] = jnp.full((1,), total, jnp.float32)
-
-
 def _bf16_bits(k):
     """float32 >= 0 -> the bits of its nearest bfloat16 (ties to even) in the high half of a uint32."""
     b = jax.lax.bitcast_convert_type(k, jnp.uint32)
@@ -284,63 +236,79 @@ def _unpack_bf16(packed):
     return as_f32(packed << 16), as_f32(packed & jnp.uint32(0xFFFF0000))
 
 
-def _sinkhorn_iter_bf16_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident,
-                               l1p, l2p):
-    """``_sinkhorn_iter_kernel`` on K rounded to bfloat16, held as its two column halves packed in pairs into
-    uint32 [block_r, L2p / 2]: half the registers of float32 K, so all four row blocks of a 256 x 256 pair stay on
-    chip (``resident``) and the iterations never read K from memory. The score is sum_ij u_i K_ij v_j S_ij with
-    the bfloat16 K the iterations balanced and S = m + eps log K from the float32 K."""
-    h = l2p // 2
+def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident, l1p,
+                          l2p, bf16):
+    """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
+    sum_ij u_i K_ij v_j S_ij with S = m + eps log K. The first ``resident`` row blocks are loaded once and
+    stay on chip; the others are re-read every iteration, in alternating order.
+
+    A block is handled as a tuple of column pieces: the float32 block itself, or with ``bf16`` its two column
+    halves rounded to bfloat16 and kept packed in one uint32 [block_r, L2p / 2] (half the registers, so all
+    four blocks of a 256 x 256 pair stay on chip). The score then weighs the bfloat16 K the iterations
+    balanced, and takes S from the float32 K."""
+    pieces = 2 if bf16 else 1
+    w = l2p // pieces
     nb = l1p // block_r
     streamed = nb - resident
-    ok_lo, ok_hi = jnp.arange(h, dtype=jnp.int32) < l2, h + jnp.arange(h, dtype=jnp.int32) < l2
-    f32_halves = lambda r: (k_ref[pl.ds(r * block_r, block_r), pl.ds(0, h)],
-                            k_ref[pl.ds(r * block_r, block_r), pl.ds(h, h)])
-    load = lambda r: _unpack_bf16(_pack_bf16(*f32_halves(r)))
-    kept = [_pack_bf16(*f32_halves(r)) for r in range(resident)]
+    iota = jnp.arange(w, dtype=jnp.int32)
+    col_ok = (iota < l2,) + tuple(i * w + iota < l2 for i in range(1, pieces))
+    rows_of = lambda r: pl.ds(r * block_r, block_r)
 
-    def row_scaling(r, lo, hi, v_lo, v_hi):
+    def exact(r):
+        """The float32 pieces of row block ``r``, read from memory."""
+        if not bf16:
+            return (k_ref[rows_of(r), :],)
+        return tuple(k_ref[rows_of(r), pl.ds(i * w, w)] for i in range(pieces))
+
+    keep = (lambda ks: _pack_bf16(*ks)) if bf16 else (lambda ks: ks)
+    unkeep = _unpack_bf16 if bf16 else (lambda ks: ks)
+    load = lambda r: unkeep(keep(exact(r)))
+    kept = [keep(exact(r)) for r in range(resident)]
+
+    def row_scaling(r, ks, v):
         rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
-        rs = jnp.sum(lo * v_lo[None, :], axis=1) + jnp.sum(hi * v_hi[None, :], axis=1)
+        rs = functools.reduce(operator.add, [jnp.sum(k * vi[None, :], axis=1) for k, vi in zip(ks, v)])
         return jnp.where(rows < l1, (1.0 / l1) / jnp.where(rows < l1, rs, 1.0), 0.0)
 
-    def add_col_share(r, lo, hi, v, col):
-        u = row_scaling(r, lo, hi, *v)[:, None]
-        return col[0] + jnp.sum(lo * u, axis=0), col[1] + jnp.sum(hi * u, axis=0)
+    def add_col_share(r, ks, v, col):
+        u = row_scaling(r, ks, v)[:, None]
+        return tuple(c + jnp.sum(k * u, axis=0) for c, k in zip(col, ks))
 
     def iteration(t, carry):
-        v = carry[2:]
-        col = (jnp.zeros(h, jnp.float32), jnp.zeros(h, jnp.float32))
+        v = carry[pieces:]
+        col = tuple(jnp.zeros(w, jnp.float32) for _ in range(pieces))
         for r in range(resident):
-            col = add_col_share(r, *_unpack_bf16(kept[r]), v, col)
+            col = add_col_share(r, unkeep(kept[r]), v, col)
 
         def streamed_block(j, col):
             r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
-            return add_col_share(r, *load(r), v, col)
+            return add_col_share(r, load(r), v, col)
 
         col = jax.lax.fori_loop(0, streamed, streamed_block, col)
-        scale = lambda c, ok: jnp.where(ok, (1.0 / l2) / jnp.where(ok, c, 1.0), 0.0)
-        return v + (scale(col[0], ok_lo), scale(col[1], ok_hi))
+        return v + tuple(jnp.where(ok, (1.0 / l2) / jnp.where(ok, c, 1.0), 0.0) for c, ok in zip(col, col_ok))
 
-    v0 = (ok_lo.astype(jnp.float32), ok_hi.astype(jnp.float32))
+    v0 = tuple(ok.astype(jnp.float32) for ok in col_ok)
     carry = jax.lax.fori_loop(0, n_iter, iteration, v0 + v0)
-    v_prev, v = carry[:2], carry[2:]
+    v_prev, v = carry[:pieces], carry[pieces:]
 
-    def score(r, lo, hi, acc):
-        u = row_scaling(r, lo, hi, *v_prev)  # the u of the last iteration, recomputed bit for bit
-        u_ref[pl.ds(r * block_r, block_r)] = u
-        m = m_ref[pl.ds(r * block_r, block_r)][:, None]
-        for k16, k32, vh in zip((lo, hi), f32_halves(r), v):
+    def score(r, ks, acc):
+        u = row_scaling(r, ks, v_prev)  # the u of the last iteration, recomputed bit for bit
+        u_ref[rows_of(r)] = u
+        m = m_ref[rows_of(r)][:, None]
+        for k, k32, vi in zip(ks, exact(r) if bf16 else ks, v):
             s = m + eps * jnp.log(jnp.where(k32 > 0, k32, 1.0))
-            acc = acc + jnp.sum(jnp.where(k32 > 0, u[:, None] * k16 * vh[None, :] * s, 0.0))
+            acc = acc + jnp.sum(jnp.where(k32 > 0, u[:, None] * k * vi[None, :] * s, 0.0))
         return acc
 
     total = jnp.float32(0.0)
     for r in range(resident):
-        total = score(r, *_unpack_bf16(kept[r]), total)
-    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, *load(r), acc), total)
-    v_ref[pl.ds(0, h)] = v[0]
-    v_ref[pl.ds(h, h)] = v[1]
+        total = score(r, unkeep(kept[r]), total)
+    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, load(r), acc), total)
+    if bf16:
+        for i, vi in enumerate(v):
+            v_ref[pl.ds(i * w, w)] = vi
+    else:
+        v_ref[...] = v[0]
     score_ref[...] = jnp.full((1,), total, jnp.float32)
 
 
@@ -349,14 +317,14 @@ def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *,
     """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m. A pair's K is cut in
     row blocks of 16384 values; ``resident`` of them (default: all when there is one, else none) are kept
     on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair. ``bf16`` iterates
-    on K rounded to bfloat16 (``_sinkhorn_iter_bf16_kernel``; there ``resident`` defaults to all blocks)."""
+    on K rounded to bfloat16 (``_sinkhorn_iter_kernel``; there ``resident`` defaults to all blocks)."""
     pairs, l1p, l2p = kernel.shape
     block_r = _pair_blocks(l1p, l2p)
     nb = l1p // block_r
     default = nb if bf16 or nb == 1 else 0
     resident = min(nb, default if resident is None else resident)
     warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
-    body = functools.partial(_sinkhorn_iter_bf16_kernel if bf16 else _sinkhorn_iter_kernel, l1=l1, l2=l2,
+    body = functools.partial(_sinkhorn_iter_kernel, bf16=bf16, l1=l1, l2=l2,
                              eps=float(eps), n_iter=int(n_iter), block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
     return pl.pallas_call(
         body,
