@@ -33,15 +33,6 @@ import envs  # noqa: E402
 from _util import add_cache_argument, device_name, table, use_compilation_cache, write_json  # noqa: E402
 
 
-def warp_available() -> str | None:
-    """None when MJX can use Warp here, else the reason."""
-    try:
-        import warp  # noqa: F401
-    except Exception as e:  # ImportError, or RuntimeError from a broken CUDA setup
-        return f"warp-lang not importable: {e}"
-    return None
-
-
 def start_states(suite: str, num_envs: int):
     """Batched JAX-backend ``mjx.Data`` after a reset and one base-policy decision."""
     env = envs.make_batched(suite, num_envs)
@@ -107,7 +98,7 @@ def main(argv=None) -> int:
     add_cache_argument(ap)
     args = ap.parse_args(argv)
     use_compilation_cache(args.cache_dir)
-    missing = warp_available()
+    missing = envs.scene.warp_missing()
     device = device_name()
     print(f"device: {device}; warp: {missing or 'available'}", flush=True)
     rows = []

@@ -79,8 +79,8 @@ def load_model(xml_path: str = SCENE_XML, impl: str = "jax") -> SceneModel:
     """Loads and checks the scene once per process and backend; returns the cached `SceneModel`."""
     if impl not in IMPLS:
         raise ValueError(f"unknown MJX backend {impl!r}; valid: {', '.join(IMPLS)}")
-    if impl == "warp":
-        _check_warp()
+    if impl == "warp" and (why := warp_missing()):
+        raise ImportError(f"the Warp backend cannot run here: {why}")
     m = mujoco.MjModel.from_xml_path(xml_path)
     _check_layout(m)
     half = np.stack([m.geom_size[m.geom(obj).id] for obj in OBJECTS]).astype(np.float32)
@@ -95,11 +95,13 @@ def _put_model(m: mujoco.MjModel, impl: str) -> mjx.Model:
     return model
 
 
-def _check_warp() -> None:
+def warp_missing() -> str | None:
+    """None when MJX can step on its Warp backend here, else why not."""
     try:
         import warp  # noqa: F401
-    except ImportError:
-        raise ImportError("the Warp backend needs warp-lang: pip install -e '.[warp]'") from None
+    except Exception as e:  # ImportError, or a RuntimeError from a broken CUDA set-up
+        return f"warp-lang is not importable ({type(e).__name__}: {e}); pip install -e '.[warp]'"
+    return None
 
 
 def make_data(model: SceneModel, num_worlds: int | None = None):

@@ -8,6 +8,8 @@ is tested through its `after_step`, with `step_fn` as the inner step.
 """
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,6 +89,17 @@ def test_unknown_name_lists_valid_names():
     with pytest.raises(TypeError):
         envs.make("goal", no_such_override=1)
 
+
+
+def test_warp_backend_without_warp_lang_says_how_to_install(monkeypatch):
+    """Without an importable warp-lang, asking for the Warp backend names the cause and the extra to install."""
+    monkeypatch.setitem(sys.modules, "warp", None)  # makes ``import warp`` raise ImportError
+    why = scene.warp_missing()
+    assert why is not None and "ModuleNotFoundError" in why and "pip install -e '.[warp]'" in why
+    with pytest.raises(ImportError, match=r"Warp backend cannot run here: warp-lang is not importable"):
+        scene.load_model.__wrapped__(impl="warp")
+    with pytest.raises(ValueError, match="unknown MJX backend 'cuda'; valid: jax, warp"):
+        scene.load_model(impl="cuda")
 
 # ---- reset / step -----------------------------------------------------------------------------
 @pytest.mark.parametrize("suite", SUITES)
