@@ -184,11 +184,11 @@ def measure(args) -> dict:
     compile_s = time.perf_counter() - t0
     hlo = epoch.as_text()
     names = op_names(hlo)
-    for path in ([os.path.join(args.trace_dir, "epoch_hlo.txt.gz")] if args.trace_dir else []) + [args.hlo]:
-        if path:
-            os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-            with gzip.open(path, "wt") as f:
-                f.write(hlo)
+    hlo_paths = [args.hlo, args.trace_dir and os.path.join(args.trace_dir, "epoch_hlo.txt.gz")]
+    for path in filter(None, hlo_paths):
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with gzip.open(path, "wt") as f:
+            f.write(hlo)
     trace_dir = args.trace_dir or tempfile.mkdtemp(prefix="efn-trace-")
     carry, metrics, step_ms, traced_step_ms = run_epochs(args, epoch, carry, bank, trace_dir)
     events, procs, threads = kernel_events(load_trace(trace_dir))
