@@ -6,7 +6,8 @@
 #                                      # (results.tgz: prof256.*, tt.json, tt.md, cb_off.json, cb_on.json)
 #   bash bench/issue5_gpu.sh mid       # small without the 1024 row (timeout_s 370)
 #   bash bench/issue5_gpu.sh prof      # the stream comparison and the command-buffer check (timeout_s 260)
-#   bash bench/issue5_gpu.sh row       # the 256-env row with learner_stream=1, and the command-buffer check (160)
+#   bash bench/issue5_gpu.sh row       # the 256-env row with learner_stream=1 (EFN again with 0 if that fails), and
+#                                      # the command-buffer check (250)
 #   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0), then
 #                                      # the ring replay's insert time
 #   bash bench/issue5_gpu.sh low       # for ~430 s: the 256-env row with learner_stream=1, issue7's Sinkhorn part, the profile
@@ -30,6 +31,11 @@ PROF="prof:200:python3 bench/step_profile.py --num_envs 256 --bank_dir /tmp/bank
 --hlo \$OUT/prof256_hlo.txt.gz"
 SIM="sim:100:python3 bench/similarity.py --first_only --out \$OUT/sim.json"
 tt256() { echo "tt256:105:$TT --num_envs 256 --set train.learner_stream=$1 --out \$OUT/tt.json --md \$OUT/tt.md"; }
+# the same row with stream 0, run only when tt256's EFN part with the learner stream failed or left no tt.json
+EFN_FAILED="python3 -c \"import json, sys; rows = json.load(open('\$OUT/tt.json'))['rows']; \
+sys.exit(0 if not rows or 'error' in rows[0].get('efn', {'error': 1}) else 1)\" 2>/dev/null || test ! -s \$OUT/tt.json"
+TT0="tt256s0:105:if $EFN_FAILED; then $TT --num_envs 256 --set train.learner_stream=0 \
+--out \$OUT/tt_s0.json --md \$OUT/tt_s0.md; else echo the learner stream ran, no fallback; fi"
 case "${1:-}" in
   small)
     bash bench/gpu.sh "$PROF" "$(tt256 "$PICK")" \
@@ -39,8 +45,8 @@ case "${1:-}" in
     bash bench/gpu.sh "$PROF" "$(tt256 "$PICK")" "cb:40:$CB" ;;
   prof)  # the stream comparison and the command-buffer check only (~260 s)
     bash bench/gpu.sh "$PROF" "cb:40:$CB" ;;
-  row)  # the 256-env row with the learner stream on, and the command-buffer check (~160 s)
-    bash bench/gpu.sh "$(tt256 1)" "cb:40:$CB" ;;
+  row)  # the 256-env row with the learner stream on (with stream 0 if that fails), the command-buffer check (~250 s)
+    bash bench/gpu.sh "$(tt256 1)" "$TT0" "cb:40:$CB" ;;
   large)
     bash bench/gpu.sh "tt4096:540:$TT --num_envs 4096 --set train.learner_stream=${STREAM:-0} --out \$OUT/tt4096.json \
 --md \$OUT/tt4096.md" \
