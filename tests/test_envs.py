@@ -90,7 +90,6 @@ def test_unknown_name_lists_valid_names():
         envs.make("goal", no_such_override=1)
 
 
-
 def test_warp_backend_without_warp_lang_says_how_to_install(monkeypatch):
     """Without an importable warp-lang, asking for the Warp backend names the cause and the extra to install."""
     monkeypatch.setitem(sys.modules, "warp", None)  # makes ``import warp`` raise ImportError
@@ -100,6 +99,7 @@ def test_warp_backend_without_warp_lang_says_how_to_install(monkeypatch):
         scene.load_model.__wrapped__(impl="warp")
     with pytest.raises(ValueError, match="unknown MJX backend 'cuda'; valid: jax, warp"):
         scene.load_model(impl="cuda")
+
 
 # ---- reset / step -----------------------------------------------------------------------------
 @pytest.mark.parametrize("suite", SUITES)
