@@ -39,14 +39,15 @@ RESACT_CFG = CFG.replace(sac=dict(use_retrieval=False, reward_source="env"))
 TASK_IDS = list(envs.tasks.task_ids(SUITE))
 
 
-def _load_eval_module():
-    spec = importlib.util.spec_from_file_location("eval_cli", os.path.join(ROOT, "eval.py"))
+def _load_script(name: str, *path: str):
+    """A script of the repo (not a package module) imported as ``name``, from ``ROOT/path``."""
+    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, *path))
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-evalcli = _load_eval_module()
+evalcli = _load_script("eval_cli", "eval.py")
 
 
 def _write_run(run_dir, cfg, params, bank):
@@ -497,10 +498,7 @@ def test_jobs_gives_the_table_of_one_process(setup, tmp_path):
 
 
 def _results_md():
-    spec = importlib.util.spec_from_file_location("results_md", os.path.join(ROOT, "bench", "results_md.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return _load_script("results_md", "bench", "results_md.py")
 
 
 def test_results_md_checks_the_bar_cell_by_cell():
@@ -560,10 +558,7 @@ def test_every_script_offers_exactly_the_mjx_backends_of_envs(capsys, monkeypatc
     """train.py, eval.py and bench/train_throughput.py spell the --physics choices out (they parse flags before
     importing the envs); they must stay envs.scene.IMPLS."""
     monkeypatch.setattr(sys, "path", list(sys.path))  # the bench script prepends its folder; undone afterwards
-    path = os.path.join(ROOT, "bench", "train_throughput.py")
-    spec = importlib.util.spec_from_file_location("train_throughput", path)
-    throughput = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(throughput)
+    throughput = _load_script("train_throughput", "bench", "train_throughput.py")
     parsers = {"train.py": lambda a: train.parse_args(a),
                "eval.py": lambda a: evalcli.parse_args(["--checkpoint", "x"] + a),
                "bench/train_throughput.py": lambda a: throughput.parse_args(a)}
