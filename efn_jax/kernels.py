@@ -250,6 +250,8 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
     w = l2p // pieces
     nb = l1p // block_r
     streamed = nb - resident
+    # the first piece is indexed without an offset, and the float32 block read whole, so that the float32 program
+    # stays the one timed before the bfloat16 variant existed (bench/kernel_jaxprs.py)
     iota = jnp.arange(w, dtype=jnp.int32)
     col_ok = (iota < l2,) + tuple(i * w + iota < l2 for i in range(1, pieces))
     rows_of = lambda r: pl.ds(r * block_r, block_r)
