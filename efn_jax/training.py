@@ -271,13 +271,16 @@ class Trainer:
         return ts, key, jax.tree.map(jnp.mean, metrics)
 
     def _learn(self, bank, ts: sac.TrainingState, replay_state):
-        """The gradient steps of one actor step, once the replay holds a batch: (state, sampling key, metrics)."""
+        """The gradient steps of one actor step, kept only once the replay holds a batch: (state, sampling key,
+        metrics). The steps run unconditionally and a select keeps or drops them: a ``lax.cond`` here would make
+        the GPU runtime copy its predicate to the host and wait, once per actor step, for the few steps at the
+        start where the replay is short of a batch (what those compute on, an unfilled buffer, is discarded)."""
         ready = self.replay_buffer.size(replay_state) >= self.config.sac.batch_size
         if self.axis_name is not None:  # every group stores as much; one gate for all (the updates reduce over them)
             ready = jax.lax.pmin(ready.astype(jnp.int32), self.axis_name) > 0
-        zero_metrics = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: self._updates(bank, ts, replay_state)[2]))
-        ts, key, metrics = jax.lax.cond(ready, lambda: self._updates(bank, ts, replay_state),
-                                        lambda: (ts, replay_state.key, zero_metrics))
+        learned, key, metrics = self._updates(bank, ts, replay_state)
+        zero_metrics = jax.tree.map(jnp.zeros_like, metrics)
+        ts, key, metrics = _where(ready, (learned, key, metrics), (ts, replay_state.key, zero_metrics))
         return ts, key, dict(metrics, updating=ready.astype(jnp.float32))
 
     def _learner(self):

@@ -115,6 +115,20 @@ def test_gradient_steps_alone_run_on_the_learner_stream(setup):
         assert {"env_step", "retrieval", "reward"} <= scopes(_equations(jaxpr))
 
 
+def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
+    """The gate "the replay holds a batch" selects the gradient steps' results: no ``cond`` of the epoch holds
+    them (on GPU a cond copies its predicate to the host and waits, once per actor step). The gate itself is
+    checked by test_epoch_runs_and_changes_parameters (exactly one actor step's gradient steps are kept)."""
+    trainer, bank = setup["trainer"], setup["bank"]
+    carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
+    jaxpr = jax.make_jaxpr(trainer.epoch, static_argnums=2)(carry, bank, 1).jaxpr
+    scopes = lambda eqns: {part for e in eqns for part in str(e.source_info.name_stack).split("/")}
+    conds = [e for e in _equations(jaxpr) if e.primitive.name == "cond"]
+    for branch in (b for e in conds for b in e.params["branches"]):
+        assert not scopes(_equations(branch.jaxpr)) & {"replay_sample", "critic_update", "actor_update"}
+    assert {"replay_sample", "critic_update", "actor_update"} <= scopes(_equations(jaxpr))
+
+
 @pytest.mark.slow  # one more compile of the smoke epoch
 def test_learner_stream_does_not_change_what_is_learned(setup):
     """The GPU program with the gradient steps in their own computation for stream 1 (run here on the CPU, which
