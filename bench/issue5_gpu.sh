@@ -8,6 +8,7 @@
 #   bash bench/issue5_gpu.sh prof      # the stream comparison and the command-buffer check (timeout_s 260)
 #   bash bench/issue5_gpu.sh row       # the 256-env row with learner_stream=1 (EFN again with 0 if that fails), and
 #                                      # the command-buffer check (250)
+#   bash bench/issue5_gpu.sh one       # the 256-env row with learner_stream=1 alone (timeout_s 130)
 #   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0), then
 #                                      # the ring replay's insert time
 #   bash bench/issue5_gpu.sh low       # for ~430 s: the 256-env row with learner_stream=1, issue7's Sinkhorn part, the profile
@@ -47,6 +48,8 @@ case "${1:-}" in
     bash bench/gpu.sh "$PROF" "cb:40:$CB" ;;
   row)  # the 256-env row with the learner stream on (with stream 0 if that fails), the command-buffer check (~250 s)
     bash bench/gpu.sh "$(tt256 1)" "$TT0" "cb:40:$CB" ;;
+  one)  # the 256-env row alone, for a call with ~300 s of device time left (a start and 105 s)
+    bash bench/gpu.sh "$(tt256 1)" ;;
   large)
     bash bench/gpu.sh "tt4096:540:$TT --num_envs 4096 --set train.learner_stream=${STREAM:-0} --out \$OUT/tt4096.json \
 --md \$OUT/tt4096.md" \
@@ -60,5 +63,5 @@ case "${1:-}" in
       "ttwarp:300:$TT --num_envs 256 --skip_brax --physics warp --out \$OUT/tt_warp.json --md \$OUT/tt_warp.md" \
       "ttjax:150:$TT --num_envs 256 --skip_brax --out \$OUT/tt_jax.json --md \$OUT/tt_jax.md" ;;
   *)
-    echo "usage: bash bench/issue5_gpu.sh small | mid | prof | row | low | large | issue7 | warp" >&2; exit 2 ;;
+    echo "usage: bash bench/issue5_gpu.sh small | mid | prof | row | one | low | large | issue7 | warp" >&2; exit 2 ;;
 esac
