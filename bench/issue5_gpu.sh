@@ -8,7 +8,7 @@
 #   bash bench/issue5_gpu.sh prof      # the stream comparison and the command-buffer check (timeout_s 260)
 #   bash bench/issue5_gpu.sh row       # the 256-env row with learner_stream=1 (EFN again with 0 if that fails), and
 #                                      # the command-buffer check (250)
-#   bash bench/issue5_gpu.sh one       # the 256-env row with learner_stream=1 alone (timeout_s 130)
+#   bash bench/issue5_gpu.sh one       # the 256-env row with learner_stream=1 alone (timeout_s 130; needs >~320 s left)
 #   bash bench/issue5_gpu.sh large     # train_throughput 4096 with the stream given as $STREAM (default 0), then
 #                                      # the ring replay's insert time
 #   bash bench/issue5_gpu.sh low       # for ~430 s: the 256-env row with learner_stream=1, issue7's Sinkhorn part, the profile
@@ -48,7 +48,7 @@ case "${1:-}" in
     bash bench/gpu.sh "$PROF" "cb:40:$CB" ;;
   row)  # the 256-env row with the learner stream on (with stream 0 if that fails), the command-buffer check (~250 s)
     bash bench/gpu.sh "$(tt256 1)" "$TT0" "cb:40:$CB" ;;
-  one)  # the 256-env row alone, for a call with ~300 s of device time left (a start and 105 s)
+  one)  # the 256-env row alone (105 s); a start for it was refused at 314 s of device time left (session 17)
     bash bench/gpu.sh "$(tt256 1)" ;;
   large)
     bash bench/gpu.sh "tt4096:540:$TT --num_envs 4096 --set train.learner_stream=${STREAM:-0} --out \$OUT/tt4096.json \
