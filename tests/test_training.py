@@ -93,13 +93,17 @@ def _equations(jaxpr):
                     yield from _equations(sub)
 
 
+def _scopes(equations):
+    """The named scopes (jax.named_scope parts) that the equations were traced under."""
+    return {part for e in equations for part in str(e.source_info.name_stack).split("/")}
+
+
 def test_gradient_steps_alone_run_on_the_learner_stream(setup):
     """On GPU, train.learner_stream = 1 puts the gradient steps, and nothing of the actor step, in one computation
     for stream 1; 0 puts nothing on another stream, and neither does any setting off GPU. Read from the epoch's
     jaxpr (the named scopes of training.py), staged for a GPU here on the CPU."""
     bank = setup["bank"]
     env, policy = setup["trainer"].env, setup["trainer"].policy
-    scopes = lambda eqns: {part for e in eqns for part in str(e.source_info.name_stack).split("/")}
     for stream, platform in ((1, "gpu"), (0, "gpu"), (1, "cpu")):
         trainer = Trainer(CFG.replace(train=dict(learner_stream=stream)), env, policy, E, platform=platform)
         carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
@@ -109,10 +113,10 @@ def test_gradient_steps_alone_run_on_the_learner_stream(setup):
             assert not placed
             continue
         assert len(placed) == 1 and placed[0].params["compute_type"] == "gpu_stream:1"
-        inside = scopes(_equations(placed[0].params["jaxpr"].jaxpr))
+        inside = _scopes(_equations(placed[0].params["jaxpr"].jaxpr))
         assert {"replay_sample", "critic_target", "critic_update", "actor_update", "target_update"} <= inside
         assert not inside & {"env_step", "base_policy", "retrieval", "actor", "reward", "replay_insert"}
-        assert {"env_step", "retrieval", "reward"} <= scopes(_equations(jaxpr))
+        assert {"env_step", "retrieval", "reward"} <= _scopes(_equations(jaxpr))
 
 
 def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
@@ -122,11 +126,10 @@ def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
     trainer, bank = setup["trainer"], setup["bank"]
     carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
     jaxpr = jax.make_jaxpr(trainer.epoch, static_argnums=2)(carry, bank, 1).jaxpr
-    scopes = lambda eqns: {part for e in eqns for part in str(e.source_info.name_stack).split("/")}
     conds = [e for e in _equations(jaxpr) if e.primitive.name == "cond"]
     for branch in (b for e in conds for b in e.params["branches"]):
-        assert not scopes(_equations(branch.jaxpr)) & {"replay_sample", "critic_update", "actor_update"}
-    assert {"replay_sample", "critic_update", "actor_update"} <= scopes(_equations(jaxpr))
+        assert not _scopes(_equations(branch.jaxpr)) & {"replay_sample", "critic_update", "actor_update"}
+    assert {"replay_sample", "critic_update", "actor_update"} <= _scopes(_equations(jaxpr))
 
 
 @pytest.mark.slow  # one more compile of the smoke epoch
