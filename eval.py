@@ -276,12 +276,10 @@ def load_baseline(template: str, suite: str, name: str):
 
 
 def check_shapes(config, policy, what: str) -> None:
-    s, p = config.shapes, policy.shapes
-    got = (tuple(s.token_shape), tuple(s.action_shape), s.instruction_dim)
-    want = (tuple(p.token_shape), tuple(p.action_shape), p.instruction_dim)
-    if got != want:
-        raise UsageError(f"{what} was built for tokens {got[0]}, actions {got[1]}, instructions {got[2]}; the MJX "
-                         f"suite's base policy gives {want[0]}, {want[1]}, {want[2]}")
+    try:
+        train.check_shapes(config, policy, what)
+    except train.UsageError as e:
+        raise UsageError(str(e)) from None
 
 
 # ----------------------------------------------------------------------------------------------- evaluation

@@ -35,7 +35,8 @@ def parse_args(argv=None):
     p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
-    p.add_argument("--preset", default="default", help="smoke | default | fast | paper")
+    p.add_argument("--preset", default="default", help="smoke | default | fast | paper (paper has the paper's shapes, "
+                   "for the networks and act latency; the shipped MJX suites need those of the others)")
     p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
     p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
     p.add_argument("--seed", type=int, default=0)
@@ -160,6 +161,16 @@ def make_env(suite: str, tasks: str | None, num_envs: int, physics: str = "jax")
     return env, env.base_policy, len(envs.tasks.TASKS), horizon
 
 
+def check_shapes(config, policy, what: str) -> None:
+    """The config's token, action and instruction shapes must be the ones the env's base policy produces."""
+    s, p = config.shapes, policy.shapes
+    got = (tuple(s.token_shape), tuple(s.action_shape), s.instruction_dim)
+    want = (tuple(p.token_shape), tuple(p.action_shape), p.instruction_dim)
+    if got != want:
+        raise UsageError(f"{what} was built for tokens {got[0]}, actions {got[1]}, instructions {got[2]}; the MJX "
+                         f"suite's base policy gives {want[0]}, {want[1]}, {want[2]}")
+
+
 def bank_fingerprint(cfg, suite: str, tasks: str | None, physics: str = "jax") -> str:
     import hashlib
 
@@ -199,6 +210,7 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
                              f"{s.token_shape}, {s.action_shape}, {s.instruction_dim}")
         print(f"bank: reusing {bank_dir} ({int(bank_lib.num_rollouts(bank))} rollouts, "
               f"{int(bank_lib.num_rows(bank))} steps)")
+        require_candidates(cfg, bank, bank_dir)
         return bank, bank_dir
     if explicit and os.path.exists(bank_dir) and os.listdir(bank_dir):
         raise UsageError(f"--bank_dir {bank_dir!r} exists but holds no bank (no meta.json)")
@@ -207,6 +219,7 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
     num_tasks = len(envs.list_tasks(suite)) if not tasks else 1
     episodes_n = cfg.bank.rollouts_per_task * num_tasks
     env, policy, num_task_ids, horizon = make_env(suite, tasks, episodes_n, physics)
+    check_shapes(cfg, policy, f"config {cfg.name!r}")
     t0 = time.time()
     episodes = jax.jit(lambda rng: run_episodes(env, policy, base_controller, (), episodes_n, horizon, rng))(
         jax.random.key(cfg.train.seed + 10_000))
@@ -224,7 +237,17 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
     rate = float(jnp.mean(episodes.success))
     print(f"bank: built {bank_dir} from {episodes_n} base rollouts (base success {100 * rate:.1f}%, "
           f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
+    require_candidates(cfg, bank, bank_dir)
     return bank, bank_dir
+
+
+def require_candidates(cfg, bank, bank_dir: str) -> None:
+    """EFN learns only from steps that retrieved a bank row with a successor; a bank without one would train on
+    fully masked batches and finish having learned nothing."""
+    if cfg.sac.use_retrieval and not bool((bank.valid & (bank.successor >= 0)).any()):
+        raise UsageError(f"the offline bank {bank_dir!r} holds no step with a successor (admission "
+                         f"{cfg.bank.admission!r}, {cfg.bank.rollouts_per_task} rollouts per task): retrieval would "
+                         "never find a candidate; use --admission all or more rollouts per task")
 
 
 class Interrupted:
@@ -312,6 +335,7 @@ def parallel_trainer(cfg, args, bank):
         raise UsageError(f"--physics warp trains one group on one device; got {t.groups} groups (pass --devices 1)")
     mesh = make_mesh(args.num_devices)
     env, policy, _, _ = make_env(args.suite, args.tasks, t.num_envs // t.groups, args.physics)
+    check_shapes(cfg, policy, f"config {cfg.name!r}")
     try:
         placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)
         trainer = ParallelTrainer(cfg, env, policy, mesh, bank_sharded=placement == "sharded")

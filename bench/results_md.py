@@ -127,11 +127,18 @@ def vol_lines(results: dict) -> list[str]:
         for k in efn if k in s["methods"]) for name, s in results["suites"].items())
     waves = "; ".join(f"{name}: " + " → ".join(str(w["stored_rollouts"]) for w in s["methods"][efn[0]]["curve"])
                       for name, s in results["suites"].items())
+    differ = [name for name, s in results["suites"].items()
+              if len({json.dumps(s["methods"][k]["final_bank"]["per_task"], sort_keys=True)
+                      for k in efn if k in s["methods"]}) > 1]
+    same = [name for name in results["suites"] if name not in differ]
+    where = ("nowhere: the banks after the last wave are the same too" if not differ else
+             f"only in the banks after the last wave, on {', '.join(differ)}"
+             + (f"; on {', '.join(same)} those banks are the same too" if same else ""))
     return [f"- **{' and '.join(labels.values())} have identical episodes** on every suite: in every wave before the "
             "last, each admitted every successful rollout without replacing one, so no cap had any effect on a "
-            f"scored episode. Stored rollouts at the start of each wave: {waves}. The caps first differ in the "
-            f"banks after the last wave (largest rollouts per task: {finals}). Separating the rows needs more "
-            "growth before scoring (`eval.py --warmup_waves N`)."]
+            f"scored episode. Stored rollouts at the start of each wave: {waves}. The caps differ {where} "
+            f"(largest rollouts per task: {finals}). Separating the rows needs more growth before scoring "
+            "(`eval.py --warmup_waves N`)."]
 
 
 def recomputed(results: dict, cli) -> dict:
@@ -198,8 +205,8 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
     met = bool(bar) and all(b["met"] for b in bar.values())
     lines = ["# Results: EFN on the MJX tabletop suites", "",
              f"**Issue 6's bar {'is met' if met else 'is NOT met'}** (every EFN row above the base policy on every "
-             f"suite with the gap outside both 95% intervals, and +{AVERAGE_GAIN:g} points of average success with "
-             "fewer steps). Measured by `eval.py` on "
+             f"suite with the gap outside both 95% intervals, and an average success at least {AVERAGE_GAIN:g} points "
+             "above the base policy's with fewer steps). Measured by `eval.py` on "
              f"{results['device']}, evaluation seed {settings['seed']}; written by `bench/results_md.py` from "
              f"`{os.path.relpath(eval_path, os.path.dirname(os.path.abspath(out_path)))}`.", "",
              "## Our table (Table 1 layout)", "",

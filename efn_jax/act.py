@@ -13,6 +13,7 @@ control loop and apply your frozen ``decode`` to the result. ``tokens [..., L, C
 unbatched instruction is broadcast to the batch. With an empty
 bank or no retrieval candidate the residual is zero (the base action is returned) and ``info.fallback`` is
 True. ``config.sac.direct_action`` (ablation) replaces a0 by zeros, so the actor's output is the whole action.
+A ResAct-style policy (``config.sac.use_retrieval=False``) is refused with a ValueError: its actor reads other inputs.
 """
 from __future__ import annotations
 
@@ -49,7 +50,11 @@ def retrieved_context(bank, rows):
     return bank.tokens[rows].astype(jnp.float32), bank.actions[rows].astype(jnp.float32)
 
 
-def _check_shapes(tokens, latent_action, config: EFNConfig) -> None:
+def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
+    if not config.sac.use_retrieval:
+        raise ValueError(f"config {config.name!r} is a ResAct-style policy (sac.use_retrieval=False): its actor reads "
+                         "the token difference and the previous action, not retrieved experience, so act() cannot "
+                         "run it; act() serves EFN policies")
     s = config.shapes
     if tokens.shape[-2:] != s.token_shape or latent_action.shape[-2:] != s.action_shape:
         raise ValueError(f"act expects tokens [..., {s.num_tokens}, {s.token_dim}] and latent_action "
@@ -66,7 +71,7 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     ``deterministic=True`` is the evaluation protocol: argmax retrieval and the squashed mean scale*tanh(mu).
     """
     tokens, latent_action = jnp.asarray(tokens, jnp.float32), jnp.asarray(latent_action, jnp.float32)
-    _check_shapes(tokens, latent_action, config)
+    _check_inputs(tokens, latent_action, config)
     a0 = base_action(latent_action, config)
     instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
     retrieval_rng, noise_rng = jax.random.split(rng)

@@ -431,13 +431,16 @@ def _write_jsonl(path: str, records) -> None:
             f.write(json.dumps(record, separators=(",", ":")) + "\n")
 
 
+def stored_rollouts(bank: ExperienceBank):
+    """Host-side (slots in insertion order, their lengths) of the stored rollouts."""
+    slots = np.flatnonzero(np.asarray(bank.rollout_valid))
+    slots = slots[np.argsort(np.asarray(bank.rollout_inserted)[slots], kind="stable")]
+    return slots, np.asarray(bank.rollout_length)[slots]
+
+
 def _stored_layout(bank: ExperienceBank):
     """(slots in insertion order, their lengths, rows grouped by rollout) of the stored rollouts."""
-    valid = np.asarray(bank.rollout_valid)
-    inserted = np.asarray(bank.rollout_inserted)
-    slots = np.flatnonzero(valid)
-    slots = slots[np.argsort(inserted[slots], kind="stable")]
-    lengths = np.asarray(bank.rollout_length)[slots]
+    slots, lengths = stored_rollouts(bank)
     rows = [s * bank.slot_len + np.arange(n) for s, n in zip(slots, lengths)]
     rows = np.concatenate(rows).astype(np.int64) if rows else np.zeros((0,), np.int64)
     return slots, lengths, rows

@@ -64,9 +64,15 @@ class SACConfig:
     alpha_lr: float = 3e-4
     init_alpha: float = 0.1
     entropy_kappa: float = 0.25  # target entropy = -kappa * dim(residual)
+    # Fixed at every num_envs (not scaled with it, unlike SPEC.md's default): 2,048 samples per actor step, i.e. 8
+    # replayed samples per new transition at 256 envs, 2 at 1,024, 0.5 at 4,096 (README, "Training throughput").
     batch_size: int = 256
     updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
     replay_capacity: int = 200_000
+    # Adam over the actor's (and the critics') parameters concatenated into one vector (optax.flatten) instead of
+    # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
+    # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
+    flat_optimizer: bool = False
     # Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
     # 0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (the runs in
     # bench/results used gain 1) and gain 8 is one --set away.
@@ -90,7 +96,12 @@ class SACConfig:
 
 @dataclasses.dataclass(frozen=True)
 class BankConfig:
-    """Experience bank sizes and the offline bank's construction."""
+    """Experience bank sizes and the offline bank's construction.
+
+    ``capacity``, ``vol`` and ``retention`` size a bank made with ``efn_jax.bank.from_config`` (library use).
+    train.py's offline bank holds every admitted base rollout: max(max_rollouts, rollouts) slots of the suite's
+    horizon rows, never full, so no cap or retention rule acts on it; eval.py's growing bank takes its cap and
+    rule from ``--vol`` and ``--retention``."""
 
     capacity: int = 262_144  # rows; rollouts are stored in fixed slots of capacity // max_rollouts rows
     max_rollouts: int = 4_096

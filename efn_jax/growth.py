@@ -8,12 +8,12 @@ larger bank. Nothing else changes between waves.
 * ``starting_bank``: the eval bank. A fresh bank with room for the offline bank's rollouts plus ``max_vol``
   rollouts per task of the suite, the offline rollouts copied in (insertion order kept) and no cap yet; every
   retrieval-based method (kNN-RAG, EFN at each Vol) starts from this same bank and ``with_vol`` only sets the
-  cap that growth obeys. The cap counts every stored rollout of a task, offline ones included (the paper's
-  Vol: "the maximum number of stored transitions per task"); with room for offline + max_vol per task the
-  bank never needs a global eviction.
+  cap that growth obeys. The cap counts every stored rollout of a task, offline ones included. The paper calls
+  Vol "the maximum number of stored transitions per task"; SPEC.md decides to count it in rollouts, as here.
+  With room for offline + max_vol per task the bank never needs a global eviction.
 * ``make_rollout``: ONE jitted program for all methods (``lax.switch`` on a traced method index, so a suite
   compiles its MJX rollout once): ``base`` executes a0_t; ``knn_rag`` executes the stored latent action of the
-  nearest bank row (deterministic retrieval with the instruction filter and efficiency prior) and falls back to
+  nearest bank row (deterministic retrieval with the instruction filter, no efficiency prior) and falls back to
   a0_t when there is no candidate; ``efn`` is ``efn_jax.act`` (argmax retrieval, squashed-mean residual;
   optionally a low-temperature retrieval sample); ``resact`` is the frozen ResAct-style controller of a
   checkpoint trained with ``train.py --no_retrieval`` (``Trainer.controller``). Every branch records the
@@ -71,14 +71,6 @@ class EvalInfo(NamedTuple):
 
 # ----------------------------------------------------------------------------------------------- the bank
 
-def stored_rollouts(bank: ExperienceBank):
-    """Host-side (slots in insertion order, their lengths) of the stored rollouts."""
-    valid = np.asarray(bank.rollout_valid)
-    slots = np.flatnonzero(valid)
-    slots = slots[np.argsort(np.asarray(bank.rollout_inserted)[slots], kind="stable")]
-    return slots, np.asarray(bank.rollout_length)[slots]
-
-
 def starting_bank(offline: ExperienceBank, *, max_vol: int, num_suite_tasks: int, slot_len: int,
                   retention: str = "shortest_success", seed: int = 0) -> ExperienceBank:
     """The eval bank shared by every retrieval-based method: room for the offline rollouts plus ``max_vol``
@@ -87,7 +79,7 @@ def starting_bank(offline: ExperienceBank, *, max_vol: int, num_suite_tasks: int
     is set (``vol=None``), so the copy keeps every offline rollout; ``with_vol`` sets the growth cap."""
     if int(max_vol) < 1 or int(num_suite_tasks) < 1:
         raise ValueError(f"max_vol ({max_vol}) and num_suite_tasks ({num_suite_tasks}) must be >= 1")
-    slots, lengths = stored_rollouts(offline)
+    slots, lengths = bank_lib.stored_rollouts(offline)
     n = len(slots)
     slot_len = max(int(slot_len), offline.slot_len)
     max_rollouts = n + int(max_vol) * int(num_suite_tasks)

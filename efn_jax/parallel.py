@@ -70,8 +70,7 @@ class ParallelTrainer:
             raise ValueError(f"groups ({self.groups}) must be a multiple of the number of devices ({devices})")
         if self.bank_sharded and self.groups == 1:
             raise ValueError("a sharded bank needs groups > 1")
-        if self.groups > 1:
-            group_config(self.config)  # raises on sizes that do not split
+        group_config(self.config)  # raises on sizes that do not split, and on a replay below one actor step
 
     @property
     def groups(self) -> int:

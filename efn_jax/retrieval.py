@@ -39,6 +39,19 @@ class RetrievalConfig:
     impl: str = "two_stage"  # shortlist algorithm, see the module docstring; all return the same rows
     top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
 
+    def __post_init__(self):
+        positive = dict(k=self.k, temperature=self.temperature, top_n_rollouts=self.top_n_rollouts,
+                        # a traced L-bar (retrieve_sharded's, computed over every shard) is not checked
+                        ref_length=self.ref_length if isinstance(self.ref_length, (int, float)) else 1.0,
+                        top_k_block=1 if self.top_k_block is None else self.top_k_block)
+        bad = {name: v for name, v in positive.items() if not v > 0}
+        if bad:
+            raise ValueError(f"retrieval config needs positive {', '.join(f'{n} (got {v})' for n, v in bad.items())}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"retrieval lam must be in [0, 1], got {self.lam}")
+        if self.impl not in IMPLS:
+            raise ValueError(f"unknown retrieval impl {self.impl!r}; use one of {IMPLS}")
+
 
 IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")
 
@@ -79,6 +92,14 @@ def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
     return jnp.zeros(bank.max_rollouts, bool).at[slots].set(jnp.isfinite(best))
 
 
+def reference_length(lengths, ok, axis=None):
+    """L-bar of the efficiency prior: the mean length of the rollouts that pass the instruction filter (``ok``),
+    at least 1 (Sec. 3.4). ``axis``: reduce along it and keep it (one L-bar per query), else over everything."""
+    keep = axis is not None
+    total = jnp.sum(jnp.where(ok, lengths, 0.0), axis=axis, keepdims=keep)
+    return jnp.maximum(total / jnp.maximum(jnp.sum(ok, axis=axis, keepdims=keep), 1), 1.0)
+
+
 def efficiency_prior(lengths, ref_length, beta: float):
     """g(L) = exp(-beta L / L-bar) in (0, 1], decreasing in the rollout length (Sec. 3.4)."""
     return jnp.exp(-beta * lengths.astype(jnp.float32) / ref_length)
@@ -104,12 +125,7 @@ def candidate_scores(bank: ExperienceBank, query_key, instruction, config: Retri
     cos = jnp.dot(bank.keys, _unit(query_key).astype(bank.keys.dtype), preferred_element_type=jnp.float32)
     if config.use_efficiency_prior:
         lengths = bank.rollout_length.astype(jnp.float32)
-        if config.ref_length is None:
-            count = jnp.sum(rollout_ok)
-            ref = jnp.sum(jnp.where(rollout_ok, lengths, 0.0)) / jnp.maximum(count, 1)
-            ref = jnp.maximum(ref, 1.0)
-        else:
-            ref = config.ref_length
+        ref = reference_length(lengths, rollout_ok) if config.ref_length is None else config.ref_length
         prior = (1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta)
         score = _combine(config.lam, cos, jax.lax.optimization_barrier(prior)[slots])
     else:
@@ -129,9 +145,7 @@ def rollout_terms(bank: ExperienceBank, instructions, config: RetrievalConfig):
         return ok, None
     lengths = bank.rollout_length.astype(jnp.float32)
     if config.ref_length is None:
-        count = jnp.sum(ok, axis=-1, keepdims=True)
-        ref = jnp.sum(jnp.where(ok, lengths, 0.0), axis=-1, keepdims=True) / jnp.maximum(count, 1)
-        ref = jnp.maximum(ref, 1.0)
+        ref = reference_length(lengths, ok, axis=-1)
     else:
         ref = jnp.full((q, 1), config.ref_length, jnp.float32)  # [Q, 1], like the per-query mean above
     # materialised once, so every fusion that reads the prior reads the same bits
@@ -216,8 +230,6 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     (argmax; used by kNN-RAG and tests) instead of sampling from softmax(s-tilde / tau). ``config.impl``
     picks the shortlist algorithm; every choice returns the same rows (see the module docstring).
     """
-    if config.impl not in IMPLS:
-        raise ValueError(f"unknown retrieval impl {config.impl!r}; use one of {IMPLS}")
     query_key = jnp.asarray(query_key)
     instruction = jnp.asarray(instruction)
     if query_key.shape[-1] != bank.keys.shape[-1]:
@@ -262,9 +274,8 @@ def _shard_candidates(bank: ExperienceBank, query_key, instruction, config: Retr
                   else bank.rollout_valid)
     local_config = dataclasses.replace(config, use_instruction_filter=False)
     if config.use_efficiency_prior and config.ref_length is None:
-        lengths = bank.rollout_length.astype(jnp.float32)
-        ref = jnp.sum(jnp.where(rollout_ok, lengths, 0.0)) / jnp.maximum(jnp.sum(rollout_ok), 1)
-        local_config = dataclasses.replace(local_config, ref_length=jnp.maximum(ref, 1.0))  # a traced L-bar
+        ref = reference_length(bank.rollout_length.astype(jnp.float32), rollout_ok)
+        local_config = dataclasses.replace(local_config, ref_length=ref)  # a traced L-bar
     view = _shard_view(bank, rollout_ok, axis_name)
     scores = candidate_scores(view, query_key, instruction, local_config)
     top_scores, top_rows = jax.lax.top_k(scores, min(config.k, view.capacity))

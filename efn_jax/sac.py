@@ -1,8 +1,9 @@
 """Soft Actor-Critic for the EFN residual (Sec. 3.3, App. B.2): training state, losses, one gradient step.
 
 Everything here is pure and jittable; the vectorized collection loop that feeds it lives in ``training.py``.
-The context c_t of the paper is the 4-tuple of network inputs ``(F_t, a0_t, F_hat, a_hat)`` (``Context``); the
-ResAct-style baseline fills the retrieved slots with (F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
+The context c_t of the paper (Sec. 3.3: enc(F_t, a0_t, F_hat, a_hat, l)) enters the networks as the 4-tuple
+``(F_t, a0_t, F_hat, a_hat)`` (``Context``), as in App. B.3: the instruction l acts through retrieval's filter
+only. The ResAct-style baseline fills the retrieved slots with (F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
 """
 from __future__ import annotations
 
@@ -69,8 +70,11 @@ class TrainingState:
 
 
 def optimizers(config: EFNConfig):
+    """Adam for the actor, the critics and log alpha (App. B.2); ``sac.flat_optimizer`` runs the first two over
+    one concatenated vector each."""
     s = config.sac
-    return optax.adam(s.actor_lr), optax.adam(s.critic_lr), optax.adam(s.alpha_lr)
+    network_adam = (lambda lr: optax.flatten(optax.adam(lr))) if s.flat_optimizer else optax.adam
+    return network_adam(s.actor_lr), network_adam(s.critic_lr), optax.adam(s.alpha_lr)
 
 
 def target_entropy(config: EFNConfig) -> float:

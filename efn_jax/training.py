@@ -189,17 +189,9 @@ class Trainer:
         return reward, discount, mask, success, norm, logs
 
     def _update_reward_norm(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
-        """The running statistics after this step's kept dense rewards (over all groups when there are several)."""
-        if self.axis_name is not None:
-            return self._update_reward_norm_groups(norm, dense, keep)
-        valid = jnp.where(keep, dense, jnp.nan)
-        batch = jnp.nan_to_num(valid, nan=jnp.nanmean(valid))
-        momentum = self.config.sac.norm_momentum
-        return _where(jnp.any(keep), sac.update_reward_norm(norm, batch, momentum), norm)
-
-    def _update_reward_norm_groups(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
-        """The one-group update over the envs of all groups together: the batch is every env's dense reward with
-        the non-kept ones replaced by the mean of the kept ones; its mean and variance update the statistics."""
+        """The running statistics after this step's kept dense rewards, over the envs of all groups together: the
+        batch is every env's dense reward with the non-kept ones replaced by the mean of the kept ones; its mean
+        and variance update the statistics (unchanged when no env kept its reward)."""
         kept = self._sum(jnp.sum(keep.astype(jnp.float32)))
         fill = self._sum(jnp.sum(jnp.where(keep, dense, 0.0))) / jnp.maximum(kept, 1.0)
         batch = jnp.where(keep, dense, fill)

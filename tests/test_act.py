@@ -141,6 +141,14 @@ def test_shape_mismatch_is_a_clear_error(cfg, act_fn):
         act_fn(tokens[:, :8], a0, instruction, jax.random.key(0))
 
 
+def test_a_resact_policy_is_refused(cfg, params, bank):
+    """A --no_retrieval run's actor was trained on (F_t - F_{t-1}, a_{t-1}); act() would feed it (F_hat, a_hat)."""
+    tokens, a0, instruction = _query(cfg)
+    resact = cfg.replace(sac=dict(use_retrieval=False, reward_source="env"))
+    with pytest.raises(ValueError, match="ResAct-style policy"):
+        make_act_fn(params, bank, resact)(tokens, a0, instruction, jax.random.key(0))
+
+
 def test_act_inside_user_jit_scan_control_loop(cfg, params, bank, act_fn):
     """A user's control loop: their own jit(scan(...)) over time, vmap over envs, efn_jax.act on each env's
     state, and their frozen decode applied to the corrected latent action."""

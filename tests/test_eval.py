@@ -100,8 +100,8 @@ def test_starting_bank_copies_the_offline_rollouts_with_room_for_growth(setup):
     assert int(bank_lib.num_rollouts(start)) == int(bank_lib.num_rollouts(offline)) == E
     np.testing.assert_array_equal(bank_lib.task_counts(start), bank_lib.task_counts(offline))
     assert int(bank_lib.num_rows(start)) == int(bank_lib.num_rows(offline))
-    slots_o, len_o = growth.stored_rollouts(offline)
-    slots_s, len_s = growth.stored_rollouts(start)
+    slots_o, len_o = bank_lib.stored_rollouts(offline)
+    slots_s, len_s = bank_lib.stored_rollouts(start)
     np.testing.assert_array_equal(len_o, len_s)
     host = lambda b: (np.asarray(b.tokens), np.asarray(b.actions), np.asarray(b.rollout_instruction))
     (tok_o, act_o, ins_o), (tok_s, act_s, ins_s) = host(offline), host(start)
@@ -332,7 +332,7 @@ def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
 
 def test_similarity_success_detector(setup):
     start, wave = setup["start"], setup["wave"]
-    slots, lengths = growth.stored_rollouts(start)
+    slots, lengths = bank_lib.stored_rollouts(start)
     ok = np.asarray(start.rollout_success)[slots]
     tasks = np.asarray(start.rollout_task)[slots]
     assert ok.any()
@@ -543,13 +543,17 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
                                     final_bank=dict(per_task={"a": 100, "b": 81})))
     average = {k: dict(success=s) for k, s in
                dict(base=60.0, knn_rag=62.0, resact=70.0, efn_vol300=80.0, efn_vol1000=79.0).items()}
-    results = dict(suites={"spatial": dict(methods=methods)}, average=average)
+    same_banks = {k: dict(m, final_bank=dict(per_task={"a": 100, "b": 80})) if k.startswith("efn") else m
+                  for k, m in methods.items()}
+    results = dict(suites={"spatial": dict(methods=methods), "long": dict(methods=same_banks)}, average=average)
     assert md.efn_keys_by_vol(results) == ["efn_vol300", "efn_vol1000"]
     order = {(o["hi"], o["lo"]): o["held"] for o in md.check_order(results)}
     assert order == {("efn_vol1000", "efn_vol300"): False, ("efn_vol300", "resact"): True,
                      ("resact", "base"): True, ("base", "knn_rag"): False}
     (line,) = md.vol_lines(results)
     assert "identical episodes" in line and "64 → 94" in line and "Vol=1000 max 100" in line
+    assert "only in the banks after the last wave, on spatial; on long those banks are the same too (" in line
+    assert "differ nowhere" in md.vol_lines(dict(results, suites={"long": results["suites"]["long"]}))[0]
     methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
     assert "took effect" in md.vol_lines(results)[0]
 

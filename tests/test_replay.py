@@ -84,3 +84,12 @@ def test_a_full_insert_writes_in_place(ring):
     assert not {e.primitive.name for e in eqns} & {"cond", "while"}
     whole = [e.primitive.name for e in eqns for v in e.outvars if v.aval.shape == state.data.shape]
     assert whole == ["scatter"]
+
+
+def test_an_insert_larger_than_the_capacity_is_refused(ring):
+    """More rows than the ring holds would write some rows twice in one scatter: brax's check, which the ring
+    keeps, refuses it before anything is written."""
+    buffer, insert, _ = ring
+    too_many = {"id": jnp.zeros(CAPACITY + 1), "x": jnp.zeros((CAPACITY + 1, 3))}
+    with pytest.raises(ValueError, match="larger than the maximum replay size"):
+        insert(buffer.init(jax.random.key(0)), too_many)

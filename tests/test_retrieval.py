@@ -79,6 +79,15 @@ def random_setup(rng, append, n_tasks=6):
     return build_bank(rng, append, lengths, instructions), instructions
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("temperature", 0.0, "positive temperature"), ("k", 0, "positive k"), ("top_n_rollouts", 0, "top_n_rollouts"),
+    ("ref_length", -1.0, "ref_length"), ("lam", 1.5, "lam must be in"), ("impl", "sorted", "unknown retrieval impl")])
+def test_bad_retrieval_config_is_refused(field, value, message):
+    """Each would otherwise fail later: NaN probabilities (tau 0), an index error (k 0), no candidate at all."""
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(CFG, **{field: value})
+
+
 def test_probabilities_match_float64_reference(rng, append, retrieve_fn):
     bank, instructions = random_setup(rng, append)
     for trial in range(5):

@@ -171,7 +171,8 @@ def test_episode_ends_set_reward_discount_and_mask(source, bonus):
         np.testing.assert_allclose(r, [0.3, -0.2, bonus if source == "dense" else 0.7, 0.1])
 
 
-def test_sgd_step_updates_every_part(rng, state):
+def random_batch(rng):
+    """(ctx, next_ctx, a batch of transitions between them)."""
     ctx, next_ctx = random_ctx(rng), random_ctx(rng)
     batch = sac.Transition(
         tokens=ctx.tokens, next_tokens=next_ctx.tokens, base_action=ctx.base_action,
@@ -180,6 +181,11 @@ def test_sgd_step_updates_every_part(rng, state):
         prev_tokens=ctx.tokens, prev_action=ctx.base_action, row=jnp.zeros(B), next_row=jnp.zeros(B),
         reward=jnp.asarray(rng.normal(size=B).astype(np.float32)), discount=jnp.ones(B), mask=jnp.ones(B),
         success=jnp.zeros(B))
+    return ctx, next_ctx, batch
+
+
+def test_sgd_step_updates_every_part(rng, state):
+    ctx, next_ctx, batch = random_batch(rng)
     new, metrics = jax.jit(sac.sgd_step, static_argnums=0)(CFG, state, ctx, next_ctx, batch)
     changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert changed(new.actor_params, state.actor_params)
@@ -191,6 +197,30 @@ def test_sgd_step_updates_every_part(rng, state):
         + 0.005 * np.asarray(jax.tree.leaves(new.critic_params)[0]), rtol=1e-5, atol=1e-7)
     assert int(new.grad_steps) == 1
     assert all(np.isfinite(float(v)) for v in metrics.values())
+
+
+def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
+    """sac.flat_optimizer runs Adam over one concatenated vector per network: on the same gradients it must take
+    the same steps as per-leaf Adam (elementwise either way), and sgd_step must run with its state layout."""
+    flat_cfg = CFG.replace(sac=dict(flat_optimizer=True))
+    params = {"actor": state.actor_params, "critic": state.critic_params}
+    for i, (per_leaf, flat) in enumerate(zip(sac.optimizers(CFG)[:2], sac.optimizers(flat_cfg)[:2])):
+        p = list(params.values())[i]
+        states = per_leaf.init(p), flat.init(p)
+        assert len(jax.tree.leaves(states[1])) < len(jax.tree.leaves(states[0]))
+        for _ in range(3):
+            grads = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape).astype(np.float32)), p)
+            (u0, s0), (u1, s1) = per_leaf.update(grads, states[0], p), flat.update(grads, states[1], p)
+            for a, b in zip(jax.tree.leaves(u0), jax.tree.leaves(u1)):
+                np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-12)
+            states = s0, s1
+    ctx, next_ctx, batch = random_batch(rng)
+    flat_state = jax.jit(sac.init_training_state, static_argnums=0)(flat_cfg, jax.random.key(0))
+    step = jax.jit(sac.sgd_step, static_argnums=0)
+    (_, m0), (new, m1) = step(CFG, state, ctx, next_ctx, batch), step(flat_cfg, flat_state, ctx, next_ctx, batch)
+    for name in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):  # computed before the updates
+        np.testing.assert_allclose(float(m1[name]), float(m0[name]), rtol=1e-5, atol=1e-7, err_msg=name)
+    assert jax.tree.structure(new.actor_opt_state) == jax.tree.structure(flat_state.actor_opt_state)
 
 
 def test_fast_preset_is_default_with_the_learning_check_overrides():

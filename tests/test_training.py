@@ -286,6 +286,45 @@ def test_bad_flags_give_one_line_errors(tmp_path):
     assert out.returncode == 2 and "unknown preset" in out.stderr
     out = run_train("--eval_episodes", "-1", "--run_dir", str(tmp_path / "w"))
     assert out.returncode == 2 and "--eval_episodes must be >= 0" in out.stderr
+    # the paper's shapes are not the shipped suites': refused before any bank is built or allocated
+    out = run_train("--preset", "paper", "--run_dir", str(tmp_path / "p"), "--bank_dir", str(tmp_path / "pb"))
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr[-2000:]
+    assert "config 'paper' was built for tokens (256, 4096)" in out.stderr and "gives (16, 64)" in out.stderr
+    assert not (tmp_path / "pb").exists()
+
+
+def test_reward_statistics_update_from_the_kept_rewards(setup):
+    """The running reward statistics (float64 reference): non-kept envs count as the kept ones' mean."""
+    from efn_jax import sac
+
+    rng = np.random.default_rng(7)
+    dense = rng.normal(0.6, 0.05, size=E).astype(np.float32)
+    keep = np.arange(E) % 3 != 0
+    norm = sac.RunningNorm(jnp.asarray(0.5), jnp.asarray(0.01), jnp.asarray(True))
+    update = jax.jit(setup["trainer"]._update_reward_norm)
+    got = update(norm, jnp.asarray(dense), jnp.asarray(keep))
+    batch = np.where(keep, dense, dense[keep].astype(np.float64).mean())
+    mom = CFG.sac.norm_momentum
+    np.testing.assert_allclose(float(got.mean), (1 - mom) * 0.5 + mom * batch.mean(), rtol=1e-6)
+    np.testing.assert_allclose(float(got.var), (1 - mom) * 0.01 + mom * batch.var(), rtol=1e-5)
+    fresh = update(sac.RunningNorm(jnp.asarray(0.0), jnp.asarray(1.0), jnp.asarray(False)), jnp.asarray(dense),
+                   jnp.asarray(keep))  # the first update takes the batch's moments
+    np.testing.assert_allclose([float(fresh.mean), float(fresh.var)], [batch.mean(), batch.var()], rtol=1e-5)
+    same = update(norm, jnp.asarray(dense), jnp.zeros(E, bool))
+    assert float(same.mean) == 0.5 and float(same.var) == np.float32(0.01)
+
+
+def test_a_bank_without_candidates_is_refused(setup):
+    """--admission success with no base success leaves no row with a successor: every step would be masked."""
+    s = CFG.shapes
+    empty = bank_lib.create(64, s.token_shape, s.action_shape, s.instruction_dim, 4)
+    lone = bank_lib.append_rollout(empty, jnp.ones((1,) + s.token_shape), jnp.ones((1,) + s.action_shape),
+                                   jnp.ones(s.instruction_dim), True, 0)  # one step: no successor
+    for bank in (empty, lone):
+        with pytest.raises(train.UsageError, match="holds no step with a successor"):
+            train.require_candidates(CFG, bank, "b")
+    train.require_candidates(CFG, setup["bank"], "b")
+    train.require_candidates(CFG.replace(sac=dict(use_retrieval=False)), empty, "b")  # ResAct reads no bank row
 
 
 def test_eval_episodes_zero_skips_the_final_evaluation_and_still_exports(setup, tmp_path):
