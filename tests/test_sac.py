@@ -11,6 +11,9 @@ from efn_jax import config as config_lib, sac
 
 CFG = config_lib.smoke()
 B = 6
+# one jitted program per config, shared by the tests (each compile of a gradient step costs seconds on CPU)
+init_state = jax.jit(sac.init_training_state, static_argnums=0)
+sgd_step = jax.jit(sac.sgd_step, static_argnums=0)
 
 
 @pytest.fixture
@@ -20,7 +23,7 @@ def rng(request):
 
 @pytest.fixture(scope="module")
 def state():
-    return jax.jit(sac.init_training_state, static_argnums=0)(CFG, jax.random.key(0))
+    return init_state(CFG, jax.random.key(0))
 
 
 @pytest.fixture(scope="module")
@@ -186,7 +189,7 @@ def random_batch(rng):
 
 def test_sgd_step_updates_every_part(rng, state):
     ctx, next_ctx, batch = random_batch(rng)
-    new, metrics = jax.jit(sac.sgd_step, static_argnums=0)(CFG, state, ctx, next_ctx, batch)
+    new, metrics = sgd_step(CFG, state, ctx, next_ctx, batch)
     changed = lambda a, b: any(not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
     assert changed(new.actor_params, state.actor_params)
     assert changed(new.critic_params, state.critic_params)
@@ -208,16 +211,19 @@ def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
         p = list(params.values())[i]
         states = per_leaf.init(p), flat.init(p)
         assert len(jax.tree.leaves(states[1])) < len(jax.tree.leaves(states[0]))
+        updates = jax.jit(per_leaf.update), jax.jit(flat.update)
         for _ in range(3):
             grads = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape).astype(np.float32)), p)
-            (u0, s0), (u1, s1) = per_leaf.update(grads, states[0], p), flat.update(grads, states[1], p)
+            (u0, s0), (u1, s1) = updates[0](grads, states[0], p), updates[1](grads, states[1], p)
             for a, b in zip(jax.tree.leaves(u0), jax.tree.leaves(u1)):
                 np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-6, atol=1e-12)
             states = s0, s1
     ctx, next_ctx, batch = random_batch(rng)
-    flat_state = jax.jit(sac.init_training_state, static_argnums=0)(flat_cfg, jax.random.key(0))
-    step = jax.jit(sac.sgd_step, static_argnums=0)
-    (_, m0), (new, m1) = step(CFG, state, ctx, next_ctx, batch), step(flat_cfg, flat_state, ctx, next_ctx, batch)
+    actor_opt, critic_opt, _ = sac.optimizers(flat_cfg)
+    flat_state = state.replace(actor_opt_state=actor_opt.init(state.actor_params),
+                               critic_opt_state=critic_opt.init(state.critic_params))
+    (_, m0) = sgd_step(CFG, state, ctx, next_ctx, batch)
+    new, m1 = sgd_step(flat_cfg, flat_state, ctx, next_ctx, batch)
     for name in ("critic_loss", "actor_loss", "alpha_loss", "mean_q"):  # computed before the updates
         np.testing.assert_allclose(float(m1[name]), float(m0[name]), rtol=1e-5, atol=1e-7, err_msg=name)
     assert jax.tree.structure(new.actor_opt_state) == jax.tree.structure(flat_state.actor_opt_state)
