@@ -244,7 +244,9 @@ def offline_bank(cfg, suite: str, tasks: str | None, bank_dir: str | None, write
 def require_candidates(cfg, bank, bank_dir: str) -> None:
     """EFN learns only from steps that retrieved a bank row with a successor; a bank without one would train on
     fully masked batches and finish having learned nothing."""
-    if cfg.sac.use_retrieval and not bool((bank.valid & (bank.successor >= 0)).any()):
+    from efn_jax.retrieval import retrievable_rows
+
+    if cfg.sac.use_retrieval and not bool(retrievable_rows(bank).any()):
         raise UsageError(f"the offline bank {bank_dir!r} holds no step with a successor (admission "
                          f"{cfg.bank.admission!r}, {cfg.bank.rollouts_per_task} rollouts per task): retrieval would "
                          "never find a candidate; use --admission all or more rollouts per task")

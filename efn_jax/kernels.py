@@ -151,7 +151,7 @@ def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 1
         return jax.lax.top_k(retrieval.dense_scores(bank, cos, ok, prior, config), k)
     q = retrieval._unit(query_keys).astype(bank.keys.dtype)
     bias = jnp.where(ok, 0.0 if prior is None else prior, -jnp.inf)
-    row_bias = jnp.where(bank.valid & (bank.successor >= 0), 0.0, -jnp.inf)
+    row_bias = jnp.where(retrieval.retrievable_rows(bank), 0.0, -jnp.inf)
     scale = 1.0 if prior is None else config.lam
     maxima = score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale, sub=sub,
                                 block_n=block_n, persistent=persistent, interpret=interpret)

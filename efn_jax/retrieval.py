@@ -92,6 +92,12 @@ def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
     return jnp.zeros(bank.max_rollouts, bool).at[slots].set(jnp.isfinite(best))
 
 
+def retrievable_rows(bank: ExperienceBank) -> jax.Array:
+    """[N] bool: the rows retrieval may return, stored steps with a successor (the reward's target is the next
+    state of the retrieved step, Sec. 3.3)."""
+    return bank.valid & (bank.successor >= 0)
+
+
 def reference_length(lengths, ok, axis=None):
     """L-bar of the efficiency prior: the mean length of the rollouts that pass the instruction filter (``ok``),
     at least 1 (Sec. 3.4). ``axis``: reduce along it and keep it (one L-bar per query), else over everything."""
@@ -121,7 +127,7 @@ def candidate_scores(bank: ExperienceBank, query_key, instruction, config: Retri
         rollout_ok = instruction_filter(bank, instruction, config.top_n_rollouts)
     else:
         rollout_ok = bank.rollout_valid
-    candidate = bank.valid & (bank.successor >= 0) & rollout_ok[slots]
+    candidate = retrievable_rows(bank) & rollout_ok[slots]
     cos = jnp.dot(bank.keys, _unit(query_key).astype(bank.keys.dtype), preferred_element_type=jnp.float32)
     if config.use_efficiency_prior:
         lengths = bank.rollout_length.astype(jnp.float32)
@@ -165,7 +171,7 @@ def dense_scores(bank: ExperienceBank, cos, ok, prior, config: RetrievalConfig):
     shape = (q, bank.max_rollouts, bank.slot_len)
     cos = cos.reshape(shape)
     score = cos if prior is None else _combine(config.lam, cos, prior[:, :, None])
-    row_ok = (bank.valid & (bank.successor >= 0)).reshape(shape[1:])
+    row_ok = retrievable_rows(bank).reshape(shape[1:])
     return jnp.where(ok[:, :, None] & row_ok, score, -jnp.inf).reshape(q, n)
 
 

@@ -96,13 +96,9 @@ def init_training_state(config: EFNConfig, rng) -> TrainingState:
 
 
 # ----------------------------------------------------------------------------- reward normalisation
-def update_reward_norm(norm: RunningNorm, rewards, momentum: float) -> RunningNorm:
-    """EMA of the batch mean and variance; the first batch initialises the statistics."""
-    return update_reward_norm_moments(norm, jnp.mean(rewards), jnp.var(rewards), momentum)
-
-
 def update_reward_norm_moments(norm: RunningNorm, m, v, momentum: float) -> RunningNorm:
-    """``update_reward_norm`` from the batch's mean ``m`` and variance ``v`` (data-parallel groups reduce them)."""
+    """EMA of a batch's mean ``m`` and variance ``v`` (``Trainer`` reduces them over the data-parallel groups);
+    the first batch initialises the statistics."""
     mean = jnp.where(norm.initialised, (1 - momentum) * norm.mean + momentum * m, m)
     var = jnp.where(norm.initialised, (1 - momentum) * norm.var + momentum * v, v)
     return RunningNorm(mean, var, jnp.ones((), bool))

@@ -140,9 +140,9 @@ def test_polyak_update(rng):
 def test_reward_normaliser_tracks_mean_and_variance(rng):
     norm = sac.RunningNorm(jnp.zeros(()), jnp.ones(()), jnp.zeros((), bool))
     data = rng.normal(0.7, 0.02, size=(4000, 64)).astype(np.float32)
-    update = jax.jit(sac.update_reward_norm, static_argnums=2)
+    update = jax.jit(lambda norm, batch: sac.update_reward_norm_moments(norm, jnp.mean(batch), jnp.var(batch), 0.01))
     for batch in data:
-        norm = update(norm, batch, 0.01)
+        norm = update(norm, batch)
     assert abs(float(norm.mean) - 0.7) < 0.005
     assert abs(np.sqrt(float(norm.var)) - 0.02) < 0.004
     z = np.asarray(sac.normalize_reward(norm, jnp.asarray([0.7, 0.72, 10.0]), 4.0))
@@ -206,9 +206,8 @@ def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
     """sac.flat_optimizer runs Adam over one concatenated vector per network: on the same gradients it must take
     the same steps as per-leaf Adam (elementwise either way), and sgd_step must run with its state layout."""
     flat_cfg = CFG.replace(sac=dict(flat_optimizer=True))
-    params = {"actor": state.actor_params, "critic": state.critic_params}
-    for i, (per_leaf, flat) in enumerate(zip(sac.optimizers(CFG)[:2], sac.optimizers(flat_cfg)[:2])):
-        p = list(params.values())[i]
+    for p, per_leaf, flat in zip((state.actor_params, state.critic_params), sac.optimizers(CFG),
+                                 sac.optimizers(flat_cfg)):
         states = per_leaf.init(p), flat.init(p)
         assert len(jax.tree.leaves(states[1])) < len(jax.tree.leaves(states[0]))
         updates = jax.jit(per_leaf.update), jax.jit(flat.update)
