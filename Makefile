@@ -3,9 +3,11 @@
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed-stamp
+# pytest worker processes: the suite is compile-bound, one core each
+JOBS ?= 2
 export JAX_COMPILATION_CACHE_DIR ?= $(CURDIR)/.jax_cache
 
-.PHONY: venv train test test-all bench clean
+.PHONY: venv train test test-all clean
 
 $(STAMP): pyproject.toml
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
@@ -17,13 +19,14 @@ venv: $(STAMP)
 train: venv
 	$(VENV)/bin/python train.py --num_envs 256
 
-# pytest exits 5 when it collected no test; that must fail, not pass.
+# pytest exits 5 when it collected no test; that must fail, not pass. Whole test files go to one worker each
+# (--dist loadfile), so a module's compiled fixtures are built once.
 test: venv
-	@$(VENV)/bin/python -m pytest -q; rc=$$?; \
+	@$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
 
 test-all: venv
-	$(VENV)/bin/python -m pytest -q -m "slow or not slow"
+	$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile -m "slow or not slow"
 
 clean:
 	rm -rf $(VENV) .jax_cache

@@ -22,31 +22,23 @@ stored row (JAX clamps out-of-range gather indices). The ``bank`` column says wh
 at the largest full size both kinds are timed so that the equivalence is measured, not assumed.
 
     python bench/act_latency.py --out bench/results/act_latency.json --md bench/results/act_latency.md
-    python bench/act_latency.py --quick      # CPU smoke check with the smoke preset
+    python bench/act_latency.py --quick --out /tmp/act_latency.json     # CPU check of the script (smoke preset)
 """
 from __future__ import annotations
 
 import argparse
 import functools
 import gc
-import math
-import os
-import statistics
 import sys
-import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import jax
+import jax.numpy as jnp
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
-from efn_jax import config as cfglib  # noqa: E402
-from efn_jax import networks as nets  # noqa: E402
-from efn_jax.act import act  # noqa: E402
-from efn_jax.bank import ExperienceBank  # noqa: E402
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _util import write_json  # noqa: E402
+from _util import device_kind, latency_ms, write_json, write_text
+from efn_jax import config as cfglib
+from efn_jax import networks as nets
+from efn_jax.act import act
+from efn_jax.bank import ExperienceBank
 
 PAPER = {"bare_policy_ms": 1.944, "param_mb": 208.17, "peak_activation_mb": 2.59,
          "policy_critic_2layer_ms": 48.96, "policy_2layer_ms": 27.89, "policy_1layer_ms": 26.01,
@@ -56,26 +48,10 @@ MB = 1e6
 
 # ----------------------------------------------------------------------------------- measurement
 
-def time_calls(fn, args, warmup: int, iters: int) -> dict:
-    """Latency of ``fn(*args)`` per call (ms): ``warmup`` untimed calls, then ``iters`` timed ones."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(iters):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(1e3 * (time.perf_counter() - start))
-    times.sort()
-    return {"mean_ms": statistics.fmean(times), "median_ms": statistics.median(times),
-            "p90_ms": times[max(0, math.ceil(0.9 * len(times)) - 1)], "min_ms": times[0]}
-
-
 def compiled_memory(jitted, args) -> dict:
-    """XLA's buffer sizes for one compiled call (MB): temp = peak scratch/activations beyond args and outputs."""
-    try:
-        analysis = jitted.lower(*args).compile().memory_analysis()
-    except Exception:  # some backends do not implement it
-        analysis = None
+    """XLA's buffer sizes for one compiled call (MB): temp = peak scratch/activations beyond args and outputs
+    (empty where the backend reports none)."""
+    analysis = jitted.lower(*args).compile().memory_analysis()
     if analysis is None:
         return {}
     return {"temp_mb": analysis.temp_size_in_bytes / MB, "argument_mb": analysis.argument_size_in_bytes / MB,
@@ -84,7 +60,7 @@ def compiled_memory(jitted, args) -> dict:
 
 def measure(name: str, jitted, args, opts, batch: int = 1, **extra) -> dict:
     row = {"case": name, "batch": batch, **extra, **compiled_memory(jitted, args),
-           **time_calls(jitted, args, opts.warmup, opts.iters)}
+           **latency_ms(jitted, args, opts.warmup, opts.iters)}
     row["steps_per_s"] = 1e3 * batch / row["mean_ms"]
     print(f"  {name:<44s} batch {batch:<4d} {row['mean_ms']:9.3f} ms", flush=True)
     if getattr(opts, "sink", None) is not None:
@@ -294,7 +270,7 @@ def main(argv=None) -> dict:
     if opts.dtype:
         cfg = cfg.replace(network=dict(dtype=opts.dtype))
     device = jax.devices()[0]
-    result = {"device": device.device_kind, "platform": device.platform, "jax": jax.__version__,
+    result = {"device": device_kind(), "platform": device.platform, "jax": jax.__version__,
               "preset": cfg.name, "dtype": cfg.network.dtype, "warmup": opts.warmup, "iters": opts.iters,
               "params": param_report(cfg), "paper": PAPER, "cases": []}
     print(f"{result['device']}: preset {cfg.name}, dtype {cfg.network.dtype}", flush=True)
@@ -310,12 +286,10 @@ def main(argv=None) -> dict:
     text = table(result)
     print("\n" + text)
     write_json(opts.out, result)
-    if opts.md:
-        os.makedirs(os.path.dirname(os.path.abspath(opts.md)), exist_ok=True)
-        with open(opts.md, "w") as f:
-            f.write(text + "\n")
+    write_text(opts.md, text)
     return result
 
 
 if __name__ == "__main__":
     main()
+    sys.exit(0)

@@ -1,18 +1,16 @@
 """Success of the frozen base policy on every suite (deterministic seeds, one episode per env).
 
     python bench/base_success.py --episodes 1024 --num_envs 1024 --out bench/results/base_success.json
-    python bench/base_success.py --episodes 16 --num_envs 8          # quick CPU check
+    python bench/base_success.py --quick --out /tmp/base_success.json     # CPU check of the script
 
 Prints a Markdown table (suite, episodes, success % with its 95% Wilson interval, success-
 conditioned mean decision steps and control steps) and the per-task breakdown, plus the JAX
-device; writes the same numbers as JSON to --out.
+device; writes the same numbers as JSON to --out and the tables to --md.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import os
 import sys
 import time
 
@@ -20,11 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-import envs  # noqa: E402
-from _util import add_cache_argument, use_compilation_cache  # noqa: E402
-from efn_jax.metrics import wilson_interval  # noqa: E402
+import envs
+from _util import add_cache_argument, device_kind, device_name, use_compilation_cache, write_json, write_text
+from efn_jax.metrics import wilson_interval
 
 
 def make_runner(env, chunk: int):
@@ -95,29 +91,26 @@ def _row(s: dict) -> str:
             f"{fmt(s['mean_control_steps_success'])} |")
 
 
-def _write(args, device, suites, per_task) -> None:
-    if not args.out:
-        return
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
-                       seed=args.seed, suites=suites, tasks=per_task, argv=sys.argv[1:]), f, indent=2)
-
-
-def main() -> None:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Base-policy success per suite.")
-    parser.add_argument("--suites", nargs="*", default=list(envs.list_suites()))
-    parser.add_argument("--episodes", type=int, default=1024, help="episodes per suite")
-    parser.add_argument("--num_envs", type=int, default=1024, help="envs stepped in parallel")
+    parser.add_argument("--suites", nargs="*", default=None, help="default: every suite (quick: spatial)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per suite (default 1024; quick: 4)")
+    parser.add_argument("--num_envs", type=int, default=None, help="envs stepped in parallel (default 1024; quick: 4)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=10, help="decisions per jitted call")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     parser.add_argument("--out", default=None, help="JSON output path")
+    parser.add_argument("--md", default=None, help="Markdown tables path")
     add_cache_argument(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    q = args.quick
+    args.suites = args.suites or (["spatial"] if q else list(envs.list_suites()))
+    args.episodes = args.episodes or (4 if q else 1024)
+    args.num_envs = args.num_envs or (4 if q else 1024)
     use_compilation_cache(args.cache_dir)
 
-    device = jax.devices()[0]
-    print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__}", flush=True)
+    device = device_name()
+    print(f"device: {device}", flush=True)
     head = "| suite | episodes | success % [95% CI] | mean decision steps (success) | mean control steps (success) |"
     suites, per_task = [], []
     for suite in args.suites:
@@ -132,15 +125,16 @@ def main() -> None:
             per_task.append(summarize(names[tid], sub, a_tok))
         print(f"{suite}: {100 * suites[-1]['success']:.1f}% of {suites[-1]['episodes']} "
               f"({time.time() - t:.0f}s)", flush=True)
-        _write(args, device, suites, per_task)  # after every suite, so a run cut short keeps its results
-    print(f"\nBase policy success ({device.device_kind}, seed {args.seed})\n")
-    print(head + "\n|---|---|---|---|---|")
-    print("\n".join(_row(s) for s in suites))
-    print("\nPer task\n\n" + head.replace("| suite", "| task") + "\n|---|---|---|---|---|")
-    print("\n".join(_row(s) for s in per_task))
-    if args.out:
-        print(f"\nwrote {args.out}")
+        # after every suite, so a run cut short keeps its results
+        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed,
+                                  suites=suites, tasks=per_task, argv=sys.argv[1:] if argv is None else list(argv)))
+    text = "\n".join([f"Base policy success ({device_kind()}, seed {args.seed})", "", head, "|---|---|---|---|---|",
+                      *(_row(s) for s in suites), "", "Per task", "", head.replace("| suite", "| task"),
+                      "|---|---|---|---|---|", *(_row(s) for s in per_task)])
+    print("\n" + text)
+    write_text(args.md, text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -1,7 +1,7 @@
 """Env throughput with the base policy and token encoder in the loop, next to raw MJX stepping.
 
-    python bench/env_throughput.py --out bench/results/env_throughput.json              # GPU
-    python bench/env_throughput.py --num_envs 8 32 --decisions 2 --repeats 1           # quick CPU check
+    python bench/env_throughput.py --out bench/results/env_throughput.json --md bench/results/env_throughput.md
+    python bench/env_throughput.py --quick --out /tmp/env_throughput.json             # CPU check of the script
     XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL python bench/env_throughput.py --loops raw
                                                                      # MJX's solver loops as CUDA-graph nodes
 
@@ -9,24 +9,20 @@ For each batch size it times (a) the full loop used by training/eval: `make_batc
 fresh-key auto-reset) stepping decisions decoded from the base policy's latent actions (tokens are
 computed by the env as its observation), and (b) raw ``jax.vmap(mjx.step)`` scanned over the same
 number of physics steps of the same model. Prints a Markdown table with physics steps/s and
-decision steps/s for both, and their ratio; writes JSON to --out.
+decision steps/s for both, and their ratio; writes JSON to --out and the table to --md.
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
 
 import jax
-import jax.numpy as jnp
 from mujoco import mjx
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-import envs  # noqa: E402
-from _util import add_cache_argument, use_compilation_cache  # noqa: E402
+import envs
+from _util import add_cache_argument, device_kind, device_name, use_compilation_cache, write_json, write_text
 
 
 def env_loop(env, decisions: int):
@@ -70,7 +66,8 @@ def _time(fn, args, repeats: int) -> tuple[float, float]:
 
 def measure(suite: str, num_envs: int, decisions: int, repeats: int, loops: str = "both") -> dict:
     """Times the env loop and/or the raw loop (``loops``: both | env | raw); a skipped loop's figures are NaN."""
-    env = envs.make_batched(suite, num_envs)
+    spec = envs.spec(suite)
+    env = spec.make_env(num_envs)
     inner = env.unwrapped
     per_decision = inner.action_tokens * inner.substeps
     state = jax.jit(env.reset)(jax.random.key(0))
@@ -89,47 +86,52 @@ def measure(suite: str, num_envs: int, decisions: int, repeats: int, loops: str 
     )
 
 
-def _write(args, device, rows) -> None:
-    if not args.out:
-        return
-    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(dict(device=device.device_kind, platform=device.platform, jax=jax.__version__,
-                       suite=args.suite, rows=rows, argv=sys.argv[1:]), f, indent=2)
+def markdown(args, rows) -> str:
+    lines = [f"Env throughput on {device_kind()} (suite {args.suite}, {rows[0]['physics_per_decision']} physics steps "
+             "per decision)", "",
+             "| envs | env decisions/s | env physics steps/s | raw mjx.step physics steps/s | env / raw |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['num_envs']} | {r['env_decisions_per_s']:,.0f} | {r['env_physics_per_s']:,.0f} | "
+                     f"{r['raw_physics_per_s']:,.0f} | {100 * r['ratio']:.0f}% |")
+    return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description="Env vs raw MJX throughput.")
     parser.add_argument("--suite", default="spatial")
-    parser.add_argument("--num_envs", type=int, nargs="+", default=[256, 1024, 4096, 16384])
-    parser.add_argument("--decisions", type=int, default=20, help="decision steps per timed call")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--num_envs", type=int, nargs="+", default=None, help="default 256 1024 4096 16384 (quick: 4)")
+    parser.add_argument("--decisions", type=int, default=None, help="decision steps per timed call (default 20; "
+                        "quick: 2)")
+    parser.add_argument("--repeats", type=int, default=None, help="timed calls, best kept (default 3; quick: 1)")
     parser.add_argument("--loops", default="both", choices=("both", "env", "raw"), help="which loops to time")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     parser.add_argument("--out", default=None, help="JSON output path")
+    parser.add_argument("--md", default=None, help="Markdown table path")
     add_cache_argument(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    q = args.quick
+    args.num_envs = args.num_envs or ([4] if q else [256, 1024, 4096, 16384])
+    args.decisions = args.decisions or (2 if q else 20)
+    args.repeats = args.repeats or (1 if q else 3)
     use_compilation_cache(args.cache_dir)
 
-    device = jax.devices()[0]
-    print(f"device: {device.platform} {device.device_kind} | jax {jax.__version__} | "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
+    device = device_name()
+    print(f"device: {device} | XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}", flush=True)
     rows = []
     for n in args.num_envs:
         rows.append(measure(args.suite, n, args.decisions, args.repeats, args.loops))
         r = rows[-1]
         print(f"{n} envs: env {r['env_physics_per_s']:.3g} physics/s, raw {r['raw_physics_per_s']:.3g} "
               f"(compile {r['env_compile_s']:.0f}s / {r['raw_compile_s']:.0f}s)", flush=True)
-        _write(args, device, rows)  # after every size, so a run cut short keeps what it measured
-    print(f"\nEnv throughput on {device.device_kind} (suite {args.suite}, "
-          f"{rows[0]['physics_per_decision']} physics steps per decision)\n")
-    print("| envs | env decisions/s | env physics steps/s | raw mjx.step physics steps/s | env / raw |")
-    print("|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['num_envs']} | {r['env_decisions_per_s']:,.0f} | {r['env_physics_per_s']:,.0f} | "
-              f"{r['raw_physics_per_s']:,.0f} | {100 * r['ratio']:.0f}% |")
-    if args.out:
-        print(f"\nwrote {args.out}")
+        # after every size, so a run cut short keeps what it measured
+        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, suite=args.suite,
+                                  rows=rows, argv=sys.argv[1:] if argv is None else list(argv)))
+    text = markdown(args, rows)
+    print("\n" + text)
+    write_text(args.md, text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

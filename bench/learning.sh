@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The learning check of the training issue: one train.py run under a wall-time budget, then train.py's final
-# deterministic evaluation of EFN and of the frozen base policy on the same 1024 reset keys.
+# The learning check: one train.py run under a wall-time budget, then train.py's final deterministic evaluation of
+# EFN and of the frozen base policy on the same 1024 reset keys.
 #   bash bench/learning.sh MINUTES NAME SUITE [train.py flags ...]   (on the GPU, after bench/gpu.sh's install)
 # writes $OUT/train_NAME.log, $OUT/metrics_NAME.jsonl, $OUT/eval_NAME.json and $OUT/config_NAME.json. The log is
 # written unbuffered (sed -u, grep --line-buffered), so a run killed at its time limit keeps what it printed.

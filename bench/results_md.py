@@ -1,13 +1,15 @@
-"""Writes RESULTS.md (issue 6) from one eval.py results.json and the train.py runs it evaluated: our Table 1, the
-issue's bar checked cell by cell, the paper's OpenVLA rows for reference, and every command, seed, card and wall
-time that produced the numbers.
+"""Writes RESULTS.md from one eval.py results.json and the train.py runs it evaluated: our Table 1, the bar checked
+cell by cell, the paper's OpenVLA rows for reference, and every command, seed, card and wall time that produced the
+numbers.
 
     python bench/results_md.py --eval runs/efn-all/eval/results.json --train runs/efn-all --train runs/resact-all \\
         --out RESULTS.md [--notes NOTES.md]
+    python bench/results_md.py --quick --out /tmp/RESULTS.md     # check of the script on the committed results
 
-``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run).
+``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run). The cells are formatted
+by ``efn_jax.report`` (as eval.py formats them).
 
-The bar (issue 6): every EFN row beats the base policy on every suite with the gap outside both 95% intervals
+The bar: every EFN row beats the base policy on every suite with the gap outside both 95% intervals
 (``efn_jax.metrics.gap_outside_intervals``: larger than each half-width; the stricter "intervals do not overlap" is
 reported too), and on the average by at least 8 points of success with fewer steps.
 """
@@ -17,9 +19,9 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
 
 AVERAGE_GAIN = 8.0  # points of average success EFN must add over the base policy
 SUITES = ("spatial", "object", "goal", "long")
@@ -141,14 +143,17 @@ def vol_lines(results: dict) -> list[str]:
             "(`eval.py --warmup_waves N`)."]
 
 
-def recomputed(results: dict, cli) -> dict:
-    """``results`` with its averages and table cells computed again by this eval.py from the per-suite summaries
-    (NaN restored where results.json holds null), so a results.json written before a table fix gets its marks."""
+def recomputed(results: dict) -> dict:
+    """``results`` with its averages and table cells computed again by ``efn_jax.report`` from the per-suite
+    summaries (NaN restored where results.json holds null), so a results.json written before a table fix gets its
+    marks."""
+    from efn_jax import report
+
     suites = {name: dict(s, methods={k: dict(m, summary=dict(m["summary"], steps=_num(m["summary"]["steps"])))
                                      if "summary" in m else m for k, m in s["methods"].items()})
               for name, s in results["suites"].items()}
-    out = dict(results, suites=suites, average={k: cli.average(suites, k) for k in results["average"]})
-    return dict(out, table=cli.table(out))
+    out = dict(results, suites=suites, average={k: report.average(suites, k) for k in results["average"]})
+    return dict(out, table=report.table(out))
 
 
 def paper_table() -> str:
@@ -157,15 +162,6 @@ def paper_table() -> str:
     lines = [header, "|:---|" + "---:|" * 10]
     lines += [f"| {name} | " + " | ".join(f"{v:.1f}" for v in row) + " |" for name, row in PAPER_OPENVLA.items()]
     return "\n".join(lines)
-
-
-def _load_eval_cli():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("eval_cli", os.path.join(REPO, "eval.py"))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _train_lines(run_dir: str) -> list[str]:
@@ -198,21 +194,22 @@ def _grad_steps(run_dir: str) -> str:
 
 
 def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "") -> str:
-    cli = _load_eval_cli()
-    results = recomputed(results, cli)
+    from efn_jax import report
+
+    results = recomputed(results)
     bar = check_bar(results)
     settings = results["settings"]
     met = bool(bar) and all(b["met"] for b in bar.values())
     lines = ["# Results: EFN on the MJX tabletop suites", "",
-             f"**Issue 6's bar {'is met' if met else 'is NOT met'}** (every EFN row above the base policy on every "
+             f"**The bar {'is met' if met else 'is NOT met'}** (every EFN row above the base policy on every "
              f"suite with the gap outside both 95% intervals, and an average success at least {AVERAGE_GAIN:g} points "
              "above the base policy's with fewer steps). Measured by `eval.py` on "
              f"{results['device']}, evaluation seed {settings['seed']}; written by `bench/results_md.py` from "
              f"`{os.path.relpath(eval_path, os.path.dirname(os.path.abspath(out_path)))}`.", "",
              "## Our table (Table 1 layout)", "",
              "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes "
-             "(decisions of our MJX suites: not comparable with the paper's Step column). " + cli.AVERAGE_LEGEND, "",
-             cli.format_markdown(results["table"]), "", "## The bar, cell by cell", ""]
+             "(decisions of our MJX suites: not comparable with the paper's Step column). " + report.AVERAGE_LEGEND, "",
+             report.format_markdown(results["table"]), "", "## The bar, cell by cell", ""]
     for key, b in bar.items():
         cells = []
         for suite, c in b["suites"].items():
@@ -223,7 +220,7 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
                      f"{'fewer' if b['fewer_steps'] else 'not fewer'} steps: **{'met' if b['met'] else 'not met'}**")
     lines += ["", "## Reading the table", ""]
     symbols = {">": "above", ">=": "at or above"}
-    labels = {**cli.LABELS, **{k: _methods(results)[k]["label"] for k in efn_keys_by_vol(results)}}
+    labels = {**report.LABELS, **{k: _methods(results)[k]["label"] for k in efn_keys_by_vol(results)}}
     for o in check_order(results):
         lines.append(f"- The paper's order, {labels.get(o['hi'], o['hi'])} {symbols[o['op']]} "
                      f"{labels.get(o['lo'], o['lo'])} on average: {o['hi_success']:.1f} vs {o['lo_success']:.1f}, "
@@ -254,22 +251,35 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
     return "\n".join(lines)
 
 
+QUICK = os.path.join(REPO, "bench", "results", "table1")  # the committed Table 1 runs --quick renders
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--eval", required=True, help="eval.py results.json")
+    ap.add_argument("--eval", default=None, help="eval.py results.json (required unless --quick)")
     ap.add_argument("--train", action="append", default=[], help="train.py run directory (repeat)")
-    ap.add_argument("--out", default=os.path.join(REPO, "RESULTS.md"))
+    ap.add_argument("--out", default=None, help="default: RESULTS.md at the repo root (quick: a temporary file)")
     ap.add_argument("--notes", default=None, help="a Markdown file of hand-written notes, included as a section")
+    ap.add_argument("--quick", action="store_true", help=f"render the committed runs under {os.path.relpath(QUICK)}"
+                    " (a check of the script)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.eval = args.eval or os.path.join(QUICK, "eval", "results.json")
+        args.train = args.train or [os.path.join(QUICK, "efn-all"), os.path.join(QUICK, "resact-all")]
+        args.out = args.out or os.path.join(tempfile.mkdtemp(prefix="efn-results-md-"), "RESULTS.md")
+    elif args.eval is None:
+        ap.error("--eval is required (or --quick)")
+    args.out = args.out or os.path.join(REPO, "RESULTS.md")
     with open(args.eval) as f:
         results = json.load(f)
     notes = ""
     if args.notes:
         with open(args.notes) as f:
             notes = f.read()
+    from _util import write_text  # here: tests import this file by its path, without bench/ on sys.path
+
     text = render(results, args.train, args.eval, args.out, notes)
-    with open(args.out, "w") as f:
-        f.write(text)
+    write_text(args.out, text)
     print(text)
     return 0
 

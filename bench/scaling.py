@@ -1,22 +1,24 @@
-"""Data-parallel scaling (issue 8): EFN training SPS at a fixed number of envs per device on 1, 2 and 4 devices of
+"""Data-parallel scaling: EFN training SPS at a fixed number of envs per device on 1, 2 and 4 devices of
 one host, and the scaling efficiency SPS_N / (N * SPS_1), in ONE command.
 
     python bench/scaling.py --out bench/results/scaling.json --md bench/results/scaling.md      # multi-GPU host
     python bench/scaling.py --devices 1,2,4,8 --envs_per_device 4096 --out R.json --md R.md
-    python bench/scaling.py --quick        # CPU check: 4 fake devices (XLA_FLAGS), smoke preset, 2 envs per device
+    python bench/scaling.py --quick --out /tmp/scaling.json   # CPU check: 2 fake devices (XLA_FLAGS), smoke preset
 
 Weak scaling: N devices train N data-parallel groups (``efn_jax.parallel``, one group per device), each of
 ``--envs_per_device`` envs with the preset's batch per gradient step and replay capacity, so every device does the
 same work at every N (global num_envs, batch and replay are N times the preset's). Each N runs in its own
 subprocess (a fresh process and device memory), on a mesh over its first N devices (``--isolate cuda``: with
-CUDA_VISIBLE_DEVICES=0..N-1 instead). In each: train.py's offline bank (built by the first child, reused by the
-others), ``jax.jit(ParallelTrainer.epoch, static_argnums=2, donate_argnums=0)`` compiled ahead of time (compile
-time reported apart), one untimed warm-up epoch (the replay then holds a batch, so every timed actor step runs its
-gradient steps), then whole epochs timed for ``--seconds``, each followed by the host read of its metrics as in
-train.py. SPS = env decision steps summed over all envs per second.
+CUDA_VISIBLE_DEVICES=0..N-1 instead). In each: the offline bank of ``efn_jax.experiment.offline_bank`` (built by
+the first child, reused by the others), the trainer of ``experiment.make_trainer`` over N devices, its
+``experiment.jit_epoch`` compiled ahead of time (compile time reported apart), one untimed warm-up epoch (the
+replay then holds a batch, so every timed actor step runs its gradient steps), then whole epochs timed for
+``--seconds``, each followed by the host read of its metrics as in ``experiment.train``. SPS = env decision steps
+summed over all envs per second.
 
 The JSON (``--out``, rewritten after every N) holds every number and the card names of the devices used; the
-Markdown (``--md``) the table.
+Markdown (``--md``) the table. A device count whose child fails is reported as an error row and the script exits
+with status 1.
 """
 from __future__ import annotations
 
@@ -29,15 +31,15 @@ import sys
 import tempfile
 import time
 
+from _util import CACHE_DIR, fmt, use_compilation_cache, write_json, write_text
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n")[:2]),
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--devices", default=None, help="comma-separated device counts (default 1,2,4)")
+    p.add_argument("--devices", default=None, help="comma-separated device counts (default 1,2,4; quick: 1,2)")
     p.add_argument("--envs_per_device", type=int, default=None, help="envs per device (default 4096; quick: 2)")
     p.add_argument("--suite", default="spatial")
     p.add_argument("--preset", default=None, help="EFN preset (default: default; quick: smoke)")
@@ -45,13 +47,13 @@ def parse_args(argv=None):
                    "preset's)")
     p.add_argument("--seconds", type=float, default=None, help="timed seconds per device count (default 20; quick 1)")
     p.add_argument("--bank_placement", choices=("auto", "replicated", "sharded"), default="auto")
-    p.add_argument("--bank_dir", default=None, help="offline bank (default: train.py's runs/banks/...; quick: a "
-                   "temporary dir)")
+    p.add_argument("--bank_dir", default=None, help="offline bank (default: experiment.offline_bank's "
+                   "runs/banks/...; quick: a temporary dir)")
     p.add_argument("--rollouts_per_task", type=int, default=None, help="offline bank rollouts per task (default: "
                    "the preset's; quick: 1)")
     p.add_argument("--isolate", choices=("mesh", "cuda"), default="mesh",
                    help="mesh: a mesh over the first N devices; cuda: CUDA_VISIBLE_DEVICES=0..N-1 per child")
-    p.add_argument("--cache_dir", default=os.path.join(REPO, ".jax_cache"), help="persistent compilation cache")
+    p.add_argument("--cache_dir", default=CACHE_DIR, help="persistent compilation cache ('' to disable)")
     p.add_argument("--timeout", type=float, default=1800, help="seconds per child")
     p.add_argument("--quick", action="store_true", help="CPU end-to-end check with fake devices and tiny sizes")
     p.add_argument("--seed", type=int, default=0)
@@ -61,7 +63,7 @@ def parse_args(argv=None):
     p.add_argument("--child_out", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     q = args.quick
-    args.devices = [int(x) for x in (args.devices or "1,2,4").split(",") if x.strip()]
+    args.devices = [int(x) for x in (args.devices or ("1,2" if q else "1,2,4")).split(",") if x.strip()]
     args.envs_per_device = args.envs_per_device or (2 if q else 4096)
     args.preset = args.preset or ("smoke" if q else "default")
     args.seconds = args.seconds if args.seconds is not None else (1.0 if q else 20.0)
@@ -89,27 +91,25 @@ def config_for(args, n: int):
 def measure(args, n: int) -> dict:
     import jax
 
-    import train
-    from efn_jax.parallel import ParallelTrainer
-    from efn_jax.sharding import choose_bank_placement, make_mesh, tree_nbytes
+    import envs
+    from efn_jax import experiment
+    from efn_jax.sharding import tree_nbytes
 
     if n > jax.device_count():
         raise RuntimeError(f"{n} devices asked, {jax.device_count()} available")
     cfg = config_for(args, n)
+    spec = envs.spec(args.suite)
     t0 = time.perf_counter()
-    bank, bank_dir = train.offline_bank(cfg, args.suite, None, args.bank_dir)
+    bank, bank_dir = experiment.offline_bank(cfg, spec, args.bank_dir)
     bank_s = time.perf_counter() - t0
-    mesh = make_mesh(n)
-    env, policy, _, _ = train.make_env(args.suite, None, args.envs_per_device)
-    placement = choose_bank_placement(bank, mesh, cfg.train.bank_placement, cfg.train.bank_replicate_fraction)
-    trainer = ParallelTrainer(cfg, env, policy, mesh, bank_sharded=placement == "sharded")
-    placed = trainer.place_bank(bank)
+    trainer, placed, placement = experiment.make_trainer(cfg, spec, bank, num_devices=n)
+    mesh = trainer.mesh
     t0 = time.perf_counter()
     carry = jax.block_until_ready(jax.jit(trainer.init)(trainer.replicate(jax.random.key(cfg.train.seed)), placed))
     init_s = time.perf_counter() - t0
     steps = cfg.train.steps_per_epoch
     t0 = time.perf_counter()
-    epoch = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0).lower(carry, placed, steps).compile()
+    epoch = experiment.jit_epoch(trainer).lower(carry, placed, steps).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     carry, metrics = epoch(carry, placed)
@@ -119,7 +119,7 @@ def measure(args, n: int) -> dict:
     while not times or (sum(times) < args.seconds and len(times) < 200):
         t0 = time.perf_counter()
         carry, metrics = epoch(carry, placed)
-        last = {k: float(v) for k, v in jax.device_get(metrics).items()}  # host sync, as train.py's loop does
+        last = {k: float(v) for k, v in jax.device_get(metrics).items()}  # host sync, as experiment.train does
         times.append(time.perf_counter() - t0)
     num_envs = cfg.train.num_envs
     sps = num_envs * steps * len(times) / sum(times)
@@ -135,26 +135,16 @@ def measure(args, n: int) -> dict:
 
 
 def child_main(args) -> int:
-    import jax
-
-    if args.cache_dir:
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-    try:
-        out = measure(args, args.child)
-    except Exception as e:  # noqa: BLE001 - reported in the table
-        import traceback
-
-        traceback.print_exc()
-        out = {"devices": args.child, "error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"}
-    with open(args.child_out, "w") as f:
-        json.dump(out, f)
+    """Measures one device count and writes its row to ``--child_out``; a failure raises (non-zero exit status),
+    which the parent reports."""
+    use_compilation_cache(args.cache_dir)
+    write_json(args.child_out, measure(args, args.child))
     return 0
 
 
 # ----------------------------------------------------------------------------------------------- parent
 def child_env(args, n: int) -> dict:
     env = dict(os.environ)
-    env["PYTHONPATH"] = REPO + os.pathsep + env.get("PYTHONPATH", "")
     if args.quick:
         flags = env.get("XLA_FLAGS", "")
         env["XLA_FLAGS"] = (flags + f" --xla_force_host_platform_device_count={max(args.devices)}").strip()
@@ -184,14 +174,6 @@ def efficiency(rows: list[dict]) -> None:
         r["efficiency"] = r["sps"] / (r["devices"] * base["sps"]) if ok else None
 
 
-def fmt(v, digits=3):
-    if v is None:
-        return "—"
-    if isinstance(v, str):
-        return v
-    return f"{v:,.0f}" if abs(v) >= 1000 else f"{v:.{digits}g}"
-
-
 def table(result: dict) -> str:
     rows = result["rows"]
     cards = sorted({k for r in rows for k in r.get("device_kinds", [])})
@@ -218,14 +200,8 @@ def table(result: dict) -> str:
 
 def save(args, result: dict) -> None:
     efficiency(result["rows"])
-    if args.out:
-        os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
-    if args.md:
-        os.makedirs(os.path.dirname(os.path.abspath(args.md)), exist_ok=True)
-        with open(args.md, "w") as f:
-            f.write(table(result) + "\n")
+    write_json(args.out, result)
+    write_text(args.md, table(result))
 
 
 def main(argv=None) -> int:
@@ -246,12 +222,13 @@ def main(argv=None) -> int:
             try:
                 proc = subprocess.run(child_argv(args, n, out), env=child_env(args, n), cwd=REPO,
                                       timeout=args.timeout)
-                with open(out) as f:
-                    row = json.load(f)
-                if proc.returncode and "error" not in row:
-                    row["error"] = f"child exited with {proc.returncode}"
-            except (subprocess.TimeoutExpired, OSError, json.JSONDecodeError) as e:
-                row = {"devices": n, "error": f"{type(e).__name__}: {e}"[:300]}
+                if proc.returncode:
+                    row = {"devices": n, "error": f"child exited with status {proc.returncode} (traceback above)"}
+                else:
+                    with open(out) as f:
+                        row = json.load(f)
+            except subprocess.TimeoutExpired:
+                row = {"devices": n, "error": f"child ran past --timeout {args.timeout:g} s"}
             row["wall_s"] = time.perf_counter() - t0
             result["rows"].append(row)
             result.setdefault("jax", row.get("jax"))

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Issue 6's GPU runs (RESULTS.md) on one warm machine (the runs live in /tmp/runs, which it keeps between calls):
-#   bash bench/gpu.sh 'efn:560:bash bench/table1.sh efn 6.5'                                 # call 1: EFN alone
-#   bash bench/gpu.sh 'resact:230:bash bench/table1.sh resact 3' 'eval:330:bash bench/table1.sh eval'   # call 2
+# The GPU runs behind RESULTS.md (our Table 1), on one machine whose /tmp keeps the runs (/tmp/runs) between commands:
+#   bash bench/gpu.sh 'efn:560:bash bench/table1.sh efn 6.5'                                 # first: EFN alone
+#   bash bench/gpu.sh 'resact:230:bash bench/table1.sh resact 3' 'eval:330:bash bench/table1.sh eval'   # then these
 # or, with the two learners sharing the card (memory split 0.55 / 0.35; each gets about half the card's time):
 #   bash bench/gpu.sh 'train:560:bash bench/table1.sh train 6 5' && bash bench/gpu.sh 'eval:560:bash bench/table1.sh eval'
 # efn MIN / resact MIN: train.py --preset fast --suite all at 1024 envs (bench/learning.sh) under --max_minutes MIN

@@ -1,8 +1,8 @@
-"""Training throughput (issue 5, "What must be measured" -> Throughput): EFN's residual-SAC training SPS next to
-raw env stepping with the base policy and next to brax's own SAC on the same env, in ONE run, per num_envs.
+"""Training throughput: EFN's residual-SAC training SPS next to raw env stepping with the base policy and next to
+brax's own SAC on the same env, in ONE run, per num_envs.
 
     python bench/train_throughput.py --out bench/results/train_throughput.json --md bench/results/train_throughput.md
-    python bench/train_throughput.py --quick          # CPU smoke check (8 envs, smoke preset, a few steps)
+    python bench/train_throughput.py --quick --out /tmp/tt.json     # CPU check of the script (8 envs, smoke preset)
     # a sweep split over several commands on the same card: later calls add their rows to the same --out
     python bench/train_throughput.py --num_envs 256,1024 --out R.json
     python bench/train_throughput.py --num_envs 4096 --append --out R.json --md R.md
@@ -10,20 +10,22 @@ raw env stepping with the base policy and next to brax's own SAC on the same env
 One env step is one DECISION (a chunk of T_a control steps x `substeps` physics steps; 4 x 4 = 16 physics
 steps with the shipped suites). All SPS figures count env decision steps summed over envs, per second.
 
-1. raw: ``envs.make_batched(suite, n)`` (fresh-key auto-reset) with the frozen base policy in the loop: a jitted
+1. raw: ``envs.spec(suite).make_env(n)`` (fresh-key auto-reset) with the frozen base policy in the loop: a jitted
    ``lax.scan`` of decisions, each ``vmap(policy.latent_action)`` -> ``vmap(policy.decode)`` -> ``env.step``.
    Reports decision steps/s and physics steps/s (x T_a x substeps).
-2. efn: the real training loop, ``efn_jax.training.Trainer`` with the ``default`` preset
-   (``cfg.replace(train=dict(num_envs=n))``; batch 256, 8 gradient steps per actor step) on an offline bank built by
-   ``train.offline_bank`` (the frozen base policy on every task of the suite, as train.py does).
-   ``jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0)`` (as in train.py; the bank is an argument) is
-   compiled ahead of time (compile time reported separately), one untimed warm-up epoch runs (the replay then
-   holds >= one batch, so every timed actor step runs its gradient steps), then whole epochs are timed (each
-   followed by the host read of its metrics, as train.py's loop does). SPS = n * actor steps / wall time.
+2. efn: the real training loop with the ``default`` preset (``cfg.replace(train=dict(num_envs=n))``; batch 256, 8
+   gradient steps per actor step) on the offline bank of ``efn_jax.experiment.offline_bank`` (the frozen base
+   policy on every task of the suite), the trainer of ``experiment.make_trainer`` and its ``experiment.jit_epoch``
+   (the bank an argument, the carry donated), compiled ahead of time (compile time reported separately). One
+   untimed warm-up epoch runs (the replay then holds >= one batch, so every timed actor step runs its gradient
+   steps), then whole epochs are timed (each followed by the host read of its metrics, as ``experiment.train``
+   does). SPS = n * actor steps / wall time.
    Time split of one actor step (``--skip_split`` skips it): the pieces of ``Trainer._actor_step`` and
    ``Trainer._updates`` jitted SEPARATELY on the live training state and timed per call (median, each call
    synchronised; per-call dispatch overhead is reported as ``noop``), as fractions of the measured actor step.
-   Inside the fused epoch the pieces can overlap or fuse, so the parts need not add up exactly.
+   The three similarities are ``efn_jax.reward.step_similarities``; the replay insert inserts a transition built
+   as ``Trainer._actor_step`` builds it. Inside the fused epoch the pieces can overlap or fuse, so the parts need
+   not add up exactly.
 3. brax: ``brax.training.agents.sac.train`` on the SAME env (``envs.make(suite)`` under the same
    ``VmapWrapper`` + ``FreshAutoResetWrapper`` stack as ``make_batched``), with a small adapter that flattens the
    token observation [L, C] -> [L*C] and reshapes brax's flat action [T_a*ctrl_dim] to the env's control chunk.
@@ -37,36 +39,38 @@ steps with the shipped suites). All SPS figures count env decision steps summed 
    brax 0.14.2 needs ``bench/brax_compat.py`` on jax >= 0.10 (``jax.device_put_replicated`` was removed).
 
 The table prints the card (``jax.devices()[0].device_kind``); ``--out`` writes every number as JSON, rewritten
-after each measurement so that a run cut short keeps what it measured. Compiles go through the persistent
-compilation cache in ``--cache_dir`` (default ``.jax_cache``; '' disables): on a rerun compile times are cache hits.
+after each measurement so that a run cut short keeps what it measured. A measurement that fails ends the script
+with its traceback and a non-zero exit status (what was measured before it stays in ``--out``). Compiles go
+through the persistent compilation cache in ``--cache_dir`` (default ``.jax_cache``; '' disables): on a rerun
+compile times are cache hits.
 """
 from __future__ import annotations
 
 import argparse
 import functools
 import gc
+import json
 import math
 import os
 import statistics
 import sys
-import tempfile
 import time
-import traceback
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
+# bench/, for _util and brax_compat: on sys.path already when run as a script, not when imported by file path
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-GOAL_RATIO = 1 / 1.5  # issue 5: EFN within 1.5x of brax SAC's SPS
+GOAL_RATIO = 1 / 1.5  # the throughput goal: EFN's training SPS within 1.5x of brax SAC's
 
 
 def parse_args(argv=None):
+    from _util import CACHE_DIR
+
     p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n")[:2]),
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--num_envs", default=None, help="comma-separated env counts (default 256,1024,4096; quick: 8)")
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long")
     p.add_argument("--seconds", type=float, default=None, help="timing budget per measurement (default 10; quick 2)")
-    p.add_argument("--quick", action="store_true", help="tiny sizes for a CPU end-to-end check")
+    p.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     p.add_argument("--preset", default=None, help="EFN preset (default: default; quick: smoke)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override an EFN config field, as train.py --set (repeatable)")
@@ -75,8 +79,8 @@ def parse_args(argv=None):
     p.add_argument("--replay_capacity", type=int, default=None, help="override the replay capacity (EFN and brax)")
     p.add_argument("--raw_decisions", type=int, default=None,
                    help="decisions per jitted raw call (default 50; quick 5)")
-    p.add_argument("--bank_dir", default=None, help="offline bank dir (default: train.py's runs/banks/<suite>-<hash>,"
-                   " built if missing; quick: a temporary dir)")
+    p.add_argument("--bank_dir", default=None, help="offline bank dir (default: experiment.offline_bank's "
+                   "runs/banks/<suite>-<hash>, built if missing; quick: a temporary dir)")
     p.add_argument("--rollouts_per_task", type=int, default=None, help="offline bank rollouts per task "
                    "(default: the preset's; quick: 1)")
     p.add_argument("--brax_epochs", type=int, default=2, help="brax SAC training epochs (the first includes compile)")
@@ -84,7 +88,7 @@ def parse_args(argv=None):
     p.add_argument("--skip_efn", action="store_true")
     p.add_argument("--skip_brax", action="store_true")
     p.add_argument("--skip_split", action="store_true", help="skip the EFN actor-step time split")
-    p.add_argument("--cache_dir", default=os.path.join(REPO, ".jax_cache"), help="persistent compilation cache")
+    p.add_argument("--cache_dir", default=CACHE_DIR, help="persistent compilation cache ('' to disable)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--physics", choices=("jax", "warp"), default="jax",
                    help="MJX backend of the raw and EFN rows' env step (brax SAC's row always runs on jax)")
@@ -113,30 +117,6 @@ def _block(x):
     return jax.block_until_ready(x)
 
 
-def timed_calls(fn, seconds: float, min_calls: int = 2, max_calls: int = 1000):
-    """Calls ``fn()`` (which blocks) until ``seconds`` have passed (at least ``min_calls``); per-call seconds."""
-    times, start = [], time.perf_counter()
-    while len(times) < min_calls or (time.perf_counter() - start < seconds and len(times) < max_calls):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return times
-
-
-def median_ms(fn, *args, seconds: float = 0.5, warmup: int = 2) -> float:
-    """Median ms per synchronised call of the jitted ``fn(*args)`` (the first call compiles, untimed)."""
-    for _ in range(warmup):
-        _block(fn(*args))
-    return 1e3 * statistics.median(timed_calls(lambda: _block(fn(*args)), seconds, min_calls=5, max_calls=200))
-
-
-def aot(jitted, *args):
-    """(compiled, seconds) for ``jitted`` lowered on ``args`` (static args included; call it without them)."""
-    t0 = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    return compiled, time.perf_counter() - t0
-
-
 def efn_config(args, n: int):
     from efn_jax import config as config_lib
 
@@ -149,14 +129,22 @@ def efn_config(args, n: int):
     return config_lib.override(cfg.replace(train=train, sac=sac, bank=bank), args.set)
 
 
+@functools.lru_cache(maxsize=None)
+def env_spec(suite: str, physics: str):
+    import envs
+
+    return envs.spec(suite, physics=physics)
+
+
 # ----------------------------------------------------------------------------------------------- 1. raw
 def measure_raw(args, n: int) -> dict:
     import jax
 
-    import envs
+    from _util import aot, timed_calls
 
-    env = envs.make_batched(args.suite, n, impl=args.physics)
-    policy, inner = env.base_policy, env.unwrapped
+    spec = env_spec(args.suite, args.physics)
+    env, policy = spec.make_env(n), spec.policy
+    inner = env.unwrapped
     physics_per_decision = inner.action_tokens * inner.substeps
     t_len = args.raw_decisions
 
@@ -190,20 +178,21 @@ _BANK: dict = {}
 
 
 def get_bank(args):
-    """train.py's offline bank (built once per run, reused for every num_envs)."""
+    """The offline bank of ``experiment.offline_bank`` (built once per run, reused for every num_envs)."""
     if "bank" in _BANK:
         return _BANK["bank"], _BANK["info"]
     import jax
 
-    import train
+    from _util import scratch_dir
     from efn_jax import bank as bank_lib
+    from efn_jax import experiment
 
     cfg = efn_config(args, args.num_envs[0])
     bank_dir = args.bank_dir
     if bank_dir is None and args.quick:
-        bank_dir = os.path.join(tempfile.mkdtemp(prefix="efn-bench-bank-"), "bank")
+        bank_dir = os.path.join(scratch_dir("efn-bench-bank-"), "bank")
     t0 = time.perf_counter()
-    bank, used_dir = train.offline_bank(cfg, args.suite, None, bank_dir, physics=args.physics)
+    bank, used_dir = experiment.offline_bank(cfg, env_spec(args.suite, args.physics), bank_dir)
     jax.block_until_ready(bank.keys)
     info = dict(dir=used_dir, seconds=time.perf_counter() - t0, rows_capacity=int(bank.capacity),
                 max_rollouts=int(bank.max_rollouts), rows_filled=int(bank_lib.num_rows(bank)),
@@ -216,47 +205,43 @@ def get_bank(args):
 def measure_efn(args, n: int, split: bool, raw: dict | None = None) -> dict:
     import jax
 
-    import train
-    from efn_jax.training import Trainer
+    from _util import aot
+    from efn_jax import experiment
 
     cfg = efn_config(args, n)
     bank, _ = get_bank(args)
-    env, policy, _, _ = train.make_env(args.suite, None, n, args.physics)
-    trainer = Trainer(cfg, env, policy, n)
+    spec = env_spec(args.suite, args.physics)
+    trainer, placed, _ = experiment.make_trainer(cfg, spec, bank)
     steps = cfg.train.steps_per_epoch
     t0 = time.perf_counter()
-    carry = jax.jit(trainer.init)(jax.random.key(cfg.train.seed), bank)
+    carry = jax.jit(trainer.init)(trainer.replicate(jax.random.key(cfg.train.seed)), placed)
     _block(carry)
     init_s = time.perf_counter() - t0
-    epoch, compile_s = aot(jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0), carry, bank, steps)
+    epoch, compile_s = aot(experiment.jit_epoch(trainer), carry, placed, steps)
     t0 = time.perf_counter()
-    carry, metrics = epoch(carry, bank)
+    carry, metrics = epoch(carry, placed)
     _block(metrics)
     warm_s = time.perf_counter() - t0
     epochs = max(1, min(100, round(args.seconds / max(warm_s, 1e-6))))
     times, last = [], None
     for _ in range(epochs):
         t0 = time.perf_counter()
-        carry, metrics = epoch(carry, bank)
-        last = {k: float(v) for k, v in jax.device_get(metrics).items()}  # host sync, as train.py's loop does
+        carry, metrics = epoch(carry, placed)
+        last = {k: float(v) for k, v in jax.device_get(metrics).items()}  # host sync, as experiment.train does
         times.append(time.perf_counter() - t0)
     total = sum(times)
-    buffer = trainer.replay_buffer
+    inner = trainer.trainer  # the one group's Trainer
+    unwrapped = inner.env.unwrapped
     out = dict(sps=n * steps * epochs / total, sps_median_epoch=n * steps / statistics.median(times),
                steps_per_epoch=steps, timed_epochs=epochs, epoch_s=times, warmup_epoch_s=warm_s,
                compile_s=compile_s, init_s=init_s, actor_step_ms=1e3 * total / (epochs * steps),
                batch_size=cfg.sac.batch_size, updates_per_step=cfg.sac.updates_per_step,
-               replay_capacity=cfg.sac.replay_capacity, replay_size_end=int(buffer.size(carry.replay)),
-               learner_stream=cfg.train.learner_stream,
+               replay_capacity=cfg.sac.replay_capacity, replay_size_end=int(inner.replay_buffer.size(carry.replay)),
                updating_fraction=last["updating"], grad_steps=last["grad_steps"], env_steps=last["env_steps"],
                success_rate=last["success_rate"], retrieval_valid=last["retrieval_valid"],
-               physics_per_decision=env.unwrapped.action_tokens * env.unwrapped.substeps)
+               physics_per_decision=unwrapped.action_tokens * unwrapped.substeps)
     if split:
-        try:
-            out["split"] = measure_split(args, trainer, bank, carry, out["actor_step_ms"], raw)
-        except Exception as e:  # the split is optional; keep the SPS
-            traceback.print_exc()
-            out["split"] = {"error": f"{type(e).__name__}: {e}"}
+        out["split"] = measure_split(args, inner, placed, carry, out["actor_step_ms"], raw)
     return out
 
 
@@ -267,11 +252,12 @@ def measure_split(args, trainer, bank, carry, step_ms: float, raw: dict | None) 
     import jax
     import jax.numpy as jnp
 
+    from _util import median_ms, timed_calls
     from efn_jax import sac
+    from efn_jax.act import context, row_tokens
     from efn_jax.keys import mean_max_key
     from efn_jax.retrieval import retrieve
-    from efn_jax.similarity import sinkhorn_similarity
-    from efn_jax.training import context
+    from efn_jax.reward import step_similarities
 
     cfg, env, policy, n = trainer.config, trainer.env, trainer.policy, trainer.num_envs
     ts, ec, replay = carry.train, carry.env, carry.replay
@@ -294,10 +280,7 @@ def measure_split(args, trainer, bank, carry, step_ms: float, raw: dict | None) 
         return env.step(env_state, jax.vmap(policy.decode)(executed))
 
     def sims_fn(bank, obs, next_obs, retrieved):
-        s_next = sinkhorn_similarity(next_obs, bank.tokens[retrieved.successor].astype(jnp.float32))
-        s_cur = sinkhorn_similarity(obs, bank.tokens[retrieved.row].astype(jnp.float32))
-        s_stay = sinkhorn_similarity(next_obs, obs)
-        return s_next, s_cur, s_stay
+        return step_similarities(obs, next_obs, row_tokens(bank, retrieved.row), row_tokens(bank, retrieved.successor))
 
     buffer = trainer.replay_buffer
     jit_base, jit_actor, jit_env = jax.jit(base_fn), jax.jit(actor_fn), jax.jit(env_fn)
@@ -324,14 +307,15 @@ def measure_split(args, trainer, bank, carry, step_ms: float, raw: dict | None) 
     parts["grad_steps"] = median_ms(jax.jit(lambda bank, ts, rb: trainer._updates(bank, ts, rb)[0::2]), bank, ts,
                                     replay, seconds=secs)
     # replay insert: donated and chained, so it updates the buffer in place as inside the epoch (last: it consumes
-    # the carry's replay state). The inserted values do not matter, only their shapes.
+    # the carry's replay state). The values do not matter, only the shapes, which are Trainer._actor_step's.
     shapes = cfg.shapes
     zeros = lambda *shape: jnp.zeros((n,) + shape, jnp.float32)
     tok, act = shapes.token_shape, shapes.action_shape
     transition = sac.Transition(tokens=zeros(*tok), next_tokens=zeros(*tok), base_action=zeros(*act),
-                                next_base_action=zeros(*act), residual=zeros(*act), prev_tokens=zeros(*tok),
-                                prev_action=zeros(*act), row=zeros(), next_row=zeros(), reward=zeros(),
-                                discount=zeros(), mask=zeros(), success=zeros())
+                                next_base_action=zeros(*act), residual=zeros(*act),
+                                prev_tokens=trainer._replay_prev_tokens(zeros(*tok)), prev_action=zeros(*act),
+                                row=zeros(), next_row=zeros(), reward=zeros(), discount=zeros(), mask=zeros(),
+                                success=zeros())
     insert = jax.jit(buffer.insert, donate_argnums=0)
     holder = {"rb": insert(replay, transition)}
     _block(holder["rb"])
@@ -444,8 +428,8 @@ def measure_brax(args, n: int, est_sps: float) -> dict:
     from envs.wrappers import FreshAutoResetWrapper
 
     cfg = efn_config(args, n)
-    env = envs.make(args.suite)
-    horizon = int(max(t.horizon for t in envs.tasks.TASKS if envs.tasks.full_name(t) in envs.list_tasks(args.suite)))
+    env = envs.make(args.suite)  # one env: brax's SAC batches it under the wrappers below
+    horizon = env_spec(args.suite, "jax").horizon
     token_shape, action_shape = env.observation_size, env.action_shape
     null = null_eval_env(int(math.prod(token_shape)), int(math.prod(action_shape)))
     wrap = lambda e, **_: e if e is null else flat_token_env(FreshAutoResetWrapper(VmapWrapper(e)), token_shape,
@@ -488,17 +472,16 @@ def measure_brax(args, n: int, est_sps: float) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------- report
-def fmt(v, digits=3):
-    if v is None:
-        return "—"
-    if isinstance(v, str):
-        return v
-    if abs(v) >= 1000:
-        return f"{v:,.0f}"
-    return f"{v:.{digits}g}"
+def _ok(r: dict, key: str):
+    """The measurement ``key`` of row ``r`` (None when it was skipped, or failed in a file written before failures
+    ended the script)."""
+    v = r.get(key)
+    return v if isinstance(v, dict) and "error" not in v else None
 
 
 def tables(result: dict) -> str:
+    from _util import fmt
+
     rows = result["rows"]
     lines = [f"**Training throughput** — {result['device']} (`{result['device_kind']}`), jax {result['jax']}, "
              f"brax {result['brax']}, suite `{result['suite']}`, EFN preset `{result['preset']}`"
@@ -509,8 +492,7 @@ def tables(result: dict) -> str:
              "| EFN/raw | goal EFN ≥ brax/1.5 | EFN compile s | brax compile s (est.) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        raw, efn, brx = (r.get(k) if isinstance(r.get(k), dict) and "error" not in r.get(k) else None
-                         for k in ("raw", "efn", "brax"))
+        raw, efn, brx = (_ok(r, k) for k in ("raw", "efn", "brax"))
         e_b = efn["sps"] / brx["sps"] if efn and brx else None
         e_r = efn["sps"] / raw["decision_sps"] if efn and raw else None
         goal = None if e_b is None else ("yes" if e_b >= GOAL_RATIO else "no")
@@ -518,11 +500,9 @@ def tables(result: dict) -> str:
             str(r["num_envs"]), fmt(raw and raw["decision_sps"]), fmt(raw and raw["physics_sps"]),
             fmt(efn and efn["sps"]), fmt(brx and brx["sps"]), fmt(e_b), fmt(e_r), fmt(goal),
             fmt(efn and efn["compile_s"]), fmt(brx and brx["compile_s_est"])]) + " |")
-    errors = [f"- n={r['num_envs']} {k}: {r[k]['error']}" for r in rows for k in ("raw", "efn", "brax")
-              if isinstance(r.get(k), dict) and "error" in r[k]]
-    splits = [(r["num_envs"], r["efn"]["split"]) for r in rows
-              if isinstance(r.get("efn"), dict) and isinstance(r["efn"].get("split"), dict)
-              and "error" not in r["efn"]["split"]]
+    splits = [(r["num_envs"], _ok(r, "efn")["split"]) for r in rows
+              if _ok(r, "efn") and isinstance(_ok(r, "efn").get("split"), dict)
+              and "error" not in _ok(r, "efn")["split"]]
     if splits:
         keys = ("env_step", "base_policy", "retrieval", "similarities", "actor", "replay_insert", "grad_steps")
         lines += ["", "**EFN: one actor step, pieces jitted separately** (ms per call, median; % of the measured "
@@ -541,22 +521,21 @@ def tables(result: dict) -> str:
         "",
         "- SPS = env decision steps (summed over envs) per second; one decision = "
         f"{result.get('physics_per_decision', '?')} physics steps. Compile excluded from every SPS.",
-        "- raw: `envs.make_batched` (fresh-key auto-reset) + frozen base policy (`latent_action` -> `decode`), "
-        "jitted `lax.scan` of decisions.",
-        "- EFN: `efn_jax.training.Trainer.epoch` (base policy, retrieval, residual actor, env step, 3 Sinkhorn "
-        "similarities, shaped reward, replay insert, gradient steps), timed over whole epochs after a warm-up epoch.",
+        "- raw: `envs.spec(suite).make_env` (fresh-key auto-reset) + frozen base policy (`latent_action` -> "
+        "`decode`), jitted `lax.scan` of decisions.",
+        "- EFN: `efn_jax.experiment.jit_epoch` of `experiment.make_trainer`'s trainer (base policy, retrieval, "
+        "residual actor, env step, 3 Sinkhorn similarities, shaped reward, replay insert, gradient steps), timed over "
+        "whole epochs after a warm-up epoch.",
         "- brax SAC: `brax.training.agents.sac.train` on the same env and auto-reset wrapper through a flat "
         "obs/action adapter; it acts directly in control space WITHOUT the base policy, retrieval or shaped reward "
         "(a throughput peer, not a method); its own `training/sps` of the epochs after the first (which compiles).",
     ]
-    if rows and isinstance(rows[0].get("efn"), dict) and "batch_size" in rows[0]["efn"]:
-        e = rows[0]["efn"]
+    first_efn = next((_ok(r, "efn") for r in rows if _ok(r, "efn")), None)
+    if first_efn and "batch_size" in first_efn:
+        e = first_efn
         notes.append(f"- Both learners: batch {e['batch_size']}, {e['updates_per_step']} gradient steps per actor "
                      f"step, replay capacity {e['replay_capacity']:,}"
                      + (" (reduced via --replay_capacity)" if result["args"].get("replay_capacity") else "") + ".")
-        if "learner_stream" in e:
-            notes.append("- EFN's gradient steps run " + (f"on GPU stream {e['learner_stream']}, beside the actor step "
-                         "(`train.learner_stream`)" if e["learner_stream"] else "on the actor step's stream") + ".")
     if b and "error" not in b:
         notes.append(f"- Offline bank: {b['rollouts']} base rollouts ({b['rollouts_per_task']} per task), "
                      f"{b['rows_filled']:,} of {b['rows_capacity']:,} rows filled (retrieval scores every row).")
@@ -564,33 +543,22 @@ def tables(result: dict) -> str:
         notes.append(f"- brax shims (bench/brax_compat.py): {', '.join(result['shims'])}.")
     if result.get("cache_note"):
         notes.append(f"- {result['cache_note']}")
-    if errors:
-        notes += ["", "Errors:"] + errors
     return "\n".join(lines + notes)
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    import brax
     import jax
 
-    cache_note = None
-    if args.cache_dir:
-        had = os.path.isdir(args.cache_dir) and bool(os.listdir(args.cache_dir))
-        jax.config.update("jax_compilation_cache_dir", args.cache_dir)
-        cache_note = (f"persistent compilation cache {args.cache_dir} was {'NOT empty' if had else 'empty'} at "
-                      "start" + (": compile times may be cache hits." if had else "."))
-    import brax
+    from _util import device_kind, device_name, fmt, use_compilation_cache, write_json, write_text
 
-    from _util import write_json
-
-    dev = jax.devices()[0]
-    result = dict(device=f"{dev.platform}:{getattr(dev, 'device_kind', dev.platform)}",
-                  device_kind=getattr(dev, "device_kind", dev.platform), jax=jax.__version__, brax=brax.__version__,
+    cache_note = use_compilation_cache(args.cache_dir)
+    result = dict(device=device_name(), device_kind=device_kind(), jax=jax.__version__, brax=brax.__version__,
                   suite=args.suite, preset=args.preset, physics=args.physics, args=vars(args), rows=[], bank=None,
                   shims=[], cache_note=cache_note)
+    bank_prev = None
     if args.append and args.out and os.path.exists(args.out):
-        import json
-
         with open(args.out) as f:
             prev = json.load(f)
         same = ("device_kind", "jax", "suite", "preset", "physics")
@@ -606,35 +574,26 @@ def main(argv=None) -> int:
         result["appended_from_previous_run"] = [r["num_envs"] for r in result["rows"]]
         bank_prev = result["bank"]
         result["bank"] = None  # re-built (or reused from disk) if EFN runs now
-    else:
-        bank_prev = None
-    print(f"device: {result['device']} (jax {jax.__version__}, brax {brax.__version__}); num_envs {args.num_envs}; "
+    print(f"device: {result['device']}, brax {brax.__version__}; num_envs {args.num_envs}; "
           f"{args.seconds:g} s per measurement", flush=True)
 
     def save():
         for r in result["rows"]:
-            ok = {k: r[k] for k in ("raw", "efn", "brax") if isinstance(r.get(k), dict) and "error" not in r[k]}
-            r["efn_over_brax"] = ok["efn"]["sps"] / ok["brax"]["sps"] if "efn" in ok and "brax" in ok else None
-            r["efn_over_raw"] = ok["efn"]["sps"] / ok["raw"]["decision_sps"] if "efn" in ok and "raw" in ok else None
+            raw, efn, brx = (_ok(r, k) for k in ("raw", "efn", "brax"))
+            r["efn_over_brax"] = efn["sps"] / brx["sps"] if efn and brx else None
+            r["efn_over_raw"] = efn["sps"] / raw["decision_sps"] if efn and raw else None
             r["goal_met"] = None if r["efn_over_brax"] is None else bool(r["efn_over_brax"] >= GOAL_RATIO)
         write_json(args.out, result)
-        if args.md:
-            os.makedirs(os.path.dirname(os.path.abspath(args.md)), exist_ok=True)
-            with open(args.md, "w") as f:
-                f.write(tables(result) + "\n")
+        write_text(args.md, tables(result))
 
-    def attempt(name, fn):
+    def timed(name, fn):
+        """``fn()`` with its wall time; an exception ends the script (what was saved before it stays)."""
         t0 = time.perf_counter()
         print(f"[{time.strftime('%H:%M:%S')}] {name} ...", flush=True)
-        try:
-            out = fn()
-        except Exception as e:
-            traceback.print_exc()
-            out = {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:300]}
+        out = fn()
         out["wall_s"] = time.perf_counter() - t0
         brief = {k: v for k, v in out.items() if isinstance(v, (int, float, str)) and not isinstance(v, bool)}
-        print(f"    {name}: " + ", ".join(f"{k}={fmt(v) if not isinstance(v, str) else v}"
-                                          for k, v in list(brief.items())[:10]), flush=True)
+        print(f"    {name}: " + ", ".join(f"{k}={fmt(v)}" for k, v in list(brief.items())[:10]), flush=True)
         gc.collect()
         return out
 
@@ -643,33 +602,26 @@ def main(argv=None) -> int:
         result["rows"].append(row)
         result["rows"].sort(key=lambda r: r["num_envs"])
         if not args.skip_raw:
-            row["raw"] = attempt(f"raw stepping n={n}", lambda: measure_raw(args, n))
-            result["physics_per_decision"] = row["raw"].get("physics_per_decision", 16)
+            row["raw"] = timed(f"raw stepping n={n}", lambda: measure_raw(args, n))
+            result["physics_per_decision"] = row["raw"]["physics_per_decision"]
             save()
         if not args.skip_efn:
             if result["bank"] is None:
-                try:
-                    result["bank"] = get_bank(args)[1]
-                    print(f"    bank: {result['bank']}", flush=True)
-                except Exception as e:
-                    traceback.print_exc()
-                    result["bank"] = {"error": f"{type(e).__name__}: {e}"}
-            if "error" not in result["bank"]:
-                row["efn"] = attempt(f"EFN training n={n}",
-                                     lambda: measure_efn(args, n, not args.skip_split, row.get("raw")))
-                result.setdefault("physics_per_decision", row["efn"].get("physics_per_decision"))
-                if isinstance(row["efn"].get("split"), dict) and "error" not in row["efn"]["split"]:
-                    s = row["efn"]["split"]
-                    print("    split (ms): " + ", ".join(f"{k}={fmt(v)}" for k, v in s.items()
-                                                        if not k.endswith("_frac")), flush=True)
+                result["bank"] = get_bank(args)[1]
+                print(f"    bank: {result['bank']}", flush=True)
+            row["efn"] = timed(f"EFN training n={n}", lambda: measure_efn(args, n, not args.skip_split, row.get("raw")))
+            result.setdefault("physics_per_decision", row["efn"]["physics_per_decision"])
+            if "split" in row["efn"]:
+                s = row["efn"]["split"]
+                print("    split (ms): " + ", ".join(f"{k}={fmt(v)}" for k, v in s.items()
+                                                    if not k.endswith("_frac")), flush=True)
             save()
         if not args.skip_brax:
             raw = row.get("raw") or {}
             est = 0.5 * raw["decision_sps"] if "decision_sps" in raw else 20.0 * n
-            row["brax"] = attempt(f"brax SAC n={n}", lambda: measure_brax(args, n, est))
-            if "shims" in row["brax"]:
-                result["shims"] = row["brax"]["shims"]
-                result.setdefault("physics_per_decision", row["brax"]["physics_per_decision"])
+            row["brax"] = timed(f"brax SAC n={n}", lambda: measure_brax(args, n, est))
+            result["shims"] = row["brax"]["shims"]
+            result.setdefault("physics_per_decision", row["brax"]["physics_per_decision"])
             save()
     if result["bank"] is None and bank_prev:
         result["bank"] = bank_prev

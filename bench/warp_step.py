@@ -1,7 +1,7 @@
-"""Issue 7: MJX's Warp backend (``impl='warp'``) against its JAX backend on our tabletop scene, in one run.
+"""MJX's Warp backend (``impl='warp'``) against its JAX backend on our tabletop scene, in one run.
 
     python bench/warp_step.py --out bench/results/warp_step.json --md bench/results/warp_step.md     # GPU
-    python bench/warp_step.py --num_envs 4 --physics_steps 32 --repeats 1                            # CPU check
+    python bench/warp_step.py --quick --out /tmp/warp_step.json                                      # CPU check
 
 Both backends step the same ``mujoco.MjModel`` (``envs.scene``) from the same states: the suite env's reset, then
 one decision of the frozen base policy, so the gripper is moving and the objects rest on the table with their
@@ -27,16 +27,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 import envs  # noqa: E402
-from _util import add_cache_argument, device_name, table, use_compilation_cache, write_json  # noqa: E402
+from _util import add_cache_argument, device_name, table, use_compilation_cache, write_json, write_text  # noqa: E402
 
 
 def start_states(suite: str, num_envs: int):
     """Batched JAX-backend ``mjx.Data`` after a reset and one base-policy decision."""
-    env = envs.make_batched(suite, num_envs)
-    policy = env.base_policy
+    spec = envs.spec(suite)
+    env, policy = spec.make_env(num_envs), spec.policy
 
     def first(key):
         state = env.reset(key)
@@ -90,13 +88,19 @@ def measure(suite: str, num_envs: int, physics_steps: int, repeats: int, warp_mi
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="spatial")
-    ap.add_argument("--num_envs", type=int, nargs="+", default=[256, 1024, 4096])
-    ap.add_argument("--physics_steps", type=int, default=160, help="physics steps per timed call (16 = 1 decision)")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--num_envs", type=int, nargs="+", default=None, help="default 256 1024 4096 (quick: 4)")
+    ap.add_argument("--physics_steps", type=int, default=None, help="physics steps per timed call (16 = 1 "
+                    "decision; default 160, quick: 16)")
+    ap.add_argument("--repeats", type=int, default=None, help="timed calls, best kept (default 3; quick: 1)")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     ap.add_argument("--out", default=None, help="JSON output")
     ap.add_argument("--md", default=None, help="Markdown table output")
     add_cache_argument(ap)
     args = ap.parse_args(argv)
+    q = args.quick
+    args.num_envs = args.num_envs or ([4] if q else [256, 1024, 4096])
+    args.physics_steps = args.physics_steps or (16 if q else 160)
+    args.repeats = args.repeats or (1 if q else 3)
     use_compilation_cache(args.cache_dir)
     missing = envs.scene.warp_missing()
     device = device_name()
@@ -112,9 +116,7 @@ def main(argv=None) -> int:
                 "max_qpos_diff", "njmax", "naconmax"] + (["warp"] if missing else [])) +
             "\n\n- sps = physics steps per second summed over envs; compile excluded.\n")
     print("\n" + text)
-    if args.md:
-        with open(args.md, "w") as f:
-            f.write(text)
+    write_text(args.md, text)
     return 0
 
 

@@ -1,4 +1,5 @@
-"""``act``: one EFN decision (Sec. 3.2-3.3, App. B.3) as a pure, jittable function of arrays.
+"""``act``: one EFN decision (Sec. 3.2-3.3, App. B.3) as a pure, jittable function of arrays, and the context
+c_t that every actor and critic call reads.
 
     q_t = mean_max_key(F_t)                                  (Eq. 1-2)
     (row, prob) = retrieve(bank, q_t, l, rng)                 (Sec. 3.2, 3.4: instruction filter, efficiency
@@ -12,11 +13,13 @@ control loop and apply your frozen ``decode`` to the result. ``tokens [..., L, C
 [..., T_a, D_a]`` and ``instruction [..., D_l]`` share any leading batch dims (none for one env); one
 unbatched instruction is broadcast to the batch. With an empty
 bank or no retrieval candidate the residual is zero (the base action is returned) and ``info.fallback`` is
-True. ``config.sac.direct_action`` (ablation) replaces a0 by zeros, so the actor's output is the whole action.
-A ResAct-style policy (``config.sac.use_retrieval=False``) is refused with a ValueError: its actor reads other inputs.
+True. ``config.method.direct_action`` (ablation) replaces a0 by zeros, so the actor's output is the whole action.
+A ResAct-style policy (``config.method.use_retrieval=False``) is refused with a ValueError: its actor reads other
+inputs (``resact_act`` runs it).
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
@@ -24,7 +27,7 @@ import jax.numpy as jnp
 
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Actor, base_action, deterministic_residual, sample_residual
+from efn_jax.networks import Context, base_action, deterministic_residual, policy_distribution, sample_residual
 from efn_jax.retrieval import retrieve
 
 
@@ -45,16 +48,39 @@ def actor_variables(params):
     return params["actor"] if "actor" in params else params
 
 
-def retrieved_context(bank, rows):
-    """(F_hat [..., L, C], a_hat [..., T_a, D_a]) of the retrieved rows, float32."""
-    return bank.tokens[rows].astype(jnp.float32), bank.actions[rows].astype(jnp.float32)
+def _take(array, rows):
+    return array[rows]
+
+
+def row_tokens(bank, rows, take=None):
+    """F_hat [..., L, C] float32: the tokens of the bank rows ``rows``. ``take(array, rows)`` reads a row-sharded
+    bank (``efn_jax.sharding.take_rows``); default ``array[rows]``."""
+    return (take or _take)(bank.tokens, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
+
+
+def bank_rows(bank, rows, take=None):
+    """(F_hat [..., L, C], a_hat [..., T_a, D_a]), float32, of the bank rows ``rows`` (``take`` as in
+    ``row_tokens``)."""
+    action = (take or _take)(bank.actions, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
+    return row_tokens(bank, rows, take), action
+
+
+def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None,
+            take=None) -> Context:
+    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN), or with the frame difference
+    F_t - F_{t-1} and the previous executed action a_{t-1} (the ResAct-style baseline, ``use_retrieval=False``,
+    App. B.4; ``bank`` and ``rows`` are then unused)."""
+    base = base_action(latent_action, config)
+    if config.method.use_retrieval:
+        return Context(tokens, base, *bank_rows(bank, rows, take))
+    return Context(tokens, base, tokens - prev_tokens, prev_action)
 
 
 def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
-    if not config.sac.use_retrieval:
-        raise ValueError(f"config {config.name!r} is a ResAct-style policy (sac.use_retrieval=False): its actor reads "
-                         "the token difference and the previous action, not retrieved experience, so act() cannot "
-                         "run it; act() serves EFN policies")
+    if not config.method.use_retrieval:
+        raise ValueError(f"config {config.name!r} is a ResAct-style policy (method.use_retrieval=False): its actor "
+                         "reads the token difference and the previous action, not retrieved experience, so act() "
+                         "cannot run it; act() serves EFN policies (resact_act runs this one)")
     s = config.shapes
     if tokens.shape[-2:] != s.token_shape or latent_action.shape[-2:] != s.action_shape:
         raise ValueError(f"act expects tokens [..., {s.num_tokens}, {s.token_dim}] and latent_action "
@@ -62,23 +88,28 @@ def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
                          f"{tokens.shape} and {latent_action.shape}")
 
 
-def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig, deterministic: bool = True):
+def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig, deterministic: bool = True,
+        retrieval_temperature: float | None = None):
     """One EFN decision: ``(corrected_latent_action [..., T_a, D_a] float32, ActInfo)``.
 
     ``params``: actor variables (or ``init_params``' full dict); ``bank``: an ``ExperienceBank``; ``rng``: one
     PRNG key (used by sampled retrieval and the sampled residual; ignored in value when ``deterministic``).
-    ``config`` and ``deterministic`` are static (pass them as static arguments when you jit ``act`` itself).
-    ``deterministic=True`` is the evaluation protocol: argmax retrieval and the squashed mean scale*tanh(mu).
+    ``config``, ``deterministic`` and ``retrieval_temperature`` are static (pass them as static arguments when you
+    jit ``act`` itself). ``deterministic=True`` is the evaluation protocol: argmax retrieval and the squashed mean
+    scale*tanh(mu). ``retrieval_temperature`` > 0 samples the retrieved row from softmax(s~/temperature) over the
+    top-k instead (with the residual still as ``deterministic`` says).
     """
     tokens, latent_action = jnp.asarray(tokens, jnp.float32), jnp.asarray(latent_action, jnp.float32)
     _check_inputs(tokens, latent_action, config)
-    a0 = base_action(latent_action, config)
     instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
     retrieval_rng, noise_rng = jax.random.split(rng)
-    found = retrieve(bank, mean_max_key(tokens), instruction, retrieval_rng, config.retrieval,
-                     deterministic=deterministic)
-    ret_tokens, ret_action = retrieved_context(bank, found.row)
-    mean, log_std = Actor(config).apply(actor_variables(params), tokens, a0, ret_tokens, ret_action)
+    rcfg = config.retrieval
+    if retrieval_temperature:
+        rcfg = dataclasses.replace(rcfg, temperature=float(retrieval_temperature))
+    found = retrieve(bank, mean_max_key(tokens), instruction, retrieval_rng, rcfg,
+                     deterministic=deterministic and not retrieval_temperature)
+    ctx = context(config, bank, tokens, latent_action, found.row)
+    mean, log_std = policy_distribution(config, actor_variables(params), ctx)
     scale = config.network.residual_scale
     if deterministic:
         residual = deterministic_residual(mean, scale)
@@ -88,10 +119,18 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     info = ActInfo(row=found.row, successor=found.successor, prob=found.prob, valid=found.valid,
                    fallback=~found.valid, residual=residual,
                    residual_norm=jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1))))
-    return a0 + residual, info
+    return ctx.base_action + residual, info
 
 
-_jit_act = jax.jit(act, static_argnames=("config", "deterministic"))
+def resact_act(params, tokens, latent_action, prev_tokens, prev_action, config: EFNConfig):
+    """One frozen decision of the ResAct-style baseline (App. B.4): a0 + scale*tanh(mu(F_t, a0_t, F_t - F_{t-1},
+    a_{t-1})). Before an episode's first decision pass F_{t-1} = F_t and a_{t-1} = a0_t."""
+    ctx = context(config, None, tokens, latent_action, None, prev_tokens, prev_action)
+    mean, _ = policy_distribution(config, actor_variables(params), ctx)
+    return ctx.base_action + deterministic_residual(mean, config.network.residual_scale)
+
+
+_jit_act = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_temperature"))
 
 
 def make_act_fn(params, bank=None, config: EFNConfig | None = None):

@@ -156,13 +156,6 @@ def create(capacity: int, token_shape, action_shape, instruction_dim: int, max_r
     )
 
 
-def from_config(bank_config, shapes, num_tasks: int = 1, *, token_dtype=jnp.float32, seed: int = 0):
-    """``create`` from ``efn_jax.config.BankConfig`` (sizes, vol, retention) and ``Shapes``."""
-    return create(bank_config.capacity, shapes.token_shape, shapes.action_shape, shapes.instruction_dim,
-                  bank_config.max_rollouts, num_tasks=num_tasks, vol=bank_config.vol,
-                  retention=bank_config.retention, token_dtype=token_dtype, seed=seed)
-
-
 # ----------------------------------------------------------------------------------------------------------
 # Queries
 # ----------------------------------------------------------------------------------------------------------

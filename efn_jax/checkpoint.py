@@ -34,6 +34,7 @@ from flax import traverse_util
 from efn_jax import bank as banklib
 from efn_jax import config as cfglib
 from efn_jax.act import actor_variables, make_act_fn
+from efn_jax.errors import UsageError
 from efn_jax.networks import abstract_params
 
 POLICY_FORMAT = "efn_jax.policy"
@@ -41,7 +42,7 @@ POLICY_FORMAT_VERSION = 1
 CONFIG_FILE, PARAMS_FILE, BANK_DIR = "config.json", "actor_params.npz", "bank"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UsageError):
     """A checkpoint or exported policy is missing, partial, of another format version, or does not match."""
 
 

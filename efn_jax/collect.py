@@ -1,8 +1,8 @@
 """Vectorized episode collection: one episode per env, with any controller, recorded for the bank.
 
-Used for the offline bank (the frozen base policy), for evaluation and for live bank growth (EFN, kNN-RAG,
-...). A controller maps ``(env_state, base_latent, memory, rng) -> (executed_latent, memory, info)``; ``memory`` is
-the controller's own carry (e.g. ResAct's previous frame and action).
+Used for the offline bank (the frozen base policy), for evaluation and for live bank growth (EFN, kNN-RAG, ...;
+``efn_jax.controllers``). A controller maps ``(env_state, base_latent, memory, rng) -> (executed_latent, memory,
+info)``; ``memory`` is the controller's own carry (e.g. ResAct's previous frame and action).
 """
 from __future__ import annotations
 
@@ -64,11 +64,6 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
     if record:
         tokens, base_actions = (jnp.swapaxes(x, 0, 1) for x in frames)
     return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info, progress)
-
-
-def base_controller(env_state, base, memory, rng):
-    """The frozen base policy: executes a0_t unchanged."""
-    return base, memory, None
 
 
 def append_episodes(bank: ExperienceBank, episodes: Episodes, policy, admit=None) -> ExperienceBank:

@@ -1,4 +1,4 @@
-"""Frozen configuration dataclasses and the named presets ``smoke``, ``default`` and ``paper``.
+"""Frozen configuration dataclasses and the named presets ``smoke``, ``default``, ``fast`` and ``paper``.
 
 Every knob of the method lives here (or in the module that owns the equation: ``RewardConfig`` in
 ``reward.py``, ``RetrievalConfig`` in ``retrieval.py``). Configs are frozen and hashable, so they can be
@@ -11,7 +11,7 @@ import dataclasses
 from typing import Any
 
 from efn_jax.retrieval import RetrievalConfig
-from efn_jax.reward import RewardConfig
+from efn_jax.reward import RewardConfig, RewardNormConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +55,7 @@ class NetworkConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
-    """Soft Actor-Critic (App. B.2) and the ablation/baseline switches used by eval."""
+    """Soft Actor-Critic hyperparameters (App. B.2)."""
 
     gamma: float = 0.98
     tau: float = 0.005
@@ -65,7 +65,8 @@ class SACConfig:
     init_alpha: float = 0.1
     entropy_kappa: float = 0.25  # target entropy = -kappa * dim(residual)
     # Fixed at every num_envs (not scaled with it, unlike SPEC.md's default): 2,048 samples per actor step, i.e. 8
-    # replayed samples per new transition at 256 envs, 2 at 1,024, 0.5 at 4,096 (README, "Training throughput").
+    # replayed samples per new transition at 256 envs, 2 at 1,024, 0.5 at 4,096. Every measured throughput and
+    # learning figure used these values; --set sac.batch_size=B --set sac.updates_per_step=U changes them.
     batch_size: int = 256
     updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
     replay_capacity: int = 200_000
@@ -73,48 +74,46 @@ class SACConfig:
     # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
     # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
     flat_optimizer: bool = False
-    # Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
-    # 0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (the runs in
-    # bench/results used gain 1) and gain 8 is one --set away.
-    normalize_reward: bool = True
-    norm_momentum: float = 0.002
-    norm_gain: float = 1.0
-    norm_clip: float = 4.0
-    # Added to the training reward of a transition that ends an episode successfully, which then counts as a true
-    # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
-    success_bonus: float = 0.0
-    # Ablation / baseline switches.
-    reward_source: str = "dense"  # "dense" (Eq. 13) or "env" (sparse success; w/o dense, ResAct, R2A)
+
+
+REWARD_SOURCES = ("dense", "env")
+
+
+@dataclasses.dataclass(frozen=True)
+class MethodConfig:
+    """What is trained: EFN, one of its ablations (the paper's ablation table) or the ResAct-style baseline."""
+
+    # "dense": Eq. 13 (normalised by ``reward_norm``); "env": the env's sparse success (w/o dense, ResAct)
+    reward_source: str = "dense"
     use_retrieval: bool = True  # False: ResAct-style inputs (tokens, their difference, previous action)
     direct_action: bool = False  # True: no base action; the actor's output is the whole latent action
     deterministic: bool = False  # True: w/o SAC (deterministic actor, no entropy term)
+    # Added to the training reward of a transition that ends an episode successfully, which then counts as a true
+    # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
+    success_bonus: float = 0.0
 
     def __post_init__(self):
-        if self.reward_source not in ("dense", "env"):
-            raise ValueError(f"reward_source must be 'dense' or 'env', got {self.reward_source!r}")
+        if self.reward_source not in REWARD_SOURCES:
+            raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {self.reward_source!r}")
+
+
+ADMISSIONS = ("success", "success_near", "all")
 
 
 @dataclasses.dataclass(frozen=True)
 class BankConfig:
-    """Experience bank sizes and the offline bank's construction.
+    """The offline bank (App. C.1): ``rollouts_per_task`` base-policy rollouts per task, of which ``admission``
+    decides which are kept. It holds every admitted rollout (one slot each), so no cap or retention rule acts on
+    it; the growing evaluation bank takes its cap and rule from the evaluation settings."""
 
-    ``capacity``, ``vol`` and ``retention`` size a bank made with ``efn_jax.bank.from_config`` (library use).
-    train.py's offline bank holds every admitted base rollout: max(max_rollouts, rollouts) slots of the suite's
-    horizon rows, never full, so no cap or retention rule acts on it; eval.py's growing bank takes its cap and
-    rule from ``--vol`` and ``--retention``."""
-
-    capacity: int = 262_144  # rows; rollouts are stored in fixed slots of capacity // max_rollouts rows
-    max_rollouts: int = 4_096
-    vol: int | None = None  # per-task cap counted in rollouts (None: no cap)
-    retention: str = "shortest_success"  # or "fifo", "reservoir"
-    rollouts_per_task: int = 64  # offline bank: base-policy rollouts per task
-    admission: str = "all"  # offline bank admits "success", "success_near" or "all" rollouts
+    rollouts_per_task: int = 64
+    admission: str = "all"  # "success", "success_near" or "all" rollouts
 
     def __post_init__(self):
-        if self.retention not in ("shortest_success", "fifo", "reservoir"):
-            raise ValueError(f"unknown retention {self.retention!r}; use shortest_success, fifo or reservoir")
-        if self.admission not in ("success", "success_near", "all"):
-            raise ValueError(f"unknown admission {self.admission!r}; use success, success_near or all")
+        if self.admission not in ADMISSIONS:
+            raise ValueError(f"unknown admission {self.admission!r}; use one of {', '.join(ADMISSIONS)}")
+        if self.rollouts_per_task < 1:
+            raise ValueError(f"rollouts_per_task must be >= 1, got {self.rollouts_per_task}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,18 +133,12 @@ class TrainConfig:
     groups: int = 1
     bank_placement: str = "auto"  # "auto" | "replicated" | "sharded" (rows split over the devices)
     bank_replicate_fraction: float = 0.25  # auto: replicate while the bank takes <= this of one device's memory
-    # The GPU stream the gradient steps of an actor step run on, beside the actor step itself (they are independent:
-    # both read the same parameters; see Trainer._train_step). 0: one stream. Ignored off GPU and with groups > 1.
-    # Opt-in (1) until its speed and results are measured on a GPU (bench/step_profile.py --compare_stream 0).
-    learner_stream: int = 0
 
     def __post_init__(self):
         if self.groups < 1 or self.num_envs % self.groups:
             raise ValueError(f"groups ({self.groups}) must be >= 1 and divide num_envs ({self.num_envs})")
         if self.bank_placement not in ("auto", "replicated", "sharded"):
             raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
-        if self.learner_stream < 0:
-            raise ValueError(f"learner_stream must be >= 0 (0: one stream), got {self.learner_stream}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,7 +148,9 @@ class EFNConfig:
     network: NetworkConfig = NetworkConfig()
     retrieval: RetrievalConfig = RetrievalConfig()
     reward: RewardConfig = RewardConfig()
+    reward_norm: RewardNormConfig = RewardNormConfig()
     sac: SACConfig = SACConfig()
+    method: MethodConfig = MethodConfig()
     bank: BankConfig = BankConfig()
     train: TrainConfig = TrainConfig()
 
@@ -175,7 +170,9 @@ _SECTIONS = {
     "network": NetworkConfig,
     "retrieval": RetrievalConfig,
     "reward": RewardConfig,
+    "reward_norm": RewardNormConfig,
     "sac": SACConfig,
+    "method": MethodConfig,
     "bank": BankConfig,
     "train": TrainConfig,
 }
@@ -248,7 +245,7 @@ def smoke() -> EFNConfig:
         network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32),
         retrieval=RetrievalConfig(k=4, top_n_rollouts=8),
         sac=SACConfig(batch_size=32, updates_per_step=1, replay_capacity=4_096),
-        bank=BankConfig(capacity=8_192, max_rollouts=128, rollouts_per_task=2),
+        bank=BankConfig(rollouts_per_task=2),
         train=TrainConfig(num_envs=8, total_steps=8 * 2 * 5, steps_per_epoch=5, eval_episodes=16,
                           checkpoint_every=1),
     )
@@ -268,20 +265,20 @@ def paper() -> EFNConfig:
         network=NetworkConfig(width=1024, num_heads=8, encoder_layers=2, head_hidden=1024, dropout=0.1,
                               dtype="bfloat16"),
         sac=SACConfig(batch_size=32, updates_per_step=1),
-        bank=BankConfig(capacity=65_536, max_rollouts=256),
         train=TrainConfig(num_envs=1),
     )
 
 
 def fast() -> EFNConfig:
-    """``default`` with the SAC settings of the GPU learning check (bench/results/learning/README.md, session 6),
-    for a few minutes of wall time at ~1024 envs: 32 gradient steps of batch 512 per actor step, a success bonus
-    of 5 (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for
-    actor and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of
-    <= 13k gradient steps beat the base policy; this preset did on spatial and long in one device command each.
-    Which of the five changes matters has not been measured."""
-    return EFNConfig(name="fast", sac=SACConfig(batch_size=512, updates_per_step=32, success_bonus=5.0, tau=0.02,
-                                                actor_lr=1e-3, critic_lr=1e-3, init_alpha=0.01))
+    """``default`` with the SAC settings that learn in a few minutes of wall time at ~1024 envs on one GPU
+    (bench/results/learning/README.md): 32 gradient steps of batch 512 per actor step, a success bonus of 5
+    (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for actor
+    and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
+    gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
+    five changes matters has not been measured."""
+    return EFNConfig(name="fast", sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3,
+                                                critic_lr=1e-3, init_alpha=0.01),
+                     method=MethodConfig(success_bonus=5.0))
 
 
 PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast}

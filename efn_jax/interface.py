@@ -1,11 +1,15 @@
-"""The latent interface a frozen base policy exposes to EFN (SPEC "The latent interface").
+"""The interfaces a user's env and frozen policy implement to plug into efn_jax.
 
-Wrap your own frozen policy (a real VLA) by implementing these four pure, jittable functions over one env's
-state; everything in efn_jax (bank, retrieval, act, training, eval) only talks to this interface.
+``BasePolicy`` is the latent interface a frozen base policy exposes to EFN (SPEC "The latent interface"): wrap
+your own frozen policy (a real VLA) by implementing these four pure, jittable functions over one env's state;
+everything in efn_jax (bank, retrieval, act, training, eval) only talks to this interface. ``EnvSpec`` is what
+the pipeline (``efn_jax.experiment``, ``efn_jax.evaluation``) needs from an env family; ``envs.spec`` builds the
+MJX suites' own.
 """
 from __future__ import annotations
 
-from typing import Any, Protocol
+import dataclasses
+from typing import Any, Callable, Protocol
 
 import jax
 
@@ -22,3 +26,18 @@ class BasePolicy(Protocol):
 
     def decode(self, latent: jax.Array) -> jax.Array:
         """The frozen action head: latent tokens [T_a, D_a] -> env control."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    """What the pipeline needs from an env family (a suite of tasks with its frozen base policy)."""
+
+    name: str  # e.g. "spatial"
+    make_env: Callable[[int], Any]  # num_envs -> batched auto-resetting env whose reset takes one key
+    policy: Any  # the frozen base policy (a BasePolicy) with ``.shapes`` (token_shape, action_shape, instruction_dim)
+    horizon: int  # the longest episode of its tasks, in decisions
+    num_task_ids: int  # size of the task-id space (the bank counts rollouts per task id)
+    task_ids: tuple[int, ...]  # the task ids its episodes draw
+    task_names: tuple[str, ...]  # their names, in the same order
+    identity: dict  # JSON-able: what makes its episodes what they are (version, suite, physics, ...)
+    splits_into_groups: bool = True  # False: one env batch cannot be split into data-parallel groups

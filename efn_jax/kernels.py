@@ -1,11 +1,11 @@
-"""Pallas (Triton backend) GPU kernels for the two bandwidth-bound hot spots of issue 7. Optional: the XLA
-paths in ``retrieval`` and ``similarity`` are the defaults, and these kernels are used only on a GPU or
+"""Pallas (Triton backend) GPU kernels for the two bandwidth-bound hot spots, retrieval and Sinkhorn. Optional:
+the XLA paths in ``retrieval`` and ``similarity`` are the defaults, and these kernels are used only on a GPU or
 when asked for in interpret mode (``interpret=True``, the CPU tests).
 
 * ``score_block_maxima``: retrieval scores s-tilde = lam cos(q, k_i) + (1 - lam) g(L) (Sec. 3.4), -inf off
   the candidates, computed tile by tile on chip and reduced to maxima over blocks of ``sub`` rows, so the
-  [Q, N] score matrix never reaches memory. ``fused_shortlist`` finishes the exact two-stage top-k of
-  ``efn_jax.topk`` by rescoring the rows of the winning blocks with XLA.
+  [Q, N] score matrix never reaches memory. ``retrieval.fused_shortlist`` finishes the exact two-stage top-k
+  of ``efn_jax.topk`` by rescoring the rows of the winning blocks with XLA.
 * ``sinkhorn_score``: sim(X, Y) of App. B.2 in two kernels. The first computes, per pair and block of rows,
   S = X Y^T / (|x_i| |y_j|) with the norms accumulated from the same tiles (every input read once) and
   writes the row-shifted kernel K = exp((S - max_j S) / eps) and the row maxima m. The second runs the
@@ -137,33 +137,6 @@ def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, 
     return maxima[:nq, : -(-n // sub)]
 
 
-def fused_shortlist(bank, query_keys, ok, prior, config, k: int, *, sub: int = 16, block_n: int = 128,
-                    persistent: int | None = None, interpret: bool = False):
-    """Top-k candidates (``lax.top_k`` order) with the scores of ``retrieval.scores_at``: kernel block maxima,
-    the k best blocks (``topk``), and their ``sub`` rows rescored by XLA. The selection is exact for the
-    kernel's scores; those differ from XLA's in the last bit of the dot product, so only near-ties (within
-    float32 rounding) can be resolved otherwise than by the XLA paths. Identical keys tie in both."""
-    from efn_jax import retrieval
-
-    n = bank.capacity
-    if -(-n // sub) < k:
-        cos = retrieval.query_cosines(bank, query_keys)
-        return jax.lax.top_k(retrieval.dense_scores(bank, cos, ok, prior, config), k)
-    q = retrieval._unit(query_keys).astype(bank.keys.dtype)
-    bias = jnp.where(ok, 0.0 if prior is None else prior, -jnp.inf)
-    row_bias = jnp.where(retrieval.retrievable_rows(bank), 0.0, -jnp.inf)
-    scale = 1.0 if prior is None else config.lam
-    maxima = score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale, sub=sub,
-                                block_n=block_n, persistent=persistent, interpret=interpret)
-
-    def at(rows):
-        # a multiply + sum XLA fuses with the gather (the gathered rows are never written out)
-        cos = jnp.sum(bank.keys[rows].astype(jnp.float32) * q[:, None, :].astype(jnp.float32), axis=-1)
-        return retrieval.scores_at(bank, cos, rows, ok, prior, config)
-
-    return topk.top_k_from_maxima(maxima, at, n, k, sub)
-
-
 def _pair_blocks(l1p: int, l2p: int, budget: int = 16384) -> int:
     """Rows per block so that a [rows, L2] float32 block holds ``budget`` values (registers)."""
     return max(1, min(l1p, budget // l2p))
@@ -251,7 +224,7 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
     nb = l1p // block_r
     streamed = nb - resident
     # the first piece is indexed without an offset, and the float32 block read whole, so that the float32 program
-    # stays the one timed before the bfloat16 variant existed (bench/kernel_jaxprs.py)
+    # stays the one timed before the bfloat16 variant existed (bench/probes/kernel_jaxprs.py)
     iota = jnp.arange(w, dtype=jnp.int32)
     col_ok = (iota < l2,) + tuple(i * w + iota < l2 for i in range(1, pieces))
     rows_of = lambda r: pl.ds(r * block_r, block_r)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import flax.linen as nn
 import jax
@@ -38,11 +38,26 @@ def compute_dtype(config: EFNConfig):
 
 
 def base_action(latent_action, config: EFNConfig):
-    """The action the residual is added to: a^(0), or zeros for the direct-action ablation (``sac.direct_action``).
+    """The action the residual is added to: a^(0), or zeros for the direct-action ablation
+    (``method.direct_action``)."""
+    return jnp.zeros_like(latent_action) if config.method.direct_action else latent_action
 
-    Shared by ``act`` and the learner so that both treat the ablation identically.
-    """
-    return jnp.zeros_like(latent_action) if config.sac.direct_action else latent_action
+
+class Context(NamedTuple):
+    """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3 as the 4-tuple
+    of App. B.3; ``efn_jax.act.context`` builds it."""
+
+    tokens: jax.Array  # F_t [..., L, C]
+    base_action: jax.Array  # a0_t [..., T_a, D_a] (zeros for the direct-action ablation)
+    ret_tokens: jax.Array  # F_hat (or F_t - F_{t-1} for ResAct) [..., L, C]
+    ret_action: jax.Array  # a_hat (or a_{t-1} for ResAct) [..., T_a, D_a]
+
+
+def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
+    """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t), each ``[..., T_a, D_a]``."""
+    kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
+    return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
+                               train=train, **kwargs)
 
 
 def _scaled_lecun(scale: float):

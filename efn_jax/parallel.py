@@ -1,4 +1,4 @@
-"""Data-parallel training over the devices of a mesh (issue 8): G groups, one ``Trainer`` program per group.
+"""Data-parallel training over the devices of a mesh: G groups, one ``Trainer`` program per group.
 
 ``config.train.groups`` = G logical groups; each owns ``num_envs / G`` envs and its own replay buffer (capacity
 ``replay_capacity / G``) and samples ``batch_size / G`` transitions per gradient step. The critic, actor and
@@ -7,9 +7,9 @@ group holds the same parameters; the reward statistics and the metrics are reduc
 
 The program is ``shard_map`` over the mesh axis ``DATA`` of ``vmap`` (axis ``GROUP``) over the G / devices groups
 each device holds (no vmap where a device holds one group), around the unchanged ``Trainer`` methods
-(``Trainer.axis_name = (GROUP, DATA)``, or ``(DATA,)``, turns their reductions on). The only difference between G groups on one device and on G devices is then the order in which
-the group means are summed (float rounding). With G = 1 every call goes to the plain ``Trainer``: the one-group
-numbers, carry layout and checkpoints are those of before.
+(``Trainer.axis_name = (GROUP, DATA)``, or ``(DATA,)``, turns their reductions on). The only difference between G
+groups on one device and on G devices is then the order in which the group means are summed (float rounding).
+With G = 1 every call goes to the plain ``Trainer``: the numbers, carry layout and checkpoints of one device.
 
 Layout of the carry (``Carry``): ``env``, ``replay`` and ``train.rng`` (one key per group) carry a leading group
 axis ``[G, ...]`` sharded ``P(DATA)``; everything else in ``train`` (parameters, optimizer states, log alpha,
@@ -157,5 +157,6 @@ class ParallelTrainer:
             return self.trainer.epoch(carry, bank, num_steps)
         axes = self._layout(carry, 0, None)
         run = self._spmd(lambda c, b: self.trainer.epoch(c, b, num_steps), (axes, None),
-                         (self.carry_specs(carry), self._bank_specs(bank)), (axes, None), (self.carry_specs(carry), P()))
+                         (self.carry_specs(carry), self._bank_specs(bank)), (axes, None),
+                         (self.carry_specs(carry), P()))
         return run(carry, bank)

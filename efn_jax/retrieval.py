@@ -195,10 +195,7 @@ def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalC
         return jax.vmap(one)(query_keys, instructions)
     ok, prior = rollout_terms(bank, instructions, config)
     if config.impl in ("pallas", "pallas_interpret") and (_on_gpu() or config.impl == "pallas_interpret"):
-        from efn_jax import kernels
-
-        return kernels.fused_shortlist(bank, query_keys, ok, prior, config, k,
-                                       interpret=config.impl == "pallas_interpret")
+        return fused_shortlist(bank, query_keys, ok, prior, config, k, interpret=config.impl == "pallas_interpret")
     cos = query_cosines(bank, query_keys)
     scores = dense_scores(bank, cos, ok, prior, config)
     if config.impl == "plain":
@@ -209,6 +206,34 @@ def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalC
         return jax.lax.top_k(scores, k)
     at = lambda rows: scores_at(bank, jnp.take_along_axis(cos, rows, axis=-1), rows, ok, prior, config)
     return topk.top_k_from_maxima(topk.block_maxima(scores, block), at, n, k, block)
+
+
+def fused_shortlist(bank: ExperienceBank, query_keys, ok, prior, config: RetrievalConfig, k: int, *, sub: int = 16,
+                    block_n: int = 128, persistent: int | None = None, interpret: bool = False):
+    """Top-k candidates (``lax.top_k`` order) with the scores of ``scores_at``: the Pallas kernel's block maxima
+    (``kernels.score_block_maxima``), the k best blocks (``topk``), and their ``sub`` rows rescored by XLA. The
+    selection is exact for the kernel's scores; those differ from XLA's in the last bit of the dot product, so only
+    near-ties (within float32 rounding) can be resolved otherwise than by the XLA paths. Identical keys tie in
+    both."""
+    from efn_jax import kernels
+
+    n = bank.capacity
+    if -(-n // sub) < k:
+        cos = query_cosines(bank, query_keys)
+        return jax.lax.top_k(dense_scores(bank, cos, ok, prior, config), k)
+    q = _unit(query_keys).astype(bank.keys.dtype)
+    bias = jnp.where(ok, 0.0 if prior is None else prior, -jnp.inf)
+    row_bias = jnp.where(retrievable_rows(bank), 0.0, -jnp.inf)
+    scale = 1.0 if prior is None else config.lam
+    maxima = kernels.score_block_maxima(q, bank.keys, bias, row_bias, slot_len=bank.slot_len, scale=scale,
+                                        sub=sub, block_n=block_n, persistent=persistent, interpret=interpret)
+
+    def at(rows):
+        # a multiply + sum XLA fuses with the gather (the gathered rows are never written out)
+        cos = jnp.sum(bank.keys[rows].astype(jnp.float32) * q[:, None, :].astype(jnp.float32), axis=-1)
+        return scores_at(bank, cos, rows, ok, prior, config)
+
+    return topk.top_k_from_maxima(maxima, at, n, k, sub)
 
 
 def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, deterministic: bool) -> Retrieved:
@@ -255,7 +280,7 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
 
 
-# ----------------------------------------------------------------------------- a row-sharded bank (issue 8)
+# ----------------------------------------------------------------------------- a row-sharded bank
 _ROLLOUT_FIELDS = ("rollout_instruction", "rollout_length", "rollout_success", "rollout_task", "rollout_valid",
                    "rollout_uid", "rollout_inserted")
 

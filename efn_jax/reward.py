@@ -1,10 +1,15 @@
-"""Dense Sinkhorn-similarity-shaped reward with the anti-idling penalty (paper Eq. 13, App. B.2)."""
+"""Dense Sinkhorn-similarity-shaped reward with the anti-idling penalty (paper Eq. 13, App. B.2), the three
+similarities it reads, and the running normaliser that rescales it for SAC."""
 from __future__ import annotations
 
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+from flax import struct
+
+from efn_jax.similarity import sinkhorn_similarity
 
 
 @dataclasses.dataclass(frozen=True)
@@ -18,6 +23,36 @@ class RewardConfig:
     eps: float = 5e-3
     lam_time: float = 0.01
     lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardNormConfig:
+    """Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
+    0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (every run in
+    bench/results used gain 1) and gain 8 is one ``--set reward_norm.gain=8`` away."""
+
+    enabled: bool = True
+    momentum: float = 0.002
+    gain: float = 1.0
+    clip: float = 4.0
+
+
+class Similarities(NamedTuple):
+    """The three Sinkhorn similarities of Eq. 13 for one transition, each in [0, 1]."""
+
+    s_next: jax.Array  # sim(F_{t+1}, F-hat+): the next frame against the retrieved step's successor
+    s_cur: jax.Array  # sim(F_t, F-hat): the current frame against the retrieved step
+    s_stay: jax.Array  # sim(F_{t+1}, F_t): how little the scene moved
+
+
+def step_similarities(tokens, next_tokens, retrieved_tokens, successor_tokens) -> Similarities:
+    """Eq. 13's similarities of transitions F_t -> F_{t+1} that retrieved F-hat (whose successor is F-hat+); all
+    ``[..., L, C]`` with the same leading dims."""
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    tokens, next_tokens = f32(tokens), f32(next_tokens)
+    return Similarities(s_next=sinkhorn_similarity(next_tokens, f32(successor_tokens)),
+                        s_cur=sinkhorn_similarity(tokens, f32(retrieved_tokens)),
+                        s_stay=sinkhorn_similarity(next_tokens, tokens))
 
 
 class RewardTerms(NamedTuple):
@@ -57,3 +92,37 @@ def shaped_reward(s_next, s_cur, s_stay, config: RewardConfig = RewardConfig(), 
         *(jnp.broadcast_to(x, shape) for x in (absolute, progress, motion, lazy, time, res, total))
     )
     return jnp.clip(total, -1.0, 1.0), terms
+
+
+def reward_along_rollout(tokens, retrieved_tokens, successor_tokens, config: RewardConfig = RewardConfig()) -> dict:
+    """Eq. 13 and its terms along one recorded rollout (the paper's Fig. 4): for t = 0..T-2, F_t -> F_{t+1} against
+    the row retrieved at t (``retrieved_tokens[t]``) and its successor. ``[T, L, C]`` each -> dict of [T-1]."""
+    sims = step_similarities(tokens[:-1], tokens[1:], retrieved_tokens[:-1], successor_tokens[:-1])
+    reward, terms = shaped_reward(sims.s_next, sims.s_cur, sims.s_stay, config)
+    return dict(reward=reward, **sims._asdict(), **terms._asdict())
+
+
+# ----------------------------------------------------------------------------- the running normaliser
+@struct.dataclass
+class RunningNorm:
+    """Running mean/variance of the scalar reward (exponential; the authors' beta uses momentum 0.002)."""
+
+    mean: jax.Array
+    var: jax.Array
+    initialised: jax.Array
+
+
+def initial_norm() -> RunningNorm:
+    return RunningNorm(jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), jnp.zeros((), bool))
+
+
+def update_norm_moments(norm: RunningNorm, m, v, momentum: float) -> RunningNorm:
+    """EMA of a batch's mean ``m`` and variance ``v``; the first batch initialises the statistics."""
+    mean = jnp.where(norm.initialised, (1 - momentum) * norm.mean + momentum * m, m)
+    var = jnp.where(norm.initialised, (1 - momentum) * norm.var + momentum * v, v)
+    return RunningNorm(mean, var, jnp.ones((), bool))
+
+
+def normalize(norm: RunningNorm, rewards, clip: float, gain: float = 1.0):
+    """gain * (r - mean) / std, clipped to +-clip: raw Sinkhorn rewards have a high mean and a tiny variance."""
+    return jnp.clip(gain * (rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)

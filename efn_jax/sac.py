@@ -2,8 +2,9 @@
 
 Everything here is pure and jittable; the vectorized collection loop that feeds it lives in ``training.py``.
 The context c_t of the paper (Sec. 3.3: enc(F_t, a0_t, F_hat, a_hat, l)) enters the networks as the 4-tuple
-``(F_t, a0_t, F_hat, a_hat)`` (``Context``), as in App. B.3: the instruction l acts through retrieval's filter
-only. The ResAct-style baseline fills the retrieved slots with (F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
+``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by ``act.context``), as in App. B.3: the instruction
+l acts through retrieval's filter only. The ResAct-style baseline fills the retrieved slots with
+(F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
 """
 from __future__ import annotations
 
@@ -15,16 +16,9 @@ import optax
 from flax import struct
 
 from efn_jax.config import EFNConfig
-from efn_jax.networks import Actor, TwinCritic, deterministic_residual, init_params, sample_residual
-
-
-class Context(NamedTuple):
-    """Network inputs for one step (leading batch dims allowed)."""
-
-    tokens: jax.Array  # F_t [..., L, C]
-    base_action: jax.Array  # a0_t [..., T_a, D_a] (zeros for the direct-action ablation)
-    ret_tokens: jax.Array  # F_hat (or F_t - F_{t-1} for ResAct) [..., L, C]
-    ret_action: jax.Array  # a_hat (or a_{t-1} for ResAct) [..., T_a, D_a]
+from efn_jax.networks import (Context, TwinCritic, deterministic_residual, init_params, policy_distribution,
+                              sample_residual)
+from efn_jax.reward import RunningNorm, initial_norm
 
 
 class Transition(NamedTuple):
@@ -43,15 +37,6 @@ class Transition(NamedTuple):
     discount: jax.Array  # 0 at a true terminal, else 1
     mask: jax.Array  # 0 for transitions cut by an episode end that is not a terminal (truncation)
     success: jax.Array  # the env's sparse success flag, kept even when it is not the reward
-
-
-@struct.dataclass
-class RunningNorm:
-    """Running mean/variance of the scalar reward (exponential, the authors' beta uses momentum 0.002)."""
-
-    mean: jax.Array
-    var: jax.Array
-    initialised: jax.Array
 
 
 @struct.dataclass
@@ -91,47 +76,27 @@ def init_training_state(config: EFNConfig, rng) -> TrainingState:
         actor_params=params["actor"], critic_params=params["critic"], target_critic_params=params["critic"],
         actor_opt_state=actor_opt.init(params["actor"]), critic_opt_state=critic_opt.init(params["critic"]),
         alpha_opt_state=alpha_opt.init(log_alpha), log_alpha=log_alpha,
-        reward_norm=RunningNorm(jnp.zeros((), jnp.float32), jnp.ones((), jnp.float32), jnp.zeros((), bool)),
+        reward_norm=initial_norm(),
         rng=rng, env_steps=jnp.zeros((), jnp.int32), grad_steps=jnp.zeros((), jnp.int32))
 
 
-# ----------------------------------------------------------------------------- reward normalisation
-def update_reward_norm_moments(norm: RunningNorm, m, v, momentum: float) -> RunningNorm:
-    """EMA of a batch's mean ``m`` and variance ``v`` (``Trainer`` reduces them over the data-parallel groups);
-    the first batch initialises the statistics."""
-    mean = jnp.where(norm.initialised, (1 - momentum) * norm.mean + momentum * m, m)
-    var = jnp.where(norm.initialised, (1 - momentum) * norm.var + momentum * v, v)
-    return RunningNorm(mean, var, jnp.ones((), bool))
-
-
-def normalize_reward(norm: RunningNorm, rewards, clip: float, gain: float = 1.0):
-    """gain * (r - mean) / std, clipped to +-clip: raw Sinkhorn rewards have a high mean and a tiny variance."""
-    return jnp.clip(gain * (rewards - norm.mean) / jnp.sqrt(norm.var + 1e-8), -clip, clip)
-
-
+# ----------------------------------------------------------------------------- episode ends
 def episode_ends(config: EFNConfig, reward, keep, success):
     """(reward, discount, mask) of one actor step's transitions. ``keep``: the step did not end an episode (and,
     with retrieval, had a valid retrieved row); ``success``: it ended one successfully.
 
     Env reward: a success is a true terminal (discount 0, kept). Dense reward: every episode end is cut out of the
-    loss (mask 0; its next frame already belongs to the reset episode), unless ``sac.success_bonus`` > 0, which
+    loss (mask 0; its next frame already belongs to the reset episode), unless ``method.success_bonus`` > 0, which
     makes a success a kept terminal whose reward is the bonus."""
     success = success.astype(bool)
-    if config.sac.reward_source == "env" or config.sac.success_bonus > 0:
-        if config.sac.reward_source == "dense":
-            reward = jnp.where(success, config.sac.success_bonus, reward)
+    if config.method.reward_source == "env" or config.method.success_bonus > 0:
+        if config.method.reward_source == "dense":
+            reward = jnp.where(success, config.method.success_bonus, reward)
         return reward, 1.0 - success.astype(jnp.float32), (keep | success).astype(jnp.float32)
     return reward, jnp.ones_like(reward), keep.astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------- policy
-def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
-    """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t)."""
-    kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
-    return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
-                               train=train, **kwargs)
-
-
 def sample_action(config: EFNConfig, actor_params, ctx: Context, rng, train: bool = False):
     """(Delta a, log pi). The w/o-SAC ablation uses the squashed mean with log pi = 0."""
     drop_rng, _ = jax.random.split(rng)
@@ -143,7 +108,7 @@ def squash(config: EFNConfig, distribution, rng):
     mean, log_std = distribution
     _, noise_rng = jax.random.split(rng)
     scale = config.network.residual_scale
-    if config.sac.deterministic:
+    if config.method.deterministic:
         return deterministic_residual(mean, scale), jnp.zeros(mean.shape[:-2], jnp.float32)
     return sample_residual(mean, log_std, noise_rng, scale)
 
@@ -164,7 +129,7 @@ def critic_target(config: EFNConfig, state: TrainingState, next_ctx: Context, re
         next_distribution = policy_distribution(config, state.actor_params, next_ctx)
     next_residual, next_log_prob = squash(config, next_distribution, rng)
     next_q = jnp.min(q_values(config, state.target_critic_params, next_ctx, next_residual), axis=0)
-    alpha = 0.0 if config.sac.deterministic else jnp.exp(state.log_alpha)
+    alpha = 0.0 if config.method.deterministic else jnp.exp(state.log_alpha)
     soft_value = next_q - alpha * next_log_prob
     return jax.lax.stop_gradient(reward + config.sac.gamma * discount * soft_value)
 
@@ -188,7 +153,7 @@ def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, l
     """``actor_loss`` as a function of the actor's output ``(mean, log_std)`` at ``ctx``."""
     residual, log_prob = squash(config, distribution, rng)
     min_q = jnp.min(q_values(config, critic_params, ctx, residual), axis=0)
-    alpha = 0.0 if config.sac.deterministic else jnp.exp(log_alpha)
+    alpha = 0.0 if config.method.deterministic else jnp.exp(log_alpha)
     return jnp.mean(alpha * log_prob - min_q), log_prob
 
 
@@ -267,7 +232,7 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
             a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
             actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-    if config.sac.deterministic:
+    if config.method.deterministic:
         al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
     else:
         al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config))

@@ -1,4 +1,4 @@
-"""Device mesh, placement and the collectives of data-parallel training (issue 8, SPEC "Scale").
+"""Device mesh, placement and the collectives of data-parallel training (SPEC "Scale").
 
 One mesh axis, ``DATA``, over the devices used. Data-parallel training has G groups (``TrainConfig.groups``, a
 multiple of the number of devices); every array that belongs to a group carries a leading group axis sharded
@@ -115,3 +115,21 @@ def take_rows(shard, rows, axis_name: str = DATA):
     values = jnp.where(here.reshape(here.shape + (1,) * (values.ndim - 1)), values, jnp.zeros((), shard.dtype))
     out = jax.lax.psum_scatter(values, axis_name, scatter_dimension=0, tiled=True)
     return out.reshape(rows.shape + shard.shape[1:])
+
+
+def resolve_devices(devices: str | int = "auto", groups: int | None = None, distributed: bool = False):
+    """(mesh size, data-parallel groups) for a run: ``devices`` "auto" takes every device (every process's under
+    ``jax.distributed``), a count the first N; ``groups`` defaults to one per device and must be a multiple of
+    them. Raises ``UsageError`` naming what does not fit."""
+    from efn_jax.errors import UsageError
+
+    available = jax.device_count()
+    n = available if devices == "auto" else int(devices)
+    if n > available:
+        raise UsageError(f"--devices {n}: only {available} device(s) available")
+    if distributed and n != available:
+        raise UsageError(f"--distributed trains on all {available} devices of all processes; use --devices auto")
+    groups = groups or n
+    if groups % n:
+        raise UsageError(f"--groups {groups} must be a multiple of the number of devices ({n})")
+    return n, groups

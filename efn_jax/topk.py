@@ -1,6 +1,6 @@
 """Exact top-k by block maxima: the rows, order and values of ``lax.top_k`` at a fraction of its cost.
 
-``lax.top_k`` over a long axis sorts on the GPU (issue 7: 1e6 scores per query). The two-stage form
+``lax.top_k`` over a long axis sorts on the GPU (1e6 scores per query). The two-stage form
 views the N scores of a row as N/B blocks of B, takes the maximum of each block, keeps the k blocks with the
 largest maxima and runs ``lax.top_k`` over their k*B entries only.
 

@@ -5,9 +5,8 @@ action a0_t for every env -> the retrieval for the current frame (computed at th
 -> residual Delta a_t ~ pi(. | c_t) -> env step with decode(a0_t + Delta a_t) -> a0_{t+1} and the retrieval for
 the new frame -> the three Sinkhorn similarities against the retrieved row and its successor -> the shaped
 reward (Eq. 13) -> replay insert. Beside it, ``updates_per_step`` SAC gradient steps on batches from the replay
-as it stood before this actor step. Both read the same parameters, so on a GPU the gradient steps can run on a
-second stream while the env steps (opt-in: ``train.learner_stream``). Algorithm B.1 runs them after the insert; here the new
-transitions become samplable one actor step later.
+as it stood before this actor step: both read the same parameters, so neither waits for the other. Algorithm
+B.1 runs them after the insert; here the new transitions become samplable one actor step later.
 
 The library does not import ``envs``: ``env`` is any brax-style batched env with auto-reset whose ``obs`` are
 the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
@@ -21,35 +20,25 @@ neither (the default, one group) nothing here changes.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from brax.training import replay_buffers
 from flax import struct
-from jax.experimental import compute_on as compute_on_lib
 
+from efn_jax import reward as reward_lib
 from efn_jax import sac
-from efn_jax.act import act
+from efn_jax.act import context, row_tokens
 from efn_jax.bank import ExperienceBank
-from efn_jax.collect import Episodes, run_episodes
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import base_action, deterministic_residual
 from efn_jax.retrieval import Retrieved, retrieve, retrieve_sharded
 from efn_jax.replay import RingReplay
-from efn_jax.reward import shaped_reward
 from efn_jax.sharding import take_rows
-from efn_jax.similarity import sinkhorn_similarity
 
 EXPLORATION_NOISE = 0.1  # w/o-SAC ablation: Gaussian noise (x residual_scale) on the deterministic residual
-
-
-def on_gpu_stream(fn, stream: int):
-    """``fn`` as one computation on GPU stream ``stream`` (XLA's stream annotation; other backends ignore it).
-    jax 0.10 names this form of ``compute_on`` ``compute_on2``; jax 0.11 calls it ``compute_on``."""
-    wrap = getattr(compute_on_lib, "compute_on2", compute_on_lib.compute_on)
-    return wrap(fn, compute_type=f"gpu_stream:{stream}", out_memory_spaces=jax.memory.Space.Device)
 
 
 def _where(pred, on_true, on_false):
@@ -68,25 +57,19 @@ class EnvCarry:
     prev_action: jax.Array  # a_{t-1} executed (ResAct inputs)
 
 
+def previous_step(done, tokens, executed, next_tokens, next_base):
+    """(F_{t-1}, a_{t-1}) for the next decision, the ResAct-style inputs: this step's frame and executed action, or,
+    for an env whose episode this step ended, the new episode's first frame and its base action, so that every
+    episode's first decision sees F_t - F_{t-1} = 0 and a_{t-1} = a0_t (as the first episode does, ``init``)."""
+    pick = lambda fresh, old: jnp.where(done.reshape(done.shape + (1,) * (fresh.ndim - 1)), fresh, old)
+    return pick(next_tokens, tokens), pick(next_base, executed)
+
+
 @struct.dataclass
 class Carry:
     train: sac.TrainingState
     env: EnvCarry
     replay: replay_buffers.ReplayBufferState
-
-
-def context(config: EFNConfig, bank: ExperienceBank, tokens, base, rows, prev_tokens, prev_action,
-            take=None) -> sac.Context:
-    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN), or with the frame
-    difference and the previous action (ResAct-style, ``use_retrieval=False``). ``take(array, rows)`` reads
-    bank rows (default ``array[rows]``; ``efn_jax.sharding.take_rows`` for a row-sharded bank)."""
-    base = base_action(base, config)
-    if config.sac.use_retrieval:
-        rows = rows.astype(jnp.int32)
-        if take is None:
-            return sac.Context(tokens, base, bank.tokens[rows].astype(jnp.float32), bank.actions[rows])
-        return sac.Context(tokens, base, take(bank.tokens, rows).astype(jnp.float32), take(bank.actions, rows))
-    return sac.Context(tokens, base, tokens - prev_tokens, prev_action)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +83,6 @@ class Trainer:
     num_envs: int
     axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.parallel)
     bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
-    platform: str | None = None  # what the epoch is compiled for (None: jax.default_backend()); see _learner
 
     @property
     def replay_buffer(self):
@@ -109,14 +91,14 @@ class Trainer:
         dummy = sac.Transition(
             tokens=zeros(s.token_shape), next_tokens=zeros(s.token_shape), base_action=zeros(s.action_shape),
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
-            prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape), row=zeros(()),
-            next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
+            prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape),
+            row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
     def _replay_prev_tokens(self, prev_tokens):
         """F_{t-1} as the replay stores it: whole for the ResAct-style baseline, the only one that reads it; with
         retrieval none of it (the channel axis cut to 0)."""
-        return prev_tokens[..., :0] if self.config.sac.use_retrieval else prev_tokens
+        return prev_tokens[..., :0] if self.config.method.use_retrieval else prev_tokens
 
     # ------------------------------------------------------------------ data-parallel reductions
     def _sum(self, x):
@@ -127,12 +109,10 @@ class Trainer:
         """Mean over all groups (identity with one group)."""
         return x if self.axis_name is None else jax.lax.pmean(x, self.axis_name)
 
-    def _rows(self, array, rows):
-        """``array[rows]`` of a bank array, whole or row-sharded."""
-        return array[rows] if self.bank_axis is None else take_rows(array, rows, self.bank_axis)
-
     def _take(self):
-        return None if self.bank_axis is None else self._rows
+        """How bank rows are read (``act.bank_rows``'s ``take``): plain indexing of a whole bank, or
+        ``sharding.take_rows`` along ``bank_axis`` for a row-sharded one."""
+        return None if self.bank_axis is None else functools.partial(take_rows, axis_name=self.bank_axis)
 
     # ------------------------------------------------------------------ env-side pieces
     def _observe(self, bank, env_state, rng, deterministic: bool):
@@ -165,30 +145,29 @@ class Trainer:
     def _rewards(self, bank, ts: sac.TrainingState, ec: EnvCarry, next_state, residual):
         """Training reward, discount and mask for one actor step, plus the raw terms for logging."""
         cfg = self.config
-        obs, next_obs = ec.env_state.obs, next_state.obs
         done = next_state.done.astype(bool)
         success = done & next_state.info["last_success"].astype(bool)
-        s_next = sinkhorn_similarity(next_obs, self._rows(bank.tokens, ec.retrieved.successor).astype(jnp.float32))
-        s_cur = sinkhorn_similarity(obs, self._rows(bank.tokens, ec.retrieved.row).astype(jnp.float32))
-        s_stay = sinkhorn_similarity(next_obs, obs)
-        dense, terms = shaped_reward(s_next, s_cur, s_stay, cfg.reward, residual=residual)
-        keep = ~done & ec.retrieved.valid if cfg.sac.use_retrieval else ~done
+        sims = reward_lib.step_similarities(ec.env_state.obs, next_state.obs,
+                                            row_tokens(bank, ec.retrieved.row, self._take()),
+                                            row_tokens(bank, ec.retrieved.successor, self._take()))
+        dense, terms = reward_lib.shaped_reward(sims.s_next, sims.s_cur, sims.s_stay, cfg.reward, residual=residual)
+        keep = ~done & ec.retrieved.valid if cfg.method.use_retrieval else ~done
         norm = ts.reward_norm
-        if cfg.sac.reward_source == "env":
+        if cfg.method.reward_source == "env":
             reward = next_state.reward.astype(jnp.float32)
         else:
             reward = dense
-            if cfg.sac.normalize_reward:
+            if cfg.reward_norm.enabled:
                 norm = self._update_reward_norm(norm, dense, keep)
-                reward = sac.normalize_reward(norm, dense, cfg.sac.norm_clip, cfg.sac.norm_gain)
+                reward = reward_lib.normalize(norm, dense, cfg.reward_norm.clip, cfg.reward_norm.gain)
         reward, discount, mask = sac.episode_ends(cfg, reward, keep, success)
-        logs = dict(reward_raw=dense, reward_train=reward, s_next=s_next, s_cur=s_cur, s_stay=s_stay,
+        logs = dict(reward_raw=dense, reward_train=reward, **sims._asdict(),
                     **{f"r_{k}": v for k, v in terms._asdict().items()})
         weights = keep.astype(jnp.float32)
         logs = {k: jnp.sum(v * weights) / jnp.maximum(jnp.sum(weights), 1.0) for k, v in logs.items()}
         return reward, discount, mask, success, norm, logs
 
-    def _update_reward_norm(self, norm: sac.RunningNorm, dense, keep) -> sac.RunningNorm:
+    def _update_reward_norm(self, norm: reward_lib.RunningNorm, dense, keep) -> reward_lib.RunningNorm:
         """The running statistics after this step's kept dense rewards, over the envs of all groups together: the
         batch is every env's dense reward with the non-kept ones replaced by the mean of the kept ones; its mean
         and variance update the statistics (unchanged when no env kept its reward)."""
@@ -197,8 +176,8 @@ class Trainer:
         batch = jnp.where(keep, dense, fill)
         mean = self._mean(jnp.mean(batch))
         var = self._mean(jnp.mean(jnp.square(batch - mean)))
-        momentum = self.config.sac.norm_momentum
-        return _where(kept > 0, sac.update_reward_norm_moments(norm, mean, var, momentum), norm)
+        momentum = self.config.reward_norm.momentum
+        return _where(kept > 0, reward_lib.update_norm_moments(norm, mean, var, momentum), norm)
 
     def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
         cfg = self.config
@@ -207,7 +186,7 @@ class Trainer:
             ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
                           ec.prev_action, take=self._take())
             residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
-            if cfg.sac.deterministic:
+            if cfg.method.deterministic:
                 scale = cfg.network.residual_scale
                 noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
                 residual = jnp.clip(residual + noise, -scale, scale)
@@ -224,9 +203,8 @@ class Trainer:
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32))
         done = next_state.done.astype(bool)
-        reset = lambda fresh, old: jnp.where(done.reshape(done.shape + (1,) * (fresh.ndim - 1)), fresh, old)
         next_ec = EnvCarry(next_state, next_base, next_instruction, next_retrieved,
-                           reset(next_state.obs, ec.env_state.obs), reset(next_base, executed))
+                           *previous_step(done, ec.env_state.obs, executed, next_state.obs, next_base))
         episodes = jnp.sum(done)
         logs.update(
             episodes=episodes.astype(jnp.float32), successes=jnp.sum(success).astype(jnp.float32),
@@ -241,7 +219,7 @@ class Trainer:
         cfg = self.config
         ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
                       batch.prev_action, take=self._take())
-        executed = base_action(batch.base_action, cfg) + batch.residual
+        executed = ctx.base_action + batch.residual
         next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
                            batch.tokens, executed, take=self._take())
         return ctx, next_ctx
@@ -275,22 +253,13 @@ class Trainer:
         ts, key, metrics = _where(ready, (learned, key, metrics), (ts, replay_state.key, zero_metrics))
         return ts, key, dict(metrics, updating=ready.astype(jnp.float32))
 
-    def _learner(self):
-        """``_learn``, on its own GPU stream (``train.learner_stream``) when it runs beside the actor step. Only on
-        GPU: elsewhere the separate call would only keep XLA from optimising across it."""
-        stream = self.config.train.learner_stream
-        on_gpu = (self.platform or jax.default_backend()) == "gpu"
-        if not stream or not on_gpu or self.axis_name is not None or self.bank_axis is not None:
-            return self._learn
-        return on_gpu_stream(self._learn, stream)
-
     def _train_step(self, bank, carry: Carry):
         """One actor step and its gradient steps. The gradient steps learn from the replay as it stands before this
-        actor step's transitions arrive, so that both depend only on the current parameters and the GPU can run
-        them side by side; the new transitions are sampled from the next actor step on."""
+        actor step's transitions arrive, so that both depend only on the current parameters; the new transitions are
+        sampled from the next actor step on."""
         learn_rng, act_rng = jax.random.split(carry.train.rng)
         with jax.named_scope("grad_steps"):
-            learned, replay_key, sgd_metrics = self._learner()(bank, carry.train.replace(rng=learn_rng), carry.replay)
+            learned, replay_key, sgd_metrics = self._learn(bank, carry.train.replace(rng=learn_rng), carry.replay)
         acted, ec, transition, logs = self._actor_step(bank, carry.train.replace(rng=act_rng), carry.env)
         with jax.named_scope("replay_insert"):
             replay_state = self.replay_buffer.insert(carry.replay.replace(key=replay_key), transition)
@@ -310,52 +279,3 @@ class Trainer:
         metrics["env_steps"] = carry.train.env_steps
         metrics["grad_steps"] = carry.train.grad_steps
         return carry, metrics
-
-    # ------------------------------------------------------------------ evaluation
-    def controller(self, actor_params, bank: ExperienceBank, use_residual: bool = True):
-        """Frozen evaluation controller: ``efn_jax.act`` (deterministic retrieval, squashed-mean residual, zero
-        residual where no candidate was found), the ResAct-style residual (``use_retrieval=False``; memory =
-        (F_{t-1}, a_{t-1}, started)), or the base policy itself (``use_residual=False``)."""
-        cfg = self.config
-
-        def control(env_state, base, memory, rng):
-            if not use_residual:
-                return base, memory, None
-            instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
-            if cfg.sac.use_retrieval:
-                executed, info = act(actor_params, bank, env_state.obs, base, instruction, rng, cfg)
-                return executed, memory, info
-            prev_tokens, prev_action, started = memory
-            # before the first decision F_{t-1} and a_{t-1} are the first frame and its base action (App. B.4)
-            prev_tokens = jnp.where(started, prev_tokens, env_state.obs)
-            prev_action = jnp.where(started, prev_action, base_action(base, cfg))
-            ctx = context(cfg, bank, env_state.obs, base, None, prev_tokens, prev_action)
-            mean, _ = sac.policy_distribution(cfg, actor_params, ctx)
-            executed = ctx.base_action + deterministic_residual(mean, cfg.network.residual_scale)
-            return executed, (env_state.obs, executed, jnp.ones((), bool)), None
-
-        return control
-
-    def switchable_controller(self, actor_params, bank: ExperienceBank, use_residual):
-        """``controller`` with ``use_residual`` a traced bool (``lax.cond``): one compiled program, and one compile
-        of the env step, serves both EFN and the base policy."""
-        residual = self.controller(actor_params, bank, use_residual=True)
-
-        def control(env_state, base, memory, rng):
-            def on(m):
-                executed, new, _ = residual(env_state, base, m, rng)
-                return executed.astype(jnp.float32), jax.tree.map(lambda x, old: x.astype(old.dtype), new, m)
-
-            executed, memory = jax.lax.cond(use_residual, on, lambda m: (base.astype(jnp.float32), m), memory)
-            return executed, memory, None
-
-        return control
-
-    def evaluate(self, actor_params, bank: ExperienceBank, rng, num_steps: int, use_residual=True) -> Episodes:
-        """The first episode of every env under the frozen controller (nothing recorded). ``use_residual``: a
-        Python bool, or a traced one (see ``switchable_controller``)."""
-        e, shapes = self.num_envs, self.config.shapes
-        memory = (jnp.zeros((e,) + shapes.token_shape), jnp.zeros((e,) + shapes.action_shape), jnp.zeros((), bool))
-        control = (self.controller(actor_params, bank, use_residual) if isinstance(use_residual, bool)
-                   else self.switchable_controller(actor_params, bank, use_residual))
-        return run_episodes(self.env, self.policy, control, memory, e, num_steps, rng, record=False)

@@ -5,6 +5,7 @@
     env = envs.make("long/red_cube_red_plate_then_green_box_tray", horizon=80)
     env = envs.make_batched("object", num_envs=256)   # VmapWrapper + fresh-key auto-reset
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
+    spec = envs.spec("spatial")                   # what efn_jax.experiment trains and evaluates on
 
 Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,
 encoder_seed, token_set, impl, num_worlds (env); action_dim, instruction_dim, controller (base policy, a
@@ -17,14 +18,15 @@ from brax.envs.wrappers.training import VmapWrapper
 
 from envs import tasks
 from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
+from envs.suite import spec
 from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
-__all__ = ["ENV_VERSION", "make", "make_batched", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
+__all__ = ["ENV_VERSION", "make", "make_batched", "spec", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
            "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "version_mismatch"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
-# offline banks built by an older version are rebuilt instead of reused (train.bank_fingerprint).
+# offline banks built by an older version are rebuilt instead of reused (efn_jax.experiment.bank_fingerprint).
 ENV_VERSION = 5  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
 # 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig); 5: one codec embedding shared
 # by all action tokens (envs/codec.py)

@@ -9,7 +9,7 @@ an action head that maps many latents to one action. Norms scale exactly: |z_t| 
 Sharing E matters to the learner: the paper's critic sees the action tokens mean-pooled over T_a (App. B.3),
 and with a shared E that pooled vector holds the chunk's mean control exactly (mean_t z_t E^T / scale). With
 one random E_t per step (ENV_VERSION <= 4) it did not, and the critic's action gradient, identical for every
-token, decoded into different controls at the four steps. Measured (bench/critic_action_view.py, CPU): the
+token, decoded into different controls at the four steps. Measured (bench/probes/critic_action_view.py, CPU): the
 default critic fitted to a Q of the chunk's mean control reaches held-out R^2 0.90 with the shared embedding
 and 0.36 with one per token.
 

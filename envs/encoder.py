@@ -19,7 +19,7 @@ tokens.
 
 Why relational: layouts are drawn per episode, so a retrieved frame comes from another layout. With absolute
 tokens the similarity of two frames is dominated by where things happen to stand, and the dense reward
-(Eq. 13) scored a perfect-perception controller LOWER than the biased base policy (bench/reward_alignment.py);
+(Eq. 13) scored a perfect-perception controller LOWER than the biased base policy (bench/probes/reward_alignment.py);
 relations (object to gripper, object to region) are what a successful rollout and ours share.
 """
 from __future__ import annotations

@@ -1,8 +1,11 @@
 """Shared pytest setup: a persistent XLA compilation cache under .jax_cache (MJX programs take tens of
-seconds to compile on CPU; reruns then load them from disk), and LLVM codegen at -O0 on CPU. The suite is
-compile-bound: on a 2-core CPU (CI's size) the smoke training epoch compiles in 42 s at -O0 instead of 74 s,
-and runs in 1.3 s instead of 0.4 s. Subprocesses (train.py, eval.py) inherit both settings, so they run, and
-find in the cache, the programs the tests compiled."""
+seconds to compile on CPU; reruns, and the second program of a test run that builds the same computation, load
+them from disk), and LLVM codegen at -O0 on CPU. The suite is compile-bound: on a 2-core CPU the smoke training
+epoch compiles in 42 s at -O0 instead of 74 s, and runs in 1.3 s instead of 0.4 s. Subprocesses (train.py,
+eval.py) inherit both settings.
+
+`make test` runs the files in two worker processes (pytest-xdist, whole files per worker); the files with the
+longest compiles are collected first so that they start first."""
 import os
 
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -10,3 +13,12 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, ".jax_cac
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+LONGEST_FIRST = ("test_training.py", "test_eval.py", "test_envs.py", "test_sac.py", "test_learning.py",
+                 "test_parallel.py", "test_retrieval.py", "test_bench.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = lambda item: (LONGEST_FIRST.index(item.path.name) if item.path.name in LONGEST_FIRST
+                         else len(LONGEST_FIRST))
+    items.sort(key=rank)  # stable: the order inside a file is kept

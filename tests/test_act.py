@@ -126,7 +126,7 @@ def test_bank_without_successors_falls_back(cfg, params):
 
 
 def test_direct_action_ablation_ignores_base_action(cfg, params, bank):
-    direct = cfg.replace(sac=dict(direct_action=True))
+    direct = cfg.replace(method=dict(direct_action=True))
     tokens, a0, instruction = _query(cfg, (4,))
     fn = make_act_fn(params, bank, direct)
     corrected, info = fn(tokens, a0, instruction, jax.random.key(0))
@@ -144,7 +144,7 @@ def test_shape_mismatch_is_a_clear_error(cfg, act_fn):
 def test_a_resact_policy_is_refused(cfg, params, bank):
     """A --no_retrieval run's actor was trained on (F_t - F_{t-1}, a_{t-1}); act() would feed it (F_hat, a_hat)."""
     tokens, a0, instruction = _query(cfg)
-    resact = cfg.replace(sac=dict(use_retrieval=False, reward_source="env"))
+    resact = cfg.replace(method=dict(use_retrieval=False, reward_source="env"))
     with pytest.raises(ValueError, match="ResAct-style policy"):
         make_act_fn(params, bank, resact)(tokens, a0, instruction, jax.random.key(0))
 

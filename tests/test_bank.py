@@ -207,15 +207,11 @@ def test_create_empty_layout():
         new_bank(vol=0)
 
 
-def test_from_config_and_million_row_bank_fits():
-    from efn_jax.config import BankConfig, Shapes
+def test_million_row_bank_fits():
+    from efn_jax.config import Shapes
 
-    small = B.from_config(BankConfig(capacity=CAP, max_rollouts=R, vol=2, retention="fifo"), Shapes(), 4)
-    got = (small.capacity, small.max_rollouts, small.vol, small.retention, small.num_tasks)
-    assert got == (CAP, R, 2, "fifo", 4)
-    assert small.token_shape == Shapes().token_shape and small.instruction_dim == Shapes().instruction_dim
-    # 1M rows with the default shapes: abstract evaluation only (the CPU test machine need not hold 4.6 GB).
-    shapes = jax.eval_shape(lambda: B.from_config(BankConfig(capacity=1_000_000, max_rollouts=4_000), Shapes()))
+    s = Shapes()  # 1M rows with the default shapes: abstract evaluation only (4.6 GB need not fit this CPU)
+    shapes = jax.eval_shape(lambda: B.create(1_000_000, s.token_shape, s.action_shape, s.instruction_dim, 4_000))
     assert shapes.tokens.shape == (1_000_000, 16, 64) and shapes.actions.shape == (1_000_000, 4, 16)
     total = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes))
     assert total < 4.7e9  # tokens 4.1 GB + keys/actions 0.5 GB + small per-row/per-slot arrays, no copies

@@ -1,15 +1,18 @@
-"""Frozen evaluation with live bank growth (efn_jax.growth, eval.py) on the real MJX spatial suite, CPU.
+"""Frozen evaluation with live bank growth (efn_jax.growth, efn_jax.evaluation, eval.py) on the real MJX spatial
+suite, CPU.
 
 One module fixture builds a smoke "run directory" (untrained smoke-preset EFN and ResAct actors exported with an
-offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method shares; the
-end-to-end test runs eval.py on it in a subprocess with the same shapes, so the subprocess loads that program
-from the persistent compilation cache (tests/conftest.py) instead of compiling it again.
+offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method shares; a second
+runs ``efn_jax.evaluation.evaluate`` (what eval.py calls) on it with the same shapes, which finds that program in
+the persistent compilation cache (tests/conftest.py). Episodes are cut at ``HORIZON`` decisions: every MJX
+rollout costs its length in CPU time. eval.py itself runs in subprocesses: one-line errors here, the whole
+evaluation under ``-m slow``.
 """
 import dataclasses
+import functools
 import importlib.util
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -20,11 +23,12 @@ import numpy as np
 import pytest
 
 import envs
-import train
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import growth, networks
+from efn_jax import controllers, evaluation, experiment, growth, networks, report, runs
+from efn_jax.act import act
 from efn_jax.checkpoint import export_policy, load_policy
+from efn_jax.errors import UsageError
 from efn_jax.keys import mean_max_key
 from efn_jax.metrics import summarize, wilson_interval
 from efn_jax.retrieval import candidate_scores
@@ -32,10 +36,11 @@ from efn_jax.similarity import sinkhorn_similarity
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUITE = "spatial"
+HORIZON = 30  # spatial's successful base episodes take ~23 decisions
 E = 8  # envs per wave, in the fixture and in the end-to-end run (same compiled program)
 VOLS = (2, 4)  # the end-to-end run's --vol; the starting bank has room for max(VOLS) per task
 CFG = config_lib.smoke()
-RESACT_CFG = CFG.replace(sac=dict(use_retrieval=False, reward_source="env"))
+RESACT_CFG = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))
 TASK_IDS = list(envs.tasks.task_ids(SUITE))
 
 
@@ -46,8 +51,6 @@ def _load_script(name: str, *path: str):
     spec.loader.exec_module(module)
     return module
 
-
-evalcli = _load_script("eval_cli", "eval.py")
 
 
 def _write_run(run_dir, cfg, params, bank):
@@ -60,16 +63,18 @@ def _write_run(run_dir, cfg, params, bank):
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
     base_dir = tmp_path_factory.mktemp("eval_runs")
-    env, policy, _, horizon = train.make_env(SUITE, None, E)
+    spec = envs.spec(SUITE, horizon=HORIZON)
+    env, policy, horizon = spec.make_env(E), spec.policy, spec.horizon
     s = CFG.shapes
     efn_params = networks.init_params(CFG, jax.random.key(0))["actor"]
     resact_params = networks.init_params(RESACT_CFG, jax.random.key(1))["actor"]
     # the program is compiled for the starting bank's shapes: E offline rollouts + max(VOLS) per task
     placeholder = bank_lib.create((E + max(VOLS) * len(TASK_IDS)) * horizon, s.token_shape, s.action_shape,
                                   s.instruction_dim, E + max(VOLS) * len(TASK_IDS), num_tasks=len(envs.tasks.TASKS))
-    ev = growth.Evaluator(env, policy, CFG, efn_params, E, horizon, resact_config=RESACT_CFG,
-                          resact_params=resact_params)
-    wave = ev.rollout(placeholder, efn_params, resact_params, jnp.int32(growth.BRANCH["base"]), jax.random.key(42))
+    ev = evaluation.Evaluator(env, policy, CFG, efn_params, E, horizon, resact_config=RESACT_CFG,
+                              resact_params=resact_params)
+    wave = ev.rollout(placeholder, efn_params, resact_params, jnp.int32(evaluation.BRANCH["base"]),
+                      jax.random.key(42))
     offline = bank_lib.create(E * horizon, s.token_shape, s.action_shape, s.instruction_dim, E,
                               num_tasks=len(envs.tasks.TASKS))
     offline, _, _, _ = ev.grow_fn("all", "env", 0.9)(offline, wave)
@@ -86,7 +91,7 @@ def setup(tmp_path_factory):
                  max_waves=1)
     efn = ev.run("efn", start, rng, task_ids=TASK_IDS, episodes_per_task=1, vol=min(VOLS), warmup_waves=1,
                  max_waves=1)
-    return dict(base_dir=base_dir, env=env, policy=policy, horizon=horizon, evaluator=ev, wave=wave,
+    return dict(base_dir=base_dir, spec=spec, env=env, policy=policy, horizon=horizon, evaluator=ev, wave=wave,
                 offline=offline, main=main, resact=resact, start=start, knn=knn, efn=efn, rng=rng)
 
 
@@ -210,12 +215,12 @@ def test_a_low_temperature_retrieval_sample_is_the_argmax(setup):
     start, wave, policy, main = setup["start"], setup["wave"], setup["policy"], setup["main"]
     tokens, base = wave.tokens[:, 3], wave.base_actions[:, 3]
     instr = jax.vmap(policy.instruction)(wave.task_id)
-    fn = jax.jit(growth.efn_action, static_argnames=("config", "retrieval_temperature"))
-    ref, (row, _, _, valid) = fn(main.params, start, tokens, base, instr, jax.random.key(0), config=main.config)
-    assert bool(jnp.all(valid))
-    cold, (cold_row, _, _, _) = fn(main.params, start, tokens, base, instr, jax.random.key(1), config=main.config,
-                                   retrieval_temperature=1e-6)
-    np.testing.assert_array_equal(np.asarray(cold_row), np.asarray(row))
+    fn = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_temperature"))
+    ref, info = fn(main.params, start, tokens, base, instr, jax.random.key(0), config=main.config)
+    assert bool(jnp.all(info.valid))
+    cold, cold_info = fn(main.params, start, tokens, base, instr, jax.random.key(1), config=main.config,
+                         retrieval_temperature=1e-6)
+    np.testing.assert_array_equal(np.asarray(cold_info.row), np.asarray(info.row))
     np.testing.assert_allclose(np.asarray(cold), np.asarray(ref), atol=1e-6)
 
 
@@ -248,7 +253,7 @@ def test_knn_rag_falls_back_to_the_base_action_without_candidates(setup):
     empty = bank_lib.create(4 * 10, s.token_shape, s.action_shape, s.instruction_dim, 4, num_tasks=16)
     tokens, base = wave.tokens[:, 0], wave.base_actions[:, 0]
     instr = jax.vmap(policy.instruction)(wave.task_id)
-    knn = jax.jit(growth.knn_rag_action, static_argnames="config")
+    knn = jax.jit(controllers.knn_rag_action, static_argnames="config")
     executed, found = knn(empty, tokens, base, instr, jax.random.key(0), config=CFG.retrieval)
     assert not bool(jnp.any(found.valid))
     np.testing.assert_array_equal(np.asarray(executed), np.asarray(base))
@@ -271,40 +276,40 @@ def test_wilson_interval_and_success_conditioned_steps_by_hand():
 
 
 def test_per_task_summary_and_table_cells():
-    run = growth.MethodRun(success=np.array([True, False, True, True]), steps=np.array([10, 50, 30, 20]),
-                           finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]), curve=[])
-    s = evalcli.summarize_run(run, [0, 1], {0: "a", 1: "b"})
+    run = evaluation.MethodRun(success=np.array([True, False, True, True]), steps=np.array([10, 50, 30, 20]),
+                               finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]), curve=[])
+    s = report.summarize_run(run, [0, 1], ["a", "b"])
     assert s["per_task"]["a"]["success"] == 50.0 and s["per_task"]["a"]["steps"] == 10.0
     assert s["per_task"]["b"]["success"] == 100.0 and s["per_task"]["b"]["steps"] == 25.0
     assert s["summary"]["success"] == 75.0 and s["summary"]["steps"] == 20.0
     suites = {"spatial": dict(rows=["base"], methods={"base": dict(label="Base", **s)}),
               "object": dict(rows=["base"], methods={"base": dict(label="Base", **s)})}
-    results = dict(suites=suites, average={"base": evalcli.average(suites, "base")})
-    tab = evalcli.table(results)
+    results = dict(suites=suites, average={"base": report.average(suites, "base")})
+    tab = report.table(results)
     lo, hi = wilson_interval(3, 4)
     assert tab["columns"] == ["Spatial", "Object", "Average"]
     assert tab["rows"] == [["Base", f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]", "20.0",
                             f"75.0 [{100 * lo:.1f}, {100 * hi:.1f}]", "20.0", "75.0", "20.0"]]
-    assert "| Base |" in evalcli.format_markdown(tab) and "Spatial" in evalcli.format_console(tab)
+    assert "| Base |" in report.format_markdown(tab) and "Spatial" in report.format_console(tab)
     # a skipped row, and a method present in one suite only (its average is marked incomplete)
     suites["spatial"]["rows"] = ["base", "resact", "efn_vol300"]
     suites["spatial"]["methods"]["resact"] = dict(label="+ResAct", skipped="no checkpoint at 'x'")
     suites["spatial"]["methods"]["efn_vol300"] = dict(label="+EFN (Vol=300)", **s)
-    results["average"] = {k: evalcli.average(suites, k) for k in ("base", "resact", "efn_vol300")}
-    rows = evalcli.table(results)["rows"]
+    results["average"] = {k: report.average(suites, k) for k in ("base", "resact", "efn_vol300")}
+    rows = report.table(results)["rows"]
     assert rows[1] == ["+ResAct", "skipped", "—", "—", "—", "—", "—"]
     assert rows[2][0] == "+EFN (Vol=300)" and rows[2][3:5] == ["—", "—"] and rows[2][5:] == ["75.0*", "20.0*"]
     # every suite scored, one without a success: the success average is whole, the steps average is marked
-    none = evalcli.summarize_run(growth.MethodRun(success=np.zeros(4, bool), steps=np.array([50, 50, 50, 50]),
-                                                  finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]),
-                                                  curve=[]), [0, 1], {0: "a", 1: "b"})
+    none = report.summarize_run(evaluation.MethodRun(success=np.zeros(4, bool), steps=np.array([50, 50, 50, 50]),
+                                                     finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]),
+                                                     curve=[]), [0, 1], ["a", "b"])
     suites["object"]["methods"]["knn_rag"] = dict(label="+kNN-RAG", **none)
     suites["spatial"]["methods"]["knn_rag"] = dict(label="+kNN-RAG", **s)
     suites["spatial"]["rows"].append("knn_rag")
-    avg = evalcli.average(suites, "knn_rag")
+    avg = report.average(suites, "knn_rag")
     assert avg["complete"] and not avg["steps_complete"] and avg["success"] == 37.5 and avg["steps"] == 20.0
     results["average"]["knn_rag"] = avg
-    assert evalcli.table(results)["rows"][3][5:] == ["37.5", "20.0*"]
+    assert report.table(results)["rows"][3][5:] == ["37.5", "20.0*"]
 
 
 def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
@@ -316,13 +321,13 @@ def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
     assert first.curve == again.curve
     for a, b in zip(jax.tree.leaves(first.bank), jax.tree.leaves(again.bank)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    names = {t: str(t) for t in TASK_IDS}
+    names = [str(t) for t in TASK_IDS]
 
     def tab(run):
-        suites = {SUITE: dict(rows=["efn"], methods={"efn": dict(label="EFN", **evalcli.summarize_run(
+        suites = {SUITE: dict(rows=["efn"], methods={"efn": dict(label="EFN", **report.summarize_run(
             run, TASK_IDS, names))})}
-        return evalcli.format_markdown(evalcli.table(dict(suites=suites, average={"efn": evalcli.average(suites,
-                                                                                                       "efn")})))
+        return report.format_markdown(report.table(dict(suites=suites, average={"efn": report.average(suites,
+                                                                                                    "efn")})))
 
     assert tab(first) == tab(again)
 
@@ -377,53 +382,105 @@ def _one_error_line(proc):
 def test_missing_checkpoint_is_a_one_line_error(tmp_path):
     line = _one_error_line(run_eval("--checkpoint", str(tmp_path / "nope")))
     assert "no checkpoint" in line
-    line = _one_error_line(run_eval("--checkpoint", str(tmp_path / "efn-{suite}")))
-    assert "no checkpoint" in line
+    with pytest.raises(UsageError, match="no checkpoint"):
+        runs.plan_suites(str(tmp_path / "efn-{suite}"), None, envs.list_suites())
 
 
-def test_mismatched_checkpoint_is_a_one_line_error(setup, tmp_path):
-    run = str(setup["base_dir"] / "efn-spatial")
-    line = _one_error_line(run_eval("--checkpoint", run, "--suites", "object"))
-    assert "trained on suite 'spatial'" in line
+def test_mismatched_checkpoint_is_refused(setup, tmp_path):
+    run, v = str(setup["base_dir"] / "efn-spatial"), envs.ENV_VERSION
+    with pytest.raises(UsageError, match="trained on suite 'spatial'"):
+        runs.plan_suites(run, ["object"], envs.list_suites(), env_version=v)
     broken = tmp_path / "broken"
     shutil.copytree(run, broken)
     os.remove(broken / "policy" / "actor_params.npz")
-    line = _one_error_line(run_eval("--checkpoint", str(broken)))
-    assert "actor_params.npz" in line
+    ((_, info),) = runs.plan_suites(str(broken), None, envs.list_suites(), env_version=v)
+    with pytest.raises(UsageError, match="actor_params.npz"):
+        runs.load_main(info, needs_retrieval=True)
     # a run trained on other envs (here: a config.json from before the version was recorded)
     older = tmp_path / "older"
     shutil.copytree(run, older)
     saved = json.loads((older / "config.json").read_text())
     del saved["env_version"]
     (older / "config.json").write_text(json.dumps(saved))
-    line = _one_error_line(run_eval("--checkpoint", str(older)))
-    assert "ENV_VERSION before 5" in line and f"ENV_VERSION {envs.ENV_VERSION}" in line
+    with pytest.raises(UsageError, match=f"an env version that was not recorded; these envs are env version {v}"):
+        runs.plan_suites(str(older), None, envs.list_suites(), env_version=v)
 
 
 def test_checkpoint_checks_in_process(setup, tmp_path):
-    base_dir = setup["base_dir"]
+    base_dir, v = setup["base_dir"], envs.ENV_VERSION
     # a baseline that is missing, or is not a --no_retrieval run, is skipped with a reason
-    loaded, why = evalcli.load_baseline(str(tmp_path / "resact-{suite}"), SUITE, "resact")
+    loaded, why = runs.load_resact(str(tmp_path / "resact-{suite}"), SUITE, v)
     assert loaded is None and "no checkpoint" in why
-    loaded, why = evalcli.load_baseline(str(base_dir / "efn-{suite}"), SUITE, "resact")
+    loaded, why = runs.load_resact(str(base_dir / "efn-{suite}"), SUITE, v)
     assert loaded is None and "--no_retrieval" in why
-    loaded, why = evalcli.load_baseline(str(base_dir / "resact-{suite}"), SUITE, "resact")
-    assert why is None and not loaded.config.sac.use_retrieval
+    loaded, why = runs.load_resact(str(base_dir / "resact-{suite}"), SUITE, v)
+    assert why is None and not loaded.config.method.use_retrieval
     # shapes that do not fit the suite's base policy
     other = CFG.replace(shapes=dict(token_dim=32))
-    with pytest.raises(evalcli.UsageError, match="tokens"):
-        evalcli.check_shapes(other, setup["policy"], "checkpoint x")
-    with pytest.raises(evalcli.UsageError, match="ResAct"):
-        evalcli.load_main(dict(path="r", policy=str(base_dir / "resact-spatial" / "policy")), SUITE, ["efn"])
+    with pytest.raises(UsageError, match="tokens"):
+        experiment.check_shapes(other, setup["spec"], "checkpoint x")
+    with pytest.raises(UsageError, match="ResAct"):
+        runs.load_main(dict(path="r", policy=str(base_dir / "resact-spatial" / "policy")), needs_retrieval=True)
     # the {suite} convention and the default output directory
-    args = evalcli.parse_args(["--checkpoint", str(base_dir / "efn-{suite}")])
-    assert [s for s, _ in evalcli.plan_suites(args)] == [SUITE]
-    assert evalcli.baseline_template(args, "resact") == str(base_dir / "resact-{suite}")
-    assert evalcli.default_out("runs/efn-{suite}") == os.path.join("runs", "efn-all", "eval")
-    assert evalcli.method_rows(["base", "efn"], [300, 1000])[-1] == ("efn_vol1000", "efn", "+EFN (Vol=1000)", 1000)
-    assert evalcli.DEFAULT_SIMILARITY_THRESHOLD == growth.DEFAULT_SIMILARITY_THRESHOLD
+    template = str(base_dir / "efn-{suite}")
+    assert [s for s, _ in runs.plan_suites(template, None, envs.list_suites(), env_version=v)] == [SUITE]
+    with pytest.raises(UsageError, match="unknown suite"):
+        runs.plan_suites(template, ["kitchen"], envs.list_suites())
+    assert runs.sibling_template(template, "resact") == str(base_dir / "resact-{suite}")
+    assert runs.default_out("runs/efn-{suite}") == os.path.join("runs", "efn-all", "eval")
+    assert report.method_rows(["base", "efn"], [300, 1000])[-1] == ("efn_vol1000", "efn", "+EFN (Vol=1000)", 1000)
+    with pytest.raises(UsageError, match="unknown method"):
+        evaluation.EvalSettings(methods=("base", "dagger"))
+    assert evaluation.EvalSettings(methods=("efn", "base"), vol=(1000, 300)).methods == ("base", "efn")
 
 
+@pytest.fixture(scope="module")
+def evaluated(setup, tmp_path_factory):
+    """The whole evaluation of eval.py, in process: every method on the fixture's run directory, 1 episode per
+    task, one wave of E envs per method, plots."""
+    out = tmp_path_factory.mktemp("eval_out")
+    template = str(setup["base_dir"] / "efn-{suite}")
+    plan = runs.plan_suites(template, [SUITE], envs.list_suites(), env_version=envs.ENV_VERSION)
+    settings = evaluation.EvalSettings(vol=VOLS, episodes_per_task=1, wave_envs=E, seed=0)
+    results = evaluation.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(out),
+                                  suite_order=envs.list_suites(), resact_template=runs.sibling_template(template,
+                                                                                                     "resact"),
+                                  env_version=envs.ENV_VERSION, command="python eval.py ...")
+    return dict(out=out, results=results)
+
+
+def test_evaluation_writes_table_json_and_plots(setup, evaluated, monkeypatch):
+    out, results = evaluated["out"], evaluated["results"]
+    assert json.loads((out / "results.json").read_text()) == report.jsonable(results)
+    methods = results["suites"][SUITE]["methods"]
+    assert list(methods) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
+    for key, m in methods.items():
+        assert "skipped" not in m, (key, m)
+        assert m["summary"]["episodes"] >= len(TASK_IDS) and all(t["episodes"] >= 1 for t in m["per_task"].values())
+        assert 0.0 <= m["summary"]["success"] <= 100.0
+    assert methods["knn_rag"]["vol"] == 4 and methods["efn_vol2"]["vol"] == 2
+    assert methods["efn_vol4"]["final_bank"]["rollouts"] >= E
+    assert results["settings"]["vol"] == list(VOLS) and results["device"] == "cpu"
+    md = (out / "results.md").read_text()
+    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in md
+    assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+EFN (Vol=2)",
+                                                        "+EFN (Vol=4)"]
+    assert "Spatial" in report.format_console(results["table"])
+    plots = results["suites"][SUITE]["plots"]
+    assert set(plots) == {"growth", "reward", "topk", "residual_pca"}
+    for rel in plots.values():
+        png = out / rel
+        assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+    results_md = out / "RESULTS.md"
+    monkeypatch.syspath_prepend(os.path.join(ROOT, "bench"))  # as when the script runs: its folder on sys.path
+    assert _results_md().main(["--eval", str(out / "results.json"), "--train", str(setup["base_dir"] / "efn-spatial"),
+                               "--out", str(results_md)]) == 0
+    text = results_md.read_text()
+    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in text
+    assert "not ours" in text and "| +EFN (Vol=1000) | 89.9 | 109.0 |" in text and "`efn_vol4`:" in text
+
+
+@pytest.mark.slow  # eval.py compiles the full-horizon rollout (~2 min on a 2-core CPU)
 def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
     base_dir = setup["base_dir"]
     out = tmp_path / "out"
@@ -433,42 +490,9 @@ def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Spatial" in proc.stdout and "+EFN (Vol=4)" in proc.stdout and "+kNN-RAG" in proc.stdout
     results = json.loads((out / "results.json").read_text())
-    methods = results["suites"][SUITE]["methods"]
-    assert list(methods) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
-    for key, m in methods.items():
-        assert "skipped" not in m, (key, m)
-        assert m["summary"]["episodes"] >= len(TASK_IDS) and all(t["episodes"] >= 1 for t in m["per_task"].values())
-        assert 0.0 <= m["summary"]["success"] <= 100.0
-    assert methods["knn_rag"]["vol"] == 4 and methods["efn_vol2"]["vol"] == 2
-    assert methods["efn_vol4"]["final_bank"]["rollouts"] >= E
-    md = (out / "results.md").read_text()
-    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in md
-    assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+EFN (Vol=2)",
-                                                        "+EFN (Vol=4)"]
-    results_md = tmp_path / "RESULTS.md"
-    assert _results_md().main(["--eval", str(out / "results.json"), "--train", str(base_dir / "efn-spatial"),
-                               "--out", str(results_md)]) == 0
-    text = results_md.read_text()
-    assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in text
-    assert "not ours" in text and "| +EFN (Vol=1000) | 89.9 | 109.0 |" in text and "`efn_vol4`:" in text
-    plots = results["suites"][SUITE]["plots"]
-    assert set(plots) == {"growth", "reward", "topk", "residual_pca"}
-    for rel in plots.values():
-        png = out / rel
-        assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
-
-
-def test_jobs_worker_command_line_keeps_the_run_and_names_one_suite():
-    args = evalcli.parse_args(["--checkpoint", "runs/efn-{suite}", "--vol", "300", "--seed", "3", "--jobs", "4",
-                               "--suites", "spatial,long"])
-    args.argv = ["--checkpoint", "runs/efn-{suite}", "--vol", "300", "--seed", "3", "--jobs", "4",
-                 "--suites", "spatial,long"]
-    worker = evalcli.parse_args(evalcli.worker_argv(args, "long", "out/dir", "out/dir/parts/long.json"))
-    assert (worker.suites, worker.out, worker.jobs, worker.part) == ("long", "out/dir", 1, "out/dir/parts/long.json")
-    same = {k: v for k, v in vars(args).items() if k not in ("suites", "out", "jobs", "part", "argv")}
-    assert same == {k: v for k, v in vars(worker).items() if k in same}
-    with pytest.raises(SystemExit):
-        evalcli.parse_args(["--checkpoint", "x", "--jobs", "0"])
+    assert list(results["suites"][SUITE]["methods"]) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
+    assert set(results["suites"][SUITE]["plots"]) == {"growth", "reward", "topk", "residual_pca"}
+    assert results["command"].startswith("python eval.py --checkpoint")
 
 
 @pytest.mark.slow  # 3.5-4.5 min on a 2-core CPU (three eval.py processes, a second suite's compile)
@@ -556,20 +580,3 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     assert "differ nowhere" in md.vol_lines(dict(results, suites={"long": results["suites"]["long"]}))[0]
     methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
     assert "took effect" in md.vol_lines(results)[0]
-
-
-def test_every_script_offers_exactly_the_mjx_backends_of_envs(capsys, monkeypatch):
-    """train.py, eval.py and bench/train_throughput.py spell the --physics choices out (they parse flags before
-    importing the envs); they must stay envs.scene.IMPLS."""
-    monkeypatch.setattr(sys, "path", list(sys.path))  # the bench script prepends its folder; undone afterwards
-    throughput = _load_script("train_throughput", "bench", "train_throughput.py")
-    parsers = {"train.py": lambda a: train.parse_args(a),
-               "eval.py": lambda a: evalcli.parse_args(["--checkpoint", "x"] + a),
-               "bench/train_throughput.py": lambda a: throughput.parse_args(a)}
-    for script, parse in parsers.items():
-        for impl in envs.scene.IMPLS:
-            assert parse(["--physics", impl]).physics == impl, script
-        with pytest.raises(SystemExit):
-            parse(["--physics", "mujoco"])
-        listed = re.search(r"invalid choice: 'mujoco' \(choose from (.*)\)", capsys.readouterr().err).group(1)
-        assert [c.strip(" '") for c in listed.split(",")] == list(envs.scene.IMPLS), script

@@ -160,7 +160,7 @@ def test_residual_range_and_deterministic_mode():
 def test_base_action_direct_action_switch(cfg):
     a0 = jnp.ones(cfg.shapes.action_shape)
     np.testing.assert_array_equal(nets.base_action(a0, cfg), a0)
-    direct = cfg.replace(sac=dict(direct_action=True))
+    direct = cfg.replace(method=dict(direct_action=True))
     np.testing.assert_array_equal(nets.base_action(a0, direct), jnp.zeros_like(a0))
 
 

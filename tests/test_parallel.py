@@ -1,4 +1,4 @@
-"""Data-parallel training and the row-sharded bank on 4 fake CPU devices (issue 8).
+"""Data-parallel training and the row-sharded bank on 4 fake CPU devices.
 
 The pytest process has already initialised JAX with one CPU device, so the work runs in a subprocess (this
 file run as a script) with ``XLA_FLAGS=--xla_force_host_platform_device_count=4`` and the persistent
@@ -50,20 +50,19 @@ def _setup(groups=GROUPS):
     import jax
     import jax.numpy as jnp
 
-    sys.path.insert(0, ROOT)
     import envs
-    import train
     from efn_jax import bank as bank_lib, config as config_lib
 
     cfg = config_lib.smoke().replace(train=dict(groups=groups))
-    env, policy, _, _ = train.make_env(SUITE, None, cfg.train.num_envs // groups)
+    spec = envs.spec(SUITE)
+    env, policy = spec.make_env(cfg.train.num_envs // groups), spec.policy
     s = cfg.shapes
     ids = jnp.asarray(envs.tasks.task_ids(SUITE))
     rollouts, steps = 12, 10
     k = jax.random.split(jax.random.key(0), 3)
     task = ids[jnp.arange(rollouts) % len(ids)]
-    bank = bank_lib.create(cfg.bank.capacity, s.token_shape, s.action_shape, s.instruction_dim,
-                           cfg.bank.max_rollouts, num_tasks=len(envs.tasks.TASKS))
+    bank = bank_lib.create(8_192, s.token_shape, s.action_shape, s.instruction_dim, 128,
+                           num_tasks=len(envs.tasks.TASKS))
     bank = jax.jit(bank_lib.append_rollouts)(
         bank, jax.random.normal(k[0], (rollouts, steps) + s.token_shape),
         0.1 * jax.random.normal(k[1], (rollouts, steps) + s.action_shape), jax.vmap(policy.instruction)(task),

@@ -205,7 +205,7 @@ def test_instruction_ties_prefer_successful_then_shorter_rollouts(rng, append, r
     assert np.flatnonzero(mask).tolist() == [2, 3]  # the two shortest successful rollouts, not slots 0 and 1
 
 
-# ----------------------------------------------------------------------------- exact two-stage top-k (issue 7)
+# ----------------------------------------------------------------------------- exact two-stage top-k
 def ref_top_k(x, k):
     """NumPy reference of lax.top_k's order: float total order (-0.0 < +0.0), ties to the lower index."""
     bits = np.asarray(x, np.float32).view(np.int32)

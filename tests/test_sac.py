@@ -7,7 +7,8 @@ import numpy as np
 import optax
 import pytest
 
-from efn_jax import config as config_lib, sac
+from efn_jax import config as config_lib, reward as reward_lib, sac
+from efn_jax.networks import Context, policy_distribution
 
 CFG = config_lib.smoke()
 B = 6
@@ -38,7 +39,7 @@ def sample_and_q():
 def random_ctx(rng):
     s = CFG.shapes
     f = lambda *shape: jnp.asarray(rng.normal(size=shape).astype(np.float32))
-    return sac.Context(f(B, *s.token_shape), f(B, *s.action_shape), f(B, *s.token_shape), f(B, *s.action_shape))
+    return Context(f(B, *s.token_shape), f(B, *s.action_shape), f(B, *s.token_shape), f(B, *s.action_shape))
 
 
 def test_critic_target_matches_soft_bellman_backup(rng, state, sample_and_q):
@@ -95,7 +96,7 @@ def test_shared_policy_forward_gives_both_distributions_and_the_actor_gradient(r
 
     @jax.jit
     def separate(params):
-        dists = [sac.policy_distribution(CFG, params, c) for c in (ctx, next_ctx)]
+        dists = [policy_distribution(CFG, params, c) for c in (ctx, next_ctx)]
         return dists, jax.grad(lambda p: sac.actor_loss(p, CFG, critic, log_alpha, ctx, key)[0])(params)
 
     dist, next_dist, grads = shared(state.actor_params)
@@ -138,18 +139,18 @@ def test_polyak_update(rng):
 
 
 def test_reward_normaliser_tracks_mean_and_variance(rng):
-    norm = sac.RunningNorm(jnp.zeros(()), jnp.ones(()), jnp.zeros((), bool))
+    norm = reward_lib.initial_norm()
     data = rng.normal(0.7, 0.02, size=(4000, 64)).astype(np.float32)
-    update = jax.jit(lambda norm, batch: sac.update_reward_norm_moments(norm, jnp.mean(batch), jnp.var(batch), 0.01))
+    update = jax.jit(lambda norm, batch: reward_lib.update_norm_moments(norm, jnp.mean(batch), jnp.var(batch), 0.01))
     for batch in data:
         norm = update(norm, batch)
     assert abs(float(norm.mean) - 0.7) < 0.005
     assert abs(np.sqrt(float(norm.var)) - 0.02) < 0.004
-    z = np.asarray(sac.normalize_reward(norm, jnp.asarray([0.7, 0.72, 10.0]), 4.0))
+    z = np.asarray(reward_lib.normalize(norm, jnp.asarray([0.7, 0.72, 10.0]), 4.0))
     assert abs(z[0]) < 0.3 and 0.6 < z[1] < 1.4 and z[2] == 4.0
     # float64 reference on the float32 inputs (near the mean, r - mean loses the digits 0.7 has in float64)
     rewards = np.array([0.7, 0.705, -10.0], np.float32)
-    z8 = np.asarray(sac.normalize_reward(norm, jnp.asarray(rewards), 4.0, gain=8.0))
+    z8 = np.asarray(reward_lib.normalize(norm, jnp.asarray(rewards), 4.0, gain=8.0))
     std = np.sqrt(np.float64(norm.var) + 1e-8)
     expected = 8.0 * (rewards[:2].astype(np.float64) - np.float64(norm.mean)) / std
     np.testing.assert_allclose(z8[:2], expected, rtol=1e-5)
@@ -162,7 +163,7 @@ def test_episode_ends_set_reward_discount_and_mask(source, bonus):
     keep = jnp.array([True, False, False, False])
     success = jnp.array([False, False, True, False])
     reward = jnp.array([0.3, -0.2, 0.7, 0.1])
-    cfg = CFG.replace(sac=dict(reward_source=source, success_bonus=bonus))
+    cfg = CFG.replace(method=dict(reward_source=source, success_bonus=bonus))
     r, discount, mask = (np.asarray(x) for x in sac.episode_ends(cfg, reward, keep, success))
     if source == "dense" and bonus == 0:  # the paper's: every episode end is cut out, nothing is terminal
         np.testing.assert_array_equal(mask, [1, 0, 0, 0])
@@ -229,10 +230,11 @@ def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
 
 
 def test_fast_preset_is_default_with_the_learning_check_overrides():
-    """bench/results/learning (session 6) ran the default preset with these --set flags; ``--preset fast`` must be
-    the same config, and ``default`` must keep App. B.2's SAC values."""
-    flags = ["sac.updates_per_step=32", "sac.batch_size=512", "sac.success_bonus=5", "sac.tau=0.02",
+    """bench/results/learning ran the default preset with these --set flags; ``--preset fast`` must be the same
+    config, and ``default`` must keep App. B.2's SAC values and the paper's reward alone."""
+    flags = ["sac.updates_per_step=32", "sac.batch_size=512", "method.success_bonus=5", "sac.tau=0.02",
              "sac.actor_lr=1e-3", "sac.critic_lr=1e-3", "sac.init_alpha=0.01"]
     assert config_lib.override(config_lib.default(), flags).replace(name="fast") == config_lib.get_preset("fast")
     s = config_lib.default().sac
-    assert (s.tau, s.gamma, s.actor_lr, s.critic_lr, s.alpha_lr, s.success_bonus) == (0.005, 0.98, 3e-4, 3e-4, 3e-4, 0)
+    assert (s.tau, s.gamma, s.actor_lr, s.critic_lr, s.alpha_lr) == (0.005, 0.98, 3e-4, 3e-4, 3e-4)
+    assert config_lib.default().method.success_bonus == 0

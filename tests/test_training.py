@@ -1,10 +1,19 @@
-"""The vectorized residual-SAC loop and train.py end to end, on the real MJX suite with the smoke preset."""
+"""The vectorized residual-SAC loop, the training pipeline (efn_jax.experiment) and train.py, on the real MJX
+suite with the smoke preset.
+
+Episodes are cut at ``HORIZON`` decisions (``envs.spec(..., horizon=...)``): every MJX rollout costs its length in
+CPU time. The module fixture compiles the offline bank's collection and the training epoch once; the in-process
+``experiment.train`` run builds the same programs and finds them in the persistent compilation cache
+(tests/conftest.py). train.py itself runs as a user runs it, in subprocesses: its flags and one-line errors here,
+interruption and resume end to end under ``-m slow``.
+"""
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -12,29 +21,32 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank as bank_lib, config as config_lib
-from efn_jax.training import Trainer, context
+from efn_jax import bank as bank_lib, config as config_lib, controllers, experiment
+from efn_jax.act import context
+from efn_jax.collect import run_episodes
+from efn_jax.errors import UsageError
+from efn_jax.reward import RunningNorm
+from efn_jax.training import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-import train  # noqa: E402
 CFG = config_lib.smoke()
 SUITE = "spatial"
+HORIZON = 30  # spatial's successful base episodes take ~23 decisions
 E = CFG.train.num_envs
 
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    # the same builders (and so the same compiled programs, via JAX's persistent cache) as train.py's smoke runs
-    bank_dir = str(tmp_path_factory.mktemp("bank") / "bank")  # train.py's runs below reuse this offline bank
-    bank, _ = train.offline_bank(CFG, SUITE, None, bank_dir)
-    env, policy, _, horizon = train.make_env(SUITE, None, E)
-    trainer = Trainer(CFG, env, policy, E)
+    # the same builders (and so the same compiled programs, via JAX's persistent cache) as experiment.train's
+    bank_dir = str(tmp_path_factory.mktemp("bank") / "bank")  # the training runs below reuse this offline bank
+    spec = envs.spec(SUITE, horizon=HORIZON)
+    bank, _ = experiment.offline_bank(CFG, spec, bank_dir)
+    trainer = Trainer(CFG, spec.make_env(E), spec.policy, E)
     carry = jax.jit(trainer.init)(jax.random.key(1), bank)
-    epoch = train.jit_epoch(trainer)  # donates its carry: pass copies of states a test reads again
+    epoch = experiment.jit_epoch(trainer)  # donates its carry: pass copies of states a test reads again
     after, metrics = epoch(copy(carry), bank, CFG.train.steps_per_epoch)
-    return dict(trainer=trainer, bank=bank, bank_dir=bank_dir, epoch=epoch, before=carry, after=after,
-                metrics=metrics, horizon=horizon)
+    return dict(trainer=trainer, spec=spec, bank=bank, bank_dir=bank_dir, epoch=epoch, before=carry, after=after,
+                metrics=metrics, horizon=spec.horizon)
 
 
 def copy(tree):
@@ -43,13 +55,17 @@ def copy(tree):
 
 @pytest.mark.slow  # two more compiles (~60 s on CI); train.py's end-to-end tests run the switched program
 def test_one_compiled_evaluation_switches_between_efn_and_the_base_policy(setup):
-    """train.py's final evaluation runs EFN and the base policy through one program (a traced use_residual). Its EFN
-    episodes must be exactly those of the EFN-only program, and its base run starts from the same reset keys."""
+    """The final evaluation runs EFN and the base policy through one program (controllers.switch on a traced
+    index). Its EFN episodes must be exactly those of the EFN-only program, and its base run starts from the same
+    reset keys."""
     trainer, bank, horizon = setup["trainer"], setup["bank"], setup["horizon"]
-    params, rng = setup["after"].train.actor_params, jax.random.key(3)
-    switched = jax.jit(lambda u: trainer.evaluate(params, bank, rng, horizon, use_residual=u))
-    own = jax.jit(lambda: trainer.evaluate(params, bank, rng, horizon, use_residual=True))()
-    got, base = switched(jnp.asarray(True)), switched(jnp.asarray(False))
+    params, rng, policy = setup["after"].train.actor_params, jax.random.key(3), trainer.policy
+    memory = controllers.initial_memory(CFG, E)
+    run = lambda control: run_episodes(trainer.env, policy, control, memory, E, horizon, rng, record=False)
+    efn = controllers.efn(policy, CFG, params, bank)
+    switched = jax.jit(lambda i: run(controllers.switch([controllers.base(), efn], i)))
+    own = jax.jit(lambda: run(efn))()
+    got, base = switched(jnp.int32(1)), switched(jnp.int32(0))
     for field in ("success", "steps", "finished", "task_id"):
         np.testing.assert_array_equal(np.asarray(getattr(got, field)), np.asarray(getattr(own, field)))
     np.testing.assert_array_equal(np.asarray(base.task_id), np.asarray(own.task_id))
@@ -98,27 +114,6 @@ def _scopes(equations):
     return {part for e in equations for part in str(e.source_info.name_stack).split("/")}
 
 
-def test_gradient_steps_alone_run_on_the_learner_stream(setup):
-    """On GPU, train.learner_stream = 1 puts the gradient steps, and nothing of the actor step, in one computation
-    for stream 1; 0 puts nothing on another stream, and neither does any setting off GPU. Read from the epoch's
-    jaxpr (the named scopes of training.py), staged for a GPU here on the CPU."""
-    bank = setup["bank"]
-    env, policy = setup["trainer"].env, setup["trainer"].policy
-    for stream, platform in ((1, "gpu"), (0, "gpu"), (1, "cpu")):
-        trainer = Trainer(CFG.replace(train=dict(learner_stream=stream)), env, policy, E, platform=platform)
-        carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
-        jaxpr = jax.make_jaxpr(trainer.epoch, static_argnums=2)(carry, bank, 1).jaxpr
-        placed = [e for e in _equations(jaxpr) if e.primitive.name == "compute_on"]
-        if (stream, platform) != (1, "gpu"):
-            assert not placed
-            continue
-        assert len(placed) == 1 and placed[0].params["compute_type"] == "gpu_stream:1"
-        inside = _scopes(_equations(placed[0].params["jaxpr"].jaxpr))
-        assert {"replay_sample", "critic_target", "critic_update", "actor_update", "target_update"} <= inside
-        assert not inside & {"env_step", "base_policy", "retrieval", "actor", "reward", "replay_insert"}
-        assert {"env_step", "retrieval", "reward"} <= _scopes(_equations(jaxpr))
-
-
 def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
     """The gate "the replay holds a batch" selects the gradient steps' results: no ``cond`` of the epoch holds
     them (on GPU a cond copies its predicate to the host and waits, once per actor step). The gate itself is
@@ -130,24 +125,6 @@ def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
     for branch in (b for e in conds for b in e.params["branches"]):
         assert not _scopes(_equations(branch.jaxpr)) & {"replay_sample", "critic_update", "actor_update"}
     assert {"replay_sample", "critic_update", "actor_update"} <= _scopes(_equations(jaxpr))
-
-
-@pytest.mark.slow  # one more compile of the smoke epoch
-def test_learner_stream_does_not_change_what_is_learned(setup):
-    """The GPU program with the gradient steps in their own computation for stream 1 (run here on the CPU, which
-    ignores the stream) learns what the one-stream program learns from the same start, to float rounding. The
-    one-stream epoch is the fixture's: the same key and steps, and off GPU no stream is ever placed."""
-    trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
-    gpu_program = Trainer(CFG.replace(train=dict(learner_stream=1)), trainer.env, trainer.policy, E,
-                          platform="gpu")  # the stream-1 program; runs on CPU
-    carry = jax.jit(gpu_program.init)(jax.random.key(1), bank)
-    streamed, _ = jax.jit(gpu_program.epoch, static_argnums=2)(carry, bank, CFG.train.steps_per_epoch)
-    assert int(after.train.grad_steps) == int(streamed.train.grad_steps) > 0
-    for name in ("actor_params", "critic_params", "target_critic_params"):
-        got, want = (jax.tree.leaves(getattr(c.train, name)) for c in (after, streamed))
-        scale = max(float(np.max(np.abs(w))) for w in want)
-        for g, w in zip(got, want):
-            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=0, atol=1e-5 * scale, err_msg=name)
 
 
 def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
@@ -167,7 +144,8 @@ def test_only_the_resact_replay_stores_the_previous_frame(setup):
     """EFN's replay rows hold no F_{t-1} (only the ResAct-style inputs read it); ResAct's hold all of it. The
     ResAct epoch is traced, not compiled: its insert must accept the rows its actor step builds."""
     trainer, bank = setup["trainer"], setup["bank"]
-    resact = Trainer(CFG.replace(sac=dict(use_retrieval=False, reward_source="env")), trainer.env, trainer.policy, E)
+    resact = Trainer(CFG.replace(method=dict(use_retrieval=False, reward_source="env")), trainer.env, trainer.policy,
+                     E)
     width = lambda t: t.replay_buffer._data_shape[1]
     assert width(resact) - width(trainer) == CFG.shapes.num_tokens * CFG.shapes.token_dim
     carry = jax.eval_shape(resact.init, jax.random.key(0), bank)
@@ -195,26 +173,80 @@ def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
         np.testing.assert_array_equal(np.asarray(straight_metrics[k]), np.asarray(resumed_metrics[k]))
 
 
-# ----------------------------------------------------------------------------- train.py as a user runs it
-def train_cmd(run_dir, bank_dir, *args):
-    return [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", "--suite", SUITE, "--run_dir",
-            str(run_dir), "--bank_dir", str(bank_dir), *args]
-
-
+# ----------------------------------------------------------------------------- the pipeline in process
 def read_metrics(run_dir):
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         return [json.loads(line) for line in f]
 
 
+def train_in_process(setup, run_dir, **train):
+    """experiment.train as train.py calls it, on the fixture's offline bank; (result, its log lines)."""
+    cfg, logged = CFG.replace(train=train), []
+    result = experiment.train(cfg, setup["spec"], str(run_dir), bank_dir=setup["bank_dir"], command="python x",
+                              log=logged.append)
+    return cfg, result, logged
+
+
+def check_run_dir(run, cfg, result, logged):
+    """What experiment.train leaves in its run directory: config, metrics per epoch, TensorBoard, checkpoints,
+    eval.json with the command, device and wall times, and an export that loads and acts."""
+    epochs = cfg.train.total_steps // (cfg.train.num_envs * cfg.train.steps_per_epoch)
+    assert result.status == "done" and result.epoch == epochs and result.env_steps == cfg.train.total_steps
+    assert any(line.startswith("bank: reusing") for line in logged)
+    assert [m["epoch"] for m in read_metrics(run)] == list(range(1, epochs + 1))
+    assert (run / "tb").is_dir() and any((run / "tb").iterdir())
+    from efn_jax import checkpoint, load_policy
+
+    assert checkpoint.latest_step(str(run / "checkpoints")) == epochs
+    saved = json.loads((run / "config.json").read_text())
+    assert config_lib.from_dict(saved["config"]) == cfg and saved["suite"] == SUITE
+    assert saved["env_version"] == envs.ENV_VERSION and saved["overrides"] == dict(horizon=HORIZON)
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["command"] == saved["command"] == "python x" and ev["device"] == saved["device"] == "cpu"
+    assert ev["env_steps"] == cfg.train.total_steps and ev["wall"]["train_s"] > 0
+    policy = load_policy(result.policy_dir)
+    s = policy.config.shapes
+    out, info = policy.act(jnp.zeros(s.token_shape), jnp.zeros(s.action_shape), jnp.ones(s.instruction_dim),
+                           jax.random.key(0))
+    assert out.shape == s.action_shape and np.all(np.isfinite(np.asarray(out)))
+    return ev
+
+
+def test_train_writes_its_run_directory_and_exports(setup, tmp_path):
+    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it."""
+    cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=0)
+    ev = check_run_dir(tmp_path / "run", cfg, result, logged)
+    assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and "base" not in ev and result.eval == ev
+
+
+@pytest.mark.slow  # the final evaluation's rollout (EFN and the base policy in one program) compiles in ~30 s
+def test_train_evaluates_efn_against_the_base_policy(setup, tmp_path):
+    cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=4)
+    ev = check_run_dir(tmp_path / "run", cfg, result, logged)
+    assert ev == result.eval and ev["efn"]["episodes"] == ev["base"]["episodes"] == 4
+    assert isinstance(ev["efn_beats_base"], bool) and 0 <= ev["efn"]["success"] <= 100
+    w = ev["wall"]
+    assert all(w[k] >= 0 for k in ("bank_s", "train_s", "eval_s")) and w["total_s"] >= w["train_s"] + w["eval_s"]
+
+
+# ----------------------------------------------------------------------------- train.py as a user runs it
+def run_train(*args, timeout=600):
+    cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
 @pytest.fixture(scope="module")
-def interrupted_then_resumed(setup, tmp_path_factory):
-    """train.py stopped by Ctrl-C after its first epoch, then resumed to one epoch more, as a user would (on the
-    fixture's offline bank, which both runs find matching and reuse)."""
-    run_dir, bank_dir = tmp_path_factory.mktemp("cli") / "run", setup["bank_dir"]
+def interrupted_then_resumed(tmp_path_factory):
+    """train.py stopped by Ctrl-C after its first epoch, then resumed to one epoch more, as a user would (the first
+    run collects the offline bank of the full-horizon suite, the second finds and reuses it)."""
+    run_dir = tmp_path_factory.mktemp("cli") / "run"
+    bank_dir = run_dir.parent / "bank"
     per_epoch = CFG.train.steps_per_epoch * E
-    proc = subprocess.Popen(train_cmd(run_dir, bank_dir, "--total_steps", str(10_000 * per_epoch),
-                                      "--checkpoint_every", "10000"),
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = ["--preset", "smoke", "--suite", SUITE, "--run_dir", str(run_dir), "--bank_dir", str(bank_dir),
+            "--checkpoint_every", "10000", "--eval_episodes", "4"]
+    proc = subprocess.Popen([sys.executable, os.path.join(ROOT, "train.py"), *args, "--total_steps",
+                             str(10_000 * per_epoch)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     metrics = run_dir / "metrics.jsonl"
     deadline = time.time() + 900
     while time.time() < deadline and proc.poll() is None and not (metrics.exists() and metrics.read_text()):
@@ -225,89 +257,92 @@ def interrupted_then_resumed(setup, tmp_path_factory):
     from efn_jax import checkpoint
 
     latest = checkpoint.latest_step(str(run_dir / "checkpoints"))
-    resumed = subprocess.run(train_cmd(run_dir, bank_dir, "--total_steps", str((stopped_at + 1) * per_epoch),
-                                       "--checkpoint_every", "10000", "--resume"),
-                             cwd=ROOT, capture_output=True, text=True, timeout=900)
+    resumed = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *args, "--resume", "--total_steps",
+                              str((stopped_at + 1) * per_epoch)], cwd=ROOT, capture_output=True, text=True,
+                             timeout=900)
     return dict(run_dir=run_dir, code=proc.returncode, err=interrupt_err, stopped_at=stopped_at, latest=latest,
                 resumed=resumed)
 
 
-def test_sigint_saves_a_loadable_checkpoint(interrupted_then_resumed):
+@pytest.mark.slow  # two train.py processes, each compiling the full-horizon programs (~3 min on a 2-core CPU)
+def test_sigint_saves_a_loadable_checkpoint_and_resume_continues(interrupted_then_resumed):
     r = interrupted_then_resumed
     assert r["code"] == 130, r["err"][-2000:]
     assert "checkpoint" in r["err"] and r["latest"] == r["stopped_at"] >= 1
-
-
-def test_train_py_resumes_then_writes_metrics_eval_and_export(interrupted_then_resumed):
-    r = interrupted_then_resumed
     assert r["resumed"].returncode == 0, r["resumed"].stderr[-3000:]
     assert f"resumed from epoch {r['stopped_at']}" in r["resumed"].stdout
     run = r["run_dir"]
     assert [m["epoch"] for m in read_metrics(run)] == list(range(1, r["stopped_at"] + 2))
-    assert (run / "config.json").exists() and (run / "tb").is_dir() and any((run / "tb").iterdir())
     ev = json.loads((run / "eval.json").read_text())
-    assert ev["efn"]["episodes"] == ev["base"]["episodes"] == CFG.train.eval_episodes
-    # what RESULTS.md needs: the exact command, the device and the wall time of each step
-    saved = json.loads((run / "config.json").read_text())
-    assert ev["command"] == saved["command"] and ev["command"].startswith("python train.py ")
-    assert "--resume" in ev["command"] and ev["device"] == saved["device"] == "cpu"
-    w = ev["wall"]
-    assert all(w[k] >= 0 for k in ("bank_s", "train_s", "eval_s")) and w["total_s"] >= w["train_s"] + w["eval_s"]
-    from efn_jax import load_policy
-
-    policy = load_policy(str(run / "policy"))
-    s = policy.config.shapes
-    out, info = policy.act(jnp.zeros(s.token_shape), jnp.zeros(s.action_shape), jnp.ones(s.instruction_dim),
-                           jax.random.key(0))
-    assert out.shape == s.action_shape and np.all(np.isfinite(np.asarray(out)))
-    assert "device:" in r["resumed"].stdout and "exported policy" in r["resumed"].stdout
+    assert ev["efn"]["episodes"] == ev["base"]["episodes"] == 4
+    assert "--resume" in ev["command"] and ev["command"].startswith("python train.py ")
+    assert "device: cpu" in r["resumed"].stdout and "exported policy" in r["resumed"].stdout
+    assert "eval    efn: success" in r["resumed"].stdout and "bank: reusing" in r["resumed"].stdout
 
 
-def run_train(*args, timeout=300):
-    cmd = [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", *args]
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-
-
-def test_bad_flags_give_one_line_errors(tmp_path):
-    out = run_train("--run_dir", "/proc/forbidden")
-    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0 and "not writable" in out.stderr
-    out = run_train("--suite", "nonexistent", "--run_dir", str(tmp_path / "x"))
-    assert out.returncode == 2 and "unknown suite" in out.stderr and "Traceback" not in out.stderr
-    out = run_train("--run_dir", str(tmp_path / "y"), "--resume")
-    assert out.returncode == 2 and "nothing to resume" in out.stderr
+def test_bad_input_gives_one_line_errors(setup, tmp_path):
+    """What a user can get wrong is refused before any work, in one line: train.py prints it without a traceback
+    and exits 2 (checked on three kinds: an argparse error, an unknown suite, an unknown physics backend); the
+    library raises UsageError for the rest."""
+    for args, said in ((["--eval_episodes", "-1"], "--eval_episodes must be >= 0"),
+                       (["--suite", "nonexistent"], "unknown suite"), (["--physics", "mujoco"], "unknown MJX backend")):
+        out = run_train(*args, "--run_dir", str(tmp_path / "x"))
+        assert out.returncode == 2 and said in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
+        assert len([line for line in out.stderr.splitlines() if "error" in line]) == 1, out.stderr
+    spec = setup["spec"]
+    with pytest.raises(UsageError, match="not writable"):
+        experiment.check_writable("/proc/forbidden")
+    with pytest.raises(UsageError, match="nothing to resume"):
+        experiment.train(CFG, spec, str(tmp_path / "y"), resume=True)
     old_run = tmp_path / "old"  # a run saved on other envs (config.json with an older env_version)
     old_run.mkdir()
-    (old_run / "config.json").write_text(json.dumps(dict(suite="spatial", tasks=None, env_version=envs.ENV_VERSION - 1,
-                                                         config=config_lib.to_dict(config_lib.default()))))
-    out = run_train("--run_dir", str(old_run), "--resume")
-    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
-    assert f"trained on ENV_VERSION {envs.ENV_VERSION - 1}" in out.stderr
-    out = run_train("--preset", "huge", "--run_dir", str(tmp_path / "z"))
-    assert out.returncode == 2 and "unknown preset" in out.stderr
-    out = run_train("--eval_episodes", "-1", "--run_dir", str(tmp_path / "w"))
-    assert out.returncode == 2 and "--eval_episodes must be >= 0" in out.stderr
+    (old_run / "config.json").write_text(json.dumps(dict(spec.identity, env_version=envs.ENV_VERSION - 1,
+                                                         config=config_lib.to_dict(CFG))))
+    with pytest.raises(UsageError, match=f"'env_version': {envs.ENV_VERSION - 1}"):
+        experiment.train(CFG, spec, str(old_run), resume=True)
+    (old_run / "config.json").write_text(json.dumps(dict(spec.identity, config=config_lib.to_dict(
+        CFG.replace(sac=dict(tau=0.5))))))
+    with pytest.raises(UsageError, match="config differs"):
+        experiment.train(CFG, spec, str(old_run), resume=True)
+    with pytest.raises(ValueError, match="unknown preset"):
+        config_lib.get_preset("huge")
     # the paper's shapes are not the shipped suites': refused before any bank is built or allocated
-    out = run_train("--preset", "paper", "--run_dir", str(tmp_path / "p"), "--bank_dir", str(tmp_path / "pb"))
-    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0, out.stderr[-2000:]
-    assert "config 'paper' was built for tokens (256, 4096)" in out.stderr and "gives (16, 64)" in out.stderr
+    with pytest.raises(UsageError, match=r"config 'paper' was built for tokens \(256, 4096\).*gives \(16, 64\)"):
+        experiment.offline_bank(config_lib.paper(), spec, str(tmp_path / "pb"))
     assert not (tmp_path / "pb").exists()
+
+
+def test_train_py_maps_every_ablation_flag_to_its_config_field():
+    """--print_config shows what the flags built: each ablation switch sets its field and nothing else, and --set
+    is applied last."""
+    def printed(*args):
+        out = run_train("--print_config", *args)
+        assert out.returncode == 0, out.stderr[-2000:]
+        return config_lib.from_dict(json.loads(out.stdout))
+
+    got = printed("--no_sac", "--reward", "env", "--direct_action", "--no_anti_idle", "--no_instruction_filter",
+                  "--no_efficiency_prior", "--admission", "success", "--seed", "4", "--set", "method.success_bonus=2")
+    want = CFG.replace(method=dict(deterministic=True, reward_source="env", direct_action=True, success_bonus=2.0),
+                       reward=dict(w_lazy=0.0, w_mot=0.0), bank=dict(admission="success"), train=dict(seed=4),
+                       retrieval=dict(use_instruction_filter=False, use_efficiency_prior=False))
+    assert got == want
+    got = printed("--no_retrieval", "--total_steps", "80")
+    assert got == CFG.replace(method=dict(use_retrieval=False, reward_source="env"), train=dict(total_steps=80))
 
 
 def test_reward_statistics_update_from_the_kept_rewards(setup):
     """The running reward statistics (float64 reference): non-kept envs count as the kept ones' mean."""
-    from efn_jax import sac
-
     rng = np.random.default_rng(7)
     dense = rng.normal(0.6, 0.05, size=E).astype(np.float32)
     keep = np.arange(E) % 3 != 0
-    norm = sac.RunningNorm(jnp.asarray(0.5), jnp.asarray(0.01), jnp.asarray(True))
+    norm = RunningNorm(jnp.asarray(0.5), jnp.asarray(0.01), jnp.asarray(True))
     update = jax.jit(setup["trainer"]._update_reward_norm)
     got = update(norm, jnp.asarray(dense), jnp.asarray(keep))
     batch = np.where(keep, dense, dense[keep].astype(np.float64).mean())
-    mom = CFG.sac.norm_momentum
+    mom = CFG.reward_norm.momentum
     np.testing.assert_allclose(float(got.mean), (1 - mom) * 0.5 + mom * batch.mean(), rtol=1e-6)
     np.testing.assert_allclose(float(got.var), (1 - mom) * 0.01 + mom * batch.var(), rtol=1e-5)
-    fresh = update(sac.RunningNorm(jnp.asarray(0.0), jnp.asarray(1.0), jnp.asarray(False)), jnp.asarray(dense),
+    fresh = update(RunningNorm(jnp.asarray(0.0), jnp.asarray(1.0), jnp.asarray(False)), jnp.asarray(dense),
                    jnp.asarray(keep))  # the first update takes the batch's moments
     np.testing.assert_allclose([float(fresh.mean), float(fresh.var)], [batch.mean(), batch.var()], rtol=1e-5)
     same = update(norm, jnp.asarray(dense), jnp.zeros(E, bool))
@@ -321,23 +356,18 @@ def test_a_bank_without_candidates_is_refused(setup):
     lone = bank_lib.append_rollout(empty, jnp.ones((1,) + s.token_shape), jnp.ones((1,) + s.action_shape),
                                    jnp.ones(s.instruction_dim), True, 0)  # one step: no successor
     for bank in (empty, lone):
-        with pytest.raises(train.UsageError, match="holds no step with a successor"):
-            train.require_candidates(CFG, bank, "b")
-    train.require_candidates(CFG, setup["bank"], "b")
-    train.require_candidates(CFG.replace(sac=dict(use_retrieval=False)), empty, "b")  # ResAct reads no bank row
+        with pytest.raises(UsageError, match="holds no step with a successor"):
+            experiment.require_candidates(CFG, bank, "b")
+    experiment.require_candidates(CFG, setup["bank"], "b")
+    experiment.require_candidates(CFG.replace(method=dict(use_retrieval=False)), empty, "b")  # ResAct reads no row
 
 
-def test_eval_episodes_zero_skips_the_final_evaluation_and_still_exports(setup, tmp_path):
-    out = run_train("--suite", SUITE, "--run_dir", str(tmp_path / "run"), "--bank_dir", setup["bank_dir"],
-                    "--eval_episodes", "0")
-    assert out.returncode == 0, out.stderr[-3000:]
-    ev = json.loads((tmp_path / "run" / "eval.json").read_text())
-    assert ev["skipped"] == "--eval_episodes 0" and "efn" not in ev and "base" not in ev
-    assert ev["env_steps"] == CFG.train.total_steps and ev["wall"]["train_s"] > 0
-    assert "eval " not in out.stdout and "exported policy" in out.stdout
-    from efn_jax import load_policy
-
-    assert load_policy(str(tmp_path / "run" / "policy")).config.shapes == CFG.shapes
+def test_a_bank_of_another_origin_is_refused(setup):
+    """An offline bank directory is reused only for the config and spec that collected it."""
+    with pytest.raises(UsageError, match="collected with other seed .*seed 0, not 1"):
+        experiment.offline_bank(CFG.replace(train=dict(seed=1)), setup["spec"], setup["bank_dir"])
+    with pytest.raises(UsageError, match="collected with other overrides"):
+        experiment.offline_bank(CFG, envs.spec(SUITE), setup["bank_dir"])
 
 
 def test_initial_exploration_is_small_in_control_units():
@@ -361,3 +391,64 @@ def test_initial_exploration_is_small_in_control_units():
     emb = policy.codec.embedding  # [T_a, ctrl, D_a]
     reach = net.residual_scale * np.abs(emb).sum(-1) / policy.codec.scale
     assert reach.min() > 0.25, reach.min()
+
+
+def test_eq13_compares_the_frame_with_the_retrieved_row_and_the_next_frame_with_its_successor(setup):
+    """The logged similarities of one actor step (float64 reference): s_cur = sim(F_t, F-hat) with F-hat the
+    retrieved row, s_next = sim(F_{t+1}, F-hat+) with F-hat+ its successor, s_stay = sim(F_{t+1}, F_t). The four
+    frames are unrelated, so reading the rows the other way round (or the frames) changes every value."""
+    from brax.envs.base import State
+    from efn_jax.retrieval import Retrieved
+    from efn_jax.training import EnvCarry
+    from references import ref_sinkhorn
+
+    trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
+    rows = np.flatnonzero(np.asarray(bank.successor) >= 0)[[0, 5]]
+    successors = np.asarray(bank.successor)[rows]
+    rng = np.random.default_rng(13)
+    f_t, f_next = (rng.normal(size=(2,) + CFG.shapes.token_shape).astype(np.float32) for _ in range(2))
+    zeros = np.zeros(2, np.float32)
+    state = lambda obs: State(pipeline_state=None, obs=jnp.asarray(obs), reward=jnp.asarray(zeros),
+                              done=jnp.asarray(zeros), info=dict(last_success=jnp.asarray(zeros)))
+    found = Retrieved(jnp.asarray(rows, jnp.int32), jnp.asarray(successors, jnp.int32), None, None, None, None,
+                      jnp.ones(2, bool))
+    ec = EnvCarry(state(f_t), None, None, found, None, None)
+    *_, logs = trainer._rewards(bank, after.train, ec, state(f_next), jnp.zeros((2,) + CFG.shapes.action_shape))
+    tokens = np.asarray(bank.tokens)
+    want = dict(s_cur=[ref_sinkhorn(f_t[e], tokens[rows[e]])[1] for e in range(2)],
+                s_next=[ref_sinkhorn(f_next[e], tokens[successors[e]])[1] for e in range(2)],
+                s_stay=[ref_sinkhorn(f_next[e], f_t[e])[1] for e in range(2)])
+    swapped = np.mean([ref_sinkhorn(f_next[e], tokens[rows[e]])[1] for e in range(2)])
+    for name, values in want.items():
+        np.testing.assert_allclose(float(logs[name]), np.mean(values), atol=2e-5, err_msg=name)
+    assert abs(np.mean(want["s_next"]) - swapped) > 1e-3
+    assert abs(np.mean(want["s_next"]) - np.mean(want["s_cur"])) > 1e-3
+
+
+def test_resact_inputs_restart_with_every_episode():
+    """ResAct-style inputs (F_t - F_{t-1}, a_{t-1}): after a step, the executed action and the frame it was taken
+    in; where the step ended an episode, the new episode's first frame and base action, so its first context has a
+    zero frame difference and a_{t-1} = a0 (App. B.4) exactly as the first episode's. The frozen controller starts
+    the same way."""
+    from efn_jax import controllers
+    from efn_jax.act import context, resact_act
+    from efn_jax.networks import init_params
+    from efn_jax.training import previous_step
+
+    resact = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))
+    rng = np.random.default_rng(2)
+    frame, executed, next_frame, next_base = (jnp.asarray(rng.normal(size=(2,) + shape), jnp.float32) for shape in
+                                              (CFG.shapes.token_shape, CFG.shapes.action_shape) * 2)
+    done = jnp.asarray([True, False])
+    prev_tokens, prev_action = previous_step(done, frame, executed, next_frame, next_base)
+    ctx = context(resact, None, next_frame, next_base, None, prev_tokens, prev_action)
+    np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[0]), 0.0)  # a new episode: no difference yet
+    np.testing.assert_array_equal(np.asarray(ctx.ret_action[0]), np.asarray(next_base[0]))
+    np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[1]), np.asarray(next_frame[1] - frame[1]))
+    np.testing.assert_array_equal(np.asarray(ctx.ret_action[1]), np.asarray(executed[1]))
+    params = init_params(resact, jax.random.key(0))["actor"]
+    control = controllers.resact(resact, params)
+    first, memory, _ = control(SimpleNamespace(obs=next_frame), next_base, controllers.initial_memory(resact, 2), None)
+    np.testing.assert_allclose(np.asarray(first), np.asarray(resact_act(params, next_frame, next_base, next_frame,
+                                                                         next_base, resact)), atol=1e-6)
+    assert bool(memory.started) and np.array_equal(np.asarray(memory.prev_action), np.asarray(first))

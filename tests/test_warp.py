@@ -11,6 +11,7 @@ import envs
 
 pytest.importorskip("warp", reason="the Warp backend needs warp-lang (the [warp] extra; in [dev])")
 
+SLOW = pytest.mark.slow  # Warp's CPU kernels and both backends' rollouts compile in ~60 s on a 2-core CPU
 E = 4
 HORIZON = 3  # every episode ends at decision 3, so decision 3 returns fresh auto-reset states
 DECISIONS = 4
@@ -40,12 +41,14 @@ def both():
     return {impl: rollout(impl) for impl in ("jax", "warp")}
 
 
+@SLOW
 def test_warp_resets_like_jax(both):
     (_, (jax_first, _, _)), (_, (warp_first, _, _)) = both["jax"], both["warp"]
     np.testing.assert_array_equal(np.asarray(warp_first.pipeline_state.qpos), np.asarray(jax_first.pipeline_state.qpos))
     np.testing.assert_array_equal(np.asarray(warp_first.obs), np.asarray(jax_first.obs))
 
 
+@SLOW
 def test_warp_steps_like_jax_before_contacts_diverge(both):
     """The first decision (the gripper moving through free space) agrees to float32 solver noise: 6e-5 m measured;
     a wrong control, timestep or model would be off by millimetres. Later decisions may part (float32 contact
@@ -55,6 +58,7 @@ def test_warp_steps_like_jax_before_contacts_diverge(both):
     assert np.all(np.isfinite(qpos["warp"]))
 
 
+@SLOW
 def test_warp_auto_reset_gives_the_same_fresh_episodes(both):
     """At the horizon every env auto-resets from its key chain: the new episodes' states equal the JAX backend's
     exactly (the reset merge went through Data.where), and Warp's contact arrays are still the shared ones."""
@@ -70,6 +74,7 @@ def test_warp_auto_reset_gives_the_same_fresh_episodes(both):
     assert warp_last.pipeline_state.qpos.shape[0] == E
 
 
+@SLOW
 def test_warp_blow_up_guard_keeps_the_previous_state(both):
     """A non-finite state in one env: that env keeps its previous state and flags physics_error; the others step."""
     env, (first, _, _) = both["warp"]

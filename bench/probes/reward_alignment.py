@@ -4,18 +4,19 @@ Rolls out, on the same reset keys, (1) the frozen base policy, (2) an "oracle" b
 systematic perception/placement errors and per-episode noise (what a perfect residual could reach), and (3)
 the base policy plus a uniform random residual over the default range (what SAC executes early on), then scores
 every decision step with the training reward: retrieval from the offline bank as in training (instruction
-filter, efficiency prior, softmax sampling), s_next / s_cur / s_stay by Sinkhorn, Eq. 13. Reports per
+filter, efficiency prior, softmax sampling), s_next / s_cur / s_stay by Sinkhorn (``reward.step_similarities``),
+Eq. 13. Reports per
 controller: success, the mean per-step reward of an episode (its last step excluded: its next frame is the
 reset frame), for successful and failed episodes, and the probability that a successful episode out-scores a
 failed one (Mann-Whitney AUC; 0.5 = no preference).
 
-    python bench/reward_alignment.py --suite spatial --episodes 256 --out bench/results/reward_alignment.json
-    python bench/reward_alignment.py --suite spatial --episodes 16 --num_envs 16 --rollouts_per_task 4  # CPU
+    python bench/probes/reward_alignment.py --suite spatial --episodes 256 --out bench/results/reward_alignment.json
+    python bench/probes/reward_alignment.py --suite spatial --episodes 16 --num_envs 16 --rollouts_per_task 4  # CPU
+    python bench/probes/reward_alignment.py --quick --out /tmp/reward_alignment.json     # 4 episodes, a check
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -24,17 +25,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
-import train  # noqa: E402
-from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.collect import base_controller, run_episodes  # noqa: E402
+from efn_jax import config as config_lib, controllers, experiment  # noqa: E402
+from efn_jax.act import row_tokens  # noqa: E402
+from efn_jax.collect import run_episodes  # noqa: E402
 from efn_jax.keys import mean_max_key  # noqa: E402
 from efn_jax.metrics import wilson_interval  # noqa: E402
 from efn_jax.retrieval import retrieve  # noqa: E402
-from efn_jax.reward import shaped_reward  # noqa: E402
-from efn_jax.similarity import sinkhorn_similarity  # noqa: E402
+from efn_jax.reward import shaped_reward, step_similarities  # noqa: E402
 
 
 def noisy_controller(scale: float):
@@ -52,10 +52,8 @@ def step_rewards(cfg, bank, policy, episodes, rng):
     flat = cur.reshape((-1,) + cur.shape[2:])
     instr = jnp.repeat(instruction, t - 1, axis=0)
     got = retrieve(bank, mean_max_key(flat), instr, rng, cfg.retrieval)
-    nxt_flat = nxt.reshape(flat.shape)
-    s_next = sinkhorn_similarity(nxt_flat, bank.tokens[got.successor].astype(jnp.float32))
-    s_cur = sinkhorn_similarity(flat, bank.tokens[got.row].astype(jnp.float32))
-    s_stay = sinkhorn_similarity(nxt_flat, flat)
+    sims = step_similarities(flat, nxt.reshape(flat.shape), row_tokens(bank, got.row), row_tokens(bank, got.successor))
+    s_next, s_cur, s_stay = sims
     reward, terms = shaped_reward(s_next, s_cur, s_stay, cfg.reward)
     valid = (jnp.arange(t - 1)[None, :] < episodes.steps[:, None] - 1) & got.valid.reshape(e, t - 1)
     parts = dict(s_next=s_next, s_cur=s_cur, s_stay=s_stay, **{f"r_{k}": v for k, v in terms._asdict().items()})
@@ -85,22 +83,32 @@ def summarize(name, episodes, reward, valid, parts) -> dict:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--suite", default="spatial")
-    p.add_argument("--episodes", type=int, default=256)
+    p.add_argument("--episodes", type=int, default=None, help="default 256 (quick: 4)")
     p.add_argument("--num_envs", type=int, default=None, help="default: --episodes (one wave)")
-    p.add_argument("--rollouts_per_task", type=int, default=None, help="offline bank size (default: the preset's)")
+    p.add_argument("--rollouts_per_task", type=int, default=None, help="offline bank size (default: the preset's; "
+                   "quick: 1)")
+    p.add_argument("--bank_dir", default=None, help="offline bank (default: experiment.offline_bank's runs/banks/...;"
+                   " quick: a temporary dir)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="4 episodes, a check of the script")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    if args.quick:
+        args.episodes = args.episodes or 4
+        args.rollouts_per_task = args.rollouts_per_task or 1
+        args.bank_dir = args.bank_dir or os.path.join(scratch_dir("efn-reward-alignment-bank-"), "bank")
+    args.episodes = args.episodes or 256
     cfg = config_lib.default()
     if args.rollouts_per_task:  # keep training's ratio of filtered to stored rollouts per task (32 of 64)
         ratio = cfg.retrieval.top_n_rollouts / cfg.bank.rollouts_per_task
         cfg = cfg.replace(bank=dict(rollouts_per_task=args.rollouts_per_task),
                           retrieval=dict(top_n_rollouts=max(1, round(ratio * args.rollouts_per_task))))
     n = args.num_envs or args.episodes
-    bank, _ = train.offline_bank(cfg, args.suite, None, None)
-    horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
+    bank, _ = experiment.offline_bank(cfg, envs.spec(args.suite), args.bank_dir)
+    horizon = envs.spec(args.suite).horizon
     oracle = envs.ControllerConfig(systematic_errors=0.0, grasp_noise=0.0, place_noise=0.0)
-    runs = [("base", {}, base_controller), ("oracle (no perception errors)", dict(controller=oracle), base_controller),
+    base = controllers.base()
+    runs = [("base", {}, base), ("oracle (no perception errors)", dict(controller=oracle), base),
             (f"base + uniform residual +-{cfg.network.residual_scale}", {},
              noisy_controller(cfg.network.residual_scale))]
     rows, started = [], time.time()
@@ -124,15 +132,13 @@ def main(argv=None):
               f"(success {row['reward_success']}, failure {row['reward_failure']})  AUC {row['auc_success_vs_failure']:.3f}",
               flush=True)
         print("    " + "  ".join(f"{k} {v:+.4f}" for k, v in row["terms"].items()), flush=True)
-    device = jax.devices()[0]
-    result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
+    result = dict(device=device_name(), suite=args.suite, episodes=args.episodes,
                   bank_rollouts_per_task=cfg.bank.rollouts_per_task, seed=args.seed, rows=rows,
                   wall_s=time.time() - started)
-    if args.out:
-        with open(args.out, "w") as f:
-            json.dump(result, f, indent=1)
+    write_json(args.out, result)
     return result
 
 
 if __name__ == "__main__":
     main()
+    sys.exit(0)

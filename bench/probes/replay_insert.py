@@ -1,8 +1,8 @@
 """One actor step's replay insert into a FULL buffer of EFN's default rows: brax's UniformSamplingQueue (rolls the
 whole buffer, then writes at its end) against efn_jax.replay.RingReplay (overwrites the oldest rows in place).
 
-    python bench/replay_insert.py --out $OUT/replay_insert.json --md $OUT/replay_insert.md
-    python bench/replay_insert.py --quick      # CPU check of the script
+    python bench/probes/replay_insert.py --out $OUT/replay_insert.json --md $OUT/replay_insert.md
+    python bench/probes/replay_insert.py --quick --out /tmp/replay_insert.json     # CPU check of the script
 
 Floor: reading the batch and writing its rows once, 2 x n_envs x row bytes / the measured device-to-device
 bandwidth (bench/_util.copy_bandwidth_gbs, which counts bytes read plus written). Each insert is jitted with the
@@ -14,13 +14,12 @@ import argparse
 import os
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import jax
+import jax.numpy as jnp
+from brax.training import replay_buffers
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-from brax.training import replay_buffers  # noqa: E402
-
-from _util import copy_bandwidth_gbs, device_name, table, time_fn, write_json  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import copy_bandwidth_gbs, device_name, table, time_fn, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.replay import RingReplay  # noqa: E402
 from efn_jax.training import Trainer  # noqa: E402
@@ -33,13 +32,13 @@ def full_state(buffer, row_floats: int):
                          insert_position=jnp.asarray(capacity, jnp.int32))
 
 
-def measure(capacity: int, num_envs: int, reps: int) -> list[dict]:
+def measure(capacity: int, num_envs: int, reps: int, bandwidth_bytes: int = 1 << 30) -> list[dict]:
     cfg = config_lib.default().replace(sac=dict(replay_capacity=capacity))
     template = Trainer(cfg, None, None, num_envs).replay_buffer  # the training replay's row layout
     row_floats = template._data_shape[1]
     one_row = jax.tree.map(lambda x: x[0], template._unflatten_fn(jnp.zeros((1, row_floats))))
     batch = jax.tree.map(lambda x: jnp.ones((num_envs, *x.shape), x.dtype), one_row)
-    bw = copy_bandwidth_gbs()
+    bw = copy_bandwidth_gbs(bandwidth_bytes)
     floor_ms = 1e3 * 2 * num_envs * row_floats * 4 / (bw * 1e9)  # read the batch, write its rows
     rows = []
     for name, cls in (("brax UniformSamplingQueue", replay_buffers.UniformSamplingQueue), ("RingReplay", RingReplay)):
@@ -56,7 +55,8 @@ def measure(capacity: int, num_envs: int, reps: int) -> list[dict]:
         rows.append(dict(buffer=name, capacity=capacity, num_envs=num_envs, row_bytes=row_floats * 4,
                          buffer_gb=round(capacity * row_floats * 4 / 1e9, 3), insert_ms=ms, floor_ms=floor_ms,
                          x_floor=ms / floor_ms))
-        del holder, state
+        holder.clear()  # frees the buffer before the next one is allocated
+        del state
     return rows
 
 
@@ -70,15 +70,15 @@ def main(argv=None):
     args = p.parse_args(argv)
     capacity = args.capacity or (2_048 if args.quick else config_lib.default().sac.replay_capacity)
     sizes = [8] if args.quick else [int(n) for n in args.num_envs.split(",")]
-    rows = [r for n in sizes for r in measure(capacity, n, reps=3 if args.quick else 20)]
+    rows = [r for n in sizes for r in measure(capacity, n, reps=3 if args.quick else 20,
+                                              bandwidth_bytes=1 << 24 if args.quick else 1 << 30)]
     columns = ["buffer", "num_envs", "buffer_gb", "insert_ms", "floor_ms", "x_floor"]
     md = f"**Replay insert into a full buffer** — {device_name()}\n\n" + table(rows, columns)
     print(md)
     write_json(args.out, dict(device=device_name(), rows=rows))
-    if args.md:
-        with open(args.md, "w") as f:
-            f.write(md + "\n")
+    write_text(args.md, md)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

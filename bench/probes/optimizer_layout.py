@@ -3,7 +3,8 @@ one concatenated vector per network): the compiled step's kernels (top-level fus
 computation, read off the optimised HLO), its median wall time, and how far the parameters of the two settings drift
 apart over a few identical steps.
 
-    python bench/optimizer_layout.py --md bench/results/optimizer_layout_cpu_run2.md --reps 20   # any backend
+    python bench/probes/optimizer_layout.py --md bench/results/optimizer_layout_cpu_run2.md --reps 20   # any backend
+    python bench/probes/optimizer_layout.py --quick --out /tmp/optimizer_layout.json   # smoke preset, a check
 """
 from __future__ import annotations
 
@@ -12,13 +13,14 @@ import os
 import re
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from _util import device_name, table, time_fn, write_json  # noqa: E402
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import device_name, table, time_fn, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib, sac  # noqa: E402
+from efn_jax.networks import Context  # noqa: E402
 
 ENTRY_OP = re.compile(r"^\s*(?:ROOT )?%\S+ = .*? ([a-z][a-z0-9\-]*)\(")
 
@@ -40,8 +42,8 @@ def random_inputs(cfg, batch: int, seed: int):
     rng = np.random.default_rng(seed)
     s = cfg.shapes
     f = lambda *shape: jnp.asarray(rng.normal(size=(batch, *shape)).astype(np.float32))
-    ctx = sac.Context(f(*s.token_shape), f(*s.action_shape), f(*s.token_shape), f(*s.action_shape))
-    nxt = sac.Context(f(*s.token_shape), f(*s.action_shape), f(*s.token_shape), f(*s.action_shape))
+    ctx = Context(f(*s.token_shape), f(*s.action_shape), f(*s.token_shape), f(*s.action_shape))
+    nxt = Context(f(*s.token_shape), f(*s.action_shape), f(*s.token_shape), f(*s.action_shape))
     ones = jnp.ones(batch)
     transition = sac.Transition(
         tokens=ctx.tokens, next_tokens=nxt.tokens, base_action=ctx.base_action, next_base_action=nxt.base_action,
@@ -54,12 +56,18 @@ def random_inputs(cfg, batch: int, seed: int):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--preset", default="default")
-    p.add_argument("--steps", type=int, default=3, help="identical steps for the parameter comparison")
-    p.add_argument("--reps", type=int, default=10)
-    p.add_argument("--json", default=None)
-    p.add_argument("--md", default=None)
+    p.add_argument("--preset", default=None, help="default: default (quick: smoke)")
+    p.add_argument("--steps", type=int, default=None, help="identical steps for the parameter comparison "
+                   "(default 3; quick: 2)")
+    p.add_argument("--reps", type=int, default=None, help="timed calls (default 10; quick: 2)")
+    p.add_argument("--quick", action="store_true", help="smoke preset, few calls: a check of the script")
+    p.add_argument("--out", "--json", dest="out", default=None, help="JSON output")
+    p.add_argument("--md", default=None, help="Markdown output")
     args = p.parse_args(argv)
+    q = args.quick
+    args.preset = args.preset or ("smoke" if q else "default")
+    args.steps = args.steps or (2 if q else 3)
+    args.reps = args.reps or (2 if q else 10)
 
     base = config_lib.get_preset(args.preset)
     batches = [random_inputs(base, base.sac.batch_size, seed) for seed in range(args.steps)]
@@ -67,8 +75,9 @@ def main(argv=None):
     for flat in (False, True):
         cfg = base.replace(sac=dict(flat_optimizer=flat))
         state = jax.jit(sac.init_training_state, static_argnums=0)(cfg, jax.random.key(0))
-        step = jax.jit(lambda st, c, n, b, cfg=cfg: sac.sgd_step(cfg, st, c, n, b))
-        ops = entry_ops(step.lower(state, *batches[0]).compile().as_text())
+        # one compile serves the kernel count, the timing and the steps
+        step = jax.jit(lambda st, c, n, b, cfg=cfg: sac.sgd_step(cfg, st, c, n, b)).lower(state, *batches[0]).compile()
+        ops = entry_ops(step.as_text())
         ms = time_fn(step, state, *batches[0], reps=args.reps)
         for ctx, nxt, batch in batches:
             state, _ = step(state, ctx, nxt, batch)
@@ -86,11 +95,10 @@ def main(argv=None):
         table(rows, ["optimizer", "fusions", "entry_ops", "opt_state_leaves", "step_ms"]), "",
         f"Largest parameter difference between the two after {args.steps} identical steps: {drift:.2e}.", ""])
     print(text)
-    write_json(args.json, dict(device=device_name(), preset=args.preset, rows=rows, param_drift=drift))
-    if args.md:
-        with open(args.md, "w") as f:
-            f.write(text)
+    write_json(args.out, dict(device=device_name(), preset=args.preset, rows=rows, param_drift=drift))
+    write_text(args.md, text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -7,8 +7,9 @@ control steps of the chunk, encoded with the frozen codec and clipped to the EFN
 (+-``network.residual_scale`` per latent entry). Success of the base policy and of each capped corrective
 residual on the same reset keys; the gap is an upper bound of what a learned residual can reach here.
 
-    python bench/residual_ceiling.py --suite spatial --episodes 128 --caps 0.012/0.02 0.018/0.024
-    python bench/residual_ceiling.py --suite spatial --controller align_tol=0.006 rise_xy=0.012 ...  # old gates
+    python bench/probes/residual_ceiling.py --suite spatial --episodes 128 --caps 0.012/0.02 0.018/0.024
+    python bench/probes/residual_ceiling.py --suite spatial --controller align_tol=0.006 rise_xy=0.012 ...  # old gates
+    python bench/probes/residual_ceiling.py --quick --out /tmp/residual_ceiling.json      # 4 episodes, a check
 """
 from __future__ import annotations
 
@@ -21,15 +22,13 @@ import time
 import jax
 import jax.numpy as jnp
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import device_name, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
-from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.collect import base_controller, run_episodes  # noqa: E402
+from efn_jax import config as config_lib, controllers  # noqa: E402
+from efn_jax.collect import run_episodes  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
-from _util import write_json  # noqa: E402
 
 
 def _cap_norm(x, cap):
@@ -38,7 +37,8 @@ def _cap_norm(x, cap):
 
 
 def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_scale: float):
-    """A controller (efn_jax.collect) adding the privileged, capped correction to the base latent action."""
+    """A controller (``efn_jax.collect.run_episodes``) adding the privileged, capped correction to the base latent
+    action."""
     steps = policy.shapes.action_tokens
 
     def residual(data, info):
@@ -78,18 +78,20 @@ def parse_controller(items) -> envs.ControllerConfig:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--suite", default="spatial")
-    p.add_argument("--episodes", type=int, default=128, help="one wave of this many envs")
+    p.add_argument("--episodes", type=int, default=None, help="one wave of this many envs (default 128; quick: 4)")
     p.add_argument("--caps", nargs="*", default=["0.012/0.02"], help="GRASP_CAP/PLACE_CAP in m")
     p.add_argument("--controller", nargs="*", default=[], metavar="FIELD=VALUE", help="ControllerConfig overrides")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="4 episodes, a check of the script")
     p.add_argument("--out", default=None, help="write the rows as JSON")
     args = p.parse_args(argv)
+    args.episodes = args.episodes or (4 if args.quick else 128)
     controller = parse_controller(args.controller)
-    env = envs.make_batched(args.suite, args.episodes, controller=controller)
+    env = envs.make_batched(args.suite, args.episodes, controller=controller)  # the base policy of this controller
     policy = env.base_policy
     scale = config_lib.default().network.residual_scale
-    horizon = max(t.horizon for t in envs.tasks.TASKS if t.suite == args.suite)
-    runs = [("base", base_controller)]
+    horizon = envs.spec(args.suite).horizon
+    runs = [("base", controllers.base())]
     for cap in args.caps:
         grasp, place = (float(x) for x in cap.split("/"))
         runs.append((f"corrective {grasp * 1e3:g} mm / {place * 1e3:g} mm", corrective_controller(policy, grasp, place, scale)))
@@ -100,8 +102,7 @@ def main(argv=None):
                                                                    record=False))
         rows.append(success_row(name, collect(jax.random.key(args.seed)), prefix=f"{args.suite} "))
         print(f"    ({time.time() - started:.0f} s)", flush=True)
-    device = jax.devices()[0]
-    result = dict(device=f"{device.platform}:{device.device_kind}", suite=args.suite, episodes=args.episodes,
+    result = dict(device=device_name(), suite=args.suite, episodes=args.episodes,
                   seed=args.seed, controller=dataclasses.asdict(controller), residual_scale=scale, rows=rows)
     write_json(args.out, result)
     return result
@@ -109,3 +110,4 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+    sys.exit(0)

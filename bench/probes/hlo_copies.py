@@ -1,21 +1,26 @@
 """Where the copies of a compiled program run, read off its optimised HLO text (e.g. ``step_profile.py --hlo``).
 
 On GPU, XLA turns each unfused ``copy`` inside a command buffer (CUDA graph) into a graph memcpy node, which the
-profiler shows as a ``memcpy32_post``/``memcpy128`` kernel without an op name; session 9's 256-env profile had 3,323
-of them per actor step. This script counts every top-level ``copy``/``copy-start`` per computation and multiplies
+profiler shows as a ``memcpy32_post``/``memcpy128`` kernel without an op name; the 256-env profile of the training
+step on an H100 (bench/results/README.md, step profile) had 3,323 of them per actor step. This script counts every top-level ``copy``/``copy-start`` per computation and multiplies
 it by how often that computation runs per call of the entry program: a while body by its ``known_trip_count``
 (unknown trip counts count once and are flagged), a conditional's branches once each (an upper bound), called
 computations once. Fusion bodies are not walked (a fusion is one kernel).
 
-    python bench/hlo_copies.py $OUT/prof256_hlo.txt.gz --per 50     # copies per actor step (50 per epoch)
+    python bench/probes/hlo_copies.py $OUT/prof256_hlo.txt.gz --per 50   # copies per actor step (50 per epoch)
+    python bench/probes/hlo_copies.py --quick --out /tmp/hlo_copies.json      # on a small program compiled here
 """
 from __future__ import annotations
 
 import argparse
 import collections
 import gzip
+import os
 import re
 import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import write_json, write_text  # noqa: E402
 
 HEADER = re.compile(r"^(ENTRY )?%(\S+) \(.*\{$")
 INSTR = re.compile(r"^\s*(ROOT )?%(\S+) = .*? ([a-z][a-z0-9\-]*)\((.*)$")
@@ -88,22 +93,54 @@ def copies(text: str, per: float = 1.0, top: int = 20) -> dict:
     return dict(total_per_call=sum(r["per_call"] for r in rows), unknown_trip_loops=unknown, rows=rows[:top])
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("hlo", help="HLO text, or .gz")
-    p.add_argument("--per", type=float, default=1.0, help="divide by this (e.g. actor steps per epoch)")
-    p.add_argument("--top", type=int, default=20)
-    args = p.parse_args(argv)
-    opener = gzip.open if args.hlo.endswith(".gz") else open
-    with opener(args.hlo, "rt") as f:
-        r = copies(f.read(), args.per, args.top)
-    print(f"copies per call / {args.per:g}: {r['total_per_call']:.1f}; while loops of unknown trip count "
-          f"(counted once): {len(r['unknown_trip_loops'])}")
-    print("| computation | copies | runs per call | copies per call / per | op names (most common) |")
-    print("|---|---|---|---|---|")
+def small_program_hlo() -> str:
+    """The optimised HLO of a small jitted program with a scan (a while loop of known trip count) whose carry is
+    transposed every step, compiled on this machine: a check of the parser that needs no GPU."""
+    import jax
+    import jax.numpy as jnp
+
+    def step(x, _):
+        y = jnp.tanh(x.T @ x)
+        return y.T + 1.0, jnp.sum(y)
+
+    program = jax.jit(lambda x: jax.lax.scan(step, x, None, length=5))
+    return program.lower(jnp.ones((8, 8), jnp.float32)).compile().as_text()
+
+
+def markdown(r: dict, per: float) -> str:
+    lines = [f"copies per call / {per:g}: {r['total_per_call']:.1f}; while loops of unknown trip count "
+             f"(counted once): {len(r['unknown_trip_loops'])}", "",
+             "| computation | copies | runs per call | copies per call / per | op names (most common) |",
+             "|---|---|---|---|---|"]
     for row in r["rows"]:
         names = "; ".join(f"{n} x{c}" for n, c in row["op_names"])
-        print(f"| {row['computation'][:50]} | {row['copies']} | {row['runs']:g} | {row['per_call']:.1f} | {names[:160]} |")
+        lines.append(f"| {row['computation'][:50]} | {row['copies']} | {row['runs']:g} | {row['per_call']:.1f} | "
+                     f"{names[:160]} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("hlo", nargs="?", default=None, help="HLO text, or .gz (not with --quick)")
+    p.add_argument("--per", type=float, default=1.0, help="divide by this (e.g. actor steps per epoch)")
+    p.add_argument("--top", type=int, default=20)
+    p.add_argument("--quick", action="store_true", help="count the copies of a small program compiled here")
+    p.add_argument("--out", default=None, help="JSON output")
+    p.add_argument("--md", default=None, help="Markdown table output")
+    args = p.parse_args(argv)
+    if args.quick == (args.hlo is not None):
+        p.error("give an HLO file or --quick")
+    if args.quick:
+        text = small_program_hlo()
+    else:
+        opener = gzip.open if args.hlo.endswith(".gz") else open
+        with opener(args.hlo, "rt") as f:
+            text = f.read()
+    r = copies(text, args.per, args.top)
+    md = markdown(r, args.per)
+    print(md)
+    write_json(args.out, dict(source=args.hlo or "quick: small scan program", per=args.per, **r))
+    write_text(args.md, md)
     return 0
 
 

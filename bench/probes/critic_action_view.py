@@ -9,7 +9,8 @@ a0 + Delta a, with a0 the encoding of random controls and Delta a uniform over t
 early exploration), and reports R^2 on held-out chunks, plus the alignment of the critic's action gradient,
 decoded into control space, with the true gradient of Q.
 
-    python bench/critic_action_view.py --steps 1500
+    python bench/probes/critic_action_view.py --steps 1500 --out bench/results/critic_action_view.json
+    python bench/probes/critic_action_view.py --quick --out /tmp/critic_action_view.json    # check of the script
 """
 from __future__ import annotations
 
@@ -22,13 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-ROOT = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(ROOT))
-sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import device_name, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib, sac  # noqa: E402
-from efn_jax.networks import init_critic  # noqa: E402
+from efn_jax.networks import Context, init_critic  # noqa: E402
 from envs.codec import LATENT_GAIN, LatentCodec  # noqa: E402
-from _util import device_name, write_json  # noqa: E402
 
 
 class PerTokenCodec(LatentCodec):
@@ -52,11 +51,11 @@ def batch(codec: LatentCodec, cfg, goal, rng, n: int):
     mean_control = codec.decode(executed).mean(axis=1)
     q = -jnp.sum(jnp.square(mean_control - goal), -1) / codec.ctrl_dim
     tokens = jax.random.normal(t_rng, (n,) + s.token_shape)
-    ctx = sac.Context(tokens, executed, tokens, jnp.zeros((n,) + s.action_shape))
+    ctx = Context(tokens, executed, tokens, jnp.zeros((n,) + s.action_shape))
     return ctx, q, mean_control
 
 
-def fit(codec: LatentCodec, cfg, steps: int, batch_size: int, seed: int):
+def fit(codec: LatentCodec, cfg, steps: int, batch_size: int, seed: int, held_out: int = 4096):
     goal = jnp.full((codec.ctrl_dim,), 0.1)
     params = init_critic(cfg, jax.random.key(seed))
     opt = optax.adam(cfg.sac.critic_lr)
@@ -78,7 +77,7 @@ def fit(codec: LatentCodec, cfg, steps: int, batch_size: int, seed: int):
         rng, sub = jax.random.split(rng)
         params, opt_state, _ = step(params, opt_state, sub)
 
-    ctx, q, mean_control = batch(codec, cfg, goal, jax.random.key(seed + 2), 4096)
+    ctx, q, mean_control = batch(codec, cfg, goal, jax.random.key(seed + 2), held_out)
     pred = jnp.min(sac.q_values(cfg, params, ctx, jnp.zeros_like(ctx.base_action)), axis=0)
     r2 = 1.0 - float(jnp.mean(jnp.square(pred - q)) / jnp.var(q))
     # the critic's gradient in latent space, decoded into per-step control changes, against the true gradient
@@ -94,25 +93,36 @@ def fit(codec: LatentCodec, cfg, steps: int, batch_size: int, seed: int):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--steps", type=int, default=None, help="Adam steps (default 1500; quick: 20)")
+    p.add_argument("--batch", type=int, default=None, help="default 256 (quick: 32)")
+    p.add_argument("--held_out", type=int, default=None, help="held-out chunks (default 4096; quick: 256)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=os.path.join(ROOT, "results", "critic_action_view.json"))
+    p.add_argument("--quick", action="store_true", help="a few steps, for a check of the script")
+    p.add_argument("--out", default=None, help="JSON output")
+    p.add_argument("--md", default=None, help="Markdown table output")
     args = p.parse_args(argv)
+    q = args.quick
+    args.steps = args.steps or (20 if q else 1500)
+    args.batch = args.batch or (32 if q else 256)
+    args.held_out = args.held_out or (256 if q else 4096)
     cfg = config_lib.default()
     s = cfg.shapes
     common = dict(action_tokens=s.action_tokens, ctrl_dim=4, action_dim=s.action_dim, scale=LATENT_GAIN)
     rows = []
-    print(f"device {device_name()}; default critic, {args.steps} Adam steps of batch {args.batch}")
-    print("| codec | held-out R^2 of Q | cos(critic's action gradient, true gradient), control space |")
-    print("|---|---|---|")
+    lines = [f"device {device_name()}; default critic, {args.steps} Adam steps of batch {args.batch}", "",
+             "| codec | held-out R^2 of Q | cos(critic's action gradient, true gradient), control space |",
+             "|---|---|---|"]
+    print("\n".join(lines), flush=True)
     for name, codec in (("shared embedding (ENV_VERSION 5)", LatentCodec(**common)),
                         ("one embedding per token (ENV_VERSION <= 4)", PerTokenCodec(**common))):
-        row = dict(codec=name, **fit(codec, cfg, args.steps, args.batch, args.seed))
+        row = dict(codec=name, **fit(codec, cfg, args.steps, args.batch, args.seed, args.held_out))
         rows.append(row)
-        print(f"| {name} | {row['r2']:.3f} | {row['grad_cosine']:.3f} |")
+        lines.append(f"| {name} | {row['r2']:.3f} | {row['grad_cosine']:.3f} |")
+        print(lines[-1], flush=True)
     write_json(args.out, dict(device=device_name(), steps=args.steps, batch=args.batch, seed=args.seed, rows=rows))
+    write_text(args.md, "\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

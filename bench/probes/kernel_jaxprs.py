@@ -4,10 +4,12 @@ A Pallas kernel's Triton program is lowered from the jaxpr of its body, so two v
 jaxprs print the same compile to the same GPU program. This prints, per shape and variant, a hash of the jaxpr of
 ``kernels.sinkhorn_score`` (both kernels, source locations stripped). Run it before and after a change and diff:
 
-    python bench/kernel_jaxprs.py > /tmp/before.txt   # ... change efn_jax/kernels.py ...
-    python bench/kernel_jaxprs.py | diff /tmp/before.txt -
+    python bench/probes/kernel_jaxprs.py > /tmp/before.txt   # ... change efn_jax/kernels.py ...
+    python bench/probes/kernel_jaxprs.py | diff /tmp/before.txt -
+    python bench/probes/kernel_jaxprs.py --quick --out /tmp/kernel_jaxprs.md   # two shapes, a check of the script
 
-No GPU needed (tracing only). ``--dump DIR`` also writes each jaxpr, to diff the ones whose hash moved.
+No GPU needed (tracing only). ``--dump DIR`` also writes each jaxpr, to diff the ones whose hash moved; ``--out``
+writes the table.
 """
 from __future__ import annotations
 
@@ -20,7 +22,8 @@ import sys
 import jax
 import jax.numpy as jnp
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import write_text  # noqa: E402
 from efn_jax import kernels  # noqa: E402
 
 # (pairs, tokens, channels, bf16, resident row blocks): the benchmark pair, the default shapes, odd sizes (padding)
@@ -39,18 +42,23 @@ def kernel_jaxpr(pairs: int, tokens: int, channels: int, bf16: bool, resident: i
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--dump", default=None, metavar="DIR", help="also write each jaxpr there")
+    ap.add_argument("--quick", action="store_true", help="the first two shapes only (a check of the script)")
+    ap.add_argument("--out", default=None, help="also write the table (Markdown) here")
     args = ap.parse_args(argv)
-    print("| pairs | tokens | channels | bf16 | resident | sha256[:16] | chars |")
-    print("|---|---|---|---|---|---|---|")
-    for case in CASES:
+    lines = ["| pairs | tokens | channels | bf16 | resident | sha256[:16] | chars |", "|---|---|---|---|---|---|---|"]
+    print("\n".join(lines), flush=True)
+    for case in CASES[:2] if args.quick else CASES:
         text = kernel_jaxpr(*case)
         if args.dump:
             os.makedirs(args.dump, exist_ok=True)
             with open(os.path.join(args.dump, "jaxpr_" + "_".join(map(str, case)) + ".txt"), "w") as f:
                 f.write(text)
         digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-        print("| " + " | ".join(map(str, case)) + f" | {digest} | {len(text)} |")
+        lines.append("| " + " | ".join(map(str, case)) + f" | {digest} | {len(text)} |")
+        print(lines[-1], flush=True)
+    write_text(args.out, "\n".join(lines))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -5,12 +5,9 @@ retrieval, actor, env_step, reward, replay_insert; grad_steps split into replay_
 critic_update, actor_update, target_update, with their optimizer updates apart), read from each kernel's XLA
 op name in the compiled program.
 
-    python bench/step_profile.py --num_envs 256 --out $OUT/profile.json --md $OUT/profile.md --trace_dir $OUT/trace
-    python bench/step_profile.py --quick          # CPU check of the script (no GPU kernels to count)
-    # both train.learner_stream settings from one start, then the faster one (0 if the run failed) for what follows
-    python bench/step_profile.py --set train.learner_stream=1 --compare_stream 0 --out $OUT/prof.json
-    python bench/train_throughput.py --set train.learner_stream=$(python bench/step_profile.py \
-        --pick_stream $OUT/prof.json || echo 0) ...
+    python bench/probes/step_profile.py --num_envs 256 --out $OUT/profile.json --md $OUT/profile.md \
+        --trace_dir $OUT/trace
+    python bench/probes/step_profile.py --quick --out /tmp/profile.json   # CPU check (no GPU kernels to count)
 
 Reported per actor step: the untraced wall time, the kernels launched, their summed time (GPU busy), and per part
 kernels and time. Kernel time below the wall time is GPU idle (launch gaps, host work).
@@ -27,9 +24,8 @@ import re
 import sys
 import time
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, REPO)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
+from _util import device_name, scratch_dir, write_json, write_text  # noqa: E402
 
 STEP_PARTS = ("base_policy", "retrieval", "actor", "env_step", "reward", "replay_insert")
 GRAD_PARTS = ("replay_sample", "policy_forward", "critic_target", "critic_update", "actor_update", "target_update")
@@ -50,10 +46,6 @@ def parse_args(argv=None):
                    "compiled epoch's HLO goes there too, as epoch_hlo.txt.gz")
     p.add_argument("--hlo", default=None, metavar="PATH.txt.gz", help="also write the compiled epoch's HLO here "
                    "(what the unnamed kernels, e.g. command-buffer copies, come from can be read off it later)")
-    p.add_argument("--compare_stream", type=int, default=None, help="also run the same epochs with this "
-                   "train.learner_stream (e.g. 0) from the same start: its step time and the parameter difference")
-    p.add_argument("--pick_stream", default=None, metavar="RESULT_JSON", help="only print the train.learner_stream "
-                   "to use, from the --out of a --compare_stream run (see faster_stream), and exit")
     p.add_argument("--quick", action="store_true", help="smoke preset, 8 envs (CPU check)")
     p.add_argument("--out", default=None)
     p.add_argument("--md", default=None)
@@ -78,7 +70,7 @@ def op_names(hlo_text: str) -> dict[str, str]:
 def part_of(op_name: str) -> str:
     """The step part a kernel belongs to, from the named scopes in its op name."""
     words = set(re.findall(r"\w+", op_name))
-    for part in GRAD_PARTS:  # the gradient steps on their own stream are traced apart: no grad_steps scope above
+    for part in GRAD_PARTS:
         if part in words:
             return f"grad_steps/{part}" + ("/optimizer" if "optimizer" in words else "")
     if "grad_steps" in words:
@@ -165,22 +157,20 @@ def measure(args) -> dict:
 
     import jax
 
-    import train
-    from _util import device_name
+    import envs
     from efn_jax import config as config_lib
-    from efn_jax.training import Trainer
+    from efn_jax import experiment
 
     n, steps = args.num_envs, args.steps_per_epoch
     cfg = config_lib.get_preset(args.preset)
     cfg = config_lib.override(cfg.replace(train=dict(num_envs=n, steps_per_epoch=steps)), args.set)
-    bank_dir = args.bank_dir or (os.path.join(tempfile.mkdtemp(prefix="efn-profile-bank-"), "bank") if args.quick
-                                 else None)
-    bank, _ = train.offline_bank(cfg, args.suite, None, bank_dir)
-    env, policy, _, _ = train.make_env(args.suite, None, n)
-    trainer = Trainer(cfg, env, policy, n)
-    carry = jax.jit(trainer.init)(jax.random.key(cfg.train.seed), bank)
+    bank_dir = args.bank_dir or (os.path.join(scratch_dir("efn-profile-bank-"), "bank") if args.quick else None)
+    spec = envs.spec(args.suite)
+    bank, _ = experiment.offline_bank(cfg, spec, bank_dir)
+    trainer, bank, _ = experiment.make_trainer(cfg, spec, bank)
+    carry = jax.jit(trainer.init)(trainer.replicate(jax.random.key(cfg.train.seed)), bank)
     t0 = time.perf_counter()
-    epoch = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0).lower(carry, bank, steps).compile()
+    epoch = experiment.jit_epoch(trainer).lower(carry, bank, steps).compile()
     compile_s = time.perf_counter() - t0
     hlo = epoch.as_text()
     names = op_names(hlo)
@@ -197,8 +187,6 @@ def measure(args) -> dict:
                step_ms=step_ms, traced_step_ms=traced_step_ms, updating=float(metrics["updating"]),
                trace_processes=procs, trace_threads=threads[:20], xla_flags=os.environ.get("XLA_FLAGS", ""))
     out.update(summarise(events, names, args.traced_epochs * steps))
-    if args.compare_stream is not None:
-        out["compare"] = compare_stream(args, cfg, env, policy, bank, carry, metrics)
     return out
 
 
@@ -228,33 +216,6 @@ def run_epochs(args, epoch, carry, bank, trace_dir=None):
     return carry, metrics, step_ms, 1e3 * (time.perf_counter() - t0) / (args.traced_epochs * steps)
 
 
-def compare_stream(args, cfg, env, policy, bank, carry, metrics) -> dict:
-    """The same epochs from the same initial state with ``train.learner_stream = args.compare_stream``: its wall
-    time per actor step, and how far its final parameters and metrics are from the profiled program's (the two
-    differ only in where the gradient steps run, so they must agree to float rounding)."""
-    import jax
-    import numpy as np
-
-    from efn_jax.training import Trainer
-
-    other_cfg = cfg.replace(train=dict(learner_stream=args.compare_stream))
-    trainer = Trainer(other_cfg, env, policy, args.num_envs)
-    other = jax.jit(trainer.init)(jax.random.key(cfg.train.seed), bank)
-    epoch = jax.jit(trainer.epoch, static_argnums=2, donate_argnums=0).lower(other, bank, args.steps_per_epoch).compile()
-    other, other_metrics, step_ms, _ = run_epochs(args, epoch, other, bank)
-
-    params = {}
-    for name in ("actor_params", "critic_params", "target_critic_params"):
-        mine, theirs = (jax.tree.leaves(getattr(c.train, name)) for c in (carry, other))
-        diff = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b)))) for a, b in zip(mine, theirs))
-        scale = max(float(np.max(np.abs(np.asarray(b)))) for b in theirs)
-        params[name] = diff / scale  # the largest difference, relative to the largest parameter of that tree
-    return dict(learner_stream=args.compare_stream, step_ms=step_ms, max_rel_diff=params,
-                grad_steps=(int(carry.train.grad_steps), int(other.train.grad_steps)),
-                metrics={k: (float(metrics[k]), float(other_metrics[k])) for k in
-                         ("critic_loss", "actor_loss", "mean_q", "success_rate", "reward_raw")})
-
-
 def markdown(r: dict) -> str:
     lines = [f"**EFN actor step, GPU kernels by part** — {r['device']}, {r['num_envs']} envs, preset `{r['preset']}` "
              f"(batch {r['batch_size']}, {r['updates_per_step']} gradient steps per actor step)", "",
@@ -264,13 +225,6 @@ def markdown(r: dict) -> str:
              f"the traced wall); kernels not matched to an op name: {r['unmatched_kernels']}",
              "- kernels per stream: " + "; ".join(f"{k}: {v['kernels']:.0f} kernels, {v['ms']:.2f} ms"
                                                   for k, v in r["streams"].items()), ""]
-    if "compare" in r:
-        c = r["compare"]
-        lines += [f"- the same epochs with `train.learner_stream={c['learner_stream']}` from the same start: "
-                  f"{c['step_ms']:.2f} ms per actor step (this program: {r['step_ms']:.2f} ms); largest relative "
-                  "parameter difference after them: " + ", ".join(f"{k} {v:.1e}" for k, v in c["max_rel_diff"].items())
-                  + "; metrics (this, that): " + ", ".join(f"{k} {a:.4g}/{b:.4g}" for k, (a, b) in c["metrics"].items()),
-                  ""]
     lines += ["| part | kernels / step | ms / step | % of kernel time | us / kernel |", "|---|---|---|---|---|"]
     total = max(r["kernel_ms_per_step"], 1e-12)
     for part, v in r["parts"].items():
@@ -282,34 +236,15 @@ def markdown(r: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def faster_stream(result: dict, max_rel_diff: float = 1e-3) -> int:
-    """The ``train.learner_stream`` a --compare_stream result says to use: the compared setting unless the
-    profiled one took less wall time per actor step AND learned the same parameters (largest relative difference
-    below ``max_rel_diff``). Lets one device call measure both settings and go on with the faster one."""
-    compared = result["compare"]
-    mine = next((int(o.split("=", 1)[1]) for o in result.get("overrides", [])
-                 if o.startswith("train.learner_stream=")), 0)
-    agree = max(compared["max_rel_diff"].values()) < max_rel_diff
-    return mine if agree and result["step_ms"] < compared["step_ms"] else compared["learner_stream"]
-
-
-def main(argv=None):
+def main(argv=None) -> int:
     args = parse_args(argv)
-    if args.pick_stream:
-        with open(args.pick_stream) as f:
-            print(faster_stream(json.load(f)))
-        return
-    from _util import write_json
-
     result = measure(args)
     text = markdown(result)
     print(text)
-    if args.out:
-        write_json(args.out, result)
-    if args.md:
-        with open(args.md, "w") as f:
-            f.write(text)
+    write_json(args.out, result)
+    write_text(args.md, text)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

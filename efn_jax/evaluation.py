@@ -1,0 +1,443 @@
+"""Frozen evaluation with live experience growth (paper Sec. 3.4, Sec. 4, App. B.4): the wave loop.
+
+Every weight is frozen. Episodes run in *waves* of ``num_envs`` batched envs (one episode per env,
+``collect.run_episodes``); after each wave the finished rollouts that succeeded are appended to the bank under the
+per-task volume cap ``vol`` (counted in rollouts) with the bank's retention rule (``efn_jax.growth``), so later
+waves retrieve from a larger bank. Nothing else changes between waves.
+
+``Evaluator`` holds ONE jitted rollout for every method (``controllers.switch`` on a traced method index, so a
+suite compiles its MJX rollout once): ``base`` executes a0_t; ``knn_rag`` copies the nearest bank step's latent
+action; ``efn`` is ``efn_jax.act`` (argmax retrieval or a low-temperature sample, squashed-mean residual);
+``resact`` is the frozen ResAct-style residual of a checkpoint trained without retrieval. ``Evaluator.run`` is the
+host-side wave loop for one method, returning per-episode outcomes and the growth curve (success of each wave vs
+rollouts stored when it started).
+
+The module never imports ``envs``: ``env`` is any brax-style batched, auto-resetting env whose ``reset`` takes
+one key, and ``policy`` the frozen base policy (``efn_jax.interface.BasePolicy``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from efn_jax import bank as bank_lib
+from efn_jax import controllers
+from efn_jax.bank import RETENTIONS, ExperienceBank
+from efn_jax.collect import run_episodes
+from efn_jax.config import EFNConfig
+from efn_jax.errors import UsageError
+from efn_jax.growth import ADMIT, DEFAULT_SIMILARITY_THRESHOLD, DETECTORS, make_grow, with_vol
+
+METHODS = ("base", "knn_rag", "resact", "efn")
+BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "resact": 3}  # controllers.switch index of each method
+GROWS = ("knn_rag", "efn")  # the retrieval-based methods, which grow the bank
+WARMUP_STREAM = 1_000_003  # warm-up waves draw from their own key stream, disjoint from the scored waves'
+
+
+def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, *,
+                 resact_config: EFNConfig | None = None, retrieval_temperature: float | None = None):
+    """``rollout(bank, efn_params, resact_params, method, rng) -> Episodes`` (recorded, ``info``: EvalInfo
+    [T, E]), jitted once for every method. ``config``: the EFN checkpoint's (its retrieval settings serve kNN-RAG
+    too). Pass ``bank`` with ``vol=None`` (``with_vol(bank, None)``) so that banks under different caps share the
+    compiled program."""
+
+    def rollout(bank, efn_params, resact_params, method, rng):
+        branches = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
+                    controllers.efn(policy, config, efn_params, bank, retrieval_temperature)]
+        if resact_config is not None:
+            branches.append(controllers.resact(resact_config, resact_params))
+        control = controllers.switch(branches, method)
+        return run_episodes(env, policy, control, controllers.initial_memory(config, num_envs), num_envs,
+                            num_steps, rng, record=True)
+
+    return jax.jit(rollout)
+
+
+@dataclasses.dataclass
+class MethodRun:
+    """Per-episode outcomes of one method over all its waves, plus the growth curve."""
+
+    success: np.ndarray  # [N] bool
+    steps: np.ndarray  # [N] int
+    finished: np.ndarray  # [N] bool
+    task_id: np.ndarray  # [N] int
+    curve: list  # per wave: {"wave", "warmup", "stored_rollouts", "episodes", "success", "offered", "admitted"}
+    first_wave: Any = None  # the first scored wave's Episodes (device arrays), kept for plots when asked
+    first_bank: Any = None  # the bank that wave retrieved from
+    bank: Any = None  # the bank after the last wave (retrieval-based methods)
+    wall_s: float = 0.0
+
+    @property
+    def waves(self) -> int:
+        """Scored waves."""
+        return sum(not c.get("warmup", False) for c in self.curve)
+
+
+def wave_key(rng, wave: int, warmup: bool = False):
+    """The key of scored wave ``wave`` (or of warm-up wave ``wave``): the same for every method, so all methods
+    see the same resets (tasks, layouts) and the same base-policy noise in the same wave (common random
+    numbers); warm-up waves use a separate stream, so the scored episodes do not depend on ``warmup_waves``."""
+    if warmup:
+        rng = jax.random.fold_in(rng, WARMUP_STREAM)
+    return jax.random.fold_in(rng, wave)
+
+
+def planned_waves(episodes_per_task: int, num_tasks: int, num_envs: int, min_waves: int = 1) -> int:
+    """Waves expected to give ``episodes_per_task`` episodes per task with tasks drawn uniformly."""
+    return max(int(min_waves), math.ceil(episodes_per_task * num_tasks / num_envs))
+
+
+def _curve_point(wave: int, warmup: bool, stored: int, finished, success, offered, admitted) -> dict:
+    n = int(finished.sum())
+    return dict(wave=wave, warmup=warmup, stored_rollouts=stored, episodes=n,
+                success=100.0 * float(np.sum(success & finished)) / max(n, 1), offered=int(np.sum(offered)),
+                admitted=int(np.sum(admitted)))
+
+
+class Evaluator:
+    """Holds one suite's jitted rollout (every method) and growth functions."""
+
+    def __init__(self, env, policy, config: EFNConfig, efn_params, num_envs: int, num_steps: int, *,
+                 resact_config: EFNConfig | None = None, resact_params=None,
+                 retrieval_temperature: float | None = None):
+        """``config``/``efn_params``: the EFN checkpoint (its retrieval settings serve kNN-RAG too);
+        ``resact_config``/``resact_params``: the ResAct checkpoint, or None. Both parameter sets are arguments of
+        the compiled rollout, not constants baked into it."""
+        if (resact_config is None) != (resact_params is None):
+            raise ValueError("pass both resact_config and resact_params, or neither")
+        self.env, self.policy, self.config = env, policy, config
+        self.efn_params, self.resact_params = efn_params, resact_params
+        self.num_envs, self.num_steps = int(num_envs), int(num_steps)
+        self.resact_config = resact_config
+        self.rollout = make_rollout(env, policy, config, self.num_envs, self.num_steps,
+                                    resact_config=resact_config, retrieval_temperature=retrieval_temperature)
+        self._grow: dict = {}
+
+    def grow_fn(self, admit: str, detector: str, threshold: float):
+        key = (admit, detector, float(threshold))
+        if key not in self._grow:
+            self._grow[key] = make_grow(self.policy, admit, detector, threshold)
+        return self._grow[key]
+
+    def run(self, method: str, bank: ExperienceBank, rng, *, task_ids, episodes_per_task: int,
+            vol: int | None = None, admit: str = "success",
+            detector: str = "env", threshold: float = DEFAULT_SIMILARITY_THRESHOLD, min_waves: int = 1,
+            max_waves: int | None = None, warmup_waves: int = 0, keep_first_wave: bool = False,
+            on_wave: Callable | None = None) -> MethodRun:
+        """Waves until every task in ``task_ids`` has ``episodes_per_task`` finished episodes (and at least
+        ``min_waves``). Retrieval-based methods (``GROWS``) grow a copy of ``bank`` under ``vol`` after each
+        wave; ``base`` and ``resact`` leave it alone. ``warmup_waves`` (growth methods only) first run that many
+        unscored waves that only grow the bank (their own key stream), so the scored waves start from a bank
+        filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
+        if method not in BRANCH:
+            raise ValueError(f"unknown method {method!r}; use one of {METHODS}")
+        if method == "resact" and self.resact_config is None:
+            raise ValueError("resact needs an Evaluator built with resact_config and resact_params")
+        t0 = time.time()
+        task_ids = [int(t) for t in task_ids]
+        planned = planned_waves(episodes_per_task, len(task_ids), self.num_envs, min_waves)
+        max_waves = max_waves or 4 * planned + 8
+        grows = method in GROWS
+        grow_fn = self.grow_fn(admit, detector, threshold) if grows else None
+        live = with_vol(jax.tree.map(jnp.copy, bank), vol) if grows else with_vol(bank, None)
+        index = jnp.int32(BRANCH[method])
+        none = np.zeros(self.num_envs, bool)
+
+        def wave_run(key):
+            """One wave on the live bank, then its growth: (episodes, stored before, offered, admitted)."""
+            nonlocal live
+            stored = int(bank_lib.num_rollouts(live))
+            eps = self.rollout(with_vol(live, None), self.efn_params, self.resact_params, index, key)
+            offered = admitted = none
+            if grows:  # grow_fn donates the bank it is given
+                live, offered, admitted, _ = grow_fn(live, eps)
+                offered, admitted = np.asarray(offered), np.asarray(admitted)
+            return eps, stored, offered, admitted
+
+        curve = []
+        for w in range(int(warmup_waves) if grows else 0):
+            eps, stored, offered, admitted = wave_run(wave_key(rng, w, warmup=True))
+            curve.append(_curve_point(w, True, stored, np.asarray(eps.finished), np.asarray(eps.success), offered,
+                                      admitted))
+            if on_wave is not None:
+                on_wave(curve[-1])
+        out = dict(success=[], steps=[], finished=[], task_id=[])
+        first = first_bank = None
+        counts = np.zeros(len(task_ids), int)
+        wave = 0
+        while wave < max_waves and (wave < planned or counts.min() < episodes_per_task):
+            if keep_first_wave and wave == 0:  # the bank the first scored wave retrieves from (before growth)
+                first_bank = jax.tree.map(jnp.copy, live) if grows else live
+            eps, stored, offered, admitted = wave_run(wave_key(rng, wave))
+            if keep_first_wave and wave == 0:
+                first = eps
+            host = {k: np.asarray(getattr(eps, k)) for k in out}
+            for k in out:
+                out[k].append(host[k])
+            fin = host["finished"]
+            counts += np.array([np.sum(fin & (host["task_id"] == t)) for t in task_ids])
+            curve.append(_curve_point(wave, False, stored, fin, host["success"], offered, admitted))
+            wave += 1
+            if on_wave is not None:
+                on_wave(curve[-1])
+        result = MethodRun(**{k: np.concatenate(v) for k, v in out.items()}, curve=curve, first_wave=first,
+                           first_bank=first_bank, bank=live if grows else None)
+        result.wall_s = time.time() - t0
+        return result
+
+
+# ----------------------------------------------------------------------------------------------- a whole evaluation
+CHOICES = dict(admit=ADMIT, retention=RETENTIONS, success_detector=DETECTORS)  # the EvalSettings fields with choices
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """The protocol of one evaluation (``eval.py``'s flags): which methods and caps, how many episodes, how the
+    bank grows."""
+
+    methods: tuple[str, ...] = METHODS  # a subset of METHODS (put in the paper's order)
+    vol: tuple[int, ...] = (300, 1000)  # per-task caps in rollouts, one EFN row each (kNN-RAG grows under the largest)
+    episodes_per_task: int = 150
+    wave_envs: int = 512
+    min_waves: int = 1
+    warmup_waves: int = 0  # growth methods: unscored waves that only grow the bank first
+    admit: str = "success"  # which finished rollouts growth appends: "success" or "all"
+    retention: str = "shortest_success"  # which rollout a task at its cap replaces
+    success_detector: str = "env"  # "env" or "similarity" (App. C.1's final-frame detector)
+    similarity_threshold: float = DEFAULT_SIMILARITY_THRESHOLD
+    retrieval_temperature: float = 0.0  # EFN: 0 = argmax retrieval; > 0 samples softmax(score / T)
+    seed: int = 0
+    plots: bool = True
+
+    def __post_init__(self):
+        for name, valid in CHOICES.items():
+            if getattr(self, name) not in valid:
+                raise UsageError(f"{name} must be one of {', '.join(valid)}, got {getattr(self, name)!r}")
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise UsageError(f"unknown method(s) {', '.join(bad) or '(none given)'}; valid: {', '.join(METHODS)}")
+        object.__setattr__(self, "methods", tuple(m for m in METHODS if m in self.methods))
+        object.__setattr__(self, "vol", tuple(sorted(set(self.vol))))
+        if not self.vol or self.vol[0] < 1:
+            raise UsageError(f"vol must be positive integers, got {self.vol}")
+        for name in ("episodes_per_task", "wave_envs", "min_waves"):
+            if getattr(self, name) <= 0:
+                raise UsageError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.warmup_waves < 0 or self.retrieval_temperature < 0:
+            raise UsageError("warmup_waves and retrieval_temperature must be >= 0")
+
+    def record(self) -> dict:
+        """The settings as results.json records them (the threshold only where the detector reads it)."""
+        d = dataclasses.asdict(self)
+        d.update(vol=list(self.vol), methods=list(self.methods))
+        if self.success_detector != "similarity":
+            d["similarity_threshold"] = None
+        del d["plots"]
+        return d
+
+
+def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, suite_index: int = 0,
+                   resact_template: str | None = None, env_version=None, log: Callable = print) -> dict:
+    """Every method of ``settings`` on one suite (``spec``, an ``EnvSpec``) for the trained run ``run``
+    (``runs.read_run``), each from the run's offline bank grown live; the per-method summaries, growth curves and
+    figures (under ``out_dir/plots``). The ResAct row reads ``resact_template`` ({suite} allowed) and is skipped,
+    with its reason, where that run is missing or unusable."""
+    from tqdm import tqdm
+
+    from efn_jax import growth, report, runs
+    from efn_jax.experiment import check_shapes
+
+    methods, vols = list(settings.methods), list(settings.vol)
+    main = runs.load_main(run, "efn" in methods)
+    check_shapes(main.config, spec, f"checkpoint {run['path']!r}")
+    skipped, resact = {}, None
+    if "resact" in methods:
+        resact, why = runs.load_resact(resact_template, spec.name, env_version)
+        if resact is not None:
+            try:
+                check_shapes(resact.config, spec, "the resact checkpoint")
+            except UsageError as e:
+                resact, why = None, str(e)
+        if resact is None:
+            skipped["resact"] = why
+            log(f"{spec.name}: resact skipped: {why}")
+    task_ids = list(spec.task_ids)
+    start = growth.starting_bank(main.bank, max_vol=max(vols), num_suite_tasks=len(task_ids), slot_len=spec.horizon,
+                                 retention=settings.retention, seed=settings.seed)
+    evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, main.config, main.params,
+                          settings.wave_envs, spec.horizon, resact_config=resact.config if resact else None,
+                          resact_params=resact.params if resact else None,
+                          retrieval_temperature=settings.retrieval_temperature or None)
+    rows = report.method_rows(methods, vols)
+    plot_key = next((k for k, m, _, _ in reversed(rows) if m == "efn"), None) or \
+        next((k for k, m, _, _ in rows if m == "knn_rag"), None)
+    rng = jax.random.fold_in(jax.random.key(settings.seed), suite_index)
+    planned = planned_waves(settings.episodes_per_task, len(task_ids), settings.wave_envs, settings.min_waves)
+    active = [r for r in rows if r[1] not in skipped]
+    warm = settings.warmup_waves * sum(r[1] in GROWS for r in active)
+    bar = tqdm(total=planned * len(active) + warm, unit="wave", dynamic_ncols=True, desc=spec.name, file=sys.stderr)
+    counts = lambda bank: {n: int(c) for n, c in zip(spec.task_names, growth.suite_counts(bank, task_ids))}
+    results, method_runs = {}, {}
+    for key, method, label, vol in rows:
+        if method in skipped:
+            results[key] = dict(label=label, method=method, vol=vol, skipped=skipped[method])
+            continue
+        bar.set_description(f"{spec.name} {label}")
+
+        def on_wave(point, bar=bar):
+            if bar.n >= bar.total:
+                bar.total += 1
+            bar.update(1)
+            bar.set_postfix(success=f"{point['success']:.0f}%", stored=point["stored_rollouts"])
+
+        mrun = evaluator.run(method, start, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
+                             vol=vol, admit=settings.admit, detector=settings.success_detector,
+                             threshold=settings.similarity_threshold, min_waves=settings.min_waves,
+                             warmup_waves=settings.warmup_waves, keep_first_wave=(key == plot_key), on_wave=on_wave)
+        method_runs[key] = mrun
+        results[key] = dict(label=label, method=method, vol=vol, waves=mrun.waves, wall_s=round(mrun.wall_s, 2),
+                            curve=mrun.curve, **report.summarize_run(mrun, task_ids, spec.task_names))
+        if mrun.bank is not None:
+            results[key]["final_bank"] = dict(rollouts=int(bank_lib.num_rollouts(mrun.bank)),
+                                              per_task=counts(mrun.bank))
+    bar.close()
+    figures = {}
+    if settings.plots:
+        figures = suite_figures(spec, rows, results, method_runs, plot_key, main.config, out_dir, settings.seed)
+    return dict(checkpoint=run["path"], tasks=list(spec.task_names), horizon=spec.horizon,
+                offline_bank=dict(rollouts=int(bank_lib.num_rollouts(start)), steps=int(bank_lib.num_rows(start)),
+                                  per_task=counts(start)),
+                waves_planned=planned, methods=results, rows=[r[0] for r in rows], plots=figures)
+
+
+def suite_figures(spec, rows, results, method_runs, plot_key, config: EFNConfig, out_dir: str, seed: int) -> dict:
+    """The evaluation's figures for one suite: success vs stored rollouts (every method), the Eq. 13 terms along
+    one rollout and the top-k scores vs sampling probabilities of one frame (App. Fig. B.1), and the residual
+    arrows in PCA space (EFN). Returns {name: path relative to ``out_dir``}."""
+    from efn_jax import plots
+    from efn_jax.keys import mean_max_key
+    from efn_jax.retrieval import retrieve
+    from efn_jax.reward import reward_along_rollout
+
+    suite, plot_dir, made = spec.name, os.path.join(out_dir, "plots"), {}
+    curves = {results[k]["label"]: results[k]["curve"] for k, m, _, _ in rows if k in method_runs and m in GROWS}
+    flat = {results[k]["label"]: results[k]["summary"]["success"] for k, m, _, _ in rows
+            if k in method_runs and m not in GROWS}
+    if curves or flat:
+        made["growth"] = plots.plot_growth(curves, os.path.join(plot_dir, f"{suite}_growth.png"),
+                                           f"{suite}: success vs stored rollouts (live growth)", flat)
+    if plot_key is None or plot_key not in method_runs or method_runs[plot_key].first_wave is None:
+        return {k: os.path.relpath(v, out_dir) for k, v in made.items()}
+    eps, bank = method_runs[plot_key].first_wave, method_runs[plot_key].first_bank
+    label = results[plot_key]["label"]
+    success, steps = np.asarray(eps.success), np.asarray(eps.steps)
+    info = jax.tree.map(np.asarray, eps.info)
+    candidates = np.flatnonzero(success & (steps >= 2))
+    e = int(candidates[0]) if len(candidates) else int(np.argmax(steps))
+    n = int(steps[e])
+    if n >= 2:
+        terms = jax.jit(reward_along_rollout, static_argnames="config")(
+            eps.tokens[e, :n], bank.tokens[info.row[:n, e]], bank.tokens[info.successor[:n, e]], config=config.reward)
+        terms = {k: np.where(info.valid[:n - 1, e], np.asarray(v), np.nan) for k, v in terms.items()}
+        made["reward"] = plots.plot_reward_decomposition(
+            terms, os.path.join(plot_dir, f"{suite}_reward.png"),
+            f"{suite} {label}: Eq. 13 terms along one {'successful ' if success[e] else ''}rollout")
+        frame = jnp.asarray(eps.tokens[e, n // 2], jnp.float32)
+        instruction = spec.policy.instruction(int(np.asarray(eps.task_id)[e]))
+        found = jax.jit(retrieve, static_argnames=("config", "deterministic"))(
+            bank, mean_max_key(frame), jnp.asarray(instruction), jax.random.fold_in(jax.random.key(seed), 7),
+            config=config.retrieval, deterministic=False)
+        made["topk"] = plots.plot_topk(np.asarray(found.topk_scores), np.asarray(found.topk_probs),
+                                       os.path.join(plot_dir, f"{suite}_topk.png"),
+                                       f"{suite}: top-{config.retrieval.k} scores vs sampling probability (τ="
+                                       f"{config.retrieval.temperature})")
+    if results[plot_key]["method"] == "efn":
+        t_idx, e_idx = np.nonzero(np.arange(info.executed.shape[0])[:, None] < steps[None, :])
+        pick = np.linspace(0, len(t_idx) - 1, min(400, len(t_idx))).astype(int)
+        base = np.asarray(eps.base_actions)[e_idx[pick], t_idx[pick]].reshape(len(pick), -1)
+        corrected = info.executed[t_idx[pick], e_idx[pick]].reshape(len(pick), -1)
+        made["residual_pca"] = plots.plot_residual_pca(base, corrected,
+                                                       os.path.join(plot_dir, f"{suite}_residual_pca.png"),
+                                                       f"{suite} {label}: base vs corrected latent actions")
+    return {k: os.path.relpath(v, out_dir) for k, v in made.items()}
+
+
+def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir: str, suite_index: int,
+               resact_template: str | None, env_version) -> tuple[dict, str]:
+    """One suite's evaluation and the device's name (in this process, or as a worker of ``evaluate``)."""
+    import warnings
+
+    from efn_jax.experiment import device_name
+
+    warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+    t0 = time.time()
+    try:
+        spec = make_spec(suite, run["tasks"])
+    except (ValueError, ImportError) as e:  # an unknown task or backend, a missing optional package
+        raise UsageError(str(e)) from None
+    result = evaluate_suite(spec, run, settings, out_dir, suite_index=suite_index,
+                            resact_template=resact_template, env_version=env_version,
+                            log=lambda msg: print(msg, file=sys.stderr))
+    result["wall_s"] = round(time.time() - t0, 1)
+    return result, device_name()
+
+
+def evaluate(make_spec: Callable, plan, settings: EvalSettings, out_dir: str, *, suite_order=None,
+             resact_template: str | None = None, env_version=None, jobs: int = 1, command: str = "") -> dict:
+    """The whole evaluation (``eval.py``): every (suite, run) of ``plan`` (``runs.plan_suites``), its Table 1,
+    written to ``out_dir`` as results.json, results.md and plots/. ``make_spec(suite, tasks)`` gives each suite's
+    EnvSpec (picklable, e.g. ``functools.partial(envs.spec, physics="jax")``); ``suite_order`` (default: the
+    plan's) numbers the suites for their key streams. ``jobs`` > 1 evaluates up to that many suites at once in
+    worker processes (each compiles on its own; the results are those of one process); each worker gets
+    0.9 / jobs of the GPU memory unless XLA_PYTHON_CLIENT_MEM_FRACTION is set."""
+    from efn_jax import report
+
+    os.makedirs(out_dir, exist_ok=True)
+    order = list(suite_order or [s for s, _ in plan])
+    job_args = [(make_spec, s, run, settings, out_dir, order.index(s), resact_template, env_version)
+                for s, run in plan]
+    t0 = time.time()
+    if jobs > 1 and len(plan) > 1:
+        outputs = _in_workers(job_args, min(jobs, len(plan)))
+    else:
+        outputs = [_suite_job(*a) for a in job_args]
+    suites = {s: out for (s, _), (out, _) in zip(plan, outputs)}
+    results = dict(command=command, device=outputs[0][1], settings=settings.record(), suites=suites,
+                   average={k: report.average(suites, k) for k in report.row_keys(suites)})
+    results["table"] = tab = report.table(results)
+    results["wall_s"] = round(time.time() - t0, 1)
+    with open(os.path.join(out_dir, "results.json"), "w") as f:
+        json.dump(report.jsonable(results), f, indent=1)
+        f.write("\n")
+    with open(os.path.join(out_dir, "results.md"), "w") as f:
+        f.write(report.results_markdown(results, tab))
+    return results
+
+
+def _in_workers(job_args, workers: int):
+    """``_suite_job`` of every entry in ``workers`` spawned processes (JAX does not survive a fork); this process
+    never touches the accelerator, whose memory the workers need."""
+    import concurrent.futures
+    import multiprocessing
+
+    old = os.environ.get("XLA_PYTHON_CLIENT_MEM_FRACTION")
+    os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{0.9 / workers:.3f}")
+    try:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_suite_job, *a) for a in job_args]
+            try:
+                return [f.result() for f in futures]
+            except concurrent.futures.process.BrokenProcessPool:
+                raise UsageError("an evaluation worker died (out of memory?); see its messages above") from None
+    finally:
+        if old is None:
+            os.environ.pop("XLA_PYTHON_CLIENT_MEM_FRACTION", None)

@@ -1,0 +1,156 @@
+"""The results of a frozen evaluation as the paper's Table 1 (Sec. 4): rows in the paper's order, per-suite
+success with Wilson intervals and success-conditioned steps, the Average column, and the console, Markdown and
+JSON forms ``eval.py`` writes."""
+from __future__ import annotations
+
+import math
+
+from efn_jax.metrics import summarize
+
+LABELS = {"base": "Base", "knn_rag": "+kNN-RAG", "resact": "+ResAct"}
+AVERAGE_LEGEND = "Average: mean of the suite columns (* = not every suite; for Step, of the suites with a success)."
+
+
+def method_rows(methods: list[str], vols: list[int]) -> list[tuple[str, str, str, int | None]]:
+    """[(row key, method, label, vol)] in the paper's order."""
+    rows = []
+    for m in methods:
+        if m == "efn":
+            rows += [(f"efn_vol{v}", "efn", f"+EFN (Vol={v})", v) for v in vols]
+        else:
+            rows.append((m, m, LABELS[m], max(vols) if m == "knn_rag" else None))
+    return rows
+
+
+def summarize_run(run, task_ids, task_names) -> dict:
+    """The summary of a ``MethodRun`` over all its episodes and per task (``task_names`` in ``task_ids`` order)."""
+    per_task = {}
+    for t, name in zip(task_ids, task_names):
+        m = run.task_id == t
+        per_task[name] = summarize(run.success[m], run.steps[m], run.finished[m])
+    return dict(summary=summarize(run.success, run.steps, run.finished), per_task=per_task)
+
+
+def average(suites: dict, key: str) -> dict | None:
+    """Mean over the suites of each suite's success % and success-conditioned steps (the paper's Average)."""
+    vals = [s["methods"][key]["summary"] for s in suites.values()
+            if key in s["methods"] and "summary" in s["methods"][key]]
+    if not vals:
+        return None
+    steps = [v["steps"] for v in vals if v["steps"] == v["steps"]]  # a suite without a success has no steps
+    return dict(success=sum(v["success"] for v in vals) / len(vals),
+                steps=sum(steps) / len(steps) if steps else float("nan"), suites=len(vals),
+                complete=len(vals) == len(suites), steps_complete=len(steps) == len(suites))
+
+
+def row_keys(suites: dict) -> list[str]:
+    """Every row key of the suites' results, in first-seen order."""
+    keys = []
+    for s in suites.values():
+        keys += [k for k in s["rows"] if k not in keys]
+    return keys
+
+
+def table(results: dict) -> dict:
+    """{"columns": [suite names..., "Average"], "rows": [[label, succ, step, succ, step, ...]]}: the cells of
+    Table 1 as strings (deterministic for a given seed)."""
+    suites = results["suites"]
+    rows = []
+    for key in row_keys(suites):
+        label = next(s["methods"][key]["label"] for s in suites.values() if key in s["methods"])
+        cells = [label]
+        for s in suites.values():
+            entry = s["methods"].get(key)
+            if entry is None or "summary" not in entry:
+                cells += ["skipped" if entry else "—", "—"]
+                continue
+            m = entry["summary"]
+            cells += [f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]", _steps(m["steps"])]
+        avg = results["average"].get(key)
+        if avg is None:
+            cells += ["—", "—"]
+        else:
+            mark = "" if avg["complete"] else "*"
+            step_mark = "" if avg["steps_complete"] or avg["steps"] != avg["steps"] else "*"
+            cells += [f"{avg['success']:.1f}{mark}", _steps(avg["steps"]) + step_mark]
+        rows.append(cells)
+    return dict(columns=[s.capitalize() for s in suites] + ["Average"], rows=rows)
+
+
+def _steps(x: float) -> str:
+    return "—" if x != x else f"{x:.1f}"
+
+
+def format_console(tab: dict) -> str:
+    header = ["Method"] + [h for c in tab["columns"] for h in (f"{c} Succ.↑", "Step↓")]
+    rows = [header] + tab["rows"]
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    groups = ["".ljust(widths[0])]
+    for j, c in enumerate(tab["columns"]):
+        w = widths[1 + 2 * j] + 2 + widths[2 + 2 * j]
+        groups.append(c.center(w))
+    sub = ["Method".ljust(widths[0])]
+    for j in range(len(tab["columns"])):
+        sub.append("Succ.↑".rjust(widths[1 + 2 * j]) + "  " + "Step↓".rjust(widths[2 + 2 * j]))
+    lines = [" | ".join(groups), " | ".join(sub), "-+-".join("-" * len(g) for g in groups)]
+    for r in tab["rows"]:
+        cells = [r[0].ljust(widths[0])]
+        for j in range(len(tab["columns"])):
+            cells.append(r[1 + 2 * j].rjust(widths[1 + 2 * j]) + "  " + r[2 + 2 * j].rjust(widths[2 + 2 * j]))
+        lines.append(" | ".join(cells))
+    return "\n".join(lines)
+
+
+def format_markdown(tab: dict) -> str:
+    header = ["Method"] + [h for c in tab["columns"] for h in (f"{c} Succ. ↑", f"{c} Step ↓")]
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] + ["---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in tab["rows"]]
+    return "\n".join(lines)
+
+
+def results_markdown(results: dict, tab: dict) -> str:
+    s = results["settings"]
+    out = [f"# Evaluation: {', '.join(results['suites'])}", "",
+           f"`{results['command']}`", "",
+           f"Device: {results['device']}; seed {s['seed']}; at least {s['episodes_per_task']} episodes per task in "
+           f"waves of {s['wave_envs']} envs ({s['warmup_waves']} unscored warm-up waves of growth first); growth "
+           f"admits {s['admit']} rollouts ({s['success_detector']} success flag), retention {s['retention']}, Vol "
+           f"{s['vol']} rollouts per task; retrieval "
+           f"{'argmax' if not s['retrieval_temperature'] else 'sampled at T=%g' % s['retrieval_temperature']}.",
+           "", "Succ.: success % [95% Wilson interval]; Step: mean decision steps of the successful episodes. "
+           + AVERAGE_LEGEND, "", format_markdown(tab), ""]
+    for suite, r in results["suites"].items():
+        skipped = [(v["label"], v["skipped"]) for v in r["methods"].values() if "skipped" in v]
+        out += [f"## {suite}", "", f"Checkpoint `{r['checkpoint']}`; offline bank {r['offline_bank']['rollouts']} "
+                f"rollouts ({r['offline_bank']['steps']} steps).", ""]
+        for label, why in skipped:
+            out.append(f"- {label} skipped: {why}")
+        if skipped:
+            out.append("")
+        labels = [v["label"] for v in r["methods"].values() if "summary" in v]
+        out += ["| Task | " + " | ".join(labels) + " |", "|:---|" + "---:|" * len(labels)]
+        for task in r["tasks"]:
+            cells = []
+            for v in r["methods"].values():
+                if "summary" in v:
+                    m = v["per_task"][task]
+                    cells.append(f"{m['success']:.1f} ({m['episodes']} ep., {_steps(m['steps'])} st.)")
+            out.append(f"| {task} | " + " | ".join(cells) + " |")
+        out.append("")
+        for name, path in r.get("plots", {}).items():
+            out.append(f"![{suite} {name}]({path})")
+        out.append("")
+    return "\n".join(out)
+
+
+def jsonable(x):
+    """NaN -> None (strict JSON), NumPy scalars -> Python."""
+    if isinstance(x, dict):
+        return {k: jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v) for v in x]
+    if hasattr(x, "item") and not isinstance(x, (str, bytes)):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

@@ -1,0 +1,151 @@
+"""Finding and reading the run directories ``efn_jax.experiment.train`` writes, for evaluation.
+
+A run directory holds ``config.json`` (the config, and the identity of the env spec it trained on: suite, tasks,
+env version, physics) and ``policy/``, the exported policy with its offline bank. It covers one suite, or every
+suite when it was trained on all of them (``all_suites``). Paths may name ``{suite}``: ``runs/efn-{suite}`` reads
+runs/efn-spatial, runs/efn-object, ... for per-suite runs. Nothing here needs JAX except loading a policy.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Sequence
+
+from efn_jax.checkpoint import CheckpointError, LoadedPolicy, load_policy
+from efn_jax.errors import UsageError
+
+
+
+def resolve(template: str, suite: str) -> str:
+    return template.replace("{suite}", suite)
+
+
+def read_run_config(run_dir: str) -> dict:
+    """The config.json ``experiment.train`` wrote into ``run_dir``."""
+    path = os.path.join(run_dir, "config.json")
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise UsageError(f"{path!r} cannot be read ({e})") from None
+    if not isinstance(saved, dict) or "config" not in saved:
+        raise UsageError(f"{path!r} is not a training run's config.json")
+    return saved
+
+
+def check_env_version(saved: dict, env_version, where: str) -> None:
+    """A policy trained on other envs reads other tokens or latent coordinates: refuse it."""
+    trained = saved.get("env_version")
+    if trained != env_version:
+        said = f"env version {trained}" if trained is not None else "an env version that was not recorded"
+        raise UsageError(f"{where} was trained on {said}; these envs are env version {env_version} (retrain it)")
+
+
+def _is_policy(file: str) -> bool:
+    try:
+        with open(file) as f:
+            return json.load(f).get("format") == "efn_jax.policy"
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def read_run(path: str, env_version=None) -> dict:
+    """``{"path", "policy": dir, "suite": str|None, "tasks": str|None}`` for a run directory (or an exported policy
+    directory inside one). Raises UsageError when there is no exported policy, or when the run recorded an env
+    version other than ``env_version`` (None: not checked)."""
+    if not os.path.exists(path):
+        raise UsageError(f"no checkpoint at {path!r} (expected a train.py run directory with config.json and policy/)")
+    if os.path.isfile(os.path.join(path, "policy", "config.json")):
+        policy, run_dir = os.path.join(path, "policy"), path
+    elif os.path.isfile(os.path.join(path, "config.json")) and _is_policy(os.path.join(path, "config.json")):
+        policy, run_dir = path, os.path.dirname(os.path.abspath(path))
+    else:
+        raise UsageError(f"{path!r} holds no exported policy (no policy/config.json: the training run did not finish?)")
+    suite = tasks = None
+    if os.path.isfile(os.path.join(run_dir, "config.json")):
+        saved = read_run_config(run_dir)
+        suite, tasks = saved.get("suite"), saved.get("tasks")
+        if env_version is not None:
+            check_env_version(saved, env_version, repr(path))
+    return dict(path=path, policy=policy, suite=suite, tasks=tasks)
+
+
+def check_suite(run: dict, suite: str, what: str, all_suites: str = "all") -> str | None:
+    """None when ``run`` is for ``suite`` (or for every suite), else why not."""
+    if run["suite"] in (None, all_suites) or run["suite"] == suite:
+        return None
+    return f"{what} {run['path']!r} was trained on suite {run['suite']!r}, not {suite!r}"
+
+
+def plan_suites(template: str, suites: Sequence[str] | None, known: Sequence[str], *, env_version=None,
+                all_suites: str = "all") -> list[tuple[str, dict]]:
+    """[(suite, run)] to evaluate: ``suites`` (checked against ``known``), else every known suite whose directory
+    exists for a ``{suite}`` template, else the run's own suite (every known one for a run over all suites)."""
+    if suites:
+        bad = [s for s in suites if s not in known]
+        if bad:
+            raise UsageError(f"unknown suite(s) {', '.join(bad)}; valid: {', '.join(known)}")
+        suites = [s for s in known if s in suites]
+    elif "{suite}" in template:
+        suites = [s for s in known if os.path.exists(resolve(template, s))]
+        if not suites:
+            raise UsageError(f"no checkpoint matches {template!r} for any suite ({', '.join(known)})")
+    else:
+        own = read_run(template, env_version)["suite"]
+        if own is None:
+            raise UsageError(f"cannot tell the suite of {template!r} (no run config.json); name the suites")
+        if own != all_suites and own not in known:
+            raise UsageError(f"checkpoint {template!r} names unknown suite {own!r}")
+        suites = list(known) if own == all_suites else [own]
+    plan = []
+    for suite in suites:
+        run = read_run(resolve(template, suite), env_version)
+        why = check_suite(run, suite, "checkpoint", all_suites)
+        if why:
+            raise UsageError(why)
+        plan.append((suite, run))
+    return plan
+
+
+def default_out(template: str) -> str:
+    """``<run>/eval``, or ``<parent>/<name with {suite} -> all>/eval`` for a template."""
+    if "{suite}" not in template:
+        return os.path.join(template, "eval")
+    parent, name = os.path.split(os.path.normpath(template))
+    return os.path.join(parent, name.replace("{suite}", "all"), "eval")
+
+
+def sibling_template(template: str, name: str) -> str:
+    """``<template's parent>/<name>-{suite}``: where a baseline run lives by default (e.g. resact-{suite})."""
+    return os.path.join(os.path.dirname(os.path.normpath(template)), f"{name}-{{suite}}")
+
+
+def load_main(run: dict, needs_retrieval: bool) -> LoadedPolicy:
+    """The run's exported policy; an EFN one when ``needs_retrieval``."""
+    try:
+        loaded = load_policy(run["policy"])
+    except CheckpointError as e:
+        raise UsageError(str(e)) from None
+    if needs_retrieval and not loaded.config.method.use_retrieval:
+        raise UsageError(f"checkpoint {run['path']!r} is a ResAct-style policy (trained with --no_retrieval); pass it "
+                       "as the resact baseline and give an EFN checkpoint")
+    return loaded
+
+
+def load_resact(template: str, suite: str, env_version=None, all_suites: str = "all"):
+    """(ResAct-style policy, None) or (None, one-line reason it is skipped)."""
+    path = resolve(template, suite)
+    try:
+        run = read_run(path, env_version)
+    except UsageError as e:
+        return None, str(e)
+    why = check_suite(run, suite, "resact checkpoint", all_suites)
+    if why:
+        return None, why
+    try:
+        loaded = load_policy(run["policy"])
+    except CheckpointError as e:
+        return None, str(e)
+    if loaded.config.method.use_retrieval:
+        return None, f"{path!r} uses retrieval: a ResAct baseline is trained with train.py --no_retrieval"
+    return loaded, None

@@ -1,0 +1,43 @@
+"""The MJX suites as the training and evaluation pipeline sees them: ``spec`` builds an ``efn_jax.interface.EnvSpec``.
+
+    spec = envs.spec("spatial")                         # every task of a suite, drawn per episode
+    spec = envs.spec("long", tasks="red_cube_red_plate_then_green_box_tray")
+    spec = envs.spec("all", physics="warp")             # every task of every suite, MJX's Warp backend
+"""
+from __future__ import annotations
+
+import functools
+
+from efn_jax.interface import EnvSpec
+
+
+def spec(suite: str, tasks: str | None = None, physics: str = "jax", **overrides) -> EnvSpec:
+    """The EnvSpec of ``suite`` (or of one of its ``tasks``) on the MJX backend ``physics`` ("jax" or "warp");
+    ``overrides`` go to ``envs.make`` (e.g. ``horizon=30`` for short test episodes) and into the spec's identity.
+    Unknown names and a missing warp-lang raise ValueError / ImportError naming the valid choices."""
+    import envs
+
+    task_names = envs.list_tasks(suite)
+    if tasks:
+        name = f"{suite}/{tasks}"
+        if name not in task_names:
+            raise ValueError(f"unknown task {tasks!r} in suite {suite!r}; valid: "
+                             + ", ".join(t.split("/", 1)[1] for t in task_names))
+        task_names = (name,)
+    name = f"{suite}/{tasks}" if tasks else suite
+    policy = envs.make(name, impl=physics, **overrides).base_policy  # raises here on a bad backend or override
+    full = [envs.tasks.full_name(t) for t in envs.tasks.TASKS]
+    return EnvSpec(
+        name=suite, make_env=functools.partial(_batched, name, physics, overrides), policy=policy,
+        horizon=overrides.get("horizon") or max(envs.tasks.TASKS[full.index(n)].horizon for n in task_names),
+        num_task_ids=len(envs.tasks.TASKS), task_ids=tuple(full.index(n) for n in task_names),
+        task_names=tuple(task_names),
+        identity=dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, physics=physics,
+                      **({"overrides": dict(sorted(overrides.items()))} if overrides else {})),
+        splits_into_groups=physics == "jax")  # Warp keeps every env's contacts in shared arrays
+
+
+def _batched(name: str, physics: str, overrides: dict, num_envs: int):
+    import envs
+
+    return envs.make_batched(name, num_envs, impl=physics, **overrides)
