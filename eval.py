@@ -74,6 +74,9 @@ def parse_args(argv=None):
     p.add_argument("--baseline_checkpoints", default=None, help="comma list of name=path ({suite} allowed); "
                    "name: resact (default: <checkpoint's parent>/resact-{suite})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--dependence", action="store_true", help="instead of Table 1: does the EFN policy read its "
+                   "retrieved experience? (its real bank against shuffled, other-task and empty ones and the current "
+                   "frame as context; efn_jax.dependence), written as dependence.md and dependence.json")
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang; default: %(default)s)")
     p.add_argument("--jobs", type=int, default=1, help="evaluate up to this many suites at once, one worker "
@@ -113,7 +116,7 @@ def settings_from(args):
 
 def run(args, argv) -> int:
     import envs
-    from efn_jax import evaluation, report, runs
+    from efn_jax import dependence, evaluation, report, runs
 
     settings = settings_from(args)
     template = resact_template(args)
@@ -124,10 +127,15 @@ def run(args, argv) -> int:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"output directory {out_dir!r} cannot be created: {e.strerror}") from None
-    results = evaluation.evaluate(functools.partial(envs.spec, physics=args.physics), plan, settings, out_dir,
-                                  suite_order=envs.list_suites(), resact_template=template,
-                                  env_version=envs.ENV_VERSION, jobs=args.jobs,
-                                  command="python eval.py " + " ".join(shlex.quote(a) for a in argv))
+    make_spec, command = functools.partial(envs.spec, physics=args.physics), "python eval.py " + shlex.join(argv)
+    if args.dependence:
+        results = dependence.evaluate(make_spec, plan, settings, out_dir, suite_order=envs.list_suites(),
+                                      command=command)
+        print(dependence.markdown(results))
+        return 0
+    results = evaluation.evaluate(make_spec, plan, settings, out_dir, suite_order=envs.list_suites(),
+                                  resact_template=template, env_version=envs.ENV_VERSION, jobs=args.jobs,
+                                  command=command)
     print(report.format_console(results["table"]))
     print(f"wrote {os.path.join(out_dir, 'results.md')}, results.json and "
           f"{sum(len(s['plots']) for s in results['suites'].values())} plots in {results['wall_s']:.0f}s")

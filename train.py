@@ -127,7 +127,7 @@ def run(args, argv) -> int:
     import envs
     from efn_jax import experiment
     from efn_jax.errors import UsageError
-    from efn_jax.sharding import resolve_devices
+    from efn_jax.sharding import device_name, resolve_devices
 
     if args.distributed:
         try:
@@ -142,7 +142,7 @@ def run(args, argv) -> int:
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
-    print(f"device: {experiment.device_name()}" + (f" x {num_devices}" if num_devices > 1 else ""))
+    print(f"device: {device_name()}" + (f" x {num_devices}" if num_devices > 1 else ""))
     if jax.devices()[0].platform == "cpu" and cfg.name != "smoke":
         print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
     result = experiment.train(cfg, spec, run_dir, bank_dir=args.bank_dir, resume=args.resume,

@@ -40,9 +40,9 @@ def use_compilation_cache(path: str, min_compile_secs: float = 2.0) -> str | Non
 
 # ----------------------------------------------------------------------------------------------- device
 def device_name() -> str:
-    """The first device as ``efn_jax.experiment.device_name`` names it ('gpu NVIDIA H200', 'cpu'), with the jax
+    """The first device as ``efn_jax.sharding.device_name`` names it ('gpu NVIDIA H200', 'cpu'), with the jax
     version."""
-    from efn_jax.experiment import device_name as name
+    from efn_jax.sharding import device_name as name
 
     return f"{name()} (jax {jax.__version__})"
 

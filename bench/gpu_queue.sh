@@ -4,7 +4,7 @@
 # measured time on an NVIDIA H200 plus 50% (or estimated from its measured pieces, where the comment says so).
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
-#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp
+#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
 # and /tmp/site. Every output goes under $OUT (default /tmp/out): each step's console is $OUT/PART/STEP.txt, next to
 # its result files. After every step $OUT/PART is packed into ONE archive, $OUT/PART.tar.gz (a step killed at its
@@ -18,7 +18,7 @@
 # reused); at 1024 envs raw stepping 44 s and EFN 158 s (compile 98.6 s, init 47 s); similarity --first_only 39 s;
 # retrieval --sizes 1000000 --dims 256 44 s; act_latency --skip-networks 67 s (H100).
 set -u
-PARTS="tt256 tt1024 tt4096 profile kernels warp"
+PARTS="tt256 tt1024 tt4096 profile kernels warp dependence"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
@@ -54,6 +54,13 @@ elif [ -f /tmp/warp-parts/part.2 ]; then bash bench/warp_wheel.sh install; \
 else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then stash its 3 parts'; exit 3; fi"
       echo "tt1024_warp:510:python3 -c 'import warp' && $TT --num_envs 1024 --physics warp --skip_brax \
 --out \$P/train_throughput_1024_warp.json --md \$P/train_throughput_1024_warp.md" ;;
+    dependence)  # does a trained EFN read its retrieved experience? train.py on object for 3 minutes of wall time
+      # (its epoch compile inside them) after the bank build (40 s) and init (47 s): ~280 s, x 1.5; then eval.py
+      # --dependence: the rollout compile (~60 s) and one wave of 512 envs per variant (~8 s each): ~100 s, x 1.5
+      echo "train_object:420:python3 train.py --preset fast --suite object --num_envs 1024 --max_minutes 3 \
+--eval_episodes 0 --run_dir /tmp/runs/efn-object --bank_dir /tmp/banks/object-fast && cp /tmp/runs/efn-object/*.json* \$P/"
+      echo "dependence_object:150:python3 eval.py --checkpoint /tmp/runs/efn-object --dependence \
+--episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_object" ;;
     *) return 1 ;;
   esac
 }

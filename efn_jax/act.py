@@ -109,25 +109,28 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     found = retrieve(bank, mean_max_key(tokens), instruction, retrieval_rng, rcfg,
                      deterministic=deterministic and not retrieval_temperature)
     ctx = context(config, bank, tokens, latent_action, found.row)
-    mean, log_std = policy_distribution(config, actor_variables(params), ctx)
-    scale = config.network.residual_scale
-    if deterministic:
-        residual = deterministic_residual(mean, scale)
-    else:
-        residual = sample_residual(mean, log_std, noise_rng, scale)[0]
-    residual = jnp.where(found.valid[..., None, None], residual, 0.0)
+    residual = jnp.where(found.valid[..., None, None], residual_of(params, ctx, config, deterministic, noise_rng), 0.0)
     info = ActInfo(row=found.row, successor=found.successor, prob=found.prob, valid=found.valid,
                    fallback=~found.valid, residual=residual,
                    residual_norm=jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1))))
     return ctx.base_action + residual, info
 
 
+def residual_of(params, ctx: Context, config: EFNConfig, deterministic: bool = True, rng=None):
+    """Delta a [..., T_a, D_a] for the context ``ctx``: scale*tanh(mu) (``deterministic``), or a squashed sample
+    drawn with ``rng`` (Sec. 3.3)."""
+    mean, log_std = policy_distribution(config, actor_variables(params), ctx)
+    scale = config.network.residual_scale
+    if deterministic:
+        return deterministic_residual(mean, scale)
+    return sample_residual(mean, log_std, rng, scale)[0]
+
+
 def resact_act(params, tokens, latent_action, prev_tokens, prev_action, config: EFNConfig):
     """One frozen decision of the ResAct-style baseline (App. B.4): a0 + scale*tanh(mu(F_t, a0_t, F_t - F_{t-1},
     a_{t-1})). Before an episode's first decision pass F_{t-1} = F_t and a_{t-1} = a0_t."""
     ctx = context(config, None, tokens, latent_action, None, prev_tokens, prev_action)
-    mean, _ = policy_distribution(config, actor_variables(params), ctx)
-    return ctx.base_action + deterministic_residual(mean, config.network.residual_scale)
+    return ctx.base_action + residual_of(params, ctx, config)
 
 
 _jit_act = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_temperature"))

@@ -14,10 +14,11 @@ from typing import Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from efn_jax.act import act, resact_act
+from efn_jax.act import act, resact_act, residual_of
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
+from efn_jax.networks import Context, base_action
 from efn_jax.retrieval import RetrievalConfig, Retrieved, retrieve
 
 
@@ -101,6 +102,19 @@ def efn(policy, config: EFNConfig, params, bank: ExperienceBank,
         executed, info = act(params, bank, env_state.obs, base_latent, _instructions(policy, env_state), rng, config,
                              deterministic=True, retrieval_temperature=retrieval_temperature)
         return executed, memory, _info(executed, info)
+
+    return control
+
+
+def efn_current_frame(config: EFNConfig, params) -> Callable:
+    """EFN frozen, with its retrieved context replaced by the current frame and base action (F-hat = F_t,
+    a-hat = a0_t): what the actor does without experience (a row of ``efn_jax.dependence``'s table)."""
+
+    def control(env_state, base_latent, memory, rng):
+        tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
+        ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
+        executed = ctx.base_action + residual_of(params, ctx, config)
+        return executed, memory, _info(executed)
 
     return control
 

@@ -30,15 +30,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from efn_jax import bank as bank_lib
-from efn_jax import controllers
+from efn_jax import controllers, growth, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
 from efn_jax.collect import run_episodes
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.growth import ADMIT, DEFAULT_SIMILARITY_THRESHOLD, DETECTORS, make_grow, with_vol
+from efn_jax.keys import mean_max_key
+from efn_jax.retrieval import retrieve
+from efn_jax.reward import reward_along_rollout
+from efn_jax.sharding import device_name
 
-METHODS = ("base", "knn_rag", "resact", "efn")
-BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "resact": 3}  # controllers.switch index of each method
+METHODS = ("base", "knn_rag", "resact", "efn")  # the rows of Table 1
+# controllers.switch index of each controller the rollout holds; efn_current (EFN with the current frame as its
+# retrieved context) serves efn_jax.dependence; resact exists where the Evaluator has a ResAct policy
+BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "efn_current": 3, "resact": 4}
 GROWS = ("knn_rag", "efn")  # the retrieval-based methods, which grow the bank
 WARMUP_STREAM = 1_000_003  # warm-up waves draw from their own key stream, disjoint from the scored waves'
 
@@ -52,7 +58,8 @@ def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, 
 
     def rollout(bank, efn_params, resact_params, method, rng):
         branches = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
-                    controllers.efn(policy, config, efn_params, bank, retrieval_temperature)]
+                    controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
+                    controllers.efn_current_frame(config, efn_params)]
         if resact_config is not None:
             branches.append(controllers.resact(resact_config, resact_params))
         control = controllers.switch(branches, method)
@@ -132,21 +139,21 @@ class Evaluator:
             vol: int | None = None, admit: str = "success",
             detector: str = "env", threshold: float = DEFAULT_SIMILARITY_THRESHOLD, min_waves: int = 1,
             max_waves: int | None = None, warmup_waves: int = 0, keep_first_wave: bool = False,
-            on_wave: Callable | None = None) -> MethodRun:
+            on_wave: Callable | None = None, grow: bool | None = None) -> MethodRun:
         """Waves until every task in ``task_ids`` has ``episodes_per_task`` finished episodes (and at least
         ``min_waves``). Retrieval-based methods (``GROWS``) grow a copy of ``bank`` under ``vol`` after each
-        wave; ``base`` and ``resact`` leave it alone. ``warmup_waves`` (growth methods only) first run that many
-        unscored waves that only grow the bank (their own key stream), so the scored waves start from a bank
-        filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
+        wave (unless ``grow`` is False); the others leave it alone. ``warmup_waves`` (growth methods only) first
+        run that many unscored waves that only grow the bank (their own key stream), so the scored waves start from
+        a bank filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
         if method not in BRANCH:
-            raise ValueError(f"unknown method {method!r}; use one of {METHODS}")
+            raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH)}")
         if method == "resact" and self.resact_config is None:
             raise ValueError("resact needs an Evaluator built with resact_config and resact_params")
         t0 = time.time()
         task_ids = [int(t) for t in task_ids]
         planned = planned_waves(episodes_per_task, len(task_ids), self.num_envs, min_waves)
         max_waves = max_waves or 4 * planned + 8
-        grows = method in GROWS
+        grows = method in GROWS if grow is None else bool(grow)
         grow_fn = self.grow_fn(admit, detector, threshold) if grows else None
         live = with_vol(jax.tree.map(jnp.copy, bank), vol) if grows else with_vol(bank, None)
         index = jnp.int32(BRANCH[method])
@@ -253,18 +260,15 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
     with its reason, where that run is missing or unusable."""
     from tqdm import tqdm
 
-    from efn_jax import growth, report, runs
-    from efn_jax.experiment import check_shapes
-
     methods, vols = list(settings.methods), list(settings.vol)
     main = runs.load_main(run, "efn" in methods)
-    check_shapes(main.config, spec, f"checkpoint {run['path']!r}")
+    spec.check_shapes(main.config, f"checkpoint {run['path']!r}")
     skipped, resact = {}, None
     if "resact" in methods:
         resact, why = runs.load_resact(resact_template, spec.name, env_version)
         if resact is not None:
             try:
-                check_shapes(resact.config, spec, "the resact checkpoint")
+                spec.check_shapes(resact.config, "the resact checkpoint")
             except UsageError as e:
                 resact, why = None, str(e)
         if resact is None:
@@ -323,10 +327,7 @@ def suite_figures(spec, rows, results, method_runs, plot_key, config: EFNConfig,
     """The evaluation's figures for one suite: success vs stored rollouts (every method), the Eq. 13 terms along
     one rollout and the top-k scores vs sampling probabilities of one frame (App. Fig. B.1), and the residual
     arrows in PCA space (EFN). Returns {name: path relative to ``out_dir``}."""
-    from efn_jax import plots
-    from efn_jax.keys import mean_max_key
-    from efn_jax.retrieval import retrieve
-    from efn_jax.reward import reward_along_rollout
+    from efn_jax import plots  # matplotlib, only where figures are drawn
 
     suite, plot_dir, made = spec.name, os.path.join(out_dir, "plots"), {}
     curves = {results[k]["label"]: results[k]["curve"] for k, m, _, _ in rows if k in method_runs and m in GROWS}
@@ -376,8 +377,6 @@ def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir
     """One suite's evaluation and the device's name (in this process, or as a worker of ``evaluate``)."""
     import warnings
 
-    from efn_jax.experiment import device_name
-
     warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
     t0 = time.time()
     try:
@@ -399,8 +398,6 @@ def evaluate(make_spec: Callable, plan, settings: EvalSettings, out_dir: str, *,
     plan's) numbers the suites for their key streams. ``jobs`` > 1 evaluates up to that many suites at once in
     worker processes (each compiles on its own; the results are those of one process); each worker gets
     0.9 / jobs of the GPU memory unless XLA_PYTHON_CLIENT_MEM_FRACTION is set."""
-    from efn_jax import report
-
     os.makedirs(out_dir, exist_ok=True)
     order = list(suite_order or [s for s, _ in plan])
     job_args = [(make_spec, s, run, settings, out_dir, order.index(s), resact_template, env_version)

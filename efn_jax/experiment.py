@@ -43,7 +43,7 @@ from efn_jax.metrics import gap_outside_intervals, summarize
 from efn_jax.parallel import ParallelTrainer
 from efn_jax.retrieval import retrievable_rows
 from efn_jax.runs import read_run_config
-from efn_jax.sharding import choose_bank_placement, make_mesh, tree_nbytes
+from efn_jax.sharding import choose_bank_placement, device_name, make_mesh, tree_nbytes
 
 LOSS_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mean_q", "entropy", "reward_train")
 RESUME_MAY_CHANGE = ("total_steps", "bank_placement", "bank_replicate_fraction")  # length and bank placement
@@ -62,16 +62,6 @@ class TrainResult:
 
 
 # ----------------------------------------------------------------------------------------------- checks
-def check_shapes(config: EFNConfig, spec: EnvSpec, what: str) -> None:
-    """The config's token, action and instruction shapes must be the ones the spec's base policy produces."""
-    s, p = config.shapes, spec.policy.shapes
-    got = (tuple(s.token_shape), tuple(s.action_shape), s.instruction_dim)
-    want = (tuple(p.token_shape), tuple(p.action_shape), p.instruction_dim)
-    if got != want:
-        raise UsageError(f"{what} was built for tokens {got[0]}, actions {got[1]}, instructions {got[2]}; "
-                              f"the {spec.name!r} base policy gives {want[0]}, {want[1]}, {want[2]}")
-
-
 def require_candidates(config: EFNConfig, bank, where: str) -> None:
     """EFN learns only from steps that retrieved a bank row with a successor; a bank without one would train on
     fully masked batches and finish having learned nothing."""
@@ -146,7 +136,7 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
     else:
         if explicit and os.path.exists(bank_dir) and os.listdir(bank_dir):
             raise UsageError(f"bank directory {bank_dir!r} exists but holds no bank (no meta.json)")
-        check_shapes(config, spec, f"config {config.name!r}")
+        spec.check_shapes(config, f"config {config.name!r}")
         t0 = time.time()
         bank, rate = collect_offline_bank(config, spec)
         if write:
@@ -224,13 +214,6 @@ def check_writable(path: str) -> None:
         raise UsageError(f"run directory {path!r} is not writable: {e.strerror}") from None
 
 
-def device_name(device=None) -> str:
-    """'gpu NVIDIA H100 80GB HBM3', or just 'cpu' where the kind repeats the platform."""
-    device = device or jax.devices()[0]
-    kind = getattr(device, "device_kind", "")
-    return device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
-
-
 # ----------------------------------------------------------------------------------------------- training
 class _Interrupted:
     """Ctrl-C sets a flag; the run saves a checkpoint at the end of the current epoch and returns."""
@@ -271,7 +254,7 @@ def make_trainer(config: EFNConfig, spec: EnvSpec, bank, num_devices: int = 1):
     t = config.train
     if not spec.splits_into_groups and t.groups > 1:
         raise UsageError(f"{spec.name!r} trains one group on one device; got {t.groups} groups")
-    check_shapes(config, spec, f"config {config.name!r}")
+    spec.check_shapes(config, f"config {config.name!r}")
     mesh = make_mesh(num_devices)
     try:
         placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)

@@ -41,3 +41,14 @@ class EnvSpec:
     task_names: tuple[str, ...]  # their names, in the same order
     identity: dict  # JSON-able: what makes its episodes what they are (version, suite, physics, ...)
     splits_into_groups: bool = True  # False: one env batch cannot be split into data-parallel groups
+
+    def check_shapes(self, config, what: str) -> None:
+        """``config``'s token, action and instruction shapes must be the ones this spec's base policy produces."""
+        from efn_jax.errors import UsageError
+
+        s, p = config.shapes, self.policy.shapes
+        got = (tuple(s.token_shape), tuple(s.action_shape), s.instruction_dim)
+        want = (tuple(p.token_shape), tuple(p.action_shape), p.instruction_dim)
+        if got != want:
+            raise UsageError(f"{what} was built for tokens {got[0]}, actions {got[1]}, instructions {got[2]}; the "
+                             f"{self.name!r} base policy gives {want[0]}, {want[1]}, {want[2]}")

@@ -147,8 +147,8 @@ class EncoderLayer(nn.Module):
     width: int
     num_heads: int
     ffn_hidden: int
-    dropout: float = 0.0
-    dtype: Any = jnp.float32
+    dropout: float
+    dtype: Any
 
     @nn.compact
     def __call__(self, x, train: bool = False):

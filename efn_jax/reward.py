@@ -16,12 +16,12 @@ from efn_jax.similarity import sinkhorn_similarity
 class RewardConfig:
     """Weights of Eq. 13; defaults are the paper's (App. B.2)."""
 
-    w_abs: float = 0.1
-    w_prog: float = 20.0
-    w_mot: float = 0.3
-    w_lazy: float = 20.0
-    eps: float = 5e-3
-    lam_time: float = 0.01
+    w_abs: float = 0.1  # a = s_next: how close the next frame is to the retrieved successor
+    w_prog: float = 20.0  # [p]_+ with p = s_next - s_cur: progress along the retrieved experience
+    w_mot: float = 0.3  # m = 1 - s_stay: the scene moved
+    w_lazy: float = 20.0  # the anti-idling penalty s_next * n * s_stay, n = [eps - p]_+
+    eps: float = 5e-3  # progress below which a step counts as idle
+    lam_time: float = 0.01  # a constant cost per step
     lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
 
 

@@ -33,6 +33,13 @@ def make_mesh(num_devices: int | None = None, devices=None) -> Mesh:
     return Mesh(np.array(devices[:n]), (DATA,))
 
 
+def device_name(device=None) -> str:
+    """'gpu NVIDIA H100 80GB HBM3', or just 'cpu' where the kind repeats the platform (default: the first device)."""
+    device = device or jax.devices()[0]
+    kind = getattr(device, "device_kind", "")
+    return device.platform if kind in ("", device.platform) else f"{device.platform} {kind}"
+
+
 # ----------------------------------------------------------------------------------------------- placement
 def bank_specs(bank, sharded: bool):
     """PartitionSpecs of a bank: everything replicated, or the per-row arrays split by rows."""

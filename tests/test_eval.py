@@ -25,7 +25,7 @@ import pytest
 import envs
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, evaluation, experiment, growth, networks, report, runs
+from efn_jax import controllers, evaluation, growth, networks, report, runs
 from efn_jax.act import act
 from efn_jax.checkpoint import export_policy, load_policy
 from efn_jax.errors import UsageError
@@ -418,7 +418,7 @@ def test_checkpoint_checks_in_process(setup, tmp_path):
     # shapes that do not fit the suite's base policy
     other = CFG.replace(shapes=dict(token_dim=32))
     with pytest.raises(UsageError, match="tokens"):
-        experiment.check_shapes(other, setup["spec"], "checkpoint x")
+        setup["spec"].check_shapes(other, "checkpoint x")
     with pytest.raises(UsageError, match="ResAct"):
         runs.load_main(dict(path="r", policy=str(base_dir / "resact-spatial" / "policy")), needs_retrieval=True)
     # the {suite} convention and the default output directory
@@ -580,3 +580,61 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     assert "differ nowhere" in md.vol_lines(dict(results, suites={"long": results["suites"]["long"]}))[0]
     methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
     assert "took effect" in md.vol_lines(results)[0]
+
+
+# ----------------------------------------------------------------------------------------------- dependence
+def test_dependence_variants_break_what_retrieval_returns(setup):
+    from efn_jax import dependence
+
+    bank, spec = setup["main"].bank, setup["spec"]
+    rows = np.flatnonzero(np.asarray(bank.valid))
+    shuffled = dependence.permuted(bank, jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(shuffled.keys), np.asarray(bank.keys))  # retrieval picks as before
+    tokens, moved = np.asarray(bank.tokens)[rows], np.asarray(shuffled.tokens)[rows]
+    assert not np.array_equal(tokens, moved)  # ... but hands over other steps' tokens and actions
+    order = lambda x: x.reshape(len(rows), -1)[np.lexsort(x.reshape(len(rows), -1).T)]
+    np.testing.assert_array_equal(order(moved), order(tokens))  # the same rows, shuffled
+    np.testing.assert_array_equal(order(np.asarray(shuffled.actions)[rows]), order(np.asarray(bank.actions)[rows]))
+    relabelled = dependence.other_task(bank, spec.task_ids, spec.policy.instruction)
+    stored = np.asarray(bank.rollout_valid)
+    was, now = np.asarray(bank.rollout_task)[stored], np.asarray(relabelled.rollout_task)[stored]
+    ids = list(spec.task_ids)
+    assert [ids[(ids.index(t) + 1) % len(ids)] for t in was] == list(now)
+    np.testing.assert_array_equal(np.asarray(relabelled.rollout_instruction)[stored],
+                                  np.asarray(jax.vmap(spec.policy.instruction)(jnp.asarray(now))))
+    empty = dependence.emptied(bank)
+    assert int(bank_lib.num_rows(empty)) == 0 and empty.capacity == bank.capacity
+
+
+def test_current_frame_context_is_the_frame_and_its_base_action(setup):
+    """The dependence table's current_frame row: the actor's retrieved slots hold F_t and a0_t."""
+    from types import SimpleNamespace
+
+    from efn_jax.act import residual_of
+    from efn_jax.networks import Context
+
+    main, wave = setup["main"], setup["wave"]
+    tokens, base = wave.tokens[:, 2], wave.base_actions[:, 2]
+    control = jax.jit(lambda t, b: controllers.efn_current_frame(main.config, main.params)(
+        SimpleNamespace(obs=t), b, None, None)[0])
+    want = base + residual_of(main.params, Context(tokens, base, tokens, base), main.config)
+    np.testing.assert_allclose(np.asarray(control(tokens, base)), np.asarray(want), atol=1e-6)
+
+
+@pytest.mark.slow  # one more compile of the rollout (for the offline bank's shapes) and five variants' waves
+def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_path):
+    from efn_jax import dependence
+
+    template = str(setup["base_dir"] / "efn-{suite}")
+    plan = runs.plan_suites(template, [SUITE], envs.list_suites(), env_version=envs.ENV_VERSION)
+    settings = evaluation.EvalSettings(episodes_per_task=1, wave_envs=E)
+    results = dependence.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(tmp_path),
+                                  suite_order=envs.list_suites(), command="python eval.py --dependence")
+    suite = results["suites"][SUITE]
+    assert list(suite["variants"]) == list(dependence.VARIANTS)
+    for v in suite["variants"].values():
+        assert v["summary"]["episodes"] == E and v["waves"] == 1
+    assert set(suite["real_beats"]) == set(dependence.VARIANTS) - {"real"}
+    md = (tmp_path / "dependence.md").read_text()
+    assert "| permuted |" in md and "| current_frame |" in md
+    assert json.loads((tmp_path / "dependence.json").read_text())["suites"][SUITE]["reads_retrieval"] in (True, False)

@@ -2,24 +2,30 @@
 
 The toy task. A point moves in the plane towards its task's goal (two tasks, goals at (+-0.35, 0), starts 0.6-0.9
 from the goal). The frozen base policy's latent action encodes the step K * (goal - p) plus a fixed systematic
-offset b (|b| = 0.1), so the base converges to goal + b / K, 0.33 from the goal, outside the success radius
-(0.15): it succeeds only from the few starts whose straight path to that point crosses the goal disc (~20%).
-The frozen tokens are random Fourier features of the position, so the Sinkhorn similarity of two frames falls
-smoothly with the distance between their points (0.99 at 0.1, 0.95 at 0.2, 0.75 at 0.5) and the mean-max keys
-retrieve nearby steps. The offline bank holds successful rollouts of an oracle, the base policy with the offset
-removed; an instruction (one-hot task) selects the task's rollouts, whose goals differ where the two tasks' starts
-overlap.
+offset b (|b| = 0.1), so the base converges to goal + b / K, 0.33 from the goal and outside the success radius
+(0.15): it succeeds only from the starts whose straight path to that point crosses the goal disc (15-23%). The
+frozen tokens are random Fourier features of the position, so the Sinkhorn similarity of two frames falls smoothly
+with the distance between their points (0.98 at 0.1, 0.93 at 0.2, 0.72 at 0.5) and the mean-max keys retrieve
+nearby steps. The offline bank holds the successful rollouts of an oracle, the base policy with the offset
+removed, 64 per task. The instruction filter (one-hot task embeddings) keeps the task's own rollouts: where the
+two tasks' starts overlap, the other task's steps lead to the other goal.
 
-Why it tests learning. The only signal is Eq. 13's reward (no success bonus, so the env's success never enters
-the return): the next frame's similarity to the retrieved step's successor, which is where the oracle went from
-a nearby point. The residual that maximises it cancels the offset, which is the known correction -b. The test
-trains with the library's loop (``Trainer`` and ``experiment.jit_epoch``: retrieval, Eq. 13, the running reward
-normaliser, replay and SAC), then evaluates the frozen deterministic EFN (``controllers.efn``) and the frozen base
-policy on the same 256 reset keys (``collect.run_episodes``). It asserts that EFN's success beats the base's by
-more than both 95% Wilson half-widths, and that the mean decoded correction points along -b (cosine > 0.5) with
-roughly its length. Breaking the signal makes it fail: a reward that ignores the next frame or compares it with
-the retrieved step instead of its successor, a residual that never reaches the env, a critic or actor that does
-not learn. Seeds, weights and budget are fixed; seeds 0 to 4 all reach 100% EFN success against ~20% for the base.
+Why it tests learning. The only training signal is Eq. 13: the next frame's similarity to the successor of the
+retrieved step, i.e. to where the oracle went from a nearby point. The residual that maximises it cancels the
+offset, so the correction to learn is known: -b. There is no success bonus, so the env's success never enters the
+return, and gamma is 0: the critic regresses the immediate Eq. 13 reward of the executed action, so a reward
+computed from the wrong frames cannot be made up for by bootstrapping from a later frame (with the paper's
+gamma 0.98 a reward that reads F_t instead of F_{t+1} still teaches the correction one step late) and learning
+converges within the small CPU budget on every seed tried. The test trains with the library's loop
+(``Trainer``, ``experiment.jit_epoch``: retrieval, Eq. 13, the running reward normaliser, replay, the SAC losses
+and optimisers), then evaluates the frozen deterministic EFN (``controllers.efn``) and the frozen base policy on the
+same 256 reset keys (``collect.run_episodes``). It asserts that EFN beats the base by more than both 95% Wilson
+half-widths and reaches most of the oracle's 100% success, and that its mean decoded correction points along -b
+(cosine > 0.5) with about its length. Each of these failed when the signal was broken on purpose: Eq. 13 weights
+all zero, the reward negated, s_next taken against the retrieved step instead of its successor, s_next and s_stay
+read from F_t instead of F_{t+1}, the residual scale near zero, a training env that ignores the residual, a frozen
+critic or actor, an actor that minimises Q, the reward dropped from the critic target, no instruction filter.
+Seeds 0-9 of this configuration all pass (EFN 85-100% against the base's 15-23%); ``SEED`` fixes one.
 """
 import jax
 import jax.numpy as jnp
@@ -49,17 +55,19 @@ SEED = 0
 SHAPES = Shapes(num_tokens=4, token_dim=32, action_tokens=2, action_dim=2, instruction_dim=len(GOALS))
 _features = np.random.default_rng(1234)
 _SCALES = np.array([0.3, 0.4, 0.5, 0.6], np.float32)  # one length scale per token
-_FREQ = (_features.standard_normal((SHAPES.num_tokens, SHAPES.token_dim, 2)) / _SCALES[:, None, None]).astype(np.float32)
+_FREQ = (_features.standard_normal((SHAPES.num_tokens, SHAPES.token_dim, 2)) / _SCALES[:, None, None]).astype(
+    np.float32)
 _PHASE = _features.uniform(0.0, 2.0 * np.pi, (SHAPES.num_tokens, SHAPES.token_dim)).astype(np.float32)
 
-# The smoke preset with tiny networks and the fast preset's SAC step sizes (lr 1e-3, tau 0.02, alpha 0.01), 4
-# gradient steps of batch 64 per actor step, 12 epochs of 25 actor steps on 32 envs (1,200 gradient steps).
+# The smoke preset with tiny networks, the fast preset's SAC step sizes (lr 1e-3, tau 0.02, alpha 0.01) and
+# gamma 0 (see the module docstring), 4 gradient steps of batch 64 per actor step, 12 epochs of 25 actor steps on
+# 32 envs: 9,600 env steps and 1,200 gradient steps.
 CONFIG = config_lib.get_preset("smoke").replace(
     shapes=SHAPES,
     network=dict(width=16, num_heads=1, head_hidden=16, encoder_layers=0, actor_latents=2),
     retrieval=dict(top_n_rollouts=ROLLOUTS_PER_TASK),  # the instruction filter keeps exactly the task's rollouts
-    sac=dict(batch_size=64, updates_per_step=4, actor_lr=1e-3, critic_lr=1e-3, init_alpha=0.01, tau=0.02,
-             replay_capacity=8192),
+    sac=dict(gamma=0.0, batch_size=64, updates_per_step=4, actor_lr=1e-3, critic_lr=1e-3, init_alpha=0.01,
+             tau=0.02, replay_capacity=8192),
     train=dict(num_envs=32, steps_per_epoch=25, total_steps=32 * 25 * 12, seed=SEED))
 
 
@@ -203,6 +211,7 @@ def test_efn_learns_to_cancel_the_base_policy_offset():
     summary = (f"EFN {efn['success']:.1f}% [{efn['ci_low']:.1f}, {efn['ci_high']:.1f}] vs base "
                f"{base['success']:.1f}% [{base['ci_low']:.1f}, {base['ci_high']:.1f}]")
     assert gap_outside_intervals(efn, base), summary
+    assert efn["success"] >= 75.0, f"EFN stays far from the oracle's 100%: {summary}"
     correction, target = r["efn_correction"], -OFFSET
     cosine = float(correction @ target / (np.linalg.norm(correction) * np.linalg.norm(target) + 1e-12))
     along = float(correction @ target / np.linalg.norm(target) ** 2)  # the correction's length along -b, in |b|

@@ -1,0 +1,141 @@
+"""Does the frozen EFN read its retrieved experience? One trained policy scored on the same reset keys with its
+bank replaced by variants that keep the bank's shapes but break what retrieval returns, and with the retrieved
+context replaced by the current frame. No variant grows its bank. If the policy scores the same with its real
+bank as with a shuffled one or another task's, its residual ignores retrieval: it learned its correction from the
+current frame alone.
+
+Variants (``VARIANTS``):
+    real           the run's offline bank
+    permuted       the stored rows' tokens and latent actions shuffled across steps and rollouts, their keys kept:
+                   retrieval picks the rows it picks with the real bank, but what it hands the actor is some other
+                   step of some other rollout
+    other_task     every stored rollout relabelled as the next task of the suite (instruction embedding and task
+                   id), so the instruction filter hands each task another task's experience
+    empty          no row at all: every decision falls back to the base action
+    current_frame  the real bank, but the actor's retrieved context is the current frame and base action
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from efn_jax import bank as bank_lib
+from efn_jax import report, runs
+from efn_jax.bank import ExperienceBank
+from efn_jax.evaluation import EvalSettings, Evaluator
+
+VARIANTS = ("real", "permuted", "other_task", "empty", "current_frame")
+STREAM = 3_000_017  # the variants' waves draw from their own key stream (the same for every variant)
+
+
+def permuted(bank: ExperienceBank, rng) -> ExperienceBank:
+    """The stored rows' tokens and latent actions shuffled among the stored rows (one random permutation), their
+    keys left in place, so retrieval's choice is unchanged and its content is another step's."""
+    rows = np.flatnonzero(np.asarray(bank.valid))
+    source = rows[np.asarray(jax.random.permutation(rng, len(rows)))]
+    move = lambda x: x.at[rows].set(x[source])
+    return bank.replace(tokens=move(bank.tokens), actions=move(bank.actions))
+
+
+def other_task(bank: ExperienceBank, task_ids, instruction) -> ExperienceBank:
+    """Every stored rollout of ``task_ids[i]`` relabelled as ``task_ids[i + 1]`` (cyclically): its task id and its
+    instruction embedding (``instruction(task_id)``, the base policy's)."""
+    task_ids = np.asarray(task_ids, np.int32)
+    if len(task_ids) < 2:
+        raise ValueError("other_task needs a suite of at least two tasks")
+    tasks = np.asarray(bank.rollout_task)
+    stored = np.asarray(bank.rollout_valid) & np.isin(tasks, task_ids)
+    relabel = np.where(stored, task_ids[(np.searchsorted(task_ids, tasks) + 1) % len(task_ids)], tasks)
+    embeddings = jax.vmap(instruction)(jnp.asarray(relabel, jnp.int32))
+    return bank.replace(rollout_task=jnp.asarray(relabel, jnp.int32),
+                        rollout_instruction=jnp.where(jnp.asarray(stored)[:, None], embeddings,
+                                                      bank.rollout_instruction))
+
+
+def emptied(bank: ExperienceBank) -> ExperienceBank:
+    """A bank of the same shapes with nothing stored."""
+    return bank_lib.create(bank.capacity, bank.token_shape, bank.action_shape, bank.instruction_dim,
+                           bank.max_rollouts, num_tasks=bank.num_tasks, token_dtype=bank.tokens.dtype)
+
+
+def variant_banks(bank: ExperienceBank, spec, rng) -> dict:
+    """{variant: (Evaluator method, bank)} for every variant of ``VARIANTS``."""
+    return dict(real=("efn", bank), permuted=("efn", permuted(bank, rng)),
+                other_task=("efn", other_task(bank, spec.task_ids, spec.policy.instruction)),
+                empty=("efn", emptied(bank)), current_frame=("efn_current", bank))
+
+
+def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int = 0) -> dict:
+    """Every variant on one suite for the trained EFN run ``run`` (``runs.read_run``): the same waves of
+    ``settings.wave_envs`` envs (same reset keys) until each task has ``settings.episodes_per_task`` episodes.
+    Returns {variant: {summary, per_task}} and whether the real bank beats each other variant by more than both
+    95% intervals."""
+    from efn_jax.metrics import gap_outside_intervals
+
+    loaded = runs.load_main(run, needs_retrieval=True)
+    spec.check_shapes(loaded.config, f"checkpoint {run['path']!r}")
+    rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings.seed), STREAM), suite_index)
+    evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, loaded.config, loaded.params,
+                          settings.wave_envs, spec.horizon)
+    task_ids = list(spec.task_ids)
+    rows = {}
+    for name, (method, bank) in variant_banks(loaded.bank, spec, jax.random.fold_in(rng, 1)).items():
+        result = evaluator.run(method, bank, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
+                               min_waves=settings.min_waves, grow=False)
+        rows[name] = dict(waves=result.waves, **report.summarize_run(result, task_ids, spec.task_names))
+    real = rows["real"]["summary"]
+    beats = {name: gap_outside_intervals(real, r["summary"]) for name, r in rows.items() if name != "real"}
+    return dict(checkpoint=run["path"], variants=rows, real_beats=beats,
+                reads_retrieval=beats["permuted"] and beats["other_task"])
+
+
+def evaluate(make_spec, plan, settings: EvalSettings, out_dir: str, *, suite_order=None, command: str = "") -> dict:
+    """The dependence table of every (suite, run) of ``plan`` (``runs.plan_suites``), written to ``out_dir`` as
+    dependence.json and dependence.md; ``make_spec`` and ``suite_order`` as ``evaluation.evaluate`` takes them."""
+    import json
+    import os
+
+    from efn_jax.errors import UsageError
+    from efn_jax.sharding import device_name
+
+    os.makedirs(out_dir, exist_ok=True)
+    order = list(suite_order or [s for s, _ in plan])
+    suites = {}
+    for suite, run in plan:
+        try:
+            spec = make_spec(suite, run["tasks"])
+        except (ValueError, ImportError) as e:
+            raise UsageError(str(e)) from None
+        suites[suite] = evaluate_suite(spec, run, settings, suite_index=order.index(suite))
+    results = dict(command=command, device=device_name(), settings=settings.record(), suites=suites)
+    with open(os.path.join(out_dir, "dependence.json"), "w") as f:
+        json.dump(report.jsonable(results), f, indent=1)
+        f.write("\n")
+    with open(os.path.join(out_dir, "dependence.md"), "w") as f:
+        f.write(markdown(results))
+    return results
+
+
+def markdown(results: dict) -> str:
+    """The dependence table: one row per variant, success % [95% Wilson interval] per suite."""
+    suites = results["suites"]
+    lines = [f"# Does EFN read its retrieved experience? ({results['device']}, seed {results['settings']['seed']})",
+             "", f"`{results['command']}`", "",
+             "Success % [95% Wilson interval] of the frozen EFN policy, the same reset keys in every row, no bank "
+             "growth.", "", "| Variant | " + " | ".join(s.capitalize() for s in suites) + " |",
+             "|:---|" + "---:|" * len(suites)]
+    for name in VARIANTS:
+        cells = []
+        for s in suites.values():
+            m = s["variants"][name]["summary"]
+            cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for suite, s in suites.items():
+        verdict = "reads its retrieved experience" if s["reads_retrieval"] else (
+            "does not depend on its retrieved experience (real is not above both permuted and other_task "
+            "outside their intervals)")
+        above = ", ".join(k for k, v in s["real_beats"].items() if v) or "none"
+        lines.append(f"- {suite}: the policy {verdict}; real is above: {above}.")
+    return "\n".join(lines) + "\n"
