@@ -55,44 +55,40 @@ _WHAT = {0: "red cube", 1: "green box", 2: "blue block", 3: "yellow bar"}
 _WHERE = {0: "on the far left", 1: "second from the left", 2: "second from the right", 3: "on the far right"}
 
 
-def _spatial(name, slot, region):
+_SLOT_NAME = ("far_left", "second_left", "second_right", "far_right")
+_OBJ_NAME = ("red_cube", "green_box", "blue_block", "yellow_bar")
+_REGION_NAME = ("red_plate", "green_plate", "blue_plate", "tray")
+
+
+def _spatial(slot, region):
     text = f"pick up the object {_WHERE[slot]} and place it {_PLACE[region]}"
+    name = f"{_SLOT_NAME[slot]}_to_{_REGION_NAME[region]}"
     return Task(name, "spatial", text, slot=slot, region=region, horizon=50)
 
 
-def _object(name, obj, region):
+def _object(obj, region):
     text = f"pick up the {_WHAT[obj]} and place it {_PLACE[region]}"
-    return Task(name, "object", text, obj=obj, region=region, horizon=50)
+    return Task(f"{_OBJ_NAME[obj]}_to_{_REGION_NAME[region]}", "object", text, obj=obj, region=region, horizon=50)
 
 
-def _goal(name, obj, region):
+def _goal(obj, region):
     text = f"put the {_WHAT[obj]} {_PLACE[region]}"
-    return Task(name, "goal", text, obj=obj, region=region, horizon=50, layouts=(IDENTITY,),
-                slot_jitter=(0.015, 0.025))
+    return Task(f"{_OBJ_NAME[obj]}_to_{_REGION_NAME[region]}", "goal", text, obj=obj, region=region, horizon=50,
+                layouts=(IDENTITY,), slot_jitter=(0.015, 0.025))
 
 
-def _long(name, obj, region, obj2, region2):
+def _long(obj, region, obj2, region2):
     text = f"put the {_WHAT[obj]} {_PLACE[region]}, then put the {_WHAT[obj2]} {_PLACE[region2]}"
+    name = f"{_OBJ_NAME[obj]}_{_REGION_NAME[region]}_then_{_OBJ_NAME[obj2]}_{_REGION_NAME[region2]}"
     return Task(name, "long", text, obj=obj, region=region, obj2=obj2, region2=region2, horizon=110)
 
 
+# (slot or object, region[, second object, second region]) of each task; its name and instruction follow from them
 TASKS: tuple[Task, ...] = (
-    _spatial("far_left_to_red_plate", 0, 0),
-    _spatial("far_right_to_green_plate", 3, 1),
-    _spatial("second_left_to_blue_plate", 1, 2),
-    _spatial("second_right_to_tray", 2, 3),
-    _object("red_cube_to_tray", 0, 3),
-    _object("green_box_to_tray", 1, 3),
-    _object("blue_block_to_tray", 2, 3),
-    _object("yellow_bar_to_tray", 3, 3),
-    _goal("red_cube_to_blue_plate", 0, 2),
-    _goal("green_box_to_red_plate", 1, 0),
-    _goal("blue_block_to_tray", 2, 3),
-    _goal("yellow_bar_to_green_plate", 3, 1),
-    _long("red_cube_red_plate_then_green_box_tray", 0, 0, 1, 3),
-    _long("blue_block_green_plate_then_yellow_bar_blue_plate", 2, 1, 3, 2),
-    _long("green_box_blue_plate_then_red_cube_tray", 1, 2, 0, 3),
-    _long("yellow_bar_red_plate_then_blue_block_tray", 3, 0, 2, 3),
+    *(_spatial(slot, region) for slot, region in ((0, 0), (3, 1), (1, 2), (2, 3))),
+    *(_object(obj, 3) for obj in range(4)),
+    *(_goal(obj, region) for obj, region in ((0, 2), (1, 0), (2, 3), (3, 1))),
+    *(_long(*stages) for stages in ((0, 0, 1, 3), (2, 1, 3, 2), (1, 2, 0, 3), (3, 0, 2, 3))),
 )
 NUM_TASKS = len(TASKS)
 

@@ -8,11 +8,31 @@ eval.py) inherit both settings.
 longest compiles are collected first so that they start first."""
 import os
 
+import pytest
+
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+
+@pytest.fixture(scope="session")
+def cfg():
+    """The smoke preset: the small shapes and budgets of the CPU tests."""
+    from efn_jax import config
+
+    return config.smoke()
+
+
+@pytest.fixture(scope="session")
+def params(cfg):
+    """Smoke-preset actor variables (a test module may define its own ``params``)."""
+    import jax
+
+    from efn_jax import networks
+
+    return networks.init_actor(cfg, jax.random.key(0))
+
 
 LONGEST_FIRST = ("test_training.py", "test_eval.py", "test_envs.py", "test_sac.py", "test_learning.py",
                  "test_parallel.py", "test_retrieval.py", "test_bench.py")

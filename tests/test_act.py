@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from efn_jax import bank as banklib
-from efn_jax import config as cfglib
 from efn_jax import networks as nets
 from efn_jax.act import act, make_act_fn
 from efn_jax.keys import mean_max_key
@@ -14,16 +13,6 @@ from efn_jax.retrieval import retrieve
 
 STEPS = 6  # steps per stored rollout
 _append = jax.jit(banklib.append_rollout)
-
-
-@pytest.fixture(scope="module")
-def cfg():
-    return cfglib.smoke()
-
-
-@pytest.fixture(scope="module")
-def params(cfg):
-    return nets.init_actor(cfg, jax.random.key(0))
 
 
 def _empty_bank(cfg):

@@ -11,8 +11,6 @@ import pytest
 from flax import struct
 
 from efn_jax import bank as banklib
-from efn_jax import config as cfglib
-from efn_jax import networks as nets
 from efn_jax.act import make_act_fn
 from efn_jax.checkpoint import (CONFIG_FILE, PARAMS_FILE, CheckpointError, all_steps, export_policy,
                                 latest_step, load_policy, restore_checkpoint, save_checkpoint)
@@ -149,16 +147,6 @@ def test_restore_errors(tmp_path):
 
 
 # ------------------------------------------------------------------------------- exported policy
-
-@pytest.fixture(scope="module")
-def cfg():
-    return cfglib.smoke()
-
-
-@pytest.fixture(scope="module")
-def params(cfg):
-    return nets.init_actor(cfg, jax.random.key(0))
-
 
 @pytest.fixture(scope="module")
 def bank(cfg):

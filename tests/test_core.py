@@ -90,7 +90,7 @@ def test_similarity_batched_equals_loop_and_jit(rng):
 
 
 def test_similarity_agrees_with_ott_jax(rng):
-    ott = pytest.importorskip("ott")
+    pytest.importorskip("ott")
     from ott.geometry import costs, pointcloud
     from ott.problems.linear import linear_problem
     from ott.solvers.linear import sinkhorn

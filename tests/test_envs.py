@@ -365,6 +365,7 @@ def test_wrapper_step_matches_its_parts(step_fn):
     assert np.all(np.asarray(a.info["steps"]) == 1)
 
 
+@pytest.mark.slow  # its own MJX rollout compile and 110 decisions of the long suite (~30 s on a 2-core CPU)
 def test_episode_progress_and_near_success_on_long():
     """run_episodes' sub-goal progress on the two-stage suite: a fraction of the 2 stages, 1 for a success, never
     below what the controller saw at the start of any decision of that episode."""

@@ -36,7 +36,7 @@ from efn_jax.similarity import sinkhorn_similarity
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUITE = "spatial"
-HORIZON = 30  # spatial's successful base episodes take ~23 decisions
+HORIZON = 25  # spatial's successful base episodes take ~23 decisions on average
 E = 8  # envs per wave, in the fixture and in the end-to-end run (same compiled program)
 VOLS = (2, 4)  # the end-to-end run's --vol; the starting bank has room for max(VOLS) per task
 CFG = config_lib.smoke()

@@ -11,11 +11,6 @@ from efn_jax import networks as nets
 
 
 @pytest.fixture(scope="module")
-def cfg():
-    return cfglib.smoke()
-
-
-@pytest.fixture(scope="module")
 def params(cfg):
     return nets.init_params(cfg, jax.random.key(0))
 

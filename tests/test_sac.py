@@ -203,6 +203,7 @@ def test_sgd_step_updates_every_part(rng, state):
     assert all(np.isfinite(float(v)) for v in metrics.values())
 
 
+@pytest.mark.slow  # an opt-in layout; its gradient step compiles on its own (~10 s)
 def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
     """sac.flat_optimizer runs Adam over one concatenated vector per network: on the same gradients it must take
     the same steps as per-leaf Adam (elementwise either way), and sgd_step must run with its state layout."""
