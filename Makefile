@@ -20,13 +20,14 @@ train: venv
 	$(VENV)/bin/python train.py --num_envs 256
 
 # pytest exits 5 when it collected no test; that must fail, not pass. Whole test files go to one worker each
-# (--dist loadfile), so a module's compiled fixtures are built once.
+# (--dist loadfile), so a module's compiled fixtures are built once, in the order tests/conftest.py collects them
+# (the longest first; --no-loadscope-reorder keeps it).
 test: venv
-	@$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile; rc=$$?; \
+	@$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
 
 test-all: venv
-	$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile -m "slow or not slow"
+	$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder -m "slow or not slow"
 
 clean:
 	rm -rf $(VENV) .jax_cache

@@ -40,9 +40,9 @@ QUICK = {
     "bench/probes/step_profile.py": (["--out", "{tmp}/profile.json", "--md", "{tmp}/profile.md"],
                                      ["profile.json", "profile.md"]),
 }
-# measured --quick wall times on a 2-core CPU (empty compilation cache) above ~15 s
+# measured --quick wall times on a 2-core CPU (empty compilation cache) above ~7 s
 SLOW_SCRIPTS = {
-    "bench/retrieval.py", "bench/env_throughput.py", "bench/train_throughput.py", "bench/act_latency.py",
+    "bench/retrieval.py", "bench/similarity.py", "bench/probes/replay_insert.py", "bench/env_throughput.py", "bench/train_throughput.py", "bench/act_latency.py",
     "bench/scaling.py", "bench/warp_step.py", "bench/base_success.py", "bench/probes/critic_action_view.py",
     "bench/probes/optimizer_layout.py", "bench/probes/residual_bc.py", "bench/probes/residual_ceiling.py",
     "bench/probes/reward_alignment.py", "bench/probes/step_profile.py",

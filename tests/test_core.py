@@ -89,6 +89,7 @@ def test_similarity_batched_equals_loop_and_jit(rng):
     np.testing.assert_allclose(np.asarray(jax.vmap(sinkhorn_similarity)(x, y)), loop, atol=1e-6)
 
 
+@pytest.mark.slow  # the peer check (ott-jax's solver compiles on its own); the float64 references run by default
 def test_similarity_agrees_with_ott_jax(rng):
     pytest.importorskip("ott")
     from ott.geometry import costs, pointcloud

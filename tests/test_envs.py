@@ -320,6 +320,7 @@ def test_base_policy_succeeds_sometimes(suite, suite_envs, reset_fns, step_fn):
     assert np.all(np.asarray(state.reward)[np.asarray(state.info["success"])] == 1.0)
 
 
+@pytest.mark.slow  # the wrapper's reset inside a jitted step compiles on its own (~10 s)
 def test_auto_reset_wrapper_fresh_layouts(step_fn):
     """make_batched's auto-reset, driven by the base policy. Its step is strip -> inner step ->
     after_step; the inner step is the shared `step_fn` so that no extra MJX compile is needed."""

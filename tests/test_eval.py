@@ -313,9 +313,9 @@ def test_per_task_summary_and_table_cells():
 
 
 def test_same_seed_gives_the_same_episodes_bank_and_table(setup):
-    ev, start, first = setup["evaluator"], setup["start"], setup["efn"]
-    again = ev.run("efn", start, setup["rng"], task_ids=TASK_IDS, episodes_per_task=1, vol=min(VOLS),
-                   warmup_waves=1, max_waves=1)
+    ev, start, first = setup["evaluator"], setup["start"], setup["knn"]
+    again = ev.run("knn_rag", start, setup["rng"], task_ids=TASK_IDS, episodes_per_task=1, vol=max(VOLS),
+                   keep_first_wave=True, max_waves=1)
     for k in ("success", "steps", "finished", "task_id"):
         np.testing.assert_array_equal(getattr(first, k), getattr(again, k))
     assert first.curve == again.curve
@@ -615,10 +615,14 @@ def test_current_frame_context_is_the_frame_and_its_base_action(setup):
 
     main, wave = setup["main"], setup["wave"]
     tokens, base = wave.tokens[:, 2], wave.base_actions[:, 2]
-    control = jax.jit(lambda t, b: controllers.efn_current_frame(main.config, main.params)(
-        SimpleNamespace(obs=t), b, None, None)[0])
-    want = base + residual_of(main.params, Context(tokens, base, tokens, base), main.config)
-    np.testing.assert_allclose(np.asarray(control(tokens, base)), np.asarray(want), atol=1e-6)
+
+    @jax.jit
+    def both(t, b):
+        got = controllers.efn_current_frame(main.config, main.params)(SimpleNamespace(obs=t), b, None, None)[0]
+        return got, b + residual_of(main.params, Context(t, b, t, b), main.config)
+
+    got, want = both(tokens, base)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-6)
 
 
 @pytest.mark.slow  # one more compile of the rollout (for the offline bank's shapes) and five variants' waves

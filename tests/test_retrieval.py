@@ -272,7 +272,9 @@ IMPL_CONFIGS = [RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, top_k_block=7),
                 RetrievalConfig(k=5, top_n_rollouts=3, lam=0.8, ref_length=5.0, top_k_block=7)]
 
 
-@pytest.mark.parametrize("cfg", IMPL_CONFIGS, ids=["filter+prior", "plain-cosine", "fixed-ref-length"])
+# the first config by default; the other two (each compiles every impl again) under -m slow
+@pytest.mark.parametrize("cfg", [IMPL_CONFIGS[0]] + [pytest.param(c, marks=pytest.mark.slow) for c in IMPL_CONFIGS[1:]],
+                         ids=["filter+prior", "plain-cosine", "fixed-ref-length"])
 def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
     banks, queries, instr = impl_banks
     impls = [i for i in IMPLS if i != "pallas" or jax.default_backend() == "gpu"]  # off a GPU it is two_stage

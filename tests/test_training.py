@@ -42,11 +42,16 @@ def setup(tmp_path_factory):
     spec = envs.spec(SUITE, horizon=HORIZON)
     bank, _ = experiment.offline_bank(CFG, spec, bank_dir)
     trainer = Trainer(CFG, spec.make_env(E), spec.policy, E)
-    carry = jax.jit(trainer.init)(jax.random.key(1), bank)
-    epoch = experiment.jit_epoch(trainer)  # donates its carry: pass copies of states a test reads again
-    after, metrics = epoch(copy(carry), bank, CFG.train.steps_per_epoch)
-    return dict(trainer=trainer, spec=spec, bank=bank, bank_dir=bank_dir, epoch=epoch, before=carry, after=after,
-                metrics=metrics, horizon=spec.horizon)
+    init = jax.jit(trainer.init)
+    carry = init(jax.random.key(1), bank)
+    # one trace serves the compiled epoch (it donates its carry: pass copies of states a test reads again) and the
+    # tests that read the program
+    traced = experiment.jit_epoch(trainer).trace(copy(carry), bank, CFG.train.steps_per_epoch)
+    epoch = traced.lower().compile()
+    after, metrics = epoch(copy(carry), bank)
+    return dict(trainer=trainer, spec=spec, bank=bank, bank_dir=bank_dir, init=init, epoch=epoch,
+                jaxpr=traced.jaxpr.jaxpr,
+                before=carry, after=after, metrics=metrics, horizon=spec.horizon)
 
 
 def copy(tree):
@@ -118,9 +123,7 @@ def test_gradient_steps_are_gated_by_a_select_not_a_cond(setup):
     """The gate "the replay holds a batch" selects the gradient steps' results: no ``cond`` of the epoch holds
     them (on GPU a cond copies its predicate to the host and waits, once per actor step). The gate itself is
     checked by test_epoch_runs_and_changes_parameters (exactly one actor step's gradient steps are kept)."""
-    trainer, bank = setup["trainer"], setup["bank"]
-    carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
-    jaxpr = jax.make_jaxpr(trainer.epoch, static_argnums=2)(carry, bank, 1).jaxpr
+    jaxpr = setup["jaxpr"]
     conds = [e for e in _equations(jaxpr) if e.primitive.name == "cond"]
     for branch in (b for e in conds for b in e.params["branches"]):
         assert not _scopes(_equations(branch.jaxpr)) & {"replay_sample", "critic_update", "actor_update"}
@@ -158,13 +161,12 @@ def test_only_the_resact_replay_stores_the_previous_frame(setup):
 def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
     from efn_jax import checkpoint
 
-    trainer, bank, epoch = setup["trainer"], setup["bank"], setup["epoch"]
-    steps = CFG.train.steps_per_epoch
-    straight, straight_metrics = epoch(copy(setup["after"]), bank, steps)
+    bank, epoch = setup["bank"], setup["epoch"]
+    straight, straight_metrics = epoch(copy(setup["after"]), bank)
     checkpoint.save_checkpoint(str(tmp_path / "ckpt"), 1, setup["after"])
-    template = jax.jit(trainer.init)(jax.random.key(99), bank)  # a different state of the same structure
+    template = setup["init"](jax.random.key(99), bank)  # a different state of the same structure
     restored = checkpoint.restore_checkpoint(str(tmp_path / "ckpt"), template)
-    resumed, resumed_metrics = epoch(restored, bank, steps)
+    resumed, resumed_metrics = epoch(restored, bank)
     for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
         if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
@@ -314,21 +316,18 @@ def test_bad_input_gives_one_line_errors(setup, tmp_path):
 
 
 def test_train_py_maps_every_ablation_flag_to_its_config_field():
-    """--print_config shows what the flags built: each ablation switch sets its field and nothing else, and --set
-    is applied last."""
-    def printed(*args):
-        out = run_train("--print_config", *args)
-        assert out.returncode == 0, out.stderr[-2000:]
-        return config_lib.from_dict(json.loads(out.stdout))
-
-    got = printed("--no_sac", "--reward", "env", "--direct_action", "--no_anti_idle", "--no_instruction_filter",
-                  "--no_efficiency_prior", "--admission", "success", "--seed", "4", "--set", "method.success_bonus=2")
-    want = CFG.replace(method=dict(deterministic=True, reward_source="env", direct_action=True, success_bonus=2.0),
-                       reward=dict(w_lazy=0.0, w_mot=0.0), bank=dict(admission="success"), train=dict(seed=4),
+    """--print_config shows what the flags built: each ablation switch sets its field and nothing else, an explicit
+    --reward wins over --no_retrieval's env reward, and --set is applied last."""
+    out = run_train("--print_config", "--no_retrieval", "--reward", "dense", "--no_sac", "--direct_action",
+                    "--no_anti_idle", "--no_instruction_filter", "--no_efficiency_prior", "--admission", "success",
+                    "--seed", "4", "--total_steps", "80", "--set", "method.success_bonus=2")
+    assert out.returncode == 0, out.stderr[-2000:]
+    want = CFG.replace(method=dict(use_retrieval=False, reward_source="dense", deterministic=True, direct_action=True,
+                                   success_bonus=2.0),
+                       reward=dict(w_lazy=0.0, w_mot=0.0), bank=dict(admission="success"),
+                       train=dict(seed=4, total_steps=80),
                        retrieval=dict(use_instruction_filter=False, use_efficiency_prior=False))
-    assert got == want
-    got = printed("--no_retrieval", "--total_steps", "80")
-    assert got == CFG.replace(method=dict(use_retrieval=False, reward_source="env"), train=dict(total_steps=80))
+    assert config_lib.from_dict(json.loads(out.stdout)) == want
 
 
 def test_reward_statistics_update_from_the_kept_rewards(setup):
@@ -426,17 +425,16 @@ def test_eq13_compares_the_frame_with_the_retrieved_row_and_the_next_frame_with_
     assert abs(np.mean(want["s_next"]) - np.mean(want["s_cur"])) > 1e-3
 
 
-def test_resact_inputs_restart_with_every_episode():
+def test_resact_inputs_restart_with_every_episode(params):
     """ResAct-style inputs (F_t - F_{t-1}, a_{t-1}): after a step, the executed action and the frame it was taken
     in; where the step ended an episode, the new episode's first frame and base action, so its first context has a
     zero frame difference and a_{t-1} = a0 (App. B.4) exactly as the first episode's. The frozen controller starts
     the same way."""
     from efn_jax import controllers
     from efn_jax.act import context, resact_act
-    from efn_jax.networks import init_params
     from efn_jax.training import previous_step
 
-    resact = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))
+    resact = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))  # the same actor, other inputs
     rng = np.random.default_rng(2)
     frame, executed, next_frame, next_base = (jnp.asarray(rng.normal(size=(2,) + shape), jnp.float32) for shape in
                                               (CFG.shapes.token_shape, CFG.shapes.action_shape) * 2)
@@ -447,7 +445,6 @@ def test_resact_inputs_restart_with_every_episode():
     np.testing.assert_array_equal(np.asarray(ctx.ret_action[0]), np.asarray(next_base[0]))
     np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[1]), np.asarray(next_frame[1] - frame[1]))
     np.testing.assert_array_equal(np.asarray(ctx.ret_action[1]), np.asarray(executed[1]))
-    params = init_params(resact, jax.random.key(0))["actor"]
     control = controllers.resact(resact, params)
     first, memory, _ = control(SimpleNamespace(obs=next_frame), next_base, controllers.initial_memory(resact, 2), None)
     np.testing.assert_allclose(np.asarray(first), np.asarray(resact_act(params, next_frame, next_base, next_frame,
