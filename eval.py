@@ -35,6 +35,7 @@ import sys
 from efn_jax.errors import UsageError
 
 BASELINES = ("resact",)
+SITES = ("none", "train", "heldout")
 
 
 def _csv(text: str) -> list[str]:
@@ -52,7 +53,8 @@ SETTING_FLAGS = (
     ("success_detector", "growth's success flag: the env's, or App. C.1's final-frame similarity detector"),
     ("similarity_threshold", "Sinkhorn similarity the similarity detector needs"),
     ("retrieval_temperature", "EFN retrieval: 0 = argmax; > 0 samples softmax(score / T) over the top-k"),
-    ("seed", "evaluation seed"))
+    ("seed", "evaluation seed"),
+    ("start_rollouts", "the bank starts with at most this many offline rollouts per task and site (-1: all)"))
 
 
 def parse_args(argv=None):
@@ -79,6 +81,13 @@ def parse_args(argv=None):
                    "frame as context; efn_jax.dependence), written as dependence.md and dependence.json")
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang; default: %(default)s)")
+    p.add_argument("--sites", default="none", choices=SITES, help="deployment sites of the envs: none (one fixed "
+                   "scene), train (the sites site-trained policies train on) or heldout (sites no policy trained on; "
+                   "the bank is then collected there, as --fresh_bank; default: %(default)s)")
+    p.add_argument("--fresh_bank", action="store_true", help="start from a bank of base-policy rollouts collected "
+                   "at the evaluated envs instead of the policy's own offline bank")
+    p.add_argument("--volume_curve", default="", help="comma list of V: also score EFN and kNN-RAG frozen, without "
+                   "growth, from a bank of V rollouts per task and site (e.g. 0,1,2,4,8,16,32,64)")
     p.add_argument("--jobs", type=int, default=1, help="evaluate up to this many suites at once, one worker "
                    "process each (default: %(default)s)")
     args = p.parse_args(argv)
@@ -110,8 +119,21 @@ def resact_template(args) -> str:
 def settings_from(args):
     from efn_jax import evaluation
 
+    try:
+        curve = tuple(int(v) for v in _csv(args.volume_curve))
+    except ValueError:
+        raise UsageError(f"--volume_curve must be a comma list of integers, got {args.volume_curve!r}") from None
     return evaluation.EvalSettings(methods=tuple(_csv(args.methods)), vol=parse_vols(args.vol),
-                                   plots=not args.no_plots, **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
+                                   plots=not args.no_plots, fresh_bank=args.fresh_bank or args.sites == "heldout",
+                                   volume_curve=curve, **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
+
+
+def make_spec(args):
+    """``envs.spec`` for the flags (picklable, for worker processes)."""
+    import envs
+
+    sites = {"none": {}, "train": dict(sites=envs.sites.TRAIN_SITES), "heldout": dict(sites=envs.sites.HELD_OUT_SITES)}
+    return functools.partial(envs.spec, physics=args.physics, **sites[args.sites])
 
 
 def run(args, argv) -> int:
@@ -127,13 +149,13 @@ def run(args, argv) -> int:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as e:
         raise UsageError(f"output directory {out_dir!r} cannot be created: {e.strerror}") from None
-    make_spec, command = functools.partial(envs.spec, physics=args.physics), "python eval.py " + shlex.join(argv)
+    command = "python eval.py " + shlex.join(argv)
     if args.dependence:
-        results = dependence.evaluate(make_spec, plan, settings, out_dir, suite_order=envs.list_suites(),
+        results = dependence.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
                                       command=command)
         print(dependence.markdown(results))
         return 0
-    results = evaluation.evaluate(make_spec, plan, settings, out_dir, suite_order=envs.list_suites(),
+    results = evaluation.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
                                   resact_template=template, env_version=envs.ENV_VERSION, jobs=args.jobs,
                                   command=command)
     print(report.format_console(results["table"]))

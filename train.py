@@ -33,13 +33,16 @@ def parse_args(argv=None):
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every "
                    "suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
-    p.add_argument("--preset", default="default", help="smoke | default | fast | paper (paper has the paper's shapes, "
-                   "for the networks and act latency; the shipped MJX suites need those of the others)")
+    p.add_argument("--preset", default="default", help="smoke | default | fast | sites | paper (paper has the paper's "
+                   "shapes, for the networks and act latency; the shipped MJX suites need those of the others)")
     p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
     p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang: pip install -e '.[warp]')")
+    p.add_argument("--sites", choices=("none", "train"), default="none", help="none: one fixed scene; train: every "
+                   "episode at one of the training deployment sites (envs.sites: a per-site camera shift the frame "
+                   "cannot reveal; use --preset sites)")
     p.add_argument("--run_dir", default=None, help="default: runs/<suite>-<preset>-s<seed>")
     p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if present)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
@@ -138,7 +141,8 @@ def run(args, argv) -> int:
     num_devices, groups = resolve_devices(args.devices, args.groups, args.distributed)
     cfg = build_config(args, groups)
     try:
-        spec = envs.spec(args.suite, args.tasks, args.physics)
+        sites = dict(sites=envs.sites.TRAIN_SITES) if args.sites == "train" else {}
+        spec = envs.spec(args.suite, args.tasks, args.physics, **sites)
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")

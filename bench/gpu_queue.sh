@@ -4,7 +4,9 @@
 # measured time on an NVIDIA H200 plus 50% (or estimated from its measured pieces, where the comment says so).
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
-#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence
+#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence |
+#                                      # sites_train | sites_eval (run sites_eval right after sites_train, on the
+#                                      # same machine: it evaluates the run sites_train leaves in /tmp/runs)
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
 # and /tmp/site. Every output goes under $OUT (default /tmp/out): each step's console is $OUT/PART/STEP.txt, next to
 # its result files. After every step $OUT/PART is packed into ONE archive, $OUT/PART.tar.gz (a step killed at its
@@ -18,7 +20,7 @@
 # reused); at 1024 envs raw stepping 44 s and EFN 158 s (compile 98.6 s, init 47 s); similarity --first_only 39 s;
 # retrieval --sizes 1000000 --dims 256 44 s; act_latency --skip-networks 67 s (H100).
 set -u
-PARTS="tt256 tt1024 tt4096 profile kernels warp dependence"
+PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
@@ -61,6 +63,17 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
 --eval_episodes 0 --run_dir /tmp/runs/efn-object --bank_dir /tmp/banks/object-fast && cp /tmp/runs/efn-object/*.json* \$P/"
       echo "dependence_object:150:python3 eval.py --checkpoint /tmp/runs/efn-object --dependence \
 --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_object" ;;
+    sites_train)  # EFN (--preset sites: the retrieved transition and l in the networks, executed actions) on object
+      # at the 64 training deployment sites: the bank of 8 base rollouts per task and site (2,048 episodes, not yet
+      # timed: ~60 s, from the 40 s of 256) + init 47 s + 3 minutes of training (its compile inside them, the larger
+      # context's not yet timed) + start ~10 s = ~300 s, x 1.5
+      echo "train_sites_object:450:python3 train.py --preset sites --suite object --sites train --num_envs 1024 --max_minutes 3 --eval_episodes 0 --run_dir /tmp/runs/sites-object --bank_dir /tmp/banks/sites-object && cp /tmp/runs/sites-object/*.json* \$P/" ;;
+    sites_eval)  # the sites_train run, frozen, at 16 held-out sites it never trained on: a fresh bank of their base
+      # rollouts (8 per task and site, 512 episodes, ~45 s), the volume curve V = 0..8 and growth from 4 rollouts
+      # per task and site (the rollout compile ~60 s, ~12 waves of 512 envs ~8 s each: ~160 s), then the dependence
+      # table there (a second rollout compile ~60 s and 6 variants x 1 wave: ~110 s), x 1.5
+      echo "eval_sites_object:330:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --methods base,knn_rag,efn --vol 16 --start_rollouts 4 --volume_curve 0,1,2,4,8 --episodes_per_task 128 --wave_envs 512 --warmup_waves 2 --seed 1000 --out \$P/sites_object_heldout"
+      echo "dependence_sites_object:170:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --dependence --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_sites_object" ;;
     *) return 1 ;;
   esac
 }

@@ -90,7 +90,8 @@ def efn_keys_by_vol(results: dict) -> list[str]:
 
 def check_order(results: dict) -> list[dict]:
     """The paper's expected order of the average success (Sec. 4): EFN (larger Vol) >= EFN (smaller Vol) >
-    ResAct > base > kNN-RAG. One entry per adjacent pair present: {hi, lo, op, hi_success, lo_success, held}."""
+    ResAct > base > kNN-RAG. One entry per adjacent pair present: {hi, lo, op, hi_success, lo_success, held}; held
+    is None (the comparison was not run) for two EFN rows that are the same episodes (``same_episodes``)."""
     efn = efn_keys_by_vol(results)
     pairs = [(hi, lo, ">=") for lo, hi in zip(efn, efn[1:])]
     pairs += [(efn[0], "resact", ">")] if efn else []
@@ -101,8 +102,17 @@ def check_order(results: dict) -> list[dict]:
         if not a or not b:
             continue
         x, y = _num(a["success"]), _num(b["success"])
-        out.append(dict(hi=hi, lo=lo, op=op, hi_success=x, lo_success=y, held=bool(x >= y if op == ">=" else x > y)))
+        held = None if same_episodes(results, [hi, lo]) else bool(x >= y if op == ">=" else x > y)
+        out.append(dict(hi=hi, lo=lo, op=op, hi_success=x, lo_success=y, held=held))
     return out
+
+
+def same_episodes(results: dict, keys: list[str]) -> bool:
+    """Whether the EFN rows ``keys`` scored the same episodes on every suite: no cap took effect on a scored wave."""
+    if not all(k.startswith("efn") for k in keys):
+        return False
+    return all(caps_never_bound(s["methods"][k]["curve"]) for s in results["suites"].values() for k in keys
+               if k in s["methods"])
 
 
 def caps_never_bound(curve: list) -> bool:
@@ -120,9 +130,7 @@ def vol_lines(results: dict) -> list[str]:
     if len(efn) < 2:
         return []
     labels = {k: _methods(results)[k]["label"] for k in efn}
-    unbound = all(caps_never_bound(s["methods"][k]["curve"]) for s in results["suites"].values() for k in efn
-                  if k in s["methods"])
-    if not unbound:
+    if not same_episodes(results, efn):
         return [f"- The caps of {', '.join(labels.values())} took effect during scoring on at least one suite."]
     finals = "; ".join(f"{name}: " + ", ".join(
         f"Vol={s['methods'][k]['vol']} max {max(s['methods'][k]['final_bank']['per_task'].values())}"
@@ -224,7 +232,8 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
     for o in check_order(results):
         lines.append(f"- The paper's order, {labels.get(o['hi'], o['hi'])} {symbols[o['op']]} "
                      f"{labels.get(o['lo'], o['lo'])} on average: {o['hi_success']:.1f} vs {o['lo_success']:.1f}, "
-                     f"**{'held' if o['held'] else 'not held'}**")
+                     + ("**not run: the two rows are the same episodes**" if o["held"] is None else
+                        f"**{'held' if o['held'] else 'not held'}**"))
     lines += vol_lines(results)
     if notes:
         lines += ["", "## Notes", "", notes.strip()]

@@ -4,7 +4,8 @@ c_t that every actor and critic call reads.
     q_t = mean_max_key(F_t)                                  (Eq. 1-2)
     (row, prob) = retrieve(bank, q_t, l, rng)                 (Sec. 3.2, 3.4: instruction filter, efficiency
                                                                 prior, top-k, softmax(s~/tau) or argmax)
-    (mu, log sigma) = Actor(F_t, a0_t, F_hat, a_hat)          (App. B.3)
+    (mu, log sigma) = Actor(F_t, a0_t, F_hat, a_hat)          (App. B.3; with F_hat+ and l for
+                                                                method.experience_context="transition")
     Delta a = scale tanh(mu)  (deterministic)  or  scale tanh(u), u ~ N(mu, sigma^2)   (Sec. 3.3)
     a_t = a0_t + Delta a
 
@@ -27,7 +28,8 @@ import jax.numpy as jnp
 
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Context, base_action, deterministic_residual, policy_distribution, sample_residual
+from efn_jax.networks import (Context, base_action, deterministic_residual, policy_distribution, sample_residual,
+                              uses_transition)
 from efn_jax.retrieval import retrieve
 
 
@@ -58,22 +60,38 @@ def row_tokens(bank, rows, take=None):
     return (take or _take)(bank.tokens, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
 
 
-def bank_rows(bank, rows, take=None):
+def row_actions(bank, rows, retrieved_action: str = "base", take=None):
+    """a_hat [..., T_a, D_a] float32 of the bank rows ``rows``: their stored base action a0 (``"base"``) or the
+    latent action executed there (``"executed"``, ``config.method.retrieved_action``)."""
+    source = bank.executed if retrieved_action == "executed" else bank.actions
+    return (take or _take)(source, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
+
+
+def bank_rows(bank, rows, take=None, retrieved_action: str = "base"):
     """(F_hat [..., L, C], a_hat [..., T_a, D_a]), float32, of the bank rows ``rows`` (``take`` as in
-    ``row_tokens``)."""
-    action = (take or _take)(bank.actions, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
-    return row_tokens(bank, rows, take), action
+    ``row_tokens``, ``retrieved_action`` as in ``row_actions``)."""
+    return row_tokens(bank, rows, take), row_actions(bank, rows, retrieved_action, take)
+
+
+def successor_rows(bank, rows, take=None):
+    """The row of the step after each of ``rows`` (0 where there is none: ``act``'s convention for no row)."""
+    return jnp.maximum((take or _take)(bank.successor, jnp.asarray(rows, jnp.int32)), 0)
 
 
 def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None,
-            take=None) -> Context:
-    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN), or with the frame difference
-    F_t - F_{t-1} and the previous executed action a_{t-1} (the ResAct-style baseline, ``use_retrieval=False``,
-    App. B.4; ``bank`` and ``rows`` are then unused)."""
+            take=None, instruction=None) -> Context:
+    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN; with
+    ``experience_context="transition"`` also its successor's tokens and the ``instruction`` l), or with the frame
+    difference F_t - F_{t-1} and the previous executed action a_{t-1} (the ResAct-style baseline,
+    ``use_retrieval=False``, App. B.4; ``bank`` and ``rows`` are then unused)."""
     base = base_action(latent_action, config)
-    if config.method.use_retrieval:
-        return Context(tokens, base, *bank_rows(bank, rows, take))
-    return Context(tokens, base, tokens - prev_tokens, prev_action)
+    if not config.method.use_retrieval:
+        return Context(tokens, base, tokens - prev_tokens, prev_action)
+    step = bank_rows(bank, rows, take, config.method.retrieved_action)
+    if not uses_transition(config):
+        return Context(tokens, base, *step)
+    instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
+    return Context(tokens, base, *step, row_tokens(bank, successor_rows(bank, rows, take), take), instruction)
 
 
 def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
@@ -89,7 +107,7 @@ def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
 
 
 def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig, deterministic: bool = True,
-        retrieval_temperature: float | None = None):
+        retrieval_temperature: float | None = None, site=None):
     """One EFN decision: ``(corrected_latent_action [..., T_a, D_a] float32, ActInfo)``.
 
     ``params``: actor variables (or ``init_params``' full dict); ``bank``: an ``ExperienceBank``; ``rng``: one
@@ -97,7 +115,8 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     ``config``, ``deterministic`` and ``retrieval_temperature`` are static (pass them as static arguments when you
     jit ``act`` itself). ``deterministic=True`` is the evaluation protocol: argmax retrieval and the squashed mean
     scale*tanh(mu). ``retrieval_temperature`` > 0 samples the retrieved row from softmax(s~/temperature) over the
-    top-k instead (with the residual still as ``deterministic`` says).
+    top-k instead (with the residual still as ``deterministic`` says). ``site`` (int32, the batch dims or a
+    scalar; None: every rollout) restricts retrieval to the bank's rollouts of that deployment site.
     """
     tokens, latent_action = jnp.asarray(tokens, jnp.float32), jnp.asarray(latent_action, jnp.float32)
     _check_inputs(tokens, latent_action, config)
@@ -107,8 +126,8 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     if retrieval_temperature:
         rcfg = dataclasses.replace(rcfg, temperature=float(retrieval_temperature))
     found = retrieve(bank, mean_max_key(tokens), instruction, retrieval_rng, rcfg,
-                     deterministic=deterministic and not retrieval_temperature)
-    ctx = context(config, bank, tokens, latent_action, found.row)
+                     deterministic=deterministic and not retrieval_temperature, site=site)
+    ctx = context(config, bank, tokens, latent_action, found.row, instruction=instruction)
     residual = jnp.where(found.valid[..., None, None], residual_of(params, ctx, config, deterministic, noise_rng), 0.0)
     info = ActInfo(row=found.row, successor=found.successor, prob=found.prob, valid=found.valid,
                    fallback=~found.valid, residual=residual,
@@ -137,7 +156,7 @@ _jit_act = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_t
 
 
 def make_act_fn(params, bank=None, config: EFNConfig | None = None):
-    """``fn(tokens, latent_action, instruction, rng, deterministic=True) -> (corrected, ActInfo)``: ``act``
+    """``fn(tokens, latent_action, instruction, rng, deterministic=True, site=None) -> (corrected, ActInfo)``: ``act``
     jitted once and closed over ``params``/``bank``/``config``.
 
     ``params`` may be actor variables (then ``bank`` and ``config`` are required) or a ``LoadedPolicy`` from
@@ -152,8 +171,8 @@ def make_act_fn(params, bank=None, config: EFNConfig | None = None):
     if bank is None or config is None:
         raise ValueError("make_act_fn needs a bank and a config (or a LoadedPolicy)")
 
-    def act_fn(tokens, latent_action, instruction, rng, deterministic: bool = True):
+    def act_fn(tokens, latent_action, instruction, rng, deterministic: bool = True, site=None):
         return _jit_act(params, bank, tokens, latent_action, instruction, rng, config=config,
-                        deterministic=deterministic)
+                        deterministic=deterministic, site=site)
 
     return act_fn

@@ -5,10 +5,14 @@ step ``t`` of the rollout in slot ``s`` lives at row ``s * slot_len + t``. Appen
 successor link are then O(1) index arithmetic, jittable with static shapes.
 
 Every stored step is the paper's tuple E_{m,n} = (l_m, F_{m,n}, k_{m,n}, a^(0)_{m,n}) (App. B.1): token
-features, mean-max key (Eq. 1-2), base latent action, and (per rollout) the instruction embedding.
+features, mean-max key (Eq. 1-2), base latent action, and (per rollout) the instruction embedding; with it the
+latent action EFN executed, a_t = a^(0)_t + Delta a_t (Sec. 3.3; = a^(0) for rollouts offered without it), and
+(per rollout) the deployment site s_m it was collected at (0 for a fixed scene). Retrieval can be scoped to one
+site (``retrieval.retrieve(..., site=)``, Sec. 3.4: each site grows its own experience).
 
-Retention under a per-task volume cap ``vol`` counted in rollouts (Sec. 3.4, App. B.4 "prioritize shorter
-successful episodes"; Sec. 3.4 "reservoir sampling or recency-aware replacement"):
+Retention under a per-task volume cap ``vol`` counted in rollouts, per task and site in a bank of several sites
+(Sec. 3.4, App. B.4 "prioritize shorter successful episodes"; Sec. 3.4 "reservoir sampling or recency-aware
+replacement"):
 
 * ``shortest_success`` (default): at the cap the victim is the task's worst rollout (failed before
   successful, then the longest, then the oldest); the new rollout replaces it only if it is at least as good
@@ -50,6 +54,7 @@ class ExperienceBank:
     keys: jax.Array  # [N, C] float32, unit-norm mean-max keys (Eq. 1-2)
     tokens: jax.Array  # [N, L, C] token features F
     actions: jax.Array  # [N, T_a, D_a] base latent actions a^(0)
+    executed: jax.Array  # [N, T_a, D_a] float32 executed latent actions a_t = a0_t + Delta a (= actions if not given)
     rollout_id: jax.Array  # [N] int32 global rollout id, -1 for empty rows
     step_idx: jax.Array  # [N] int32 step index inside its rollout
     successor: jax.Array  # [N] int32 row of the next step, -1 when none (last step or empty)
@@ -59,6 +64,7 @@ class ExperienceBank:
     rollout_length: jax.Array  # [R] int32 number of stored steps
     rollout_success: jax.Array  # [R] bool
     rollout_task: jax.Array  # [R] int32
+    rollout_site: jax.Array  # [R] int32 deployment site the rollout was collected at (0 for a fixed scene; -1 empty)
     rollout_valid: jax.Array  # [R] bool
     rollout_uid: jax.Array  # [R] int32 global id (-1 empty)
     rollout_inserted: jax.Array  # [R] int32 insertion order (for fifo)
@@ -114,7 +120,8 @@ def create(capacity: int, token_shape, action_shape, instruction_dim: int, max_r
     """An empty bank of ``capacity`` rows in ``max_rollouts`` slots of ``capacity // max_rollouts`` rows.
 
     Each array is allocated once (``jnp.zeros``/``jnp.full``): 1M rows of (16, 64) float32 tokens and
-    (4, 16) actions take about 4.6 GB. Empty rows: rollout_id -1, step_idx -1, successor -1, valid False.
+    (4, 16) actions (base and executed) take about 4.8 GB. Empty rows: rollout_id -1, step_idx -1, successor -1,
+    valid False; empty slots: rollout_task and rollout_site -1.
     """
     capacity, max_rollouts, num_tasks = int(capacity), int(max_rollouts), int(num_tasks)
     if capacity <= 0 or max_rollouts <= 0 or capacity % max_rollouts:
@@ -134,6 +141,7 @@ def create(capacity: int, token_shape, action_shape, instruction_dim: int, max_r
         keys=jnp.zeros((n, token_shape[1]), jnp.float32),
         tokens=jnp.zeros((n,) + token_shape, token_dtype),
         actions=jnp.zeros((n,) + action_shape, jnp.float32),
+        executed=jnp.zeros((n,) + action_shape, jnp.float32),
         rollout_id=jnp.full((n,), -1, i32),
         step_idx=jnp.full((n,), -1, i32),
         successor=jnp.full((n,), -1, i32),
@@ -142,6 +150,7 @@ def create(capacity: int, token_shape, action_shape, instruction_dim: int, max_r
         rollout_length=jnp.zeros((r,), i32),
         rollout_success=jnp.zeros((r,), bool),
         rollout_task=jnp.full((r,), -1, i32),
+        rollout_site=jnp.full((r,), -1, i32),
         rollout_valid=jnp.zeros((r,), bool),
         rollout_uid=jnp.full((r,), -1, i32),
         rollout_inserted=jnp.full((r,), -1, i32),
@@ -170,7 +179,7 @@ def successor_of(bank: ExperienceBank, rows) -> jax.Array:
 
 
 def task_counts(bank: ExperienceBank) -> jax.Array:
-    """Stored rollouts per task, ``[num_tasks]`` int32 (what the volume cap counts)."""
+    """Stored rollouts per task over all sites, ``[num_tasks]`` int32 (what the volume cap counts at one site)."""
     task = jnp.clip(bank.rollout_task, 0, bank.num_tasks - 1)
     return jnp.zeros((bank.num_tasks,), jnp.int32).at[task].add(bank.rollout_valid.astype(jnp.int32))
 
@@ -190,13 +199,14 @@ def num_rollouts(bank: ExperienceBank) -> jax.Array:
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _check_rollout(bank: ExperienceBank, tokens, latent_actions, instruction) -> int:
+def _check_rollout(bank: ExperienceBank, tokens, latent_actions, instruction, executed) -> int:
     """Trace-time shape checks; returns the padded rollout length T."""
     t = tokens.shape[0]
     if tokens.shape[1:] != bank.token_shape:
         raise ValueError(f"tokens must be [T, {bank.token_shape}], got {tokens.shape}")
-    if latent_actions.shape != (t,) + bank.action_shape:
-        raise ValueError(f"latent_actions must be [{t}, {bank.action_shape}], got {latent_actions.shape}")
+    for name, x in (("latent_actions", latent_actions), ("executed", executed)):
+        if x.shape != (t,) + bank.action_shape:
+            raise ValueError(f"{name} must be [{t}, {bank.action_shape}], got {x.shape}")
     if instruction.shape != (bank.instruction_dim,):
         raise ValueError(f"instruction must be [{bank.instruction_dim}], got {instruction.shape}")
     if t > bank.slot_len:
@@ -226,10 +236,11 @@ def _retention_victim(bank: ExperienceBank, pool, success, length, limit, offers
     return victim, nonempty & better
 
 
-def _choose_slot(bank: ExperienceBank, task, success, length, task_seen, rng):
-    """(slot, admitted, took_free_slot) for a rollout of ``task`` under the cap and retention rule."""
+def _choose_slot(bank: ExperienceBank, task, site, success, length, task_seen, rng):
+    """(slot, admitted, took_free_slot) for a rollout of ``task`` at ``site`` under the cap and retention rule: the
+    cap counts the rollouts of that task at that site (each deployment keeps its own experience, Sec. 3.4)."""
     r = bank.max_rollouts
-    same_task = bank.rollout_valid & (bank.rollout_task == task)
+    same_task = bank.rollout_valid & (bank.rollout_task == task) & (bank.rollout_site == site)
     at_cap = jnp.bool_(False) if bank.vol is None else jnp.sum(same_task) >= bank.vol
     free = ~bank.rollout_valid
     order = (jnp.arange(r, dtype=jnp.int32) - bank.cursor) % r  # search free slots from the cursor
@@ -250,8 +261,8 @@ def _put_block(array, block, start, admitted):
     return jax.lax.dynamic_update_slice_in_dim(array, new, start, axis=0)
 
 
-def _write_slot(bank: ExperienceBank, slot, admitted, tokens, latent_actions, instruction, success, task,
-                length) -> ExperienceBank:
+def _write_slot(bank: ExperienceBank, slot, admitted, tokens, latent_actions, executed, instruction, success, task,
+                site, length) -> ExperienceBank:
     """Overwrite every row of ``slot`` (steps < length live, the rest canonical empty) and its metadata."""
     s_len, t = bank.slot_len, tokens.shape[0]
     steps = jnp.arange(s_len, dtype=jnp.int32)
@@ -272,6 +283,7 @@ def _write_slot(bank: ExperienceBank, slot, admitted, tokens, latent_actions, in
         keys=_put_block(bank.keys, rows_block(mean_max_key(tokens)), start, admitted),
         tokens=_put_block(bank.tokens, rows_block(tokens.astype(bank.tokens.dtype)), start, admitted),
         actions=_put_block(bank.actions, rows_block(latent_actions.astype(bank.actions.dtype)), start, admitted),
+        executed=_put_block(bank.executed, rows_block(executed.astype(bank.executed.dtype)), start, admitted),
         rollout_id=_put_block(bank.rollout_id, jnp.where(live, uid, -1), start, admitted),
         step_idx=_put_block(bank.step_idx, jnp.where(live, steps, -1), start, admitted),
         successor=_put_block(bank.successor, jnp.where(steps + 1 < length, rows + 1, -1), start, admitted),
@@ -280,6 +292,7 @@ def _write_slot(bank: ExperienceBank, slot, admitted, tokens, latent_actions, in
         rollout_length=put_slot(bank.rollout_length, length),
         rollout_success=put_slot(bank.rollout_success, success),
         rollout_task=put_slot(bank.rollout_task, task),
+        rollout_site=put_slot(bank.rollout_site, site),
         rollout_valid=put_slot(bank.rollout_valid, jnp.bool_(True)),
         rollout_uid=put_slot(bank.rollout_uid, uid),
         rollout_inserted=put_slot(bank.rollout_inserted, uid),
@@ -288,68 +301,81 @@ def _write_slot(bank: ExperienceBank, slot, admitted, tokens, latent_actions, in
 
 
 def append_rollout_info(bank: ExperienceBank, tokens, latent_actions, instruction, success, task_id,
-                        length=None):
+                        length=None, *, executed=None, site=0):
     """Offer one rollout to the bank (Sec. 3.4: insert after each episode). Returns (bank, admitted, slot).
 
-    ``tokens [T, L, C]``, ``latent_actions [T, T_a, D_a]``, ``instruction [D_l]``; ``length`` (dynamic,
-    default T, clipped to [0, T]) is the number of valid steps; length 0 offers nothing and leaves the bank
-    unchanged. Keys are the mean-max keys of the tokens (Eq. 1-2). ``slot`` is -1 when not admitted.
-    ``task_id`` is clipped to [0, num_tasks). T > slot_len raises ValueError at trace time.
+    ``tokens [T, L, C]``, ``latent_actions [T, T_a, D_a]`` (the base actions a^(0)), ``instruction [D_l]``;
+    ``length`` (dynamic, default T, clipped to [0, T]) is the number of valid steps; length 0 offers nothing
+    and leaves the bank unchanged. ``executed [T, T_a, D_a]``: the latent actions executed, a^(0) + Delta a
+    (None: ``latent_actions``); ``site``: the int32 deployment site it was collected at. Keys are the
+    mean-max keys of the tokens (Eq. 1-2). ``slot`` is -1 when not admitted. ``task_id`` is clipped to
+    [0, num_tasks); the cap counts the rollouts of the task at the same site (reservoir sampling's offers are
+    counted per task). T > slot_len raises ValueError at trace time.
     """
     tokens, latent_actions = jnp.asarray(tokens), jnp.asarray(latent_actions)
+    executed = latent_actions if executed is None else jnp.asarray(executed)
     instruction = jnp.asarray(instruction)
-    t = _check_rollout(bank, tokens, latent_actions, instruction)
+    t = _check_rollout(bank, tokens, latent_actions, instruction, executed)
     length = jnp.clip(jnp.asarray(t if length is None else length, jnp.int32), 0, t)
     task = jnp.clip(jnp.asarray(task_id, jnp.int32), 0, bank.num_tasks - 1)
     success = jnp.asarray(success, bool)
     offered = length > 0
     task_seen = bank.task_seen.at[task].add(offered.astype(jnp.int32))
     rng, draw = jax.random.split(bank.rng)
-    slot, admitted, took_free = _choose_slot(bank, task, success, length, task_seen, draw)
+    site = jnp.asarray(site, jnp.int32)
+    slot, admitted, took_free = _choose_slot(bank, task, site, success, length, task_seen, draw)
     admitted = admitted & offered
     cursor = jnp.where(admitted & took_free, (slot + 1) % bank.max_rollouts, bank.cursor)
     if bank.retention == "reservoir":  # the key advances once per offer
         rng = jnp.where(offered, rng, bank.rng)
     else:
         rng = bank.rng
-    bank = _write_slot(bank, slot, admitted, tokens, latent_actions, instruction, success, task, length)
+    bank = _write_slot(bank, slot, admitted, tokens, latent_actions, executed, instruction, success, task, site,
+                       length)
     bank = bank.replace(task_seen=task_seen, cursor=cursor.astype(jnp.int32), rng=rng)
     return bank, admitted, jnp.where(admitted, slot, -1)
 
 
 def append_rollout(bank: ExperienceBank, tokens, latent_actions, instruction, success, task_id,
-                   length=None) -> ExperienceBank:
+                   length=None, *, executed=None, site=0) -> ExperienceBank:
     """``append_rollout_info`` without the admission info."""
-    return append_rollout_info(bank, tokens, latent_actions, instruction, success, task_id, length)[0]
+    return append_rollout_info(bank, tokens, latent_actions, instruction, success, task_id, length,
+                               executed=executed, site=site)[0]
 
 
 def append_rollouts_info(bank: ExperienceBank, tokens, latent_actions, instructions, success, task_ids,
-                         lengths, admit=None):
+                         lengths, admit=None, *, executed=None, sites=None):
     """Offer a padded batch of B rollouts, in order (a ``lax.scan`` of ``append_rollout_info``).
 
     ``tokens [B, T, L, C]``, ``latent_actions [B, T, T_a, D_a]``, ``instructions [B, D_l]``, ``success``,
     ``task_ids``, ``lengths`` ``[B]``; ``admit`` an optional [B] bool mask (False = not offered, e.g. the
-    success-only growth at evaluation, Sec. 3.4). Returns (bank, admitted [B], slots [B]).
+    success-only growth at evaluation, Sec. 3.4); ``executed [B, T, T_a, D_a]`` the executed latent actions
+    (None: ``latent_actions``), ``sites [B]`` int32 deployment sites (None: all 0). Returns
+    (bank, admitted [B], slots [B]).
     """
     lengths = jnp.asarray(lengths, jnp.int32)
     if admit is not None:
         lengths = jnp.where(jnp.asarray(admit, bool), lengths, 0)
+    latent_actions = jnp.asarray(latent_actions)
+    executed = latent_actions if executed is None else jnp.asarray(executed)
+    sites = jnp.zeros(lengths.shape, jnp.int32) if sites is None else jnp.asarray(sites, jnp.int32)
 
     def step(b, x):
-        b, admitted, slot = append_rollout_info(b, *x)
+        *args, ex, site = x
+        b, admitted, slot = append_rollout_info(b, *args, executed=ex, site=site)
         return b, (admitted, slot)
 
-    xs = (jnp.asarray(tokens), jnp.asarray(latent_actions), jnp.asarray(instructions),
-          jnp.asarray(success, bool), jnp.asarray(task_ids, jnp.int32), lengths)
+    xs = (jnp.asarray(tokens), latent_actions, jnp.asarray(instructions), jnp.asarray(success, bool),
+          jnp.asarray(task_ids, jnp.int32), lengths, executed, sites)
     bank, (admitted, slots) = jax.lax.scan(step, bank, xs)
     return bank, admitted, slots
 
 
 def append_rollouts(bank: ExperienceBank, tokens, latent_actions, instructions, success, task_ids, lengths,
-                    admit=None) -> ExperienceBank:
+                    admit=None, *, executed=None, sites=None) -> ExperienceBank:
     """``append_rollouts_info`` without the admission info."""
     return append_rollouts_info(bank, tokens, latent_actions, instructions, success, task_ids, lengths,
-                                admit)[0]
+                                admit, executed=executed, sites=sites)[0]
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -360,22 +386,32 @@ def append_rollouts(bank: ExperienceBank, tokens, latent_actions, instructions, 
 #   steps.jsonl      one line per stored step: {"rollout_id", "step_idx", "task", "file", "row"}
 #   keys.npy         [num_rows, C]        \
 #   tokens.npy       [num_rows, L, C]      }  row-aligned: row r of each holds the step whose line says "row": r
-#   actions.npy      [num_rows, T_a, D_a] /   ("file" names the feature file, tokens.npy)
-#   rollouts.jsonl   one line per stored rollout: {"uid", "slot", "task", "success", "length", "inserted",
-#                    "instruction_row"}
+#   actions.npy      [num_rows, T_a, D_a]  }  row-aligned: row r of each holds the step whose line says "row": r
+#   executed.npy     [num_rows, T_a, D_a] /   ("file" names the feature file, tokens.npy)
+#   rollouts.jsonl   one line per stored rollout: {"uid", "slot", "task", "site", "success", "length",
+#                    "inserted", "instruction_row"}
 #   instructions.npy [num_rollouts, D_l]
 #
 # Steps are written grouped by rollout in insertion order. Derived fields (valid, successor, rollout_valid)
 # are rebuilt on load; empty rows and slots get the canonical empty values, so save -> load is exact.
+# Version 1 (before deployment sites) had no executed.npy and no "site": it loads with executed = actions
+# and site 0.
 
 FORMAT = "efn_jax.bank"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READ_VERSIONS = (1, 2)
 META_FILE, STEPS_FILE, ROLLOUTS_FILE = "meta.json", "steps.jsonl", "rollouts.jsonl"
-ROW_FILES = {"keys": "keys.npy", "tokens": "tokens.npy", "actions": "actions.npy"}
+ROW_FILES = {"keys": "keys.npy", "tokens": "tokens.npy", "actions": "actions.npy", "executed": "executed.npy"}
 INSTRUCTIONS_FILE = "instructions.npy"
 FEATURE_FILE = ROW_FILES["tokens"]
 _STEP_FIELDS = ("rollout_id", "step_idx", "task", "row")
-_ROLLOUT_FIELDS = ("uid", "slot", "task", "length", "inserted", "instruction_row")
+_ROLLOUT_FIELDS = ("uid", "slot", "task", "site", "length", "inserted", "instruction_row")
+_ADDED_IN_V2 = ("executed", "site")  # row file / rollout field absent from version 1
+
+
+def _since(names, version: int) -> tuple:
+    """The row files or rollout fields of ``names`` that a bank of format ``version`` stores."""
+    return tuple(n for n in names if version >= 2 or n not in _ADDED_IN_V2)
 _CHUNK_BYTES = 1 << 26
 
 
@@ -446,7 +482,8 @@ def _meta(bank: ExperienceBank, n_rows: int, n_rollouts: int) -> dict:
         "token_shape": list(bank.token_shape), "action_shape": list(bank.action_shape),
         "instruction_dim": bank.instruction_dim,
         "dtypes": {"keys": str(bank.keys.dtype), "tokens": str(bank.tokens.dtype),
-                   "actions": str(bank.actions.dtype), "instructions": str(bank.rollout_instruction.dtype)},
+                   "actions": str(bank.actions.dtype), "executed": str(bank.executed.dtype),
+                   "instructions": str(bank.rollout_instruction.dtype)},
         "vol": bank.vol, "retention": bank.retention, "num_tasks": bank.num_tasks,
         "cursor": int(bank.cursor), "num_inserted": int(bank.num_inserted),
         "task_seen": [int(x) for x in np.asarray(bank.task_seen)],
@@ -482,10 +519,10 @@ def _write_files(bank: ExperienceBank, out: str) -> None:
         _write_rows(os.path.join(out, file), getattr(bank, name), rows)
     _write_rows(os.path.join(out, INSTRUCTIONS_FILE), bank.rollout_instruction, slots)
     per_slot = {k: np.asarray(getattr(bank, "rollout_" + k))[slots]
-                for k in ("uid", "task", "success", "inserted")}
+                for k in ("uid", "task", "site", "success", "inserted")}
     _write_jsonl(os.path.join(out, ROLLOUTS_FILE), (
         {"uid": int(per_slot["uid"][i]), "slot": int(slots[i]), "task": int(per_slot["task"][i]),
-         "success": bool(per_slot["success"][i]), "length": int(lengths[i]),
+         "site": int(per_slot["site"][i]), "success": bool(per_slot["success"][i]), "length": int(lengths[i]),
          "inserted": int(per_slot["inserted"][i]), "instruction_row": i} for i in range(len(slots))))
     step_uid, step_task = np.repeat(per_slot["uid"], lengths), np.repeat(per_slot["task"], lengths)
     step_idx = rows - np.repeat(slots * bank.slot_len, lengths)
@@ -536,8 +573,9 @@ def _read_meta(directory: str) -> dict:
         _fail(META_FILE, "is not a JSON object")
     if meta.get("format") != FORMAT:
         _fail(META_FILE, f"format is {meta.get('format')!r}, expected {FORMAT!r}")
-    if meta.get("version") != FORMAT_VERSION:
-        _fail(META_FILE, f"unsupported format version {meta.get('version')!r} (this code reads {FORMAT_VERSION})")
+    if not _is_int(meta.get("version")) or meta["version"] not in READ_VERSIONS:
+        _fail(META_FILE, f"unsupported format version {meta.get('version')!r} (this code reads versions "
+                         f"{', '.join(map(str, READ_VERSIONS))})")
     ints = ("capacity", "max_rollouts", "slot_len", "instruction_dim", "num_tasks", "cursor", "num_inserted",
             "num_rows", "num_rollouts")
     for key in ints:
@@ -569,9 +607,10 @@ def _check_meta_consistency(meta: dict) -> None:
     need(isinstance(rng, list) and len(rng) == words and all(_is_int(x) and 0 <= x < 2 ** 32 for x in rng),
          f"rng must be a list of {words} uint32 key words")
     dtypes = meta.get("dtypes")
+    floats = _since(("keys", "actions", "executed", "instructions"), meta["version"])
     need(isinstance(dtypes, dict) and isinstance(dtypes.get("tokens"), str)
-         and all(dtypes.get(k) == "float32" for k in ("keys", "actions", "instructions")),
-         "dtypes must name the tokens dtype; keys, actions and instructions are float32")
+         and all(dtypes.get(k) == "float32" for k in floats),
+         f"dtypes must name the tokens dtype; {', '.join(floats)} are float32")
     need(meta["num_rows"] <= meta["capacity"], "num_rows exceeds capacity")
     need(meta["num_rollouts"] <= meta["max_rollouts"], "num_rollouts exceeds max_rollouts")
 
@@ -661,11 +700,14 @@ def _read_rollouts(directory: str, meta: dict) -> dict:
             _fail(ROLLOUTS_FILE, f"line {line}: field 'success' must be true/false, got {record.get('success')!r}")
         success[line - 1] = record["success"]
 
-    cols = _read_jsonl(directory, ROLLOUTS_FILE, _ROLLOUT_FIELDS, meta["num_rollouts"], extra)
+    fields = _since(_ROLLOUT_FIELDS, meta["version"])
+    cols = _read_jsonl(directory, ROLLOUTS_FILE, fields, meta["num_rollouts"], extra)
     cols["success"] = success
+    cols.setdefault("site", np.zeros((meta["num_rollouts"],), np.int64))  # version 1: one fixed scene
     f, n = ROLLOUTS_FILE, meta["num_rollouts"]
     _check_range(f, "slot", cols["slot"], 0, meta["max_rollouts"])
     _check_range(f, "task", cols["task"], 0, meta["num_tasks"])
+    _check_range(f, "site", cols["site"], -2 ** 31, 2 ** 31)
     _check_range(f, "length", cols["length"], 1, meta["slot_len"] + 1)
     _check_range(f, "uid", cols["uid"], 0, meta["num_inserted"])
     _check_range(f, "inserted", cols["inserted"], 0, meta["num_inserted"])
@@ -728,9 +770,11 @@ def load(directory) -> ExperienceBank:
     meta = _read_meta(directory)
     n_rows, n_roll, d = meta["num_rows"], meta["num_rollouts"], meta["dtypes"]
     token_shape, action_shape = tuple(meta["token_shape"]), tuple(meta["action_shape"])
-    row_shapes = {"keys": (token_shape[1],), "tokens": token_shape, "actions": action_shape}
-    arrays = {name: _read_array(directory, file, (n_rows,) + row_shapes[name], d[name])
-              for name, file in ROW_FILES.items()}
+    row_shapes = {"keys": (token_shape[1],), "tokens": token_shape, "actions": action_shape,
+                  "executed": action_shape}
+    arrays = {name: _read_array(directory, ROW_FILES[name], (n_rows,) + row_shapes[name], d[name])
+              for name in _since(ROW_FILES, meta["version"])}
+    arrays.setdefault("executed", arrays["actions"])  # version 1: executed = actions
     instructions = _read_array(directory, INSTRUCTIONS_FILE, (n_roll, meta["instruction_dim"]), d["instructions"])
     rollouts = _read_rollouts(directory, meta)
     steps = _read_steps(directory, meta, rollouts)
@@ -757,10 +801,11 @@ def _slot_columns(meta: dict, instructions: np.ndarray, rollouts: dict) -> dict:
     r, slots = meta["max_rollouts"], rollouts["slot"]
     cols = {"rollout_instruction": np.zeros((r,) + instructions.shape[1:], instructions.dtype),
             "rollout_length": np.zeros(r, np.int32), "rollout_success": np.zeros(r, bool),
-            "rollout_task": np.full(r, -1, np.int32), "rollout_valid": np.zeros(r, bool),
+            "rollout_task": np.full(r, -1, np.int32), "rollout_site": np.full(r, -1, np.int32),
+            "rollout_valid": np.zeros(r, bool),
             "rollout_uid": np.full(r, -1, np.int32), "rollout_inserted": np.full(r, -1, np.int32)}
     cols["rollout_instruction"][slots] = instructions[rollouts["instruction_row"]]
-    for name in ("length", "success", "task", "uid", "inserted"):
+    for name in ("length", "success", "task", "site", "uid", "inserted"):
         cols["rollout_" + name][slots] = rollouts[name]
     cols["rollout_valid"][slots] = True
     return cols

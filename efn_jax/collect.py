@@ -26,6 +26,8 @@ class Episodes(NamedTuple):
     task_id: jax.Array  # [E] int32
     info: Any  # per-step controller info, [T, E, ...] (or None)
     progress: jax.Array | None = None  # [E] float32: the most of its present sub-goals met at once, in [0, 1]
+    executed: jax.Array | None = None  # [E, T, T_a, D_a] the latent action the controller executed (if recorded)
+    site: jax.Array | None = None  # [E] int32 the episode's deployment site (``info['site']``; 0 without one)
 
     def near_success(self) -> jax.Array:
         """[E] bool: failed, but at some step had sub-goals met (an object resting in its region): App. C.1's
@@ -52,7 +54,7 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
         steps = jnp.where(done, next_state.info["last_steps"].astype(jnp.int32), steps)
         # the wrapper's metrics describe the step just taken, also when it ended the episode
         progress = jnp.where(finished, progress, jnp.maximum(progress, next_state.metrics["subgoals"]))
-        frame = (env_state.obs, base) if record else None
+        frame = (env_state.obs, base, executed) if record else None
         return (next_state, memory, finished | done, success, steps, progress), (frame, info)
 
     zeros = lambda dtype: jnp.zeros(num_envs, dtype)
@@ -60,15 +62,26 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
     (_, _, finished, success, steps, progress), (frames, info) = jax.lax.scan(
         step, init, jax.random.split(rng, num_steps))
     steps = jnp.where(finished, steps, num_steps)
-    tokens = base_actions = None
+    tokens = base_actions = executed = None
     if record:
-        tokens, base_actions = (jnp.swapaxes(x, 0, 1) for x in frames)
-    return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info, progress)
+        tokens, base_actions, executed = (jnp.swapaxes(x, 0, 1) for x in frames)
+    site = env_state.info.get("site", jnp.zeros_like(task_id))
+    return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info, progress, executed,
+                    site.astype(jnp.int32))
+
+
+def append_episodes_info(bank: ExperienceBank, episodes: Episodes, instructions, success=None, admit=None):
+    """Offers every recorded episode (``admit`` [E] bool selects) to the bank, one rollout each, with its frames, base
+    and executed latent actions, task, site and ``success`` (default: the env's flag). Returns (bank, admitted [E])."""
+    t = min(episodes.tokens.shape[1], bank.slot_len)
+    bank, admitted, _ = bank_lib.append_rollouts_info(
+        bank, episodes.tokens[:, :t], episodes.base_actions[:, :t], instructions,
+        episodes.success if success is None else success, episodes.task_id, jnp.minimum(episodes.steps, t),
+        admit=admit, executed=episodes.executed[:, :t], sites=episodes.site)
+    return bank, admitted
 
 
 def append_episodes(bank: ExperienceBank, episodes: Episodes, policy, admit=None) -> ExperienceBank:
     """Appends every recorded episode (``admit`` [E] bool selects) to the bank, one rollout each."""
     instructions = jax.vmap(policy.instruction)(episodes.task_id)
-    t = min(episodes.tokens.shape[1], bank.slot_len)
-    return bank_lib.append_rollouts(bank, episodes.tokens[:, :t], episodes.base_actions[:, :t], instructions,
-                                    episodes.success, episodes.task_id, jnp.minimum(episodes.steps, t), admit=admit)
+    return append_episodes_info(bank, episodes, instructions, admit=admit)[0]

@@ -1,4 +1,4 @@
-"""Frozen configuration dataclasses and the named presets ``smoke``, ``default``, ``fast`` and ``paper``.
+"""Frozen configuration dataclasses and the named presets ``smoke``, ``default``, ``fast``, ``paper`` and ``sites``.
 
 Every knob of the method lives here (or in the module that owns the equation: ``RewardConfig`` in
 ``reward.py``, ``RetrievalConfig`` in ``retrieval.py``). Configs are frozen and hashable, so they can be
@@ -77,6 +77,8 @@ class SACConfig:
 
 
 REWARD_SOURCES = ("dense", "env")
+EXPERIENCE_CONTEXTS = ("step", "transition")
+RETRIEVED_ACTIONS = ("base", "executed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,10 +93,19 @@ class MethodConfig:
     # Added to the training reward of a transition that ends an episode successfully, which then counts as a true
     # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
     success_bonus: float = 0.0
+    # What the networks read of the retrieved experience: "step", App. B.3's (F_hat, a_hat); "transition", Sec.
+    # 3.3-3.4's (F_hat, a_hat, F_hat+) and the instruction l (``networks.uses_transition``).
+    experience_context: str = "step"
+    # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
+    # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
+    retrieved_action: str = "base"
 
     def __post_init__(self):
-        if self.reward_source not in REWARD_SOURCES:
-            raise ValueError(f"reward_source must be one of {REWARD_SOURCES}, got {self.reward_source!r}")
+        for name, value, valid in (("reward_source", self.reward_source, REWARD_SOURCES),
+                                   ("experience_context", self.experience_context, EXPERIENCE_CONTEXTS),
+                                   ("retrieved_action", self.retrieved_action, RETRIEVED_ACTIONS)):
+            if value not in valid:
+                raise ValueError(f"{name} must be one of {valid}, got {value!r}")
 
 
 ADMISSIONS = ("success", "success_near", "all")
@@ -281,7 +292,18 @@ def fast() -> EFNConfig:
                      method=MethodConfig(success_bonus=5.0))
 
 
-PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast}
+def sites() -> EFNConfig:
+    """``fast`` for deployment sites (envs' ``sites`` option): the networks read the retrieved transition (F_hat,
+    a_hat, F_hat+) and l, and a_hat is the action executed there, so that experience of a site can tell the
+    residual what the current frame cannot (README "Deployment sites"). The offline bank holds 8 base rollouts per
+    task and site (2,048 for a suite of 4 tasks at 64 sites)."""
+    config = fast()
+    return dataclasses.replace(
+        config, name="sites", bank=BankConfig(rollouts_per_task=8),
+        method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed"))
+
+
+PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites}
 
 
 def get_preset(name: str) -> EFNConfig:

@@ -18,7 +18,7 @@ from efn_jax.act import act, resact_act, residual_of
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Context, base_action
+from efn_jax.networks import Context, base_action, uses_transition
 from efn_jax.retrieval import RetrievalConfig, Retrieved, retrieve
 
 
@@ -60,6 +60,11 @@ def _instructions(policy, env_state):
     return jax.vmap(policy.instruction)(env_state.info["task_id"])
 
 
+def _site(env_state):
+    """Each env's deployment site, which retrieval keeps to (None for an env without sites: every rollout)."""
+    return env_state.info.get("site")
+
+
 def base() -> Callable:
     """The frozen base policy: executes a0_t unchanged."""
 
@@ -69,17 +74,18 @@ def base() -> Callable:
     return control
 
 
-def knn_rag_action(bank: ExperienceBank, tokens, base_latent, instruction, rng, config: RetrievalConfig):
+def knn_rag_action(bank: ExperienceBank, tokens, base_latent, instruction, rng, config: RetrievalConfig, site=None):
     """kNN-RAG (App. B.4): the single nearest bank step by cosine of the mean-max keys (EFN's keys and instruction
-    filter, the stand-in for the paper's joint visual-language key; argmax), whose stored latent action is
-    executed exactly; the base action where there is no candidate. Returns (executed, Retrieved).
+    filter, the stand-in for the paper's joint visual-language key; argmax; of the env's ``site``), whose latent
+    action, as executed there, is executed again exactly; the base action where there is no candidate. Returns
+    (executed, Retrieved).
 
     The efficiency prior is off: App. B.4 selects the nearest neighbour by cosine alone. Copying is brittle here
     as in the paper: an episode that drifts off the stored states retrieves the same early step again and again
     and stalls until the horizon."""
     config = dataclasses.replace(config, use_efficiency_prior=False)
-    found = retrieve(bank, mean_max_key(tokens), instruction, rng, config, deterministic=True)
-    executed = jnp.where(found.valid[..., None, None], bank.actions[found.row],
+    found = retrieve(bank, mean_max_key(tokens), instruction, rng, config, deterministic=True, site=site)
+    executed = jnp.where(found.valid[..., None, None], bank.executed[found.row],
                          jnp.asarray(base_latent, jnp.float32))
     return executed, found
 
@@ -87,7 +93,7 @@ def knn_rag_action(bank: ExperienceBank, tokens, base_latent, instruction, rng, 
 def knn_rag(policy, bank: ExperienceBank, config: RetrievalConfig) -> Callable:
     def control(env_state, base_latent, memory, rng):
         executed, found = knn_rag_action(bank, env_state.obs, base_latent, _instructions(policy, env_state), rng,
-                                         config)
+                                         config, _site(env_state))
         return executed, memory, _info(executed, found)
 
     return control
@@ -100,19 +106,22 @@ def efn(policy, config: EFNConfig, params, bank: ExperienceBank,
 
     def control(env_state, base_latent, memory, rng):
         executed, info = act(params, bank, env_state.obs, base_latent, _instructions(policy, env_state), rng, config,
-                             deterministic=True, retrieval_temperature=retrieval_temperature)
+                             deterministic=True, retrieval_temperature=retrieval_temperature, site=_site(env_state))
         return executed, memory, _info(executed, info)
 
     return control
 
 
-def efn_current_frame(config: EFNConfig, params) -> Callable:
+def efn_current_frame(policy, config: EFNConfig, params) -> Callable:
     """EFN frozen, with its retrieved context replaced by the current frame and base action (F-hat = F_t,
-    a-hat = a0_t): what the actor does without experience (a row of ``efn_jax.dependence``'s table)."""
+    a-hat = a0_t, and F-hat+ = F_t for the "transition" context): what the actor does without experience (a row of
+    ``efn_jax.dependence``'s table)."""
 
     def control(env_state, base_latent, memory, rng):
         tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
         ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
+        if uses_transition(config):
+            ctx = ctx._replace(ret_next_tokens=tokens, instruction=_instructions(policy, env_state))
         executed = ctx.base_action + residual_of(params, ctx, config)
         return executed, memory, _info(executed)
 

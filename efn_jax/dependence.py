@@ -11,6 +11,8 @@ Variants (``VARIANTS``):
                    step of some other rollout
     other_task     every stored rollout relabelled as the next task of the suite (instruction embedding and task
                    id), so the instruction filter hands each task another task's experience
+    other_site     (a bank of several deployment sites) every stored rollout relabelled as the next site's, so
+                   each episode retrieves another site's experience of its task
     empty          no row at all: every decision falls back to the base action
     current_frame  the real bank, but the actor's retrieved context is the current frame and base action
 """
@@ -25,17 +27,34 @@ from efn_jax import report, runs
 from efn_jax.bank import ExperienceBank
 from efn_jax.evaluation import EvalSettings, Evaluator
 
-VARIANTS = ("real", "permuted", "other_task", "empty", "current_frame")
+VARIANTS = ("real", "permuted", "other_task", "other_site", "empty", "current_frame")
 STREAM = 3_000_017  # the variants' waves draw from their own key stream (the same for every variant)
 
 
 def permuted(bank: ExperienceBank, rng) -> ExperienceBank:
-    """The stored rows' tokens and latent actions shuffled among the stored rows (one random permutation), their
-    keys left in place, so retrieval's choice is unchanged and its content is another step's."""
+    """The stored rows' tokens and latent actions (base and executed) shuffled among the stored rows (one random
+    permutation), their keys left in place, so retrieval's choice is unchanged and its content is another step's."""
     rows = np.flatnonzero(np.asarray(bank.valid))
     source = rows[np.asarray(jax.random.permutation(rng, len(rows)))]
     move = lambda x: x.at[rows].set(x[source])
-    return bank.replace(tokens=move(bank.tokens), actions=move(bank.actions))
+    return bank.replace(tokens=move(bank.tokens), actions=move(bank.actions), executed=move(bank.executed))
+
+
+def stored_sites(bank: ExperienceBank) -> np.ndarray:
+    """The distinct deployment sites of the stored rollouts, ascending."""
+    return np.unique(np.asarray(bank.rollout_site)[np.asarray(bank.rollout_valid)])
+
+
+def other_site(bank: ExperienceBank) -> ExperienceBank:
+    """Every stored rollout's site relabelled as the next stored site (cyclically): each site's episodes then
+    retrieve another site's experience."""
+    sites = stored_sites(bank)
+    if len(sites) < 2:
+        raise ValueError("other_site needs a bank of at least two sites")
+    site = np.asarray(bank.rollout_site)
+    stored = np.asarray(bank.rollout_valid)
+    relabel = np.where(stored, sites[(np.searchsorted(sites, site) + 1) % len(sites)], site)
+    return bank.replace(rollout_site=jnp.asarray(relabel, jnp.int32))
 
 
 def other_task(bank: ExperienceBank, task_ids, instruction) -> ExperienceBank:
@@ -60,10 +79,15 @@ def emptied(bank: ExperienceBank) -> ExperienceBank:
 
 
 def variant_banks(bank: ExperienceBank, spec, rng) -> dict:
-    """{variant: (Evaluator method, bank)} for every variant of ``VARIANTS``."""
-    return dict(real=("efn", bank), permuted=("efn", permuted(bank, rng)),
-                other_task=("efn", other_task(bank, spec.task_ids, spec.policy.instruction)),
-                empty=("efn", emptied(bank)), current_frame=("efn_current", bank))
+    """{variant: (Evaluator method, bank)} for every variant of ``VARIANTS`` (other_task only for a suite of several
+    tasks, other_site only for a bank of several sites)."""
+    variants = dict(real=("efn", bank), permuted=("efn", permuted(bank, rng)))
+    if len(spec.task_ids) > 1:
+        variants["other_task"] = ("efn", other_task(bank, spec.task_ids, spec.policy.instruction))
+    if len(stored_sites(bank)) > 1:
+        variants["other_site"] = ("efn", other_site(bank))
+    variants.update(empty=("efn", emptied(bank)), current_frame=("efn_current", bank))
+    return variants
 
 
 def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int = 0) -> dict:
@@ -73,21 +97,24 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int 
     95% intervals."""
     from efn_jax.metrics import gap_outside_intervals
 
+    from efn_jax.evaluation import eval_bank
+
     loaded = runs.load_main(run, needs_retrieval=True)
     spec.check_shapes(loaded.config, f"checkpoint {run['path']!r}")
+    bank = eval_bank(spec, loaded, settings)
     rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings.seed), STREAM), suite_index)
     evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, loaded.config, loaded.params,
                           settings.wave_envs, spec.horizon)
     task_ids = list(spec.task_ids)
     rows = {}
-    for name, (method, bank) in variant_banks(loaded.bank, spec, jax.random.fold_in(rng, 1)).items():
-        result = evaluator.run(method, bank, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
+    for name, (method, variant) in variant_banks(bank, spec, jax.random.fold_in(rng, 1)).items():
+        result = evaluator.run(method, variant, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
                                min_waves=settings.min_waves, grow=False)
         rows[name] = dict(waves=result.waves, **report.summarize_run(result, task_ids, spec.task_names))
     real = rows["real"]["summary"]
     beats = {name: gap_outside_intervals(real, r["summary"]) for name, r in rows.items() if name != "real"}
     return dict(checkpoint=run["path"], variants=rows, real_beats=beats,
-                reads_retrieval=beats["permuted"] and beats["other_task"])
+                reads_retrieval=all(beats[k] for k in ("permuted", "other_task", "other_site") if k in beats))
 
 
 def evaluate(make_spec, plan, settings: EvalSettings, out_dir: str, *, suite_order=None, command: str = "") -> dict:
@@ -125,17 +152,17 @@ def markdown(results: dict) -> str:
              "Success % [95% Wilson interval] of the frozen EFN policy, the same reset keys in every row, no bank "
              "growth.", "", "| Variant | " + " | ".join(s.capitalize() for s in suites) + " |",
              "|:---|" + "---:|" * len(suites)]
-    for name in VARIANTS:
+    for name in [v for v in VARIANTS if any(v in s["variants"] for s in suites.values())]:
         cells = []
         for s in suites.values():
-            m = s["variants"][name]["summary"]
-            cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]")
+            m = s["variants"].get(name, {}).get("summary")
+            cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]" if m else "-")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines.append("")
     for suite, s in suites.items():
         verdict = "reads its retrieved experience" if s["reads_retrieval"] else (
-            "does not depend on its retrieved experience (real is not above both permuted and other_task "
-            "outside their intervals)")
+            "does not depend on its retrieved experience (real is not above permuted, other_task and other_site, "
+            "where present, outside their intervals)")
         above = ", ".join(k for k, v in s["real_beats"].items() if v) or "none"
         lines.append(f"- {suite}: the policy {verdict}; real is above: {above}.")
     return "\n".join(lines) + "\n"

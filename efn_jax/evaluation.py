@@ -59,7 +59,7 @@ def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, 
     def rollout(bank, efn_params, resact_params, method, rng):
         branches = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
                     controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
-                    controllers.efn_current_frame(config, efn_params)]
+                    controllers.efn_current_frame(policy, config, efn_params)]
         if resact_config is not None:
             branches.append(controllers.resact(resact_config, resact_params))
         control = controllers.switch(branches, method)
@@ -224,6 +224,15 @@ class EvalSettings:
     retrieval_temperature: float = 0.0  # EFN: 0 = argmax retrieval; > 0 samples softmax(score / T)
     seed: int = 0
     plots: bool = True
+    # The deployment's experience when it starts: at most this many offline rollouts per task and site (-1: the
+    # whole offline bank); growth then adds its own.
+    start_rollouts: int = -1
+    # Collect the offline bank at the evaluated env with the base policy (``eval_bank``) instead of using the one
+    # the policy was exported with: a deployment at sites the policy never trained on brings no experience of them.
+    fresh_bank: bool = False
+    # The volume curve (Fig. "threeplots"): EFN and kNN-RAG frozen, without growth, from a bank of the first V offline
+    # rollouts of each task and site, for each V here
+    volume_curve: tuple[int, ...] = ()
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -241,15 +250,52 @@ class EvalSettings:
                 raise UsageError(f"{name} must be positive, got {getattr(self, name)}")
         if self.warmup_waves < 0 or self.retrieval_temperature < 0:
             raise UsageError("warmup_waves and retrieval_temperature must be >= 0")
+        if self.start_rollouts < -1:
+            raise UsageError(f"start_rollouts must be >= 0 (or -1: the whole offline bank), got {self.start_rollouts}")
+        object.__setattr__(self, "volume_curve", tuple(sorted(set(int(v) for v in self.volume_curve))))
+        if self.volume_curve and self.volume_curve[0] < 0:
+            raise UsageError(f"volume_curve takes rollout counts >= 0, got {self.volume_curve}")
 
     def record(self) -> dict:
         """The settings as results.json records them (the threshold only where the detector reads it)."""
         d = dataclasses.asdict(self)
-        d.update(vol=list(self.vol), methods=list(self.methods))
+        d.update(vol=list(self.vol), methods=list(self.methods), volume_curve=list(self.volume_curve))
         if self.success_detector != "similarity":
             d["similarity_threshold"] = None
         del d["plots"]
         return d
+
+
+FRESH_BANK_STREAM = 40_000  # the seed offset of a bank collected at evaluation (``eval_bank``)
+
+
+def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
+    """The offline bank an evaluation starts from: the one exported with the policy ``main`` (a ``LoadedPolicy``),
+    or, with ``settings.fresh_bank``, the base policy's rollouts on ``spec`` collected as training collects its
+    own (``experiment.offline_bank``: the policy's bank settings) from the evaluation seed, cached under runs/banks."""
+    if not settings.fresh_bank:
+        return main.bank
+    from efn_jax import experiment
+
+    config = main.config.replace(train=dict(seed=settings.seed + FRESH_BANK_STREAM))
+    return experiment.offline_bank(config, spec, log=lambda msg: print(msg, file=sys.stderr))[0]
+
+
+def _volume_curve(evaluator: Evaluator, offline: ExperienceBank, spec, settings: EvalSettings, rng, bar) -> list:
+    """Success of the frozen EFN and kNN-RAG (of ``settings.methods``) without growth, from the first V offline
+    rollouts of each task and site (fewer where the offline bank holds fewer: tasks and sites are drawn per episode),
+    for each V of ``settings.volume_curve``: [{method, rollouts: V, stored: rollouts in the bank, summary, ...}]."""
+    task_ids, points = list(spec.task_ids), []
+    for v in settings.volume_curve:
+        bank = growth.starting_bank(offline, max_vol=max(settings.vol), num_suite_tasks=len(task_ids),
+                                    slot_len=spec.horizon, per_task=v, num_sites=spec.num_sites)  # the rows' shape
+        for method in (m for m in ("knn_rag", "efn") if m in settings.methods):
+            bar.set_description(f"{spec.name} {method} V={v}")
+            mrun = evaluator.run(method, bank, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
+                                 min_waves=settings.min_waves, grow=False)
+            points.append(dict(method=method, rollouts=v, stored=int(bank_lib.num_rollouts(bank)), waves=mrun.waves,
+                               **report.summarize_run(mrun, task_ids, spec.task_names)))
+    return points
 
 
 def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, suite_index: int = 0,
@@ -275,8 +321,10 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
             skipped["resact"] = why
             log(f"{spec.name}: resact skipped: {why}")
     task_ids = list(spec.task_ids)
-    start = growth.starting_bank(main.bank, max_vol=max(vols), num_suite_tasks=len(task_ids), slot_len=spec.horizon,
-                                 retention=settings.retention, seed=settings.seed)
+    offline = eval_bank(spec, main, settings)
+    start = growth.starting_bank(offline, max_vol=max(vols), num_suite_tasks=len(task_ids), slot_len=spec.horizon,
+                                 retention=settings.retention, seed=settings.seed, num_sites=spec.num_sites,
+                                 per_task=None if settings.start_rollouts < 0 else settings.start_rollouts)
     evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, main.config, main.params,
                           settings.wave_envs, spec.horizon, resact_config=resact.config if resact else None,
                           resact_params=resact.params if resact else None,
@@ -313,11 +361,18 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
         if mrun.bank is not None:
             results[key]["final_bank"] = dict(rollouts=int(bank_lib.num_rollouts(mrun.bank)),
                                               per_task=counts(mrun.bank))
+    volume = _volume_curve(evaluator, offline, spec, settings, rng, bar) if settings.volume_curve else []
     bar.close()
     figures = {}
     if settings.plots:
         figures = suite_figures(spec, rows, results, method_runs, plot_key, main.config, out_dir, settings.seed)
-    return dict(checkpoint=run["path"], tasks=list(spec.task_names), horizon=spec.horizon,
+        if volume:
+            from efn_jax import plots
+
+            path = plots.plot_volume_curve(volume, os.path.join(out_dir, "plots", f"{spec.name}_volume.png"),
+                                           f"{spec.name}: success vs stored rollouts per task and site (frozen)")
+            figures["volume"] = os.path.relpath(path, out_dir)
+    return dict(checkpoint=run["path"], tasks=list(spec.task_names), horizon=spec.horizon, volume_curve=volume,
                 offline_bank=dict(rollouts=int(bank_lib.num_rollouts(start)), steps=int(bank_lib.num_rows(start)),
                                   per_task=counts(start)),
                 waves_planned=planned, methods=results, rows=[r[0] for r in rows], plots=figures)

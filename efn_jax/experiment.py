@@ -89,9 +89,10 @@ def bank_fingerprint(config: EFNConfig, spec: EnvSpec) -> str:
 
 
 def collect_offline_bank(config: EFNConfig, spec: EnvSpec):
-    """(bank, base success rate): ``bank.rollouts_per_task`` rollouts of the frozen base policy per task (App. C.1),
-    those ``bank.admission`` admits stored, one slot each (the bank is never full)."""
-    n = config.bank.rollouts_per_task * len(spec.task_ids)
+    """(bank, base success rate): ``bank.rollouts_per_task`` rollouts of the frozen base policy per task (App. C.1)
+    and deployment site (on average: tasks and sites are drawn per episode), those ``bank.admission`` admits
+    stored, one slot each (the bank is never full)."""
+    n = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
     env, policy, s = spec.make_env(n), spec.policy, config.shapes
     episodes = jax.jit(lambda rng: run_episodes(env, policy, controllers.base(), (), n, spec.horizon, rng))(
         jax.random.key(config.train.seed + OFFLINE_STREAM))
@@ -143,8 +144,8 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
             bank_lib.save(bank, bank_dir)
             with open(os.path.join(bank_dir, ORIGIN_FILE), "w") as f:
                 json.dump(origin, f, indent=1, sort_keys=True)
-        log(f"bank: built {bank_dir} from {config.bank.rollouts_per_task * len(spec.task_ids)} base rollouts (base "
-            f"success {100 * rate:.1f}%, {int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
+        log(f"bank: built {bank_dir} from {config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites} base "
+            f"rollouts (base success {100 * rate:.1f}%, {int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
     require_candidates(config, bank, bank_dir)
     return bank, bank_dir
 

@@ -1,8 +1,9 @@
 """Live experience growth at frozen weights (paper Sec. 3.4, App. C.1): the evaluation bank and how a wave of
 rollouts enters it.
 
-* ``starting_bank``: the eval bank. A fresh bank with room for the offline bank's rollouts plus ``max_vol``
-  rollouts per task of the suite, the offline rollouts copied in (insertion order kept) and no cap yet; every
+* ``starting_bank``: the eval bank. A fresh bank with room for the offline bank's rollouts (or the first
+  ``per_task`` of each task and site: a deployment that starts with that much experience) plus ``max_vol``
+  rollouts per task (and site) of the suite, the offline rollouts copied in (insertion order kept) and no cap yet; every
   retrieval-based method (kNN-RAG, EFN at each Vol) starts from this same bank and ``with_vol`` only sets the
   cap that growth obeys. The cap counts every stored rollout of a task, offline ones included. The paper calls
   Vol "the maximum number of stored transitions per task"; SPEC.md decides to count it in rollouts, as here.
@@ -22,7 +23,7 @@ import numpy as np
 
 from efn_jax import bank as bank_lib
 from efn_jax.bank import ExperienceBank
-from efn_jax.collect import Episodes
+from efn_jax.collect import Episodes, append_episodes_info
 from efn_jax.keys import mean_max_key
 from efn_jax.similarity import sinkhorn_similarity
 
@@ -33,18 +34,40 @@ DEFAULT_SIMILARITY_THRESHOLD = 0.9
 
 # ----------------------------------------------------------------------------------------------- the bank
 
+def first_rollouts(bank: ExperienceBank, per_task: int | None) -> np.ndarray:
+    """Slots of the stored rollouts in insertion order, at most the first ``per_task`` of each (task, site) pair
+    (all when None): the bank a deployment starts from with that much experience (host)."""
+    slots, _ = bank_lib.stored_rollouts(bank)
+    if per_task is None:
+        return slots
+    groups = np.stack([np.asarray(bank.rollout_task)[slots], np.asarray(bank.rollout_site)[slots]], axis=1)
+    seen: dict = {}
+    keep = []
+    for slot, group in zip(slots, map(tuple, groups)):
+        seen[group] = seen.get(group, 0) + 1
+        if seen[group] <= per_task:
+            keep.append(slot)
+    return np.asarray(keep, dtype=slots.dtype)
+
+
 def starting_bank(offline: ExperienceBank, *, max_vol: int, num_suite_tasks: int, slot_len: int,
-                  retention: str = "shortest_success", seed: int = 0) -> ExperienceBank:
-    """The eval bank shared by every retrieval-based method: room for the offline rollouts plus ``max_vol``
-    rollouts per suite task, in slots of ``max(slot_len, offline.slot_len)`` rows; the offline rollouts are
-    copied in insertion order (their success flags, tasks, lengths and instruction embeddings kept). No cap
-    is set (``vol=None``), so the copy keeps every offline rollout; ``with_vol`` sets the growth cap."""
-    if int(max_vol) < 1 or int(num_suite_tasks) < 1:
-        raise ValueError(f"max_vol ({max_vol}) and num_suite_tasks ({num_suite_tasks}) must be >= 1")
-    slots, lengths = bank_lib.stored_rollouts(offline)
+                  retention: str = "shortest_success", seed: int = 0, per_task: int | None = None,
+                  num_sites: int = 1) -> ExperienceBank:
+    """The eval bank shared by every retrieval-based method: room for all the offline rollouts plus ``max_vol``
+    rollouts per suite task and site, in slots of ``max(slot_len, offline.slot_len)`` rows; the offline rollouts
+    (the first ``per_task`` of each task and site, all when None) are copied in insertion order (their success
+    flags, tasks, sites, lengths, instruction embeddings and executed actions kept). No cap is set
+    (``vol=None``), so the copy keeps every copied rollout; ``with_vol`` sets the growth cap."""
+    if int(max_vol) < 1 or int(num_suite_tasks) < 1 or int(num_sites) < 1:
+        raise ValueError(f"max_vol ({max_vol}), num_suite_tasks ({num_suite_tasks}) and num_sites ({num_sites}) "
+                         "must be >= 1")
+    if per_task is not None and int(per_task) < 0:
+        raise ValueError(f"per_task must be None or >= 0, got {per_task}")
+    slots = first_rollouts(offline, per_task)
     n = len(slots)
     slot_len = max(int(slot_len), offline.slot_len)
-    max_rollouts = n + int(max_vol) * int(num_suite_tasks)
+    # room for every offline rollout whatever ``per_task`` keeps: banks of every start share one shape (one compile)
+    max_rollouts = int(bank_lib.num_rollouts(offline)) + int(max_vol) * int(num_suite_tasks) * int(num_sites)
     bank = bank_lib.create(max_rollouts * slot_len, offline.token_shape, offline.action_shape,
                            offline.instruction_dim, max_rollouts, num_tasks=offline.num_tasks, vol=None,
                            retention=retention, token_dtype=offline.tokens.dtype, seed=seed)
@@ -52,15 +75,16 @@ def starting_bank(offline: ExperienceBank, *, max_vol: int, num_suite_tasks: int
         return bank
     s = offline.slot_len
     idx = jnp.asarray(slots, jnp.int32)
-    tokens = offline.tokens.reshape((offline.max_rollouts, s) + offline.token_shape)[idx]
-    actions = offline.actions.reshape((offline.max_rollouts, s) + offline.action_shape)[idx]
-    return _append_copy(bank, tokens, actions, offline.rollout_instruction[idx], offline.rollout_success[idx],
-                        offline.rollout_task[idx], jnp.asarray(lengths, jnp.int32))
+    by_slot = lambda rows: rows.reshape((offline.max_rollouts, s) + rows.shape[1:])[idx]
+    return _append_copy(bank, by_slot(offline.tokens), by_slot(offline.actions), offline.rollout_instruction[idx],
+                        offline.rollout_success[idx], offline.rollout_task[idx], offline.rollout_length[idx],
+                        by_slot(offline.executed), offline.rollout_site[idx])
 
 
 @functools.partial(jax.jit, donate_argnums=0)
-def _append_copy(bank, tokens, actions, instructions, success, tasks, lengths):
-    return bank_lib.append_rollouts(bank, tokens, actions, instructions, success, tasks, lengths)
+def _append_copy(bank, tokens, actions, instructions, success, tasks, lengths, executed, sites):
+    return bank_lib.append_rollouts(bank, tokens, actions, instructions, success, tasks, lengths, executed=executed,
+                                    sites=sites)
 
 
 def with_vol(bank: ExperienceBank, vol: int | None) -> ExperienceBank:
@@ -123,10 +147,7 @@ def grow(bank: ExperienceBank, episodes: Episodes, instructions, admit: str = "s
     """
     stored_success = episodes.success if success is None else success
     offered = admission(episodes, admit, stored_success)
-    t = min(episodes.tokens.shape[1], bank.slot_len)
-    bank, admitted, _ = bank_lib.append_rollouts_info(
-        bank, episodes.tokens[:, :t], episodes.base_actions[:, :t], instructions, stored_success,
-        episodes.task_id, jnp.minimum(episodes.steps, t), admit=offered)
+    bank, admitted = append_episodes_info(bank, episodes, instructions, stored_success, admit=offered)
     return bank, offered, admitted
 
 

@@ -41,6 +41,9 @@ class EnvSpec:
     task_names: tuple[str, ...]  # their names, in the same order
     identity: dict  # JSON-able: what makes its episodes what they are (version, suite, physics, ...)
     splits_into_groups: bool = True  # False: one env batch cannot be split into data-parallel groups
+    # Deployment sites its episodes draw from (``info['site']``, e.g. envs' ``sites`` option): retrieval keeps to an
+    # episode's own site, and the offline bank collects ``rollouts_per_task`` per task and site. 1: one scene.
+    num_sites: int = 1
 
     def check_shapes(self, config, what: str) -> None:
         """``config``'s token, action and instruction shapes must be the ones this spec's base policy produces."""

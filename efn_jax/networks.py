@@ -44,20 +44,29 @@ def base_action(latent_action, config: EFNConfig):
 
 
 class Context(NamedTuple):
-    """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3 as the 4-tuple
-    of App. B.3; ``efn_jax.act.context`` builds it."""
+    """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3, built by
+    ``efn_jax.act.context``. With ``method.experience_context="step"`` the 4-tuple of App. B.3 (the last two fields
+    None); with ``"transition"`` also the retrieved step's successor F_hat+ and the instruction l, the inputs of
+    Sec. 3.3-3.4 ("conditioned on the current context and the sampled experience (F_hat, a_hat, F_hat+)")."""
 
     tokens: jax.Array  # F_t [..., L, C]
     base_action: jax.Array  # a0_t [..., T_a, D_a] (zeros for the direct-action ablation)
     ret_tokens: jax.Array  # F_hat (or F_t - F_{t-1} for ResAct) [..., L, C]
     ret_action: jax.Array  # a_hat (or a_{t-1} for ResAct) [..., T_a, D_a]
+    ret_next_tokens: jax.Array | None = None  # F_hat+ [..., L, C], the retrieved step's successor ("transition")
+    instruction: jax.Array | None = None  # l [..., D_l] ("transition")
+
+
+def uses_transition(config: EFNConfig) -> bool:
+    """Whether the networks read F_hat+ and l (``method.experience_context == "transition"``, EFN only)."""
+    return config.method.use_retrieval and config.method.experience_context == "transition"
 
 
 def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
     """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t), each ``[..., T_a, D_a]``."""
     kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
     return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
-                               train=train, **kwargs)
+                               ctx.ret_next_tokens, ctx.instruction, train=train, **kwargs)
 
 
 def _scaled_lecun(scale: float):
@@ -167,6 +176,9 @@ def _position_embedding(module: nn.Module, name: str, n: int, width: int, dtype)
 class Actor(nn.Module):
     """EFN policy network (App. B.3): ``(F_t, a0_t, F_hat, a_hat) -> (mean, log_std)``, each ``[..., T_a, D_a]``.
 
+    With ``uses_transition(config)`` the context gains two segments: F_hat+ pooled by the same MAP block as F_hat
+    (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens.
+
     ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
     Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is clipped to [log_std_min, log_std_max].
     Dropout is active only with ``train=True`` (pass ``rngs={'dropout': key}``).
@@ -175,18 +187,27 @@ class Actor(nn.Module):
     config: EFNConfig
 
     @nn.compact
-    def __call__(self, cur_tokens, cur_action, ret_tokens, ret_action, train: bool = False):
+    def __call__(self, cur_tokens, cur_action, ret_tokens, ret_action, ret_next_tokens=None, instruction=None,
+                 train: bool = False):
         net, shapes = self.config.network, self.config.shapes
         dt, w, heads = compute_dtype(self.config), net.width, net.num_heads
         hidden = net.ffn_multiplier * w
         t_a = cur_action.shape[-2]
+        transition = uses_transition(self.config)
         cur_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_cur")(cur_tokens)
-        ret_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")(ret_tokens)
+        map_ret = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")
+        if transition:  # F_hat and F_hat+ through one pooling: [..., 2, M, w]
+            both = map_ret(jnp.stack([ret_tokens, ret_next_tokens], axis=-3))
+            ret_lat, next_lat = both[..., 0, :, :], both[..., 1, :, :]
+        else:
+            ret_lat = map_ret(ret_tokens)
         cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)
         ret_a = nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)
-        segments = _position_embedding(self, "context_segments", 3, w, dt)
-        context = jnp.concatenate(
-            [cur_lat + segments[0], ret_lat + segments[1], ret_a + segments[2]], axis=-2)  # [..., 2M + T_a, w]
+        parts = [cur_lat, ret_lat, ret_a]
+        if transition:
+            parts += [next_lat, nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
+        segments = _position_embedding(self, "context_segments", len(parts), w, dt)
+        context = jnp.concatenate([p + segments[i] for i, p in enumerate(parts)], axis=-2)  # [..., 2M + T_a, w]
         x = cur_a + _position_embedding(self, "query_pos", t_a, w, dt)
         x = x + MultiHeadAttention(w, heads, dt, name="cross_attn")(
             nn.LayerNorm(dtype=dt, name="q_norm")(x),
@@ -212,22 +233,25 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """One Q-network (App. B.3): ``(F_t, F_hat, a_t = a0 + Delta a, a_hat) -> Q [...]`` float32."""
+    """One Q-network (App. B.3): ``(F_t, F_hat, a_t = a0 + Delta a, a_hat) -> Q [...]`` float32; with
+    ``uses_transition(config)`` also F_hat+ (pooled by F_hat's MAP block) and l (a linear projection)."""
 
     config: EFNConfig
 
     @nn.compact
-    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action):
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None):
         net = self.config.network
         dt, w = compute_dtype(self.config), net.width
         hidden = net.ffn_multiplier * w
-        pool = lambda name, t: MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name=name)(t).mean(-2)
+        map_ret = MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_ret")
         feats = [
-            pool("map_cur", cur_tokens),
-            pool("map_ret", ret_tokens),
+            MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_cur")(cur_tokens).mean(-2),
+            map_ret(ret_tokens).mean(-2),
             nn.Dense(w, dtype=dt, name="action_proj")(jnp.mean(corrected_action, axis=-2)),
             nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)),
         ]
+        if uses_transition(self.config):
+            feats += [map_ret(ret_next_tokens).mean(-2), nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)]
         x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
         for i in range(2):
             x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x))
@@ -240,10 +264,11 @@ class TwinCritic(nn.Module):
     config: EFNConfig
 
     @nn.compact
-    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action):
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None):
         twin = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                        in_axes=None, out_axes=0, axis_size=2)
-        return twin(self.config, name="critics")(cur_tokens, ret_tokens, corrected_action, ret_action)
+        return twin(self.config, name="critics")(cur_tokens, ret_tokens, corrected_action, ret_action,
+                                                 ret_next_tokens, instruction)
 
 
 # --------------------------------------------------------------------------- tanh-squashed Gaussian (Sec. 3.3)
@@ -300,18 +325,29 @@ def dummy_inputs(config: EFNConfig, batch_shape: tuple[int, ...] = ()):
     return (jnp.zeros(batch_shape + s.token_shape, jnp.float32), jnp.zeros(batch_shape + s.action_shape, jnp.float32))
 
 
+def dummy_context(config: EFNConfig, batch_shape: tuple[int, ...] = ()) -> Context:
+    """A zero ``Context`` of the config's shapes (with F_hat+ and l when ``uses_transition``)."""
+    tokens, action = dummy_inputs(config, batch_shape)
+    if not uses_transition(config):
+        return Context(tokens, action, tokens, action)
+    return Context(tokens, action, tokens, action, tokens,
+                   jnp.zeros(batch_shape + (config.shapes.instruction_dim,), jnp.float32))
+
+
 @functools.partial(jax.jit, static_argnums=0)
 def init_actor(config: EFNConfig, rng) -> dict:
     """Flax variables of ``Actor(config)`` (float32), for ``Actor(config).apply``."""
-    tokens, action = dummy_inputs(config)
-    return Actor(config).init(rng, tokens, action, tokens, action)
+    ctx = dummy_context(config)
+    return Actor(config).init(rng, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action, ctx.ret_next_tokens,
+                              ctx.instruction)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def init_critic(config: EFNConfig, rng) -> dict:
     """Flax variables of ``TwinCritic(config)`` (float32, a leading axis of 2 on every leaf)."""
-    tokens, action = dummy_inputs(config)
-    return TwinCritic(config).init(rng, tokens, tokens, action, action)
+    ctx = dummy_context(config)
+    return TwinCritic(config).init(rng, ctx.tokens, ctx.ret_tokens, ctx.base_action, ctx.ret_action,
+                                   ctx.ret_next_tokens, ctx.instruction)
 
 
 def init_params(config: EFNConfig, rng) -> dict:

@@ -5,6 +5,7 @@
 * ``plot_reward_decomposition``: the Eq. 13 terms along one rollout (the paper's Fig. 4).
 * ``plot_residual_pca``: base vs corrected latent actions in a 2-D PCA projection with residual arrows (Fig. 5).
 * ``plot_topk``: the top-k combined similarity scores vs their softmax sampling probabilities (App. Fig. B.1).
+* ``plot_volume_curve``: frozen success vs the rollouts per task the bank starts with (the paper's "threeplots").
 """
 from __future__ import annotations
 
@@ -50,6 +51,27 @@ def plot_growth(curves: dict, path: str, title: str = "", baselines: dict | None
     ax.set_ylabel("success of the wave (%)")
     ax.set_ylim(-2, 102)
     ax.set_title(title or "success vs bank volume during live growth")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_volume_curve(points: list, path: str, title: str = "") -> str:
+    """``points``: [{"method", "rollouts", "summary": {"success", "ci_low", "ci_high"}}]; one line per method with
+    its 95% Wilson intervals, on a symmetric-log x axis (so V = 0 has a place)."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i, method in enumerate(dict.fromkeys(p["method"] for p in points)):
+        mine = sorted((p for p in points if p["method"] == method), key=lambda p: p["rollouts"])
+        x = np.array([p["rollouts"] for p in mine], float)
+        y = np.array([p["summary"]["success"] for p in mine])
+        err = np.array([[p["summary"]["success"] - p["summary"]["ci_low"] for p in mine],
+                        [p["summary"]["ci_high"] - p["summary"]["success"] for p in mine]])
+        ax.errorbar(x, y, yerr=err, color=f"C{i}", marker="o", capsize=3, label=method)
+    ax.set_xscale("symlog", linthresh=1)
+    ax.set_xlabel("stored rollouts per task and site (no growth)")
+    ax.set_ylabel("success (%), 95% Wilson interval")
+    ax.set_ylim(-2, 102)
+    ax.set_title(title or "success vs stored experience")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)

@@ -137,10 +137,29 @@ def results_markdown(results: dict, tab: dict) -> str:
                     cells.append(f"{m['success']:.1f} ({m['episodes']} ep., {_steps(m['steps'])} st.)")
             out.append(f"| {task} | " + " | ".join(cells) + " |")
         out.append("")
+        out += volume_markdown(r.get("volume_curve") or [])
         for name, path in r.get("plots", {}).items():
             out.append(f"![{suite} {name}]({path})")
         out.append("")
     return "\n".join(out)
+
+
+def volume_markdown(points: list) -> list[str]:
+    """The volume curve as a table (lines): success % [95% Wilson interval] per method and V, where V rollouts per
+    task and site are stored and nothing grows."""
+    if not points:
+        return []
+    methods = list(dict.fromkeys(p["method"] for p in points))
+    vols = sorted({p["rollouts"] for p in points})
+    cell = {(p["method"], p["rollouts"]): p["summary"] for p in points}
+    out = ["Frozen, no growth, from a bank of V rollouts per task and site:", "",
+           "| V | " + " | ".join(LABELS.get(m, m) if m != "efn" else "+EFN" for m in methods) + " |",
+           "|---:|" + "---:|" * len(methods)]
+    for v in vols:
+        cells = [cell.get((m, v)) for m in methods]
+        out.append(f"| {v} | " + " | ".join(f"{c['success']:.1f} [{c['ci_low']:.1f}, {c['ci_high']:.1f}]" if c else "-"
+                                            for c in cells) + " |")
+    return out + [""]
 
 
 def jsonable(x):

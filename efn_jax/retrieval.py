@@ -10,6 +10,10 @@ the block maxima in a GPU kernel (``efn_jax.kernels``) so the [Q, N] scores neve
 the surviving rows with XLA; its dot products round differently in the last bit, so only rows whose scores
 tie within float32 rounding (not exact ties) may be ordered differently. Off a GPU "pallas" runs
 "two_stage"; "pallas_interpret" runs the kernel in interpret mode (CPU tests).
+
+Deployment sites: with ``site`` (one int32 per query) only the rollouts collected at the query's site are
+candidates, and that restriction comes first, before the instruction filter's top-n and the reference length
+L-bar: a bank of many sites answers each query exactly as the bank of that query's site alone would.
 """
 from __future__ import annotations
 
@@ -77,8 +81,17 @@ def _unit(x, eps=1e-6):
 TIE_BREAK = 1e-4  # far below the cosine gaps between different instructions, far above float32 rounding
 
 
-def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
-    """R_n (Sec. 3.4): a [R] mask of the ``top_n`` stored rollouts with the highest cos(l*, l_tau).
+def site_rollouts(bank: ExperienceBank, site=None):
+    """[R] bool: the stored rollouts a query may draw on, those collected at deployment ``site`` (an int32
+    scalar; None: every stored rollout)."""
+    if site is None:
+        return bank.rollout_valid
+    return bank.rollout_valid & (bank.rollout_site == jnp.asarray(site, jnp.int32))
+
+
+def instruction_filter(bank: ExperienceBank, instruction, top_n: int, site=None):
+    """R_n (Sec. 3.4): a [R] mask of the ``top_n`` stored rollouts with the highest cos(l*, l_tau), counted among
+    the rollouts of ``site`` (``site_rollouts``) when one is given.
 
     Rollouts of one task share one embedding and so tie exactly; ties go to successful, then shorter rollouts
     (the efficiency the paper prefers) instead of to the lowest slots, so rollouts grown at deployment
@@ -86,7 +99,7 @@ def instruction_filter(bank: ExperienceBank, instruction, top_n: int):
     cos = _unit(bank.rollout_instruction) @ _unit(instruction)
     shortness = 1.0 - bank.rollout_length.astype(jnp.float32) / bank.slot_len
     cos = cos + TIE_BREAK * (0.5 * bank.rollout_success.astype(jnp.float32) + 0.5 * shortness)
-    cos = jnp.where(bank.rollout_valid, cos, -jnp.inf)
+    cos = jnp.where(site_rollouts(bank, site), cos, -jnp.inf)
     n = min(top_n, bank.max_rollouts)
     best, slots = topk.top_k(cos, n)
     return jnp.zeros(bank.max_rollouts, bool).at[slots].set(jnp.isfinite(best))
@@ -119,14 +132,20 @@ def _combine(lam, cos, prior):
     return jnp.maximum(lam * cos, -1e30) + prior
 
 
-def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig):
-    """s-tilde_i = lam cos(q, k_i) + (1 - lam) g(L_rho(i)) over all rows, -inf where row i is no candidate
-    (empty, no successor, or outside the instruction filter). ``[C], [D_l] -> [N]``."""
-    slots = jnp.arange(bank.capacity) // bank.slot_len
+def candidate_rollouts(bank: ExperienceBank, instruction, config: RetrievalConfig, site=None):
+    """[R] bool: the rollouts one query's candidates come from, the instruction filter R_n (Sec. 3.4) if
+    enabled, else every stored rollout; only ``site``'s when given (applied before the filter's top-n)."""
     if config.use_instruction_filter:
-        rollout_ok = instruction_filter(bank, instruction, config.top_n_rollouts)
-    else:
-        rollout_ok = bank.rollout_valid
+        return instruction_filter(bank, instruction, config.top_n_rollouts, site)
+    return site_rollouts(bank, site)
+
+
+def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, site=None):
+    """s-tilde_i = lam cos(q, k_i) + (1 - lam) g(L_rho(i)) over all rows, -inf where row i is no candidate
+    (empty, no successor, outside the instruction filter or, given ``site``, collected elsewhere), with L-bar
+    over the candidate rollouts (Sec. 3.4). ``[C], [D_l] -> [N]``."""
+    slots = jnp.arange(bank.capacity) // bank.slot_len
+    rollout_ok = candidate_rollouts(bank, instruction, config, site)
     candidate = retrievable_rows(bank) & rollout_ok[slots]
     cos = jnp.dot(bank.keys, _unit(query_key).astype(bank.keys.dtype), preferred_element_type=jnp.float32)
     if config.use_efficiency_prior:
@@ -139,12 +158,13 @@ def candidate_scores(bank: ExperienceBank, query_key, instruction, config: Retri
     return jnp.where(candidate, score, -jnp.inf)
 
 
-def rollout_terms(bank: ExperienceBank, instructions, config: RetrievalConfig):
-    """Per query and rollout slot: ``ok`` [Q, R] (the rollout passes the instruction filter) and the prior term
-    (1 - lam) g(L_r) [Q, R] with L-bar the mean length of the query's filtered rollouts (None without prior)."""
+def rollout_terms(bank: ExperienceBank, instructions, config: RetrievalConfig, sites=None):
+    """Per query and rollout slot: ``ok`` [Q, R] (the rollout is a candidate rollout: ``candidate_rollouts``,
+    of the query's site in ``sites`` [Q] when given) and the prior term (1 - lam) g(L_r) [Q, R] with L-bar the
+    mean length of the query's candidate rollouts (None without prior), Sec. 3.4."""
     q = instructions.shape[0]
-    if config.use_instruction_filter:
-        ok = jax.vmap(lambda l: instruction_filter(bank, l, config.top_n_rollouts))(instructions)
+    if config.use_instruction_filter or sites is not None:
+        ok = jax.vmap(lambda l, s: candidate_rollouts(bank, l, config, s))(instructions, sites)
     else:
         ok = jnp.broadcast_to(bank.rollout_valid, (q, bank.max_rollouts))
     if not config.use_efficiency_prior:
@@ -187,13 +207,14 @@ def _on_gpu() -> bool:
     return jax.default_backend() == "gpu"
 
 
-def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalConfig):
-    """(scores, rows) [Q, k] of the top-k candidates (``lax.top_k`` order) for flat queries [Q, C], [Q, D_l]."""
+def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalConfig, sites=None):
+    """(scores, rows) [Q, k] of the top-k candidates (``lax.top_k`` order) for flat queries [Q, C], [Q, D_l]
+    (and their deployment ``sites`` [Q], or None)."""
     k = min(config.k, bank.capacity)
     if config.impl == "vmap":
-        one = lambda qk, l: jax.lax.top_k(candidate_scores(bank, qk, l, config), k)
-        return jax.vmap(one)(query_keys, instructions)
-    ok, prior = rollout_terms(bank, instructions, config)
+        one = lambda qk, l, s: jax.lax.top_k(candidate_scores(bank, qk, l, config, s), k)
+        return jax.vmap(one)(query_keys, instructions, sites)
+    ok, prior = rollout_terms(bank, instructions, config, sites)
     if config.impl in ("pallas", "pallas_interpret") and (_on_gpu() or config.impl == "pallas_interpret"):
         return fused_shortlist(bank, query_keys, ok, prior, config, k, interpret=config.impl == "pallas_interpret")
     cos = query_cosines(bank, query_keys)
@@ -252,14 +273,30 @@ def _choose(top_scores, top_rows, top_successors, rng, config: RetrievalConfig, 
     return Retrieved(row, successor, probs[choice], top_rows, probs, top_scores, valid)
 
 
+def _flat_sites(site, batch):
+    """The query sites as a flat [Q] int32 array (a scalar broadcast to the query dims ``batch``), or None."""
+    if site is None:
+        return None
+    site = jnp.asarray(site, jnp.int32)
+    try:
+        fits = jnp.broadcast_shapes(site.shape, batch) == batch
+    except ValueError:
+        fits = False
+    if not fits:
+        raise ValueError(f"site of shape {site.shape} does not broadcast to the query batch {batch}")
+    return jnp.broadcast_to(site, batch).reshape(-1)
+
+
 def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
-             deterministic: bool = False) -> Retrieved:
+             deterministic: bool = False, site=None) -> Retrieved:
     """Instruction-filtered, efficiency-aware top-k retrieval with softmax sampling (Sec. 3.2, 3.4).
 
     ``query_key`` [..., C] (a mean-max key, Eq. 1-2) and ``instruction`` [..., D_l] share leading dims (one
     query per env); ``rng`` is one key, split per query. ``deterministic`` takes the best-scoring row
     (argmax; used by kNN-RAG and tests) instead of sampling from softmax(s-tilde / tau). ``config.impl``
     picks the shortlist algorithm; every choice returns the same rows (see the module docstring).
+    ``site`` (int32 [...] or a scalar; None: every site) scopes each query to the rollouts collected at its
+    deployment site, before the instruction filter (see the module docstring).
     """
     query_key = jnp.asarray(query_key)
     instruction = jnp.asarray(instruction)
@@ -273,7 +310,7 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
     flat_q = query_key.reshape((-1, query_key.shape[-1]))
     flat_l = instruction.reshape((-1, instruction.shape[-1]))
     rngs = jax.random.split(rng, flat_q.shape[0])
-    top_scores, top_rows = shortlist(bank, flat_q, flat_l, config)
+    top_scores, top_rows = shortlist(bank, flat_q, flat_l, config, _flat_sites(site, batch))
     top_rows = top_rows.astype(jnp.int32)
     choose = functools.partial(_choose, config=config, deterministic=deterministic)
     out = jax.vmap(choose)(top_scores, top_rows, bank.successor[top_rows], rngs)
@@ -281,8 +318,8 @@ def retrieve(bank: ExperienceBank, query_key, instruction, rng, config: Retrieva
 
 
 # ----------------------------------------------------------------------------- a row-sharded bank
-_ROLLOUT_FIELDS = ("rollout_instruction", "rollout_length", "rollout_success", "rollout_task", "rollout_valid",
-                   "rollout_uid", "rollout_inserted")
+_ROLLOUT_FIELDS = ("rollout_instruction", "rollout_length", "rollout_success", "rollout_task", "rollout_site",
+                   "rollout_valid", "rollout_uid", "rollout_inserted")
 
 
 def _shard_view(bank: ExperienceBank, rollout_ok, axis_name: str) -> ExperienceBank:
@@ -296,13 +333,13 @@ def _shard_view(bank: ExperienceBank, rollout_ok, axis_name: str) -> ExperienceB
     return bank.replace(**fields)
 
 
-def _shard_candidates(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, axis_name: str):
+def _shard_candidates(bank: ExperienceBank, query_key, instruction, site, config: RetrievalConfig, axis_name: str):
     """This shard's top-k for one query: (scores, global rows, their successors), each ``[min(k, local rows)]``.
 
-    The instruction filter and the reference length L-bar are global (computed over the whole per-rollout
-    arrays, as ``candidate_scores`` does); ``candidate_scores`` then scores the local rows only."""
-    rollout_ok = (instruction_filter(bank, instruction, config.top_n_rollouts) if config.use_instruction_filter
-                  else bank.rollout_valid)
+    The candidate rollouts (site, then instruction filter) and the reference length L-bar are global (computed
+    over the whole per-rollout arrays, as ``candidate_scores`` does); ``candidate_scores`` then scores the
+    local rows only."""
+    rollout_ok = candidate_rollouts(bank, instruction, config, site)
     local_config = dataclasses.replace(config, use_instruction_filter=False)
     if config.use_efficiency_prior and config.ref_length is None:
         ref = reference_length(bank.rollout_length.astype(jnp.float32), rollout_ok)
@@ -315,7 +352,7 @@ def _shard_candidates(bank: ExperienceBank, query_key, instruction, config: Retr
 
 
 def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: RetrievalConfig = RetrievalConfig(),
-                     deterministic: bool = False, axis_name: str = "data") -> Retrieved:
+                     deterministic: bool = False, axis_name: str = "data", site=None) -> Retrieved:
     """``retrieve`` over a bank whose rows are split in equal contiguous blocks along the mesh axis ``axis_name``;
     call it inside ``jax.shard_map``. Returns what ``retrieve`` returns on the whole bank for this device's queries:
     the same rows, shortlist order (ties to the lower row), successors and draws; the scores and probabilities
@@ -327,17 +364,19 @@ def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: 
     the per-rollout arrays and scalars are whole on every device (``efn_jax.sharding.bank_specs``).
     Every device scores every device's queries against its own rows (all-gather of the queries), keeps its
     top-k per query, and sends each device the candidates of its queries (all-to-all); the global top-k of
-    the merged candidates, in shard order, breaks ties towards the lower row as ``lax.top_k`` does."""
+    the merged candidates, in shard order, breaks ties towards the lower row as ``lax.top_k`` does. ``site``
+    (this device's queries' sites, or None) as in ``retrieve``."""
     query_key, instruction = jnp.asarray(query_key), jnp.asarray(instruction)
     batch = query_key.shape[:-1]
     if instruction.shape[:-1] != batch:
         raise ValueError(f"query batch {batch} and instruction batch {instruction.shape[:-1]} differ")
     flat_q = query_key.reshape((-1, query_key.shape[-1]))
     flat_l = instruction.reshape((-1, instruction.shape[-1]))
-    q = flat_q.shape[0]
-    gather = lambda x: jax.lax.all_gather(x, axis_name, tiled=True)
+    q, sites = flat_q.shape[0], _flat_sites(site, batch)
+    gather = lambda x: None if x is None else jax.lax.all_gather(x, axis_name, tiled=True)
     local = functools.partial(_shard_candidates, config=config, axis_name=axis_name)
-    scores, rows, successors = jax.vmap(local, in_axes=(None, 0, 0))(bank, gather(flat_q), gather(flat_l))
+    scores, rows, successors = jax.vmap(local, in_axes=(None, 0, 0, 0))(bank, gather(flat_q), gather(flat_l),
+                                                                        gather(sites))
     shards = scores.shape[0] // q
 
     def mine(x):  # [shards * q, k] by query owner -> [q, shards * k] by shard, for this device's queries

@@ -2,8 +2,9 @@
 
 Everything here is pure and jittable; the vectorized collection loop that feeds it lives in ``training.py``.
 The context c_t of the paper (Sec. 3.3: enc(F_t, a0_t, F_hat, a_hat, l)) enters the networks as the 4-tuple
-``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by ``act.context``), as in App. B.3: the instruction
-l acts through retrieval's filter only. The ResAct-style baseline fills the retrieved slots with
+``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by ``act.context``), as in App. B.3, where the
+instruction l acts through retrieval's filter only; ``method.experience_context="transition"`` adds the retrieved
+step's successor F_hat+ and l (Sec. 3.3-3.4). The ResAct-style baseline fills the retrieved slots with
 (F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
 """
 from __future__ import annotations
@@ -37,6 +38,7 @@ class Transition(NamedTuple):
     discount: jax.Array  # 0 at a true terminal, else 1
     mask: jax.Array  # 0 for transitions cut by an episode end that is not a terminal (truncation)
     success: jax.Array  # the env's sparse success flag, kept even when it is not the reward
+    task_id: jax.Array  # the episode's task (float, exact below 2^24): l for the "transition" context
 
 
 @struct.dataclass
@@ -116,7 +118,7 @@ def squash(config: EFNConfig, distribution, rng):
 def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
     """Q_theta_i(c_t, a0_t + Delta a_t) for both critics: [2, ...]."""
     return TwinCritic(config).apply(critic_params, ctx.tokens, ctx.ret_tokens, ctx.base_action + residual,
-                                    ctx.ret_action)
+                                    ctx.ret_action, ctx.ret_next_tokens, ctx.instruction)
 
 
 # ----------------------------------------------------------------------------- losses (Sec. 3.3)

@@ -19,7 +19,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 DATA = "data"  # the mesh axis
-ROW_FIELDS = ("keys", "tokens", "actions", "rollout_id", "step_idx", "successor", "valid")  # per-row bank arrays
+# the per-row bank arrays
+ROW_FIELDS = ("keys", "tokens", "actions", "executed", "rollout_id", "step_idx", "successor", "valid")
 PLACEMENTS = ("auto", "replicated", "sharded")
 
 

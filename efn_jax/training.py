@@ -34,6 +34,7 @@ from efn_jax.act import context, row_tokens
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
+from efn_jax.networks import uses_transition
 from efn_jax.retrieval import Retrieved, retrieve, retrieve_sharded
 from efn_jax.replay import RingReplay
 from efn_jax.sharding import take_rows
@@ -92,7 +93,8 @@ class Trainer:
             tokens=zeros(s.token_shape), next_tokens=zeros(s.token_shape), base_action=zeros(s.action_shape),
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
             prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape),
-            row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()))
+            row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()),
+            task_id=zeros(()))
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
     def _replay_prev_tokens(self, prev_tokens):
@@ -122,14 +124,15 @@ class Trainer:
         with jax.named_scope("base_policy"):
             base = jax.vmap(self.policy.latent_action)(env_state, jax.random.split(base_rng, e))
             instruction = jax.vmap(self.policy.instruction)(env_state.info["task_id"])
+        site = env_state.info.get("site")  # an env of deployment sites retrieves each env's own site's experience
         with jax.named_scope("retrieval"):
             if self.bank_axis is None:
                 retrieved = retrieve(bank, mean_max_key(env_state.obs), instruction, ret_rng, self.config.retrieval,
-                                     deterministic=deterministic)
+                                     deterministic=deterministic, site=site)
             else:
                 retrieved = retrieve_sharded(bank, mean_max_key(env_state.obs), instruction, ret_rng,
                                              self.config.retrieval, deterministic=deterministic,
-                                             axis_name=self.bank_axis)
+                                             axis_name=self.bank_axis, site=site)
         return base, instruction, retrieved
 
     def _env_carry(self, bank, env_state, rng) -> EnvCarry:
@@ -184,7 +187,7 @@ class Trainer:
         rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
         with jax.named_scope("actor"):
             ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
-                          ec.prev_action, take=self._take())
+                          ec.prev_action, take=self._take(), instruction=ec.instruction)
             residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
             if cfg.method.deterministic:
                 scale = cfg.network.residual_scale
@@ -201,7 +204,8 @@ class Trainer:
             next_base_action=next_base, residual=residual,
             prev_tokens=self._replay_prev_tokens(ec.prev_tokens), prev_action=ec.prev_action,
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
-            reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32))
+            reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32),
+            task_id=ec.env_state.info["task_id"].astype(jnp.float32))
         done = next_state.done.astype(bool)
         next_ec = EnvCarry(next_state, next_base, next_instruction, next_retrieved,
                            *previous_step(done, ec.env_state.obs, executed, next_state.obs, next_base))
@@ -216,12 +220,17 @@ class Trainer:
 
     # ------------------------------------------------------------------ learner-side pieces
     def _batch_contexts(self, bank, batch: sac.Transition):
+        """c_t and c_{t+1} of a replay batch. Both read the episode's instruction at t: where the episode ended at
+        t, c_{t+1} belongs to the next one, but such a transition is a terminal or masked out (``episode_ends``)."""
         cfg = self.config
+        instruction = None
+        if uses_transition(cfg):
+            instruction = jax.vmap(self.policy.instruction)(batch.task_id.astype(jnp.int32))
         ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
-                      batch.prev_action, take=self._take())
+                      batch.prev_action, take=self._take(), instruction=instruction)
         executed = ctx.base_action + batch.residual
         next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
-                           batch.tokens, executed, take=self._take())
+                           batch.tokens, executed, take=self._take(), instruction=instruction)
         return ctx, next_ctx
 
     def _updates(self, bank, ts: sac.TrainingState, replay_state):

@@ -6,9 +6,11 @@
     env = envs.make_batched("object", num_envs=256)   # VmapWrapper + fresh-key auto-reset
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
     spec = envs.spec("spatial")                   # what efn_jax.experiment trains and evaluates on
+    env = envs.make("object", sites=envs.TRAIN_SITES)   # deployment sites: a per-site camera shift (envs/sites.py)
 
 Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,
-encoder_seed, token_set, impl, num_worlds (env); action_dim, instruction_dim, controller (base policy, a
+encoder_seed, token_set, impl, num_worlds, sites (env; ``sites=(first, count)``: each episode draws a
+deployment site from that range, `envs.sites`); action_dim, instruction_dim, controller (base policy, a
 `ControllerConfig`). ``impl="warp"`` steps the physics with MJX's Warp backend (warp-lang, the [warp] extra);
 `make_batched` sizes its shared contact budget from ``num_envs``.
 """
@@ -16,20 +18,23 @@ from __future__ import annotations
 
 from brax.envs.wrappers.training import VmapWrapper
 
-from envs import tasks
+from envs import sites, tasks
+from envs.sites import HELD_OUT_SITES, TRAIN_SITES, view_shift
 from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
 from envs.suite import spec
 from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
 __all__ = ["ENV_VERSION", "make", "make_batched", "spec", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
-           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "version_mismatch"]
+           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "version_mismatch",
+           "sites", "TRAIN_SITES", "HELD_OUT_SITES", "view_shift"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (efn_jax.experiment.bank_fingerprint).
-ENV_VERSION = 5  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
+ENV_VERSION = 6  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
 # 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig); 5: one codec embedding shared
-# by all action tokens (envs/codec.py)
+# by all action tokens (envs/codec.py); 6: deployment sites (the `sites` option: a per-site camera shift of objects
+# and regions); without it the envs produce what 5 did
 
 
 def version_mismatch(version) -> str | None:
@@ -42,7 +47,7 @@ def version_mismatch(version) -> str | None:
 
 
 _ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set", "impl",
-             "num_worlds")
+             "num_worlds", "sites")
 _POLICY_KEYS = ("action_dim", "instruction_dim")
 
 

@@ -12,7 +12,11 @@ sees the tokens can correct:
   * object-dependent perception offsets of the grasp point (`OBJECT_OFFSET`) plus per-episode noise;
   * region-dependent placement bias (`REGION_BIAS`) plus per-episode noise;
   * premature release in the second stage of long tasks (per-episode, `premature_prob`);
-  * small per-decision action noise from the caller's rng.
+  * small per-decision action noise from the caller's rng;
+  * at a deployment site (`envs.sites`), the site's camera shift: the controller perceives every object and region
+    displaced by ``state.info['view_shift']`` (its gripper exactly), as the tokens do, so it aligns the gripper
+    with the perceived object and misses by the shift. One frame cannot reveal the shift; a successful rollout of
+    the same site shows, at its grasp, where the object really is relative to what the camera sees.
 The per-episode draws come from ``state.info['episode_noise']`` (sampled by the env at reset), so
 the policy holds no Python state: every method is pure, jittable and vmappable.
 """
@@ -37,6 +41,10 @@ SENTENCE_DIM = 384
 # placement bias per region (x, y). Each is a fixed fact about the scene a residual can learn.
 OBJECT_OFFSET = np.array([[0.012, 0.004], [-0.014, 0.008], [0.010, -0.012], [-0.006, 0.014]], np.float32)
 REGION_BIAS = np.array([[0.004, 0.006], [0.024, 0.0], [-0.006, -0.026], [-0.02, 0.018]], np.float32)
+# An object counts as held when the fingers are partly closed and it is SEEN within this xy distance of the grasp
+# point (m). At a site a grasp that really is on the object sees it the site's shift away, so
+# `envs.sites.SITE_SHIFT_MAX` stays below this radius: a corrected grasp is always recognised as one.
+NEAR_XY = 0.03
 
 
 # The latent interface's shapes are the library's own (one definition of L, C, T_a, D_a, D_l).
@@ -114,8 +122,9 @@ class BasePolicy:
 
     # ---- the latent interface -----------------------------------------------------------------
     def tokens(self, state) -> jax.Array:
-        """Frozen scene tokens [L, C] of a single state (equal to ``state.obs``)."""
-        return self.encoder.encode(state.pipeline_state)
+        """Frozen scene tokens [L, C] of a single state (equal to ``state.obs``: seen through the episode's
+        camera, ``state.info['view_shift']``)."""
+        return self.encoder.encode(state.pipeline_state, state.info.get("view_shift"))
 
     def instruction(self, task_id) -> jax.Array:
         """Instruction embedding [D_l] of a global task id (unit norm)."""
@@ -145,6 +154,12 @@ class BasePolicy:
     def _placed(self, data, info) -> jax.Array:
         return _placed_loose(data, info, self.half_sizes)
 
+    def perceived_points(self, state) -> tuple[jax.Array, jax.Array]:
+        """(p_hat [2], r_hat [2]): where the controller believes the current stage's grasp point and placement
+        point are (all perception errors included, the site's camera shift among them)."""
+        v = self._perceive(state.pipeline_state, state.info)
+        return v["p_hat"], v["r_hat"]
+
     def phase(self, state) -> jax.Array:
         """Index into `PHASES` of the controller's current phase (for logging and tests)."""
         return self._plan(state.pipeline_state, state.info)[2]
@@ -156,7 +171,9 @@ class BasePolicy:
 
     def _perceive(self, data, info) -> dict:
         """What the controller believes: the current stage's target object and region (with the
-        perception errors), the gripper, and whether the object is held."""
+        perception errors; objects and regions seen through the site's camera, ``info['view_shift']``), the
+        gripper (exact), and whether the object is held. Physical facts stay true: finger closure, heights, and
+        whether an object rests in its region (object and region are shifted alike, so it reads the same)."""
         cfg = self.config
         n = info["episode_noise"]
         placed = self._placed(data, info)
@@ -165,16 +182,18 @@ class BasePolicy:
         reg = jnp.maximum(info["target_region"][stage], 0)
         g = scene.gripper_pos(data)
         p = scene.object_pos(data)[obj]
+        shift = info.get("view_shift")
+        seen = p if shift is None else p.at[:2].add(shift)  # the target object as the camera sees it
         closure = jnp.mean(scene.finger_closure(data))
-        near = (jnp.linalg.norm(p[:2] - g[:2]) < 0.03) & (jnp.abs(p[2] - g[2]) < 0.04)
+        near = (jnp.linalg.norm(seen[:2] - g[:2]) < NEAR_XY) & (jnp.abs(p[2] - g[2]) < 0.04)
         held = (closure > 0.008) & (closure < scene.FINGER_MAX - 0.004) & near
         return dict(
             obj=obj, reg=reg, g=g, hold=data.ctrl[:3], closure=closure, held=held,
             finished=placed[stage] & ~held,
             premature=(stage == 1) & (ndtr(n[4]) < cfg.premature_prob),
-            p_hat=p[:2] + cfg.systematic_errors * jnp.asarray(OBJECT_OFFSET)[obj] + cfg.grasp_noise * n[0:2],
-            r_hat=(scene.region_pos(data)[reg, :2] + cfg.systematic_errors * jnp.asarray(REGION_BIAS)[reg]
-                   + cfg.place_noise * n[2:4]),
+            p_hat=seen[:2] + cfg.systematic_errors * jnp.asarray(OBJECT_OFFSET)[obj] + cfg.grasp_noise * n[0:2],
+            r_hat=(scene.region_pos(data)[reg, :2] + (0.0 if shift is None else shift)  # the region, as seen
+                   + cfg.systematic_errors * jnp.asarray(REGION_BIAS)[reg] + cfg.place_noise * n[2:4]),
             grasp_z=jnp.maximum(p[2], cfg.grasp_z_min),
             bottom=success.lowest_corner_z(p, scene.object_quat(data)[obj], jnp.asarray(self.half_sizes)[obj]),
         )

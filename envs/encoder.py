@@ -17,6 +17,10 @@ not their position on the table); 5-8 each object's xy offset from its nearest r
 positions in 5-8 instead. With ``num_tokens < 16`` the list is truncated, with more it is padded with constant
 tokens.
 
+At a deployment site (`envs.sites`) ``encode(data, view_shift)`` sees every object and region displaced by the
+site's camera shift in xy, the gripper where it is: the gripper token and the object-to-region offsets (5-8) are
+unchanged, the object-to-gripper tokens (9-12) move by the shift (with ``token_set="absolute"`` also 1-8).
+
 Why relational: layouts are drawn per episode, so a retrieved frame comes from another layout. With absolute
 tokens the similarity of two frames is dominated by where things happen to stand, and the dense reward
 (Eq. 13) scored a perfect-perception controller LOWER than the biased base policy (bench/probes/reward_alignment.py);
@@ -51,8 +55,10 @@ def _scaled(parts, bank: int) -> jax.Array:
     return _pad(jnp.concatenate([v * s[bank] for v, s in parts], axis=-1))
 
 
-def _entity_features(data, bank: int, token_set: str = "relational") -> jax.Array:
-    """Raw scaled features of the 16 base tokens for one bank, [16, FEATURE_DIM] (see `TOKEN_SETS`)."""
+def _entity_features(data, bank: int, token_set: str = "relational", view_shift=None) -> jax.Array:
+    """Raw scaled features of the 16 base tokens for one bank, [16, FEATURE_DIM] (see `TOKEN_SETS`). A
+    ``view_shift`` [2] displaces every object and region in xy (the camera of a deployment site, `envs.sites`);
+    the gripper is seen where it is."""
     g = scene.gripper_pos(data)[None]
     gv = scene.gripper_vel(data)[None]
     fingers = scene.finger_closure(data)
@@ -62,6 +68,9 @@ def _entity_features(data, bank: int, token_set: str = "relational") -> jax.Arra
     quat = scene.object_quat(data)
     zax, xax = scene.quat_z_axis(quat), scene.quat_x_axis(quat)
     reg = scene.region_pos(data)
+    if view_shift is not None:
+        shift = jnp.concatenate([jnp.asarray(view_shift, pos.dtype), jnp.zeros((1,), pos.dtype)])
+        pos, reg = pos + shift, reg + shift.astype(reg.dtype)
     fvel = data.qvel[scene.FINGER_QPOS][None]
     gripper = _scaled([(g, _POS_SCALE), (gv, _VEL_SCALE), (opening, _FINGER_SCALE)], bank)
     rel = _scaled([(pos - g, _POS_SCALE), (lin - gv, _VEL_SCALE)], bank)
@@ -123,11 +132,12 @@ class SceneEncoder:
         return hash((self.num_tokens, self.token_dim, self.seed, self.identity_weight,
                      self.fine_weight, self.coarse_weight, self.identity_fraction, self.token_set))
 
-    def encode(self, data) -> jax.Array:
-        """Scene tokens [num_tokens, token_dim] (float32) of one (unbatched) MJX data."""
+    def encode(self, data, view_shift=None) -> jax.Array:
+        """Scene tokens [num_tokens, token_dim] (float32) of one (unbatched) MJX data, seen through a camera that
+        displaces objects and regions by ``view_shift`` [2] in xy (a deployment site's, `envs.sites`; None: none)."""
         p = self._params
-        fine = _rff(_entity_features(data, 0, self.token_set), p["w_fine"], p["b_fine"])
-        coarse = _rff(_entity_features(data, 1, self.token_set), p["w_coarse"], p["b_coarse"])
+        fine = _rff(_entity_features(data, 0, self.token_set, view_shift), p["w_fine"], p["b_fine"])
+        coarse = _rff(_entity_features(data, 1, self.token_set, view_shift), p["w_coarse"], p["b_coarse"])
         ident = p["identity"][:NUM_BASE_TOKENS]
         base = jnp.concatenate([self.identity_weight * ident, self.fine_weight * fine,
                                 self.coarse_weight * coarse], axis=-1)

@@ -3,6 +3,7 @@
     spec = envs.spec("spatial")                         # every task of a suite, drawn per episode
     spec = envs.spec("long", tasks="red_cube_red_plate_then_green_box_tray")
     spec = envs.spec("all", physics="warp")             # every task of every suite, MJX's Warp backend
+    spec = envs.spec("object", sites=envs.TRAIN_SITES)  # each episode at one of the training sites (envs/sites.py)
 """
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", **overrides
                              + ", ".join(t.split("/", 1)[1] for t in task_names))
         task_names = (name,)
     name = f"{suite}/{tasks}" if tasks else suite
+    if "sites" in overrides:  # (first, count) as a list, as identities read back from JSON have it; None: no sites,
+        sites = overrides.pop("sites")  # the identity of a spec without the option
+        overrides = dict(overrides, **({} if sites is None else {"sites": list(envs.sites.site_range(sites))}))
     policy = envs.make(name, impl=physics, **overrides).base_policy  # raises here on a bad backend or override
     full = [envs.tasks.full_name(t) for t in envs.tasks.TASKS]
     return EnvSpec(
@@ -34,7 +38,8 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", **overrides
         task_names=tuple(task_names),
         identity=dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, physics=physics,
                       **({"overrides": dict(sorted(overrides.items()))} if overrides else {})),
-        splits_into_groups=physics == "jax")  # Warp keeps every env's contacts in shared arrays
+        splits_into_groups=physics == "jax",  # Warp keeps every env's contacts in shared arrays
+        num_sites=overrides["sites"][1] if "sites" in overrides else 1)
 
 
 def _batched(name: str, physics: str, overrides: dict, num_envs: int):

@@ -12,9 +12,16 @@ produce a non-finite state, the previous one is kept and ``info['physics_error']
 uniformly from the env's tasks at reset), ``steps`` (decision steps), ``horizon`` (the task's, so
 that `step` itself does not depend on the suite or on overrides), ``success``, the per-stage
 targets, per-stage ``subgoals`` and the per-episode ``episode_noise`` the base policy draws its
-perception errors from. The env ends its own episodes: done = success | steps >= horizon(task).
+perception errors from, and the episode's deployment ``site`` (int32) with its camera's ``view_shift`` [2] (m;
+`envs.sites`; 0 and zeros without the ``sites`` option). The env ends its own episodes:
+done = success | steps >= horizon(task).
 Reward is sparse: 1 on the success step, else 0. There are no warm-up steps: objects are placed at
 rest on the table, so the first decision is counted as step 1.
+
+With ``sites=(first, count)`` each episode draws its site uniformly from ``[first, first + count)`` (a fourth
+split of the reset key: the task, layout and noise of a key are those of the env without sites) and its tokens
+are seen through that site's camera (`envs.sites.view_shift`: objects and regions shifted in xy, the gripper
+exact). Without it (None) nothing is drawn and the env produces what ENV_VERSION 5 did.
 """
 from __future__ import annotations
 
@@ -26,7 +33,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from mujoco import mjx
 
-from envs import scene, success, tasks
+from envs import scene, sites as sites_lib, success, tasks
 from envs.encoder import SceneEncoder
 from envs.layout import sample_layout
 
@@ -76,6 +83,7 @@ class TabletopEnv(Env):
         name: str = "",
         impl: str = "jax",
         num_worlds: int | None = None,
+        sites: tuple[int, int] | None = None,
     ):
         if len(task_ids) == 0:
             raise ValueError("an env needs at least one task")
@@ -86,6 +94,7 @@ class TabletopEnv(Env):
         self.encoder = SceneEncoder(num_tokens=num_tokens, token_dim=token_dim, seed=encoder_seed, token_set=token_set)
         self.action_tokens = int(action_tokens)
         self.substeps = int(substeps)
+        self.sites = None if sites is None else sites_lib.site_range(sites)  # (first, count) or None
         self._template = scene.make_data(self.scene, num_worlds)
 
     # ---- brax Env interface -------------------------------------------------------------------
@@ -113,8 +122,14 @@ class TabletopEnv(Env):
         return float(self.scene.mj_model.opt.timestep) * self.substeps * self.action_tokens
 
     def reset(self, rng: jax.Array) -> State:
-        """Draws a task (uniform over this env's tasks), a layout and the episode's noise."""
-        k_task, k_layout, k_noise = jax.random.split(rng, 3)
+        """Draws a task (uniform over this env's tasks), a layout, the episode's noise (and its site)."""
+        if self.sites is None:
+            k_task, k_layout, k_noise = jax.random.split(rng, 3)
+            site, shift = jnp.zeros((), jnp.int32), jnp.zeros((2,), jnp.float32)
+        else:  # split(rng, 4)[:3] == split(rng, 3) (JAX's partitionable threefry): the same task, layout and noise
+            k_task, k_layout, k_noise, k_site = jax.random.split(rng, 4)
+            site = sites_lib.draw_site(k_site, self.sites)
+            shift = sites_lib.view_shift(site)
         task_id = jnp.asarray(self.task_ids)[jax.random.randint(k_task, (), 0, len(self.task_ids))]
         lay = sample_layout(k_layout, self.task_table, task_id, self.scene.object_half_sizes)
         data = scene.set_layout(self._template, lay["gripper"], lay["obj_pos"], lay["obj_quat"], lay["region_pos"])
@@ -131,10 +146,12 @@ class TabletopEnv(Env):
             episode_noise=jax.random.normal(k_noise, (NOISE_DIM,), jnp.float32),
             action_invalid=jnp.zeros((), bool),
             physics_error=jnp.zeros((), bool),
+            site=site,
+            view_shift=shift,
         )
         metrics = dict(success=jnp.zeros(()), subgoals=self._subgoal_metric(subgoals, lay["target_obj"]),
                        action_invalid=jnp.zeros(()))
-        return State(pipeline_state=data, obs=self.encoder.encode(data), reward=jnp.zeros(()),
+        return State(pipeline_state=data, obs=self.encode(data, info), reward=jnp.zeros(()),
                      done=jnp.zeros(()), metrics=metrics, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -150,8 +167,13 @@ class TabletopEnv(Env):
                     physics_error=blew_up)
         metrics = dict(success=ok.astype(jnp.float32), subgoals=self._subgoal_metric(subgoals, info["target_obj"]),
                        action_invalid=invalid.astype(jnp.float32))
-        return state.replace(pipeline_state=data, obs=self.encoder.encode(data), reward=ok.astype(jnp.float32),
+        return state.replace(pipeline_state=data, obs=self.encode(data, info), reward=ok.astype(jnp.float32),
                              done=done.astype(jnp.float32), metrics=metrics, info=info)
+
+    def encode(self, data, info) -> jax.Array:
+        """The scene tokens of `data` as the episode's camera sees them (``info['view_shift']``; without the
+        ``sites`` option the encoder is called as in ENV_VERSION 5, with no shift)."""
+        return self.encoder.encode(data, None if self.sites is None else info["view_shift"])
 
     # ---- physics and checks -------------------------------------------------------------------
     def _simulate(self, data, action_chunk):

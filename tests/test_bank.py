@@ -214,7 +214,7 @@ def test_million_row_bank_fits():
     shapes = jax.eval_shape(lambda: B.create(1_000_000, s.token_shape, s.action_shape, s.instruction_dim, 4_000))
     assert shapes.tokens.shape == (1_000_000, 16, 64) and shapes.actions.shape == (1_000_000, 4, 16)
     total = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes))
-    assert total < 4.7e9  # tokens 4.1 GB + keys/actions 0.5 GB + small per-row/per-slot arrays, no copies
+    assert total < 4.95e9  # tokens 4.1 GB + keys/actions/executed 0.8 GB + small per-row/per-slot arrays, no copies
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -157,6 +157,60 @@ def test_growth_admits_only_successes_and_stores_them(setup):
         rows = slot * bank.slot_len + np.arange(n)
         np.testing.assert_array_equal(np.asarray(bank.tokens)[rows], np.asarray(wave.tokens)[e, :n])
         np.testing.assert_array_equal(np.asarray(bank.actions)[rows], np.asarray(wave.base_actions)[e, :n])
+        np.testing.assert_array_equal(np.asarray(bank.executed)[rows], np.asarray(wave.executed)[e, :n])
+        assert int(bank.rollout_site[slot]) == 0  # a fixed scene: every episode at site 0
+
+
+def test_growth_stores_the_executed_actions_beside_the_base_actions(setup):
+    """A wave whose controller corrected the base action: the bank keeps both, a^(0) and a_t = a^(0) + Delta a."""
+    start, wave, ev = setup["start"], setup["wave"], setup["evaluator"]
+    np.testing.assert_array_equal(np.asarray(wave.executed), np.asarray(wave.base_actions))  # the base controller
+    corrected = wave._replace(executed=wave.executed + 0.25)
+    bank, _, admitted, _ = ev.grow_fn("all", "env", 0.9)(growth.with_vol(jax.tree.map(jnp.copy, start), 100),
+                                                         corrected)
+    new = np.asarray(bank.rollout_valid) & (np.asarray(bank.rollout_inserted) >= E)
+    slots = np.flatnonzero(new)
+    order = slots[np.argsort(np.asarray(bank.rollout_inserted)[slots])]
+    assert len(order) == int(np.asarray(admitted).sum()) > 0
+    for slot, e in zip(order, np.flatnonzero(np.asarray(admitted))):
+        rows = slot * bank.slot_len + np.arange(int(wave.steps[e]))
+        np.testing.assert_array_equal(np.asarray(bank.actions)[rows], np.asarray(wave.base_actions)[e, :len(rows)])
+        np.testing.assert_array_equal(np.asarray(bank.executed)[rows], np.asarray(corrected.executed)[e, :len(rows)])
+
+
+def test_starting_bank_keeps_the_first_rollouts_of_each_task_in_the_same_shape(setup):
+    main, start = setup["main"], setup["start"]
+    one = growth.starting_bank(main.bank, max_vol=max(VOLS), num_suite_tasks=len(TASK_IDS), slot_len=HORIZON,
+                               per_task=1)
+    assert jax.tree.map(np.shape, one) == jax.tree.map(np.shape, start)  # one compiled rollout serves both
+    slots, _ = bank_lib.stored_rollouts(main.bank)
+    tasks = np.asarray(main.bank.rollout_task)[slots]
+    first = [slots[np.flatnonzero(tasks == t)[0]] for t in dict.fromkeys(tasks)]  # the first of each, in order
+    kept = np.flatnonzero(np.asarray(one.rollout_valid))
+    assert len(kept) == len(first)
+    np.testing.assert_array_equal(np.asarray(one.rollout_task)[kept], np.asarray(main.bank.rollout_task)[first])
+    for slot, src in zip(kept, first):
+        n = int(main.bank.rollout_length[src])
+        np.testing.assert_array_equal(np.asarray(one.tokens)[slot * one.slot_len + np.arange(n)],
+                                      np.asarray(main.bank.tokens)[src * main.bank.slot_len + np.arange(n)])
+    none = growth.starting_bank(main.bank, max_vol=max(VOLS), num_suite_tasks=len(TASK_IDS), slot_len=HORIZON,
+                                per_task=0)
+    assert int(bank_lib.num_rollouts(none)) == 0
+
+
+def test_volume_curve_at_no_experience_is_the_base_policy(setup):
+    """V = 0: every EFN decision falls back to the base action, so EFN's episodes are the base policy's."""
+    from tqdm import tqdm
+
+    ev, rng = setup["evaluator"], setup["rng"]
+    settings = evaluation.EvalSettings(methods=("base", "efn"), vol=VOLS, episodes_per_task=1, volume_curve=(0, 1))
+    spec = setup["spec"]
+    points = evaluation._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
+    assert [(p["method"], p["rollouts"]) for p in points] == [("efn", 0), ("efn", 1)]
+    assert points[0]["stored"] == 0 and points[1]["stored"] == len(set(np.asarray(setup["main"].bank.rollout_task)
+                                                                        [bank_lib.stored_rollouts(setup["main"].bank)[0]]))
+    base = ev.run("base", setup["start"], rng, task_ids=TASK_IDS, episodes_per_task=1)
+    assert points[0]["summary"] == report.summarize_run(base, TASK_IDS, spec.task_names)["summary"]
 
 
 def test_all_rollouts_mode_admits_everything(setup):
@@ -572,7 +626,8 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     results = dict(suites={"spatial": dict(methods=methods), "long": dict(methods=same_banks)}, average=average)
     assert md.efn_keys_by_vol(results) == ["efn_vol300", "efn_vol1000"]
     order = {(o["hi"], o["lo"]): o["held"] for o in md.check_order(results)}
-    assert order == {("efn_vol1000", "efn_vol300"): False, ("efn_vol300", "resact"): True,
+    # the two EFN rows are the same episodes (no cap bound a scored wave): their comparison was not run
+    assert order == {("efn_vol1000", "efn_vol300"): None, ("efn_vol300", "resact"): True,
                      ("resact", "base"): True, ("base", "knn_rag"): False}
     (line,) = md.vol_lines(results)
     assert "identical episodes" in line and "64 → 94" in line and "Vol=1000 max 100" in line
@@ -580,6 +635,7 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     assert "differ nowhere" in md.vol_lines(dict(results, suites={"long": results["suites"]["long"]}))[0]
     methods["efn_vol300"] = dict(methods["efn_vol300"], curve=[wave(64, 30, 10), wave(74, 28, 28)])
     assert "took effect" in md.vol_lines(results)[0]
+    assert {(o["hi"], o["lo"]): o["held"] for o in md.check_order(results)}[("efn_vol1000", "efn_vol300")] is False
 
 
 # ----------------------------------------------------------------------------------------------- dependence
@@ -618,7 +674,7 @@ def test_current_frame_context_is_the_frame_and_its_base_action(setup):
 
     @jax.jit
     def both(t, b):
-        got = controllers.efn_current_frame(main.config, main.params)(SimpleNamespace(obs=t), b, None, None)[0]
+        got = controllers.efn_current_frame(None, main.config, main.params)(SimpleNamespace(obs=t), b, None, None)[0]
         return got, b + residual_of(main.params, Context(t, b, t, b), main.config)
 
     got, want = both(tokens, base)

@@ -184,7 +184,7 @@ def random_batch(rng):
         residual=jnp.asarray(rng.uniform(-0.4, 0.4, size=(B, *CFG.shapes.action_shape)).astype(np.float32)),
         prev_tokens=ctx.tokens, prev_action=ctx.base_action, row=jnp.zeros(B), next_row=jnp.zeros(B),
         reward=jnp.asarray(rng.normal(size=B).astype(np.float32)), discount=jnp.ones(B), mask=jnp.ones(B),
-        success=jnp.zeros(B))
+        success=jnp.zeros(B), task_id=jnp.zeros(B))
     return ctx, next_ctx, batch
 
 

@@ -1,0 +1,171 @@
+"""A learning test of the experience mechanism: at deployment sites the frame cannot tell apart, the frozen EFN must
+succeed with its site's experience and fail without it.
+
+The toy task is ``test_learning``'s point mass with one change: every episode runs at a *site* whose camera sees the
+point displaced by a site-specific shift d_s (|d_s| = SHIFT, a direction drawn per site). The frozen tokens encode
+the perceived position p + d_s, and the base policy steps towards its goal from there, K * (goal - p - d_s), so it
+converges d_s away from the goal and mostly fails. Nothing in a frame reveals d_s: the same perceived point is seen
+at every site. The experience of a site does: its bank holds that site's successful demonstrations (the base policy
+with the shift removed), whose actions and successor frames lead where the base policy does not go.
+
+EFN trains across TRAIN_SITES with each env retrieving its own site's rollouts (the bank's per-rollout site and
+``info['site']``), then, frozen, runs at HELD_OUT_SITES it never trained on, with a bank of those sites'
+demonstrations: its own site's (``real``), another held-out site's (``other_site``, the sites relabelled cyclically)
+and none (``empty``: the base action). Learning to correct from the frame alone is impossible here (each direction
+of shift is as likely), so EFN beats the base policy only by reading its retrieved experience, and only with the
+right site's. The test asserts that the real bank beats the base policy, the relabelled bank and the empty bank by
+more than both 95% Wilson half-widths (512 episodes each).
+
+Measured on this configuration (2 CPU cores, ~45 s a run; success % real / other_site / base): the "transition"
+context (F_hat, a_hat, F_hat+, l; the ``sites`` preset's) seeds 0, 1, 2: 65.6 / 51.6 / 22.3, 90.4 / 52.1 / 28.1,
+75.6 / 48.4 / 23.4, every seed passing; App. B.3's "step" context (F_hat, a_hat) 98.2 / 56.6 / 22.3, 84.4 / 50.4 /
+28.1, 46.9 / 49.4 / 23.4 (seed 2 fails). With 8 demonstrations per task and site instead of 32, seed 0 passes with
+"transition" (46.5 / 33.0 / 22.3) and not with "step" (36.7 / 34.0); seed 1 fails with both (~28 everywhere).
+The relabelled bank beats the base policy too: the base policy stalls d_s from its goal, and any residual that moves
+it on lets it cross the success disc now and then.
+"""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.base import State
+
+import test_learning as toy
+from efn_jax import bank as bank_lib
+from efn_jax import controllers, dependence, experiment
+from efn_jax.collect import append_episodes, run_episodes
+from efn_jax.metrics import gap_outside_intervals, summarize
+from efn_jax.training import Trainer
+
+SHIFT = 0.3  # |d_s|: twice the success radius, so the base policy mostly misses
+TRAIN_SITES = (0, 32)  # (first, count)
+HELD_OUT_SITES = (100, 8)
+PER_TASK_AND_SITE = 32  # demonstrations per task and site in a bank
+EVAL_EPISODES = 512
+SEED = 0
+
+CONFIG = toy.CONFIG.replace(
+    method=dict(experience_context="transition", retrieved_action="executed"),
+    retrieval=dict(top_n_rollouts=PER_TASK_AND_SITE),
+    train=dict(total_steps=32 * 25 * 24))
+
+
+def site_shift(site):
+    """d_s [..., 2]: SHIFT in a direction fixed per site."""
+    angle = jax.vmap(lambda s: jax.random.uniform(jax.random.fold_in(jax.random.key(77), s), (), maxval=2 * np.pi))(
+        jnp.atleast_1d(site).reshape(-1)).reshape(jnp.shape(site))
+    return SHIFT * jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1)
+
+
+class SiteEnv(toy.PointEnv):
+    """``toy.PointEnv`` whose episodes run at sites drawn from ``sites`` (first, count): ``info['site']``, and tokens
+    of the perceived position p + d_s."""
+
+    def __init__(self, num_envs: int, sites: tuple[int, int]):
+        super().__init__(num_envs)
+        self.sites = sites
+
+    def _draw_sites(self, keys):
+        first, count = self.sites
+        return first + jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, 5), (), 0, count))(keys)
+
+    def _at_sites(self, state: State, site) -> State:
+        info = dict(state.info, site=site.astype(jnp.int32))
+        return state.replace(obs=toy.encode(state.pipeline_state + site_shift(site)), info=info)
+
+    def reset(self, rng) -> State:
+        state = super().reset(rng)
+        return self._at_sites(state, self._draw_sites(state.info["rng"]))
+
+    def step(self, state: State, control) -> State:
+        inner = state.replace(info={k: v for k, v in state.info.items() if k != "site"})
+        nxt = super().step(inner, control)
+        site = jnp.where(nxt.done > 0, self._draw_sites(nxt.info["rng"]), state.info["site"])
+        return self._at_sites(nxt, site)
+
+
+class SitePolicy(toy.PointPolicy):
+    """The frozen base policy steps towards the goal from the perceived position."""
+
+    def latent_action(self, state, rng):
+        perceived = state.pipeline_state + site_shift(state.info["site"])
+        step = toy.K * (jnp.asarray(toy.GOALS)[state.info["task_id"]] - perceived)
+        return jnp.broadcast_to(step / toy.LATENT_GAIN, toy.SHAPES.action_shape)
+
+
+POLICY = SitePolicy()
+
+
+def oracle(env_state, base_latent, memory, rng):
+    """The base policy with the site's shift removed: the successful experience a site's bank holds."""
+    correction = toy.K * site_shift(env_state.info["site"]) / toy.LATENT_GAIN
+    return base_latent + correction[:, None, :], memory, None
+
+
+def build_bank(sites, rng):
+    """(bank of the oracle's rollouts at ``sites``, about PER_TASK_AND_SITE per task and site; their success)."""
+    n = PER_TASK_AND_SITE * len(toy.GOALS) * sites[1]
+
+    @jax.jit
+    def build(rng):
+        episodes = run_episodes(SiteEnv(n, sites), POLICY, oracle, None, n, toy.HORIZON, rng, record=True)
+        bank = bank_lib.create(n * toy.HORIZON, toy.SHAPES.token_shape, toy.SHAPES.action_shape,
+                               toy.SHAPES.instruction_dim, n, num_tasks=len(toy.GOALS))
+        return append_episodes(bank, episodes, POLICY, admit=episodes.success), jnp.mean(episodes.success)
+
+    return build(rng)
+
+
+def train(config, bank, seed):
+    t = config.train
+    trainer = Trainer(config, SiteEnv(t.num_envs, TRAIN_SITES), POLICY, t.num_envs)
+    carry = jax.jit(trainer.init)(jax.random.key(seed), bank)
+    epoch = experiment.jit_epoch(trainer)
+    for _ in range(t.total_steps // (t.num_envs * t.steps_per_epoch)):
+        carry, metrics = epoch(carry, bank, t.steps_per_epoch)
+    return carry.train.actor_params, {k: float(v) for k, v in metrics.items()}
+
+
+def evaluate(config, params, bank, seed):
+    """The frozen EFN at the held-out sites with their real bank, the sites relabelled and an empty bank, and the
+    base policy, all on the same reset keys."""
+    memory = controllers.initial_memory(config, EVAL_EPISODES)
+
+    @jax.jit
+    def rollout(params, bank, rng, index):
+        control = controllers.switch([controllers.base(), controllers.efn(POLICY, config, params, bank)], index)
+        eps = run_episodes(SiteEnv(EVAL_EPISODES, HELD_OUT_SITES), POLICY, control, memory, EVAL_EPISODES,
+                           toy.HORIZON, rng, record=False)
+        return eps.success, eps.steps, eps.finished
+
+    rng = jax.random.key(seed + 1000)
+    banks = dict(real=bank, other_site=dependence.other_site(bank), empty=dependence.emptied(bank))
+    results = {name: summarize(*rollout(params, b, rng, jnp.int32(1))) for name, b in banks.items()}
+    results["base"] = summarize(*rollout(params, bank, rng, jnp.int32(0)))
+    return results
+
+
+def run(config=CONFIG, seed=SEED) -> dict:
+    train_bank, oracle_success = build_bank(TRAIN_SITES, jax.random.key(seed + 2))
+    eval_bank, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3))
+    params, metrics = train(config, train_bank, seed)
+    return dict(evaluate(config, params, eval_bank, seed), oracle_success=float(oracle_success), metrics=metrics)
+
+
+def _line(r) -> str:
+    return ", ".join(f"{k} {r[k]['success']:.1f}% [{r[k]['ci_low']:.1f}, {r[k]['ci_high']:.1f}]"
+                     for k in ("real", "other_site", "empty", "base"))
+
+
+@pytest.fixture(scope="module")
+def transition():
+    return run()
+
+
+@pytest.mark.slow  # ~45 s of training on 2 cores
+def test_efn_follows_its_sites_experience(transition):
+    r = transition
+    assert r["oracle_success"] > 0.95
+    assert gap_outside_intervals(r["real"], r["base"]), _line(r)
+    assert gap_outside_intervals(r["real"], r["other_site"]), _line(r)
+    assert gap_outside_intervals(r["real"], r["empty"]), _line(r)
