@@ -5,7 +5,7 @@
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
 #   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence |
-#                                      # sites_train | sites_eval (run sites_eval right after sites_train, on the
+#                                      # sites_train | sites_eval | sites_check (run sites_eval right after sites_train, on the
 #                                      # same machine: it evaluates the run sites_train leaves in /tmp/runs)
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
 # and /tmp/site. Every output goes under $OUT (default /tmp/out): each step's console is $OUT/PART/STEP.txt, next to
@@ -20,7 +20,7 @@
 # reused); at 1024 envs raw stepping 44 s and EFN 158 s (compile 98.6 s, init 47 s); similarity --first_only 39 s;
 # retrieval --sizes 1000000 --dims 256 44 s; act_latency --skip-networks 67 s (H100).
 set -u
-PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval"
+PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_check"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
@@ -74,6 +74,11 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # table there (a second rollout compile ~60 s and 6 variants x 1 wave: ~110 s), x 1.5
       echo "eval_sites_object:330:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --methods base,knn_rag,efn --vol 16 --start_rollouts 4 --volume_curve 0,1,2,4,8 --episodes_per_task 128 --wave_envs 512 --warmup_waves 2 --seed 1000 --out \$P/sites_object_heldout"
       echo "dependence_sites_object:170:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --dependence --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_sites_object" ;;
+    sites_check)  # the site pipeline on a GPU at a small budget, to time its pieces for the two parts above: the
+      # bank of 2,048 episodes, the transition context's compile, 256 envs for 100 s; the held-out evaluation on
+      # 256-env waves (estimates: 60 + 47 + 100 + 10 s, then 45 + 60 + 8 x 5 s; x 1.2, what is left of the budget)
+      echo "check_train:260:python3 train.py --preset sites --suite object --sites train --num_envs 256 --max_minutes 1.7 --eval_episodes 0 --run_dir /tmp/runs/sites-check --bank_dir /tmp/banks/sites-object-256 && cp /tmp/runs/sites-check/*.json* \$P/"
+      echo "check_eval:150:python3 eval.py --checkpoint /tmp/runs/sites-check --sites heldout --methods base,efn --vol 8 --start_rollouts 2 --volume_curve 0,2,8 --episodes_per_task 32 --wave_envs 256 --seed 1000 --no_plots --out \$P/sites_check_heldout" ;;
     *) return 1 ;;
   esac
 }
