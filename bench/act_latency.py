@@ -99,11 +99,13 @@ def synthetic_bank(cfg, rows: int, stored_rows: int, slot_len: int, token_dtype:
     step = row % slot_len
     slot = jnp.arange(r, dtype=jnp.int32)
     return ExperienceBank(
-        keys=keys, tokens=tokens, actions=actions, executed=actions, rollout_id=row // slot_len, step_idx=step,
+        keys=keys, tokens=tokens, actions=actions, executed=actions,  # no residual was executed: a_t = a0
+        rollout_id=row // slot_len, step_idx=step,
         successor=jnp.where(step < slot_len - 1, row + 1, -1), valid=jnp.ones(rows, bool),
         rollout_instruction=jax.random.normal(k[3], (r, s.instruction_dim), jnp.float32),
         rollout_length=jnp.full(r, slot_len, jnp.int32), rollout_success=jnp.ones(r, bool),
-        rollout_task=slot % 10, rollout_site=jnp.zeros(r, jnp.int32), rollout_valid=jnp.ones(r, bool), rollout_uid=slot, rollout_inserted=slot,
+        rollout_task=slot % 10, rollout_site=jnp.zeros(r, jnp.int32), rollout_valid=jnp.ones(r, bool),
+        rollout_uid=slot, rollout_inserted=slot,
         task_seen=jnp.full(10, r // 10, jnp.int32), cursor=jnp.zeros((), jnp.int32),
         num_inserted=jnp.asarray(r, jnp.int32), rng=jax.random.key_data(jax.random.key(0)), slot_len=slot_len,
         num_tasks=10)

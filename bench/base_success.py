@@ -2,6 +2,7 @@
 
     python bench/base_success.py --episodes 1024 --num_envs 1024 --out bench/results/base_success.json
     python bench/base_success.py --quick --out /tmp/base_success.json     # CPU check of the script
+    python bench/base_success.py --sites train --out bench/results/base_success_sites.json   # at the sites
 
 Prints a Markdown table (suite, episodes, success % with its 95% Wilson interval, success-
 conditioned mean decision steps and control steps) and the per-task breakdown, plus the JAX
@@ -43,9 +44,13 @@ def make_runner(env, chunk: int):
     return jax.jit(jax.vmap(env.reset)), jax.jit(run)
 
 
-def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: int) -> dict:
-    """Runs `episodes` episodes (in batches of `num_envs`) and returns per-episode outcomes."""
-    env = envs.make(suite)
+SITES = {"none": None, "train": envs.TRAIN_SITES, "heldout": envs.HELD_OUT_SITES}
+
+
+def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: int, sites=None) -> dict:
+    """Runs `episodes` episodes (in batches of `num_envs`) and returns per-episode outcomes; ``sites``: the
+    deployment-site range (first, count) the episodes draw from, or None for the fixed scene."""
+    env = envs.make(suite, **({} if sites is None else dict(sites=sites)))
     reset, run = make_runner(env, chunk)
     horizon = int(np.max(env.task_table.horizon[env.task_ids]))
     out = dict(task=[], success=[], steps=[])
@@ -98,6 +103,8 @@ def main(argv=None) -> int:
     parser.add_argument("--num_envs", type=int, default=None, help="envs stepped in parallel (default 1024; quick: 4)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=10, help="decisions per jitted call")
+    parser.add_argument("--sites", choices=tuple(SITES), default="none", help="deployment sites the episodes draw "
+                        "from (envs.sites): none (the fixed scene), train or heldout")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     parser.add_argument("--out", default=None, help="JSON output path")
     parser.add_argument("--md", default=None, help="Markdown tables path")
@@ -115,7 +122,7 @@ def main(argv=None) -> int:
     suites, per_task = [], []
     for suite in args.suites:
         t = time.time()
-        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk)
+        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites])
         a_tok = envs.make(suite).action_tokens
         suites.append(summarize(suite, res, a_tok) | dict(seconds=time.time() - t))
         names = envs.list_tasks(None)

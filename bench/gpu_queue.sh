@@ -4,7 +4,7 @@
 # measured time on an NVIDIA H200 plus 50% (or estimated from its measured pieces, where the comment says so).
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
-#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence |
+#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence | base_sites |
 #                                      # sites_train | sites_eval | sites_check (run sites_eval right after sites_train, on the
 #                                      # same machine: it evaluates the run sites_train leaves in /tmp/runs)
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
@@ -20,7 +20,7 @@
 # reused); at 1024 envs raw stepping 44 s and EFN 158 s (compile 98.6 s, init 47 s); similarity --first_only 39 s;
 # retrieval --sizes 1000000 --dims 256 44 s; act_latency --skip-networks 67 s (H100).
 set -u
-PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_check"
+PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_check base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
@@ -79,6 +79,10 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # 256-env waves (estimates: 60 + 47 + 100 + 10 s, then 45 + 60 + 8 x 5 s; x 1.2, what is left of the budget)
       echo "check_train:260:python3 train.py --preset sites --suite object --sites train --num_envs 256 --max_minutes 1.7 --eval_episodes 0 --run_dir /tmp/runs/sites-check --bank_dir /tmp/banks/sites-object-256 && cp /tmp/runs/sites-check/*.json* \$P/"
       echo "check_eval:150:python3 eval.py --checkpoint /tmp/runs/sites-check --sites heldout --methods base,efn --vol 8 --start_rollouts 2 --volume_curve 0,2,8 --episodes_per_task 32 --wave_envs 256 --seed 1000 --no_plots --out \$P/sites_check_heldout" ;;
+    base_sites)  # the base policy's success at the training and held-out sites, 1,024 episodes per suite (not yet
+      # timed as a script: the MJX rollout compile ~40 s and ~25 s per suite, ~140 s, x 1.5 each)
+      echo "base_train_sites:240:python3 bench/base_success.py --sites train --out \$P/base_success_train_sites.json --md \$P/base_success_train_sites.md"
+      echo "base_heldout_sites:240:python3 bench/base_success.py --sites heldout --out \$P/base_success_heldout_sites.json --md \$P/base_success_heldout_sites.md" ;;
     *) return 1 ;;
   esac
 }

@@ -144,8 +144,9 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
             bank_lib.save(bank, bank_dir)
             with open(os.path.join(bank_dir, ORIGIN_FILE), "w") as f:
                 json.dump(origin, f, indent=1, sort_keys=True)
-        log(f"bank: built {bank_dir} from {config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites} base "
-            f"rollouts (base success {100 * rate:.1f}%, {int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
+        episodes = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+        log(f"bank: built {bank_dir} from {episodes} base rollouts (base success {100 * rate:.1f}%, "
+            f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
     require_candidates(config, bank, bank_dir)
     return bank, bank_dir
 

@@ -207,8 +207,9 @@ def test_volume_curve_at_no_experience_is_the_base_policy(setup):
     spec = setup["spec"]
     points = evaluation._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
     assert [(p["method"], p["rollouts"]) for p in points] == [("efn", 0), ("efn", 1)]
-    assert points[0]["stored"] == 0 and points[1]["stored"] == len(set(np.asarray(setup["main"].bank.rollout_task)
-                                                                        [bank_lib.stored_rollouts(setup["main"].bank)[0]]))
+    offline = setup["main"].bank
+    tasks = set(np.asarray(offline.rollout_task)[bank_lib.stored_rollouts(offline)[0]])
+    assert points[0]["stored"] == 0 and points[1]["stored"] == len(tasks)  # one of each task (one site)
     base = ev.run("base", setup["start"], rng, task_ids=TASK_IDS, episodes_per_task=1)
     assert points[0]["summary"] == report.summarize_run(base, TASK_IDS, spec.task_names)["summary"]
 

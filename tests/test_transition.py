@@ -86,8 +86,9 @@ def test_act_hands_the_actor_the_retrieved_step_its_successor_and_l(params, cfg)
     np.testing.assert_array_equal(np.asarray(info.row), np.asarray(found.row))
     succ = np.asarray(bank.successor)[np.asarray(found.row)]
     stored = bank.executed if cfg.method.retrieved_action == "executed" else bank.actions
+    instructions = jnp.broadcast_to(instruction, (3, s.instruction_dim))
     mean, _ = jax.jit(networks.Actor(cfg).apply)(actor, tokens, a0, bank.tokens[found.row], stored[found.row],
-                                                 bank.tokens[succ], jnp.broadcast_to(instruction, (3, s.instruction_dim)))
+                                                 bank.tokens[succ], instructions)
     want = a0 + cfg.network.residual_scale * jnp.tanh(mean)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
     # the executed actions (stored + 1) are what the context's a_hat holds
