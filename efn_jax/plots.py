@@ -48,9 +48,14 @@ def plot_growth(curves: dict, path: str, title: str = "", baselines: dict | None
     warmups = any(c.get("warmup", False) for curve in curves.values() for c in curve)
     ax.set_xlabel("stored rollouts in the bank (start of wave)" + ("; hollow: unscored warm-up waves" if warmups
                                                                   else ""))
-    ax.set_ylabel("success of the wave (%)")
+    return _finish(fig, ax, path, "success of the wave (%)", title or "success vs bank volume during live growth")
+
+
+def _finish(fig, ax, path: str, ylabel: str, title: str) -> str:
+    """A success plot's y axis (0-100%), title, grid and legend; saved to ``path``."""
+    ax.set_ylabel(ylabel)
     ax.set_ylim(-2, 102)
-    ax.set_title(title or "success vs bank volume during live growth")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
@@ -69,12 +74,7 @@ def plot_volume_curve(points: list, path: str, title: str = "") -> str:
         ax.errorbar(x, y, yerr=err, color=f"C{i}", marker="o", capsize=3, label=method)
     ax.set_xscale("symlog", linthresh=1)
     ax.set_xlabel("stored rollouts per task and site (no growth)")
-    ax.set_ylabel("success (%), 95% Wilson interval")
-    ax.set_ylim(-2, 102)
-    ax.set_title(title or "success vs stored experience")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    return _save(fig, path)
+    return _finish(fig, ax, path, "success (%), 95% Wilson interval", title or "success vs stored experience")
 
 
 def plot_reward_decomposition(terms: dict, path: str, title: str = "") -> str:

@@ -237,9 +237,13 @@ def test_the_site_restriction_precedes_the_filter_top_n(site_banks):
     assert min(after) < n and before == [n] * SITES
 
 
-# every impl with the instruction filter; two_stage (per-query terms) and vmap (candidate_scores) without it
-@pytest.mark.parametrize("impl, name", [(impl, "filter") for impl in IMPLS] + [("two_stage", "no_filter"),
-                                                                              ("vmap", "no_filter")])
+# every impl with the instruction filter; two_stage (per-query terms) and vmap (candidate_scores) without it; the
+# default suite runs the default impl and the pallas kernel (it masks through its own bias), the rest are slow
+_SLOW = pytest.mark.slow
+@pytest.mark.parametrize("impl, name", [
+    ("two_stage", "filter"), ("pallas_interpret", "filter"), pytest.param("plain", "filter", marks=_SLOW),
+    pytest.param("vmap", "filter", marks=_SLOW), pytest.param("two_stage", "no_filter", marks=_SLOW),
+    ("vmap", "no_filter")])
 def test_site_scoped_retrieval_equals_the_bank_of_that_site(site_banks, retrieve_fn, impl, name):
     cfg = dataclasses.replace(CONFIGS[name], impl=impl)
     sb, key = site_banks, jax.random.key(5)

@@ -159,10 +159,11 @@ def build_bank(rng):
     return append_episodes(bank, episodes, POLICY, admit=episodes.success), jnp.mean(episodes.success)
 
 
-def train(config, bank, seed):
-    """The actor parameters after ``config.train.total_steps`` env steps of the library's training loop."""
+def train(config, bank, seed, env=None, policy=POLICY):
+    """The actor parameters after ``config.train.total_steps`` env steps of the library's training loop on ``env``
+    (default: a ``PointEnv`` of ``config.train.num_envs`` envs) with the frozen ``policy``."""
     t = config.train
-    trainer = Trainer(config, PointEnv(t.num_envs), POLICY, t.num_envs)
+    trainer = Trainer(config, env or PointEnv(t.num_envs), policy, t.num_envs)
     carry = jax.jit(trainer.init)(jax.random.key(seed), bank)
     epoch = experiment.jit_epoch(trainer)
     for _ in range(t.total_steps // (t.num_envs * t.steps_per_epoch)):

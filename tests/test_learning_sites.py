@@ -32,10 +32,9 @@ from brax.envs.base import State
 
 import test_learning as toy
 from efn_jax import bank as bank_lib
-from efn_jax import controllers, dependence, experiment
+from efn_jax import controllers, dependence
 from efn_jax.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
-from efn_jax.training import Trainer
 
 SHIFT = 0.3  # |d_s|: twice the success radius, so the base policy mostly misses
 TRAIN_SITES = (0, 32)  # (first, count)
@@ -116,16 +115,6 @@ def build_bank(sites, rng):
     return build(rng)
 
 
-def train(config, bank, seed):
-    t = config.train
-    trainer = Trainer(config, SiteEnv(t.num_envs, TRAIN_SITES), POLICY, t.num_envs)
-    carry = jax.jit(trainer.init)(jax.random.key(seed), bank)
-    epoch = experiment.jit_epoch(trainer)
-    for _ in range(t.total_steps // (t.num_envs * t.steps_per_epoch)):
-        carry, metrics = epoch(carry, bank, t.steps_per_epoch)
-    return carry.train.actor_params, {k: float(v) for k, v in metrics.items()}
-
-
 def evaluate(config, params, bank, seed):
     """The frozen EFN at the held-out sites with their real bank, the sites relabelled and an empty bank, and the
     base policy, all on the same reset keys."""
@@ -148,7 +137,7 @@ def evaluate(config, params, bank, seed):
 def run(config=CONFIG, seed=SEED) -> dict:
     train_bank, oracle_success = build_bank(TRAIN_SITES, jax.random.key(seed + 2))
     eval_bank, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3))
-    params, metrics = train(config, train_bank, seed)
+    params, metrics = toy.train(config, train_bank, seed, SiteEnv(config.train.num_envs, TRAIN_SITES), POLICY)
     return dict(evaluate(config, params, eval_bank, seed), oracle_success=float(oracle_success), metrics=metrics)
 
 

@@ -13,7 +13,8 @@ from efn_jax.keys import mean_max_key
 from efn_jax.retrieval import retrieve
 
 STEP = config_lib.smoke().replace(shapes=dict(num_tokens=4, token_dim=16, action_tokens=2, action_dim=4,
-                                              instruction_dim=8))
+                                              instruction_dim=8),
+                                  network=dict(width=16, num_heads=1, encoder_layers=0, head_hidden=16))
 TRANSITION = STEP.replace(method=dict(experience_context="transition"))
 EXECUTED = TRANSITION.replace(method=dict(retrieved_action="executed"))
 
@@ -32,8 +33,7 @@ def _bank(seed=0, rollouts=4, steps=5):
 
 @pytest.fixture(scope="module")
 def params():
-    return {name: networks.init_params(cfg, jax.random.key(1)) for name, cfg in (("step", STEP),
-                                                                                 ("transition", TRANSITION))}
+    return networks.init_params(TRANSITION, jax.random.key(1))
 
 
 def _perturb(params, scale=0.3):
@@ -43,16 +43,17 @@ def _perturb(params, scale=0.3):
     return jax.tree.unflatten(tree, [x + scale * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
 
 
-def test_the_step_context_keeps_app_b3s_parameters_and_the_transition_one_adds_two_segments(params):
-    step, transition = params["step"]["actor"]["params"], params["transition"]["actor"]["params"]
-    assert set(transition) - set(step) == {"instruction_proj"}
-    assert step["context_segments"].shape[0] == 3 and transition["context_segments"].shape[0] == 5
-    critic = params["transition"]["critic"]["params"]["critics"]
-    assert "instruction_proj" in critic and "instruction_proj" not in params["step"]["critic"]["params"]["critics"]
+def test_the_step_context_keeps_app_b3s_parameters_and_the_transition_one_adds_two_segments():
+    step, transition = networks.abstract_params(STEP), networks.abstract_params(TRANSITION)
+    actor = lambda p: p["actor"]["params"]
+    critic = lambda p: p["critic"]["params"]["critics"]
+    assert set(actor(transition)) - set(actor(step)) == {"instruction_proj"}
+    assert actor(step)["context_segments"].shape[0] == 3 and actor(transition)["context_segments"].shape[0] == 5
+    assert set(critic(transition)) - set(critic(step)) == {"instruction_proj"}
 
 
 def test_the_transition_networks_read_the_successor_and_the_instruction(params):
-    p = _perturb(params["transition"])
+    p = _perturb(params)
     ctx = networks.dummy_context(TRANSITION, (3,))
     rng = np.random.default_rng(0)
     ctx = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape).astype(np.float32)), ctx)
@@ -69,10 +70,11 @@ def test_the_transition_networks_read_the_successor_and_the_instruction(params):
         assert float(jnp.max(jnp.abs(moved_q - q))) > 1e-4, field
 
 
-@pytest.mark.parametrize("cfg", [TRANSITION, EXECUTED], ids=["base_action", "executed_action"])
+@pytest.mark.parametrize("cfg", [pytest.param(TRANSITION, marks=pytest.mark.slow), EXECUTED],
+                         ids=["base_action", "executed_action"])
 def test_act_hands_the_actor_the_retrieved_step_its_successor_and_l(params, cfg):
     bank, instruction = _bank()
-    actor = _perturb(params["transition"])["actor"]
+    actor = _perturb(params)["actor"]
     s = cfg.shapes
     rng = np.random.default_rng(1)
     tokens = jnp.asarray(rng.normal(size=(3,) + s.token_shape).astype(np.float32))
