@@ -198,6 +198,7 @@ def test_starting_bank_keeps_the_first_rollouts_of_each_task_in_the_same_shape(s
     assert int(bank_lib.num_rollouts(none)) == 0
 
 
+@pytest.mark.slow  # three more waves of the rollout
 def test_volume_curve_at_no_experience_is_the_base_policy(setup):
     """V = 0: every EFN decision falls back to the base action, so EFN's episodes are the base policy's."""
     from tqdm import tqdm

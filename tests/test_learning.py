@@ -30,6 +30,7 @@ Seeds 0-9 of this configuration all pass (EFN 85-100% against the base's 15-23%)
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from brax.envs.base import State
 
 from efn_jax import bank as bank_lib
@@ -204,6 +205,7 @@ def run(config=CONFIG, seed=SEED) -> dict:
     return dict(results, oracle_success=float(oracle_success), metrics=metrics, finite=finite)
 
 
+@pytest.mark.slow  # ~45 s of training on 2 cores
 def test_efn_learns_to_cancel_the_base_policy_offset():
     r = run()
     assert r["oracle_success"] == 1.0  # the bank holds only successful demonstrations

@@ -52,6 +52,7 @@ def test_the_step_context_keeps_app_b3s_parameters_and_the_transition_one_adds_t
     assert set(critic(transition)) - set(critic(step)) == {"instruction_proj"}
 
 
+@pytest.mark.slow  # the actor's and critics' compile (act's test below covers the actor's path)
 def test_the_transition_networks_read_the_successor_and_the_instruction(params):
     p = _perturb(params)
     ctx = networks.dummy_context(TRANSITION, (3,))
