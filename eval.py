@@ -84,6 +84,8 @@ def parse_args(argv=None):
     p.add_argument("--sites", default="none", choices=SITES, help="deployment sites of the envs: none (one fixed "
                    "scene), train (the sites site-trained policies train on) or heldout (sites no policy trained on; "
                    "the bank is then collected there, as --fresh_bank; default: %(default)s)")
+    p.add_argument("--site_count", type=int, default=None, help="use only the first N sites of --sites (a deployment "
+                   "of one site grows its own bank fastest; default: all of them)")
     p.add_argument("--fresh_bank", action="store_true", help="start from a bank of base-policy rollouts collected "
                    "at the evaluated envs instead of the policy's own offline bank")
     p.add_argument("--volume_curve", default="", help="comma list of V: also score EFN and kNN-RAG frozen, without "
@@ -132,8 +134,14 @@ def make_spec(args):
     """``envs.spec`` for the flags (picklable, for worker processes)."""
     import envs
 
-    sites = {"none": {}, "train": dict(sites=envs.sites.TRAIN_SITES), "heldout": dict(sites=envs.sites.HELD_OUT_SITES)}
-    return functools.partial(envs.spec, physics=args.physics, **sites[args.sites])
+    if args.sites == "none":
+        if args.site_count is not None:
+            raise UsageError("--site_count needs --sites train or heldout")
+        return functools.partial(envs.spec, physics=args.physics)
+    first, count = envs.sites.TRAIN_SITES if args.sites == "train" else envs.sites.HELD_OUT_SITES
+    if args.site_count is not None and not 1 <= args.site_count <= count:
+        raise UsageError(f"--site_count must be in [1, {count}] for --sites {args.sites}, got {args.site_count}")
+    return functools.partial(envs.spec, physics=args.physics, sites=(first, args.site_count or count))
 
 
 def run(args, argv) -> int:

@@ -4,9 +4,10 @@
 # measured time on an NVIDIA H200 plus 50% (or estimated from its measured pieces, where the comment says so).
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
-#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence | base_sites |
-#                                      # sites_train | sites_eval | sites_check (run sites_eval right after sites_train, on the
-#                                      # same machine: it evaluates the run sites_train leaves in /tmp/runs)
+#   bash bench/gpu_queue.sh PART       # tt256 | tt1024 | tt4096 | profile | kernels | warp | dependence |
+#                                      # base_sites | sites_check | sites_train | sites_eval | sites_resact | sites_vol
+# sites_eval, sites_resact and sites_vol read the run sites_train leaves in /tmp/runs: run them right after it on the
+# same machine (sites_vol after sites_resact).
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
 # and /tmp/site. Every output goes under $OUT (default /tmp/out): each step's console is $OUT/PART/STEP.txt, next to
 # its result files. After every step $OUT/PART is packed into ONE archive, $OUT/PART.tar.gz (a step killed at its
@@ -20,7 +21,8 @@
 # reused); at 1024 envs raw stepping 44 s and EFN 158 s (compile 98.6 s, init 47 s); similarity --first_only 39 s;
 # retrieval --sizes 1000000 --dims 256 44 s; act_latency --skip-networks 67 s (H100).
 set -u
-PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_check base_sites"
+PARTS="tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact sites_vol sites_check \
+base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
@@ -74,6 +76,13 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # table there (a second rollout compile ~60 s and 6 variants x 1 wave: ~110 s), x 1.5
       echo "eval_sites_object:330:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --methods base,knn_rag,efn --vol 16 --start_rollouts 4 --volume_curve 0,1,2,4,8 --episodes_per_task 128 --wave_envs 512 --warmup_waves 2 --seed 1000 --out \$P/sites_object_heldout"
       echo "dependence_sites_object:170:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --dependence --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_sites_object" ;;
+    sites_resact)  # after sites_train, same machine: the ResAct-style baseline at the training sites with exactly the env
+      # steps EFN's run took (same preset, so the same gradient steps per env step): ~EFN's 300 s, x 1.5
+      echo "resact_sites_object:450:STEPS=\$(tail -1 /tmp/runs/sites-object/metrics.jsonl | python3 -c 'import json, sys; print(int(json.load(sys.stdin)[\"env_steps\"]))') && python3 train.py --preset sites --suite object --sites train --no_retrieval --num_envs 1024 --total_steps \$STEPS --eval_episodes 0 --run_dir /tmp/runs/resact-sites-object --bank_dir /tmp/banks/sites-object && cp /tmp/runs/resact-sites-object/*.json* \$P/" ;;
+    sites_vol)  # after sites_train (and sites_resact), same machine: one held-out site, whose bank grows fastest: EFN
+      # at Vol=4 (its 4 starting rollouts per task), 300 and 1000 after 10 warm-up waves of growth, base, ResAct;
+      # the rollout compile ~60 s, a bank of 32 episodes ~40 s, 3 x 11 waves of 512 envs ~8 s each: ~360 s, x 1.5
+      echo "vol_sites_object:550:python3 eval.py --checkpoint /tmp/runs/sites-object --sites heldout --site_count 1 --methods base,resact,efn --vol 4,300,1000 --start_rollouts 4 --warmup_waves 10 --episodes_per_task 128 --wave_envs 512 --seed 1000 --baseline_checkpoints resact=/tmp/runs/resact-sites-object --out \$P/sites_object_vol" ;;
     sites_check)  # the site pipeline on a GPU at a small budget, to time its pieces for the two parts above: the
       # bank of 2,048 episodes, the transition context's compile, 256 envs for 100 s; the held-out evaluation on
       # 256-env waves (estimates: 60 + 47 + 100 + 10 s, then 45 + 60 + 8 x 5 s; x 1.2, what is left of the budget)

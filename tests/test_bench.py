@@ -87,7 +87,7 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
     assert proc.returncode == 0, proc.stderr
     totals = dict(re.findall(r"^(\w+) \(steps' limits sum to (\d+) s\):$", proc.stdout, re.M))
     assert set(totals) == {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence", "sites_train",
-                           "sites_eval", "sites_check", "base_sites"}
+                           "sites_eval", "sites_resact", "sites_vol", "sites_check", "base_sites"}
     assert all(int(t) <= 570 for t in totals.values()), totals  # + install and packing < 600 s
     bad = subprocess.run(["bash", "bench/gpu_queue.sh", "no_such_part"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == 2 and "usage" in bad.stderr

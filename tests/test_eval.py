@@ -700,3 +700,21 @@ def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_p
     md = (tmp_path / "dependence.md").read_text()
     assert "| permuted |" in md and "| current_frame |" in md
     assert json.loads((tmp_path / "dependence.json").read_text())["suites"][SUITE]["reads_retrieval"] in (True, False)
+
+
+def test_eval_sites_flags_pick_the_site_range_or_say_why_not():
+    cli = _load_script("eval_cli", "eval.py")
+    spec_of = lambda *flags: cli.make_spec(cli.parse_args(["--checkpoint", "x", *flags]))
+    assert spec_of().keywords == dict(physics="jax")
+    assert spec_of("--sites", "heldout").keywords["sites"] == envs.HELD_OUT_SITES
+    assert spec_of("--sites", "heldout", "--site_count", "1").keywords["sites"] == (envs.HELD_OUT_SITES[0], 1)
+    assert spec_of("--sites", "train", "--site_count", "3").keywords["sites"] == (envs.TRAIN_SITES[0], 3)
+    with pytest.raises(UsageError, match="--site_count needs --sites"):
+        spec_of("--site_count", "1")
+    with pytest.raises(UsageError, match="--site_count must be in"):
+        spec_of("--sites", "heldout", "--site_count", "99")
+    args = cli.parse_args(["--checkpoint", "x", "--sites", "heldout", "--volume_curve", "4,0,2"])
+    settings = cli.settings_from(args)
+    assert settings.fresh_bank and settings.volume_curve == (0, 2, 4)
+    with pytest.raises(UsageError, match="--volume_curve must be"):
+        cli.settings_from(cli.parse_args(["--checkpoint", "x", "--volume_curve", "a,b"]))
