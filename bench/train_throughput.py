@@ -315,7 +315,7 @@ def measure_split(args, trainer, bank, carry, step_ms: float, raw: dict | None) 
                                 next_base_action=zeros(*act), residual=zeros(*act),
                                 prev_tokens=trainer._replay_prev_tokens(zeros(*tok)), prev_action=zeros(*act),
                                 row=zeros(), next_row=zeros(), reward=zeros(), discount=zeros(), mask=zeros(),
-                                success=zeros())
+                                success=zeros(), task_id=zeros())
     insert = jax.jit(buffer.insert, donate_argnums=0)
     holder = {"rb": insert(replay, transition)}
     _block(holder["rb"])

@@ -693,12 +693,13 @@ def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_p
     results = dependence.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(tmp_path),
                                   suite_order=envs.list_suites(), command="python eval.py --dependence")
     suite = results["suites"][SUITE]
-    assert list(suite["variants"]) == list(dependence.VARIANTS)
+    present = [v for v in dependence.VARIANTS if v != "other_site"]  # one fixed scene: no other site to relabel
+    assert list(suite["variants"]) == present
     for v in suite["variants"].values():
         assert v["summary"]["episodes"] == E and v["waves"] == 1
-    assert set(suite["real_beats"]) == set(dependence.VARIANTS) - {"real"}
+    assert set(suite["real_beats"]) == set(present) - {"real"}
     md = (tmp_path / "dependence.md").read_text()
-    assert "| permuted |" in md and "| current_frame |" in md
+    assert "| permuted |" in md and "| current_frame |" in md and "| other_site |" not in md
     assert json.loads((tmp_path / "dependence.json").read_text())["suites"][SUITE]["reads_retrieval"] in (True, False)
 
 

@@ -50,7 +50,7 @@ def random_inputs(cfg, batch: int, seed: int):
         residual=jnp.asarray(rng.uniform(-0.4, 0.4, size=(batch, *s.action_shape)).astype(np.float32)),
         prev_tokens=ctx.tokens, prev_action=ctx.base_action, row=jnp.zeros(batch), next_row=jnp.zeros(batch),
         reward=jnp.asarray(rng.normal(size=batch).astype(np.float32)), discount=ones, mask=ones,
-        success=jnp.zeros(batch))
+        success=jnp.zeros(batch), task_id=jnp.zeros(batch))
     return ctx, nxt, transition
 
 
