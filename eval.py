@@ -151,7 +151,7 @@ def run(args, argv) -> int:
     settings = settings_from(args)
     template = resact_template(args)
     plan = runs.plan_suites(args.checkpoint, _csv(args.suites) if args.suites else None, envs.list_suites(),
-                            env_version=envs.ENV_VERSION, all_suites=envs.ALL)
+                            env_version=envs.READS_VERSIONS, all_suites=envs.ALL)
     out_dir = args.out or runs.default_out(args.checkpoint)
     try:
         os.makedirs(out_dir, exist_ok=True)
@@ -164,7 +164,7 @@ def run(args, argv) -> int:
         print(dependence.markdown(results))
         return 0
     results = evaluation.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
-                                  resact_template=template, env_version=envs.ENV_VERSION, jobs=args.jobs,
+                                  resact_template=template, env_version=envs.READS_VERSIONS, jobs=args.jobs,
                                   command=command)
     print(report.format_console(results["table"]))
     print(f"wrote {os.path.join(out_dir, 'results.md')}, results.json and "

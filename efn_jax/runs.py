@@ -34,11 +34,13 @@ def read_run_config(run_dir: str) -> dict:
 
 
 def check_env_version(saved: dict, env_version, where: str) -> None:
-    """A policy trained on other envs reads other tokens or latent coordinates: refuse it."""
+    """A policy trained on other envs reads other tokens or latent coordinates: refuse it. ``env_version``: the
+    version the envs are, or a tuple of the versions whose runs they serve (the current one last)."""
+    accepted = env_version if isinstance(env_version, tuple) else (env_version,)
     trained = saved.get("env_version")
-    if trained != env_version:
+    if trained not in accepted:
         said = f"env version {trained}" if trained is not None else "an env version that was not recorded"
-        raise UsageError(f"{where} was trained on {said}; these envs are env version {env_version} (retrain it)")
+        raise UsageError(f"{where} was trained on {said}; these envs are env version {accepted[-1]} (retrain it)")
 
 
 def _is_policy(file: str) -> bool:

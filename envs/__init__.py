@@ -26,7 +26,7 @@ from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
 __all__ = ["ENV_VERSION", "make", "make_batched", "spec", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
-           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "version_mismatch",
+           "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "READS_VERSIONS",
            "sites", "TRAIN_SITES", "HELD_OUT_SITES", "view_shift"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
@@ -37,13 +37,9 @@ ENV_VERSION = 6  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens 
 # and regions); without it the envs produce what 5 did
 
 
-def version_mismatch(version) -> str | None:
-    """None when a run recorded ``version`` == ENV_VERSION (its ``config.json``'s ``env_version``), else a phrase
-    saying what it was trained on: a run trained on other envs reads other tokens or latent coordinates."""
-    if version == ENV_VERSION:
-        return None
-    trained = f"ENV_VERSION {version}" if version is not None else "an ENV_VERSION before 5 (not recorded)"
-    return f"was trained on {trained}; these envs are ENV_VERSION {ENV_VERSION}"
+# The versions whose trained runs these envs still serve: 6 only added the `sites` option, so a run of 5 reads the
+# same fixed scene (eval.py accepts it).
+READS_VERSIONS = (5, ENV_VERSION)
 
 
 _ENV_KEYS = ("horizon", "num_tokens", "token_dim", "action_tokens", "substeps", "encoder_seed", "token_set", "impl",

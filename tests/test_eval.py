@@ -460,6 +460,15 @@ def test_mismatched_checkpoint_is_refused(setup, tmp_path):
     (older / "config.json").write_text(json.dumps(saved))
     with pytest.raises(UsageError, match=f"an env version that was not recorded; these envs are env version {v}"):
         runs.plan_suites(str(older), None, envs.list_suites(), env_version=v)
+    # version 5 had no sites option: its runs read the fixed scene these envs still produce; 4 is refused
+    for version, ok in ((5, True), (4, False)):
+        saved["env_version"] = version
+        (older / "config.json").write_text(json.dumps(saved))
+        if ok:
+            runs.plan_suites(str(older), None, envs.list_suites(), env_version=envs.READS_VERSIONS)
+        else:
+            with pytest.raises(UsageError, match=f"trained on env version 4; these envs are env version {v}"):
+                runs.plan_suites(str(older), None, envs.list_suites(), env_version=envs.READS_VERSIONS)
 
 
 def test_checkpoint_checks_in_process(setup, tmp_path):
