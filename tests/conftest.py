@@ -34,6 +34,26 @@ def params(cfg):
     return networks.init_actor(cfg, jax.random.key(0))
 
 
+@pytest.fixture(scope="module")
+def append_info():
+    """The bank's jitted single-rollout append (efn_jax.bank.append_rollout_info)."""
+    import jax
+
+    from efn_jax import bank
+
+    return jax.jit(bank.append_rollout_info)
+
+
+@pytest.fixture(scope="module")
+def append_batch():
+    """The bank's jitted batched append (efn_jax.bank.append_rollouts_info)."""
+    import jax
+
+    from efn_jax import bank
+
+    return jax.jit(bank.append_rollouts_info)
+
+
 LONGEST_FIRST = ("test_training.py", "test_eval.py", "test_envs.py", "test_sac.py", "test_learning.py",
                  "test_parallel.py", "test_retrieval.py", "test_bench.py")
 

@@ -61,16 +61,6 @@ def assert_banks_equal(a, b):
     assert (a.slot_len, a.vol, a.retention, a.num_tasks) == (b.slot_len, b.vol, b.retention, b.num_tasks)
 
 
-@pytest.fixture(scope="module")
-def append_info():
-    return jax.jit(B.append_rollout_info)
-
-
-@pytest.fixture(scope="module")
-def append_batch():
-    return jax.jit(B.append_rollouts_info)
-
-
 def fill(append_info, bank, rng, n, tasks=TASKS, lengths=(0, T + 1)):
     """Offer n random rollouts; returns (bank, offers) where offers record the inputs."""
     offers = []

@@ -74,16 +74,6 @@ def make_rollouts(seed=0):
 
 
 @pytest.fixture(scope="module")
-def append_info():
-    return jax.jit(B.append_rollout_info)
-
-
-@pytest.fixture(scope="module")
-def append_batch():
-    return jax.jit(B.append_rollouts_info)
-
-
-@pytest.fixture(scope="module")
 def retrieve_fn():
     return jax.jit(retrieve, static_argnames=("config", "deterministic"))
 
