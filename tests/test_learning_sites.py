@@ -16,11 +16,13 @@ of shift is as likely), so EFN beats the base policy only by reading its retriev
 right site's. The test asserts that the real bank beats the base policy, the relabelled bank and the empty bank by
 more than both 95% Wilson half-widths (512 episodes each).
 
-Measured on this configuration (2 CPU cores, ~45 s a run; success % real / other_site / base): the "transition"
-context (F_hat, a_hat, F_hat+, l; the ``sites`` preset's) seeds 0, 1, 2: 65.6 / 51.6 / 22.3, 90.4 / 52.1 / 28.1,
-75.6 / 48.4 / 23.4, every seed passing; App. B.3's "step" context (F_hat, a_hat) 98.2 / 56.6 / 22.3, 84.4 / 50.4 /
-28.1, 46.9 / 49.4 / 23.4 (seed 2 fails). With 8 demonstrations per task and site instead of 32, seed 0 passes with
-"transition" (46.5 / 33.0 / 22.3) and not with "step" (36.7 / 34.0); seed 1 fails with both (~28 everywhere).
+Measured on this configuration (2 CPU cores, ~60 s a run, JAX 0.10.2, 2026-12-20; success % real / other_site /
+base): the "transition" context (F_hat, a_hat, F_hat+, l; the ``sites`` preset's) seeds 0, 1, 2: 73.6 / 42.2 / 22.3,
+73.6 / 40.8 / 28.1, 81.1 / 55.9 / 23.4, every seed passing. More demonstrations of the site help (seed 0, mean
+stored per task and site -> success): 0 -> 22.3, 0.6 -> 47.7, 1.4 -> 51.8, 3.4 -> 58.0, 7 -> 60.5, 14 -> 57.4,
+30 -> 74.4. The frozen EFN's *own* successful rollouts do not reliably (``growth_curve``): from 4 demonstrations per
+task and site, six waves of success-only growth end at 45.1% (seed 0, from 58.0), 63.1% (seed 1, from 47.9, with
+74.8 on the way) and 43.6% (seed 2, from 53.1); the test of it is an expected failure until they do.
 The relabelled bank beats the base policy too: the base policy stalls d_s from its goal, and any residual that moves
 it on lets it cross the success disc now and then.
 """
@@ -32,7 +34,7 @@ from brax.envs.base import State
 
 import test_learning as toy
 from efn_jax import bank as bank_lib
-from efn_jax import controllers, dependence
+from efn_jax import controllers, dependence, growth
 from efn_jax.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
 
@@ -41,6 +43,7 @@ TRAIN_SITES = (0, 32)  # (first, count)
 HELD_OUT_SITES = (100, 8)
 PER_TASK_AND_SITE = 32  # demonstrations per task and site in a bank
 EVAL_EPISODES = 512
+GROWTH_WAVES = 6  # waves of EVAL_EPISODES episodes at the held-out sites, each growing the bank with its successes
 SEED = 0
 
 CONFIG = toy.CONFIG.replace(
@@ -101,9 +104,9 @@ def oracle(env_state, base_latent, memory, rng):
     return base_latent + correction[:, None, :], memory, None
 
 
-def build_bank(sites, rng):
-    """(bank of the oracle's rollouts at ``sites``, about PER_TASK_AND_SITE per task and site; their success)."""
-    n = PER_TASK_AND_SITE * len(toy.GOALS) * sites[1]
+def build_bank(sites, rng, per_task_and_site: int = PER_TASK_AND_SITE):
+    """(bank of the oracle's rollouts at ``sites``, about ``per_task_and_site`` per task and site; their success)."""
+    n = per_task_and_site * len(toy.GOALS) * sites[1]
 
     @jax.jit
     def build(rng):
@@ -138,7 +141,41 @@ def run(config=CONFIG, seed=SEED) -> dict:
     train_bank, oracle_success = build_bank(TRAIN_SITES, jax.random.key(seed + 2))
     eval_bank, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3))
     params, metrics = toy.train(config, train_bank, seed, SiteEnv(config.train.num_envs, TRAIN_SITES), POLICY)
-    return dict(evaluate(config, params, eval_bank, seed), oracle_success=float(oracle_success), metrics=metrics)
+    return dict(evaluate(config, params, eval_bank, seed), oracle_success=float(oracle_success), metrics=metrics,
+                params=params)
+
+
+def growth_curve(config, params, seed, start: int = 0, waves: int = GROWTH_WAVES, vol: int | None = None) -> dict:
+    """Live growth at frozen weights (Sec. 3.4): the trained EFN runs waves of episodes at the held-out sites,
+    starting from ``start`` demonstrations per task and site (0: no experience of those sites, so its first wave is
+    the base policy), and after each wave its own successful rollouts (their frames and *executed* actions, at
+    their site) enter the bank. Each wave is scored as it runs; ``frozen`` replays the same waves (same reset keys)
+    with the starting bank. Returns per-wave summaries and the mean stored rollouts per task and site before each
+    wave."""
+    memory = controllers.initial_memory(config, EVAL_EPISODES)
+    env = SiteEnv(EVAL_EPISODES, HELD_OUT_SITES)
+    grow = growth.make_grow(POLICY)
+    groups = len(toy.GOALS) * HELD_OUT_SITES[1]
+    demos, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3), max(start, 1))
+    start_bank = growth.starting_bank(demos, max_vol=-(-waves * EVAL_EPISODES // groups), per_task=start,
+                                      num_suite_tasks=len(toy.GOALS), slot_len=toy.HORIZON, num_sites=HELD_OUT_SITES[1])
+
+    @jax.jit
+    def wave(params, bank, rng):
+        return run_episodes(env, POLICY, controllers.efn(POLICY, config, params, bank), memory, EVAL_EPISODES,
+                            toy.HORIZON, rng, record=True)
+
+    start_bank = growth.with_vol(start_bank, vol)
+    bank, curve = jax.tree.map(jnp.copy, start_bank), dict(grown=[], frozen=[], stored=[])
+    for w in range(waves):
+        rng = jax.random.fold_in(jax.random.key(seed + 2000), w)
+        curve["stored"].append(float(bank_lib.num_rollouts(bank)) / groups)
+        episodes = wave(params, bank, rng)
+        curve["grown"].append(summarize(episodes.success, episodes.steps, episodes.finished))
+        frozen = wave(params, start_bank, rng)
+        curve["frozen"].append(summarize(frozen.success, frozen.steps, frozen.finished))
+        bank = grow(bank, episodes)[0]
+    return curve
 
 
 def _line(r) -> str:
@@ -158,3 +195,14 @@ def test_efn_follows_its_sites_experience(transition):
     assert gap_outside_intervals(r["real"], r["base"]), _line(r)
     assert gap_outside_intervals(r["real"], r["other_site"]), _line(r)
     assert gap_outside_intervals(r["real"], r["empty"]), _line(r)
+
+
+@pytest.mark.slow  # ~70 s: the training of ``transition`` and six waves of growth
+@pytest.mark.xfail(strict=True, reason="the frozen EFN's own successful rollouts make it worse, not better: from 4 "
+                   "demonstrations per task and site, six waves of success-only growth take seed 0 from 58.0% to "
+                   "45.1% (bench/results/README.md, 'Growth from its own experience')")
+def test_the_frozen_efn_improves_as_its_own_bank_grows(transition):
+    curve = growth_curve(CONFIG, transition["params"], SEED, start=4)
+    first, last = curve["grown"][0], curve["grown"][-1]
+    line = ", ".join(f"{v:.1f} rollouts: {g['success']:.1f}%" for v, g in zip(curve["stored"], curve["grown"]))
+    assert gap_outside_intervals(last, first), line
