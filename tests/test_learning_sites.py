@@ -34,9 +34,10 @@ from brax.envs.base import State
 
 import test_learning as toy
 from efn_jax import bank as bank_lib
-from efn_jax import controllers, dependence, growth
+from efn_jax import controllers, dependence, experiment, growth
 from efn_jax.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
+from efn_jax.training import Trainer
 
 SHIFT = 0.3  # |d_s|: twice the success radius, so the base policy mostly misses
 TRAIN_SITES = (0, 32)  # (first, count)
@@ -176,6 +177,35 @@ def growth_curve(config, params, seed, start: int = 0, waves: int = GROWTH_WAVES
         curve["frozen"].append(summarize(frozen.success, frozen.steps, frozen.finished))
         bank = grow(bank, episodes)[0]
     return curve
+
+
+def train_growing(config, seed, grow_from: int = 8):
+    """``run``'s training, with the training bank growing: after each epoch from ``grow_from`` on, the current
+    policy (frozen, deterministic) runs EVAL_EPISODES episodes at the training sites and its successful rollouts
+    enter the bank beside the demonstrations, so that the actor also trains on retrieved experience of its own
+    quality. Returns the actor parameters. (Each wave's env steps come on top of the training budget.)"""
+    t = config.train
+    epochs = t.total_steps // (t.num_envs * t.steps_per_epoch)
+    demos, _ = build_bank(TRAIN_SITES, jax.random.key(seed + 2))
+    groups = len(toy.GOALS) * TRAIN_SITES[1]
+    bank = growth.starting_bank(demos, max_vol=-(-epochs * EVAL_EPISODES // groups), num_suite_tasks=len(toy.GOALS),
+                                slot_len=toy.HORIZON, num_sites=TRAIN_SITES[1])
+    trainer = Trainer(config, SiteEnv(t.num_envs, TRAIN_SITES), POLICY, t.num_envs)
+    carry, epoch = jax.jit(trainer.init)(jax.random.key(seed), bank), experiment.jit_epoch(trainer)
+    memory, env, grow = controllers.initial_memory(config, EVAL_EPISODES), SiteEnv(EVAL_EPISODES, TRAIN_SITES), \
+        growth.make_grow(POLICY)
+
+    @jax.jit
+    def wave(params, bank, rng):
+        return run_episodes(env, POLICY, controllers.efn(POLICY, config, params, bank), memory, EVAL_EPISODES,
+                            toy.HORIZON, rng, record=True)
+
+    for e in range(epochs):
+        carry, _ = epoch(carry, bank, t.steps_per_epoch)
+        if e >= grow_from:
+            rng = jax.random.fold_in(jax.random.key(seed + 5000), e)
+            bank = grow(bank, wave(carry.train.actor_params, bank, rng))[0]
+    return carry.train.actor_params
 
 
 def _line(r) -> str:
