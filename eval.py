@@ -12,15 +12,20 @@ run in waves of ``--wave_envs`` batched envs; after each wave the successful rol
     base      the frozen base policy
     knn_rag   execute the stored latent action of the nearest bank step (fallback: the base action); it grows
               the bank under the largest --vol
-    resact    residual SAC without retrieval on the env reward (a ``train.py --no_retrieval`` checkpoint)
+    resact    residual SAC without retrieval on the env reward (a ``train.py --method resact`` or --no_retrieval
+              checkpoint)
+    r2a       residual SAC whose actor and critic read a learned retrieval context over the same bank, on the env
+              reward (``train.py --method r2a``); it grows the bank under the largest --vol, as kNN-RAG
+    gcttt     a goal-conditioned residual whose head takes a few behaviour-cloning steps on its replay before each
+              episode, then returns to its trained weights (``train.py --method gcttt``)
     efn       EFN, one row per --vol
 
 A checkpoint is a ``train.py`` run directory (``config.json`` naming its suite, and ``policy/``, the exported
 policy with its offline bank) and covers one suite, or every suite when it was trained with ``--suite all``.
 For per-suite runs put ``{suite}`` in the path: ``--checkpoint runs/efn-{suite}`` reads runs/efn-spatial,
 runs/efn-object, ... Without ``--suites`` the suites are those whose directory exists (a plain path: its own
-suite). The ResAct checkpoint defaults to ``<checkpoint's parent>/resact-{suite}``; a missing or unusable one
-skips that row with a one-line reason. ``--warmup_waves N`` lets the bank grow towards Vol before anything is
+suite). A baseline's checkpoint (``--baseline_checkpoints resact=DIR,r2a=DIR,gcttt=DIR``) defaults to
+``<checkpoint's parent>/<name>-{suite}``; a missing or unusable one skips that row with a one-line reason. ``--warmup_waves N`` lets the bank grow towards Vol before anything is
 scored. ``--jobs N`` evaluates up to N suites at once in worker processes. Output (default ``<checkpoint>/eval``,
 or ``<parent>/<name with {suite} -> all>/eval`` for a template): results.md, results.json, plots/*.png.
 """
@@ -34,7 +39,6 @@ import sys
 
 from efn_jax.errors import UsageError
 
-BASELINES = ("resact",)
 SITES = ("none", "train", "heldout")
 
 
@@ -74,7 +78,7 @@ def parse_args(argv=None):
                        help=f"{what} (default: %(default)s)")
     p.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval)")
     p.add_argument("--baseline_checkpoints", default=None, help="comma list of name=path ({suite} allowed); "
-                   "name: resact (default: <checkpoint's parent>/resact-{suite})")
+                   "name: resact, r2a or gcttt (default: <checkpoint's parent>/<name>-{suite})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--dependence", action="store_true", help="instead of Table 1: does the EFN policy read its "
                    "retrieved experience? (its real bank against shuffled, other-task and empty ones and the current "
@@ -105,17 +109,20 @@ def parse_vols(text: str) -> tuple[int, ...]:
         raise UsageError(f"--vol must be a comma list of positive integers, got {text!r}") from None
 
 
-def resact_template(args) -> str:
+def baseline_templates(args) -> dict:
+    """{baseline: run template} from --baseline_checkpoints, each missing one at its default sibling path."""
     from efn_jax import runs
+    from efn_jax.evaluation import BASELINES
 
+    given = {}
     for item in _csv(args.baseline_checkpoints or ""):
         name, sep, path = (x.strip() for x in item.partition("="))
         if not sep or not path:
             raise UsageError(f"--baseline_checkpoints entries are name=path, got {item!r}")
         if name not in BASELINES:
             raise UsageError(f"unknown baseline {name!r} in --baseline_checkpoints; valid: {', '.join(BASELINES)}")
-        return path
-    return runs.sibling_template(args.checkpoint, "resact")
+        given[name] = path
+    return {name: given.get(name) or runs.sibling_template(args.checkpoint, name) for name in BASELINES}
 
 
 def settings_from(args):
@@ -149,7 +156,7 @@ def run(args, argv) -> int:
     from efn_jax import dependence, evaluation, report, runs
 
     settings = settings_from(args)
-    template = resact_template(args)
+    templates = baseline_templates(args)
     plan = runs.plan_suites(args.checkpoint, _csv(args.suites) if args.suites else None, envs.list_suites(),
                             env_version=envs.READS_VERSIONS, all_suites=envs.ALL)
     out_dir = args.out or runs.default_out(args.checkpoint)
@@ -164,7 +171,7 @@ def run(args, argv) -> int:
         print(dependence.markdown(results))
         return 0
     results = evaluation.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
-                                  resact_template=template, env_version=envs.READS_VERSIONS, jobs=args.jobs,
+                                  baseline_templates=templates, env_version=envs.READS_VERSIONS, jobs=args.jobs,
                                   command=command)
     print(report.format_console(results["table"]))
     print(f"wrote {os.path.join(out_dir, 'results.md')}, results.json and "

@@ -4,6 +4,8 @@
     python train.py --preset smoke --suite long          # tiny CPU run
     python train.py --preset fast --num_envs 1024 --max_minutes 4.6 --suite long   # learns in minutes on a GPU
     python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
+    python train.py --preset fast --method r2a           # a baseline of App. B.4: resact | r2a | gcttt
+    python train.py --preset fast --ablation no_sac      # a row of the paper's ablation table
     python train.py --num_envs 8192                      # data-parallel over all local GPUs (--devices auto)
     python train.py --distributed ...                    # several hosts (README.md, "Scaling out")
 
@@ -27,6 +29,8 @@ def _env_int(name: str) -> int | None:
 
 
 def parse_args(argv=None):
+    from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
+
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
@@ -67,16 +71,24 @@ def parse_args(argv=None):
                    help="host:port of process 0 (env JAX_COORDINATOR_ADDRESS; auto-detected on SLURM etc.)")
     s.add_argument("--num_processes", type=int, default=_env_int("JAX_NUM_PROCESSES"), help="env JAX_NUM_PROCESSES")
     s.add_argument("--process_id", type=int, default=_env_int("JAX_PROCESS_ID"), help="env JAX_PROCESS_ID")
-    g = p.add_argument_group("ablations and baselines (config section 'method')")
-    g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual: no retrieval, env reward")
+    g = p.add_argument_group("ablations and baselines (config sections 'method', 'r2a', 'gcttt')")
+    g.add_argument("--method", choices=tuple(LEARNER_SETTINGS), default="efn", help="what is trained: EFN, or a "
+                   "baseline of App. B.4 on the env reward (resact: with the instruction and proprioception; r2a: "
+                   "retrieval-context SAC; gcttt: goal-conditioned residual for test-time training)")
+    g.add_argument("--ablation", action="append", default=[], choices=tuple(ABLATIONS), help="remove one part of "
+                   "EFN (a row of the paper's ablation table; repeatable)")
+    g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual on (F_t, F_t - F_{t-1}, a_{t-1}) "
+                   "alone, env reward (the RESULTS.md runs; --method resact adds l and f_prop)")
     g.add_argument("--reward", choices=("dense", "env"), default=None, help="env = sparse success (w/o dense)")
-    g.add_argument("--no_instruction_filter", action="store_true")
-    g.add_argument("--no_efficiency_prior", action="store_true")
-    g.add_argument("--no_anti_idle", action="store_true", help="w_lazy = w_mot = 0")
-    g.add_argument("--direct_action", action="store_true", help="no base action: the actor outputs the action")
-    g.add_argument("--no_sac", action="store_true", help="deterministic actor without entropy (w/o SAC)")
+    g.add_argument("--no_instruction_filter", action="store_true", help="= --ablation no_instruction")
+    g.add_argument("--no_efficiency_prior", action="store_true", help="= --ablation no_efficiency")
+    g.add_argument("--no_anti_idle", action="store_true", help="= --ablation no_anti_idle (w_lazy = 0)")
+    g.add_argument("--direct_action", action="store_true", help="= --ablation direct_action (no base action: the "
+                   "actor outputs the action)")
+    g.add_argument("--no_sac", action="store_true", help="= --ablation no_sac (deterministic actor without entropy)")
     g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
                    help="which base rollouts the offline bank keeps")
+    p.add_argument("--bank_only", action="store_true", help="build (or reuse) the offline bank in --bank_dir and exit")
     args = p.parse_args(argv)
     for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
@@ -88,8 +100,13 @@ def parse_args(argv=None):
     return args
 
 
+ABLATION_FLAGS = {"no_sac": "no_sac", "no_instruction_filter": "no_instruction", "no_efficiency_prior": "no_efficiency",
+                  "no_anti_idle": "no_anti_idle", "direct_action": "direct_action"}
+
+
 def build_config(args, groups: int | None = None):
-    """The preset with the flags applied: train fields, the ablation switches, then every --set."""
+    """The preset with the flags applied: train fields, the learner (--method, --no_retrieval), the ablations, an
+    explicit --reward, then every --set."""
     from efn_jax import config as config_lib
     from efn_jax.errors import UsageError
 
@@ -97,17 +114,19 @@ def build_config(args, groups: int | None = None):
                                            "checkpoint_every", "eval_episodes", "bank_placement")
              if getattr(args, k) is not None}
     train.update(seed=args.seed, **({"groups": groups} if groups else {}))
-    method = dict(use_retrieval=False, reward_source="env") if args.no_retrieval else {}
-    method.update({"reward_source": args.reward} if args.reward else {},
-                  **({"direct_action": True} if args.direct_action else {}),
-                  **({"deterministic": True} if args.no_sac else {}))
-    retrieval = dict(**({"use_instruction_filter": False} if args.no_instruction_filter else {}),
-                     **({"use_efficiency_prior": False} if args.no_efficiency_prior else {}))
-    reward = dict(w_lazy=0.0, w_mot=0.0) if args.no_anti_idle else {}
     bank = {"admission": args.admission} if args.admission else {}
+    ablations = list(dict.fromkeys(args.ablation + [a for flag, a in ABLATION_FLAGS.items() if getattr(args, flag)]))
     try:
-        cfg = config_lib.get_preset(args.preset).replace(train=train, method=method, retrieval=retrieval,
-                                                          reward=reward, bank=bank)
+        if args.no_retrieval and args.method != "efn":
+            raise ValueError(f"--no_retrieval trains the frame-only ResAct; it cannot be combined with --method "
+                             f"{args.method}")
+        cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(train=train, bank=bank), args.method)
+        if args.no_retrieval:
+            cfg = cfg.replace(method=dict(learner="resact", reward_source="env"))
+        for name in ablations:
+            cfg = config_lib.ablate(cfg, name)
+        if args.reward:
+            cfg = cfg.replace(method=dict(reward_source=args.reward))
         return config_lib.override(cfg, args.set)
     except ValueError as e:
         raise UsageError(str(e)) from None
@@ -145,6 +164,10 @@ def run(args, argv) -> int:
         spec = envs.spec(args.suite, args.tasks, args.physics, **sites)
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
+    if args.bank_only:
+        bank, bank_dir = experiment.offline_bank(cfg, spec, args.bank_dir)
+        print(f"offline bank in {bank_dir}")
+        return 0
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
     print(f"device: {device_name()}" + (f" x {num_devices}" if num_devices > 1 else ""))
     if jax.devices()[0].platform == "cpu" and cfg.name != "smoke":
@@ -154,7 +177,7 @@ def run(args, argv) -> int:
                               command="python train.py " + " ".join(shlex.quote(a) for a in argv))
     if result.message:
         print(f"\ntrain.py: {result.message}", file=sys.stderr)
-    for name, label in (("efn", "efn" if cfg.method.use_retrieval else "resact"), ("base", "base")):
+    for name, label in (("efn", cfg.method.learner), ("base", "base")):
         if result.eval and name in result.eval:  # the JSON key stays "efn" for a ResAct run
             r = result.eval[name]
             print(f"eval {label:>6}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "

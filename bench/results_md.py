@@ -5,9 +5,12 @@ numbers.
     python bench/results_md.py --eval runs/efn-all/eval/results.json --train runs/efn-all --train runs/resact-all \\
         --out RESULTS.md [--notes NOTES.md]
     python bench/results_md.py --quick --out /tmp/RESULTS.md     # check of the script on the committed results
+    python bench/results_md.py ... --tables bench/results/tables  # also the paper's tables from bench/gpu_queue.sh
 
 ``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run). The cells are formatted
-by ``efn_jax.report`` (as eval.py formats them).
+by ``efn_jax.report`` (as eval.py formats them). ``--tables DIR`` adds Table 1 over three training seeds, the
+ablation table and App. C.1's growth comparison from the archives of ``bench/gpu_queue.sh``'s parts unpacked in DIR
+(``DIR/<part>/...``; ``tables.py`` beside this script), each cell "not run" where its part's output is absent.
 
 The bar: every EFN row beats the base policy on every suite with the gap outside both 95% intervals
 (``efn_jax.metrics.gap_outside_intervals``: larger than each half-width; the stricter "intervals do not overlap" is
@@ -201,7 +204,8 @@ def _grad_steps(run_dir: str) -> str:
     return f", {int(json.loads(rows[-1]).get('grad_steps', 0)):,} gradient steps" if rows else ""
 
 
-def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "") -> str:
+def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "",
+           tables_dir: str | None = None) -> str:
     from efn_jax import report
 
     results = recomputed(results)
@@ -237,6 +241,10 @@ def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, 
     lines += vol_lines(results)
     if notes:
         lines += ["", "## Notes", "", notes.strip()]
+    if tables_dir is not None:
+        from tables import tables_markdown  # beside this script, as _util
+
+        lines += ["", tables_markdown(tables_dir, os.path.dirname(os.path.abspath(out_path)))]
     lines += ["", "## Figures", "", "Per suite, from `eval.py` (EFN with the largest Vol): success vs stored rollouts "
               "during live growth; the Eq. 13 reward terms along one rollout; base vs corrected latent actions "
               "(2-D PCA); top-k scores vs sampling probability.", ""]
@@ -269,6 +277,8 @@ def main(argv=None) -> int:
     ap.add_argument("--train", action="append", default=[], help="train.py run directory (repeat)")
     ap.add_argument("--out", default=None, help="default: RESULTS.md at the repo root (quick: a temporary file)")
     ap.add_argument("--notes", default=None, help="a Markdown file of hand-written notes, included as a section")
+    ap.add_argument("--tables", default=None, help="the unpacked archives of bench/gpu_queue.sh's table parts: adds "
+                    "Table 1 over seeds, the ablation table and App. C.1's growth table ('not run' where absent)")
     ap.add_argument("--quick", action="store_true", help=f"render the committed runs under {os.path.relpath(QUICK)}"
                     " (a check of the script)")
     args = ap.parse_args(argv)
@@ -287,7 +297,7 @@ def main(argv=None) -> int:
             notes = f.read()
     from _util import write_text  # here: tests import this file by its path, without bench/ on sys.path
 
-    text = render(results, args.train, args.eval, args.out, notes)
+    text = render(results, args.train, args.eval, args.out, notes, args.tables)
     write_text(args.out, text)
     print(text)
     return 0

@@ -36,12 +36,15 @@ class Episodes(NamedTuple):
 
 
 def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_steps: int, rng,
-                 record: bool = True) -> Episodes:
+                 record: bool = True, prepare: Callable | None = None) -> Episodes:
     """Runs ``num_steps`` decisions on ``num_envs`` auto-resetting envs (``env.reset`` takes one key, as
-    ``envs.make_batched`` envs do) and keeps each env's first episode."""
+    ``envs.make_batched`` envs do) and keeps each env's first episode. ``prepare(env_state, memory, rng) -> memory``
+    runs once on the first frames, before the first decision (a controller's per-episode set-up)."""
     reset_rng, rng = jax.random.split(rng)
     env_state = env.reset(reset_rng)
     task_id = env_state.info["task_id"]
+    if prepare is not None:  # its own key: the episodes' keys are those of a run without it
+        memory = prepare(env_state, memory, jax.random.fold_in(reset_rng, 1))
 
     def step(carry, step_rng):
         env_state, memory, finished, success, steps, progress = carry

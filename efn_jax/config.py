@@ -79,33 +79,101 @@ class SACConfig:
 REWARD_SOURCES = ("dense", "env")
 EXPERIENCE_CONTEXTS = ("step", "transition")
 RETRIEVED_ACTIONS = ("base", "executed")
+# What is trained (paper Sec. 4, App. B.4): EFN, or one of the residual baselines on the same frozen base policy
+LEARNERS = ("efn", "resact", "r2a", "gcttt")
+# The encoder tokens that carry the robot's own state in the bundled MJX suites (envs/encoder.py: 0 the gripper's
+# position, velocity and opening, 13 the two fingers' closures and velocities): f_prop of App. B.4
+PROPRIO_TOKENS = (0, 13)
 
 
 @dataclasses.dataclass(frozen=True)
 class MethodConfig:
-    """What is trained: EFN, one of its ablations (the paper's ablation table) or the ResAct-style baseline."""
+    """What is trained: EFN, one of its ablations (the paper's ablation table) or a baseline of App. B.4.
 
-    # "dense": Eq. 13 (normalised by ``reward_norm``); "env": the env's sparse success (w/o dense, ResAct)
+    ``learner``: "efn"; "resact", the residual on (F_t, F_t - F_{t-1}, a_{t-1}) without retrieval; "r2a", the
+    residual whose actor and critic read a learned retrieval context u_t (``efn_jax.r2a``); "gcttt", a goal-conditioned
+    residual adapted by behaviour cloning before each evaluation episode (``efn_jax.gcttt``). ``use_retrieval`` (a
+    property) is True for EFN alone: the learners whose networks read a row that ``retrieval.retrieve`` returned."""
+
+    learner: str = "efn"
+    # "dense": Eq. 13 (normalised by ``reward_norm``); "env": the env's sparse success (w/o dense, the baselines)
     reward_source: str = "dense"
-    use_retrieval: bool = True  # False: ResAct-style inputs (tokens, their difference, previous action)
     direct_action: bool = False  # True: no base action; the actor's output is the whole latent action
     deterministic: bool = False  # True: w/o SAC (deterministic actor, no entropy term)
     # Added to the training reward of a transition that ends an episode successfully, which then counts as a true
     # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
     success_bonus: float = 0.0
     # What the networks read of the retrieved experience: "step", App. B.3's (F_hat, a_hat); "transition", Sec.
-    # 3.3-3.4's (F_hat, a_hat, F_hat+) and the instruction l (``networks.uses_transition``).
+    # 3.3-3.4's (F_hat, a_hat, F_hat+) and the instruction l (``networks.uses_transition``). EFN only, as the next.
     experience_context: str = "step"
     # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
     # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
     retrieved_action: str = "base"
+    # ResAct: the networks also read the instruction embedding e(l) and the proprioception f_prop (App. B.4's
+    # s_t^ResAct = [f_vis, d_t, a_{t-1}, f_prop, e(l)]); False: the frame-only inputs of the RESULTS.md runs. R2A and
+    # GC-TTT read both always (their state s_t = [f_vis, f_prop, e(l)]).
+    state_inputs: bool = False
+    # f_prop: the base policy's tokens that encode the robot's own state (``PROPRIO_TOKENS``); the scripted base
+    # policy exposes no proprioceptive vector, its frozen encoder's gripper and finger tokens are one
+    proprio_tokens: tuple[int, ...] = PROPRIO_TOKENS
 
     def __post_init__(self):
-        for name, value, valid in (("reward_source", self.reward_source, REWARD_SOURCES),
+        for name, value, valid in (("learner", self.learner, LEARNERS),
+                                   ("reward_source", self.reward_source, REWARD_SOURCES),
                                    ("experience_context", self.experience_context, EXPERIENCE_CONTEXTS),
                                    ("retrieved_action", self.retrieved_action, RETRIEVED_ACTIONS)):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {valid}, got {value!r}")
+        object.__setattr__(self, "proprio_tokens", tuple(int(i) for i in self.proprio_tokens))
+        if self.state_inputs and self.learner == "efn":
+            raise ValueError("state_inputs is a ResAct switch (R2A and GC-TTT always read l and f_prop; EFN reads l "
+                             "through retrieval, or with experience_context='transition')")
+
+    @property
+    def use_retrieval(self) -> bool:
+        """Whether the networks read a row that EFN's retrieval returned (``learner == "efn"``)."""
+        return self.learner == "efn"
+
+
+@dataclasses.dataclass(frozen=True)
+class R2AConfig:
+    """The R2A-style retrieval context (App. B.4; sizes ours, the paper gives none): a key/query MLP of one hidden
+    layer shared by keys and queries, ``neighbours`` cosine nearest bank rows, one attention head of ``key_dim``."""
+
+    neighbours: int = 8  # K
+    key_dim: int = 64  # d of q_t, k_i and the attention logits q_t^T W_a s~_i / sqrt(d)
+    hidden: int = 128  # hidden width of f_key = f_query
+
+    def __post_init__(self):
+        if min(self.neighbours, self.key_dim, self.hidden) < 1:
+            raise ValueError(f"r2a sizes must be positive, got {self}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GCTTTConfig:
+    """The GC-TTT-style test-time adaptation (App. B.4; values ours, the paper gives none): before an episode score
+    D's transitions by cos(z_0, z_i) + lam cos(e(g*), e(g_i)), keep the ``top_m`` best, of those the
+    ``keep_percent`` % with the highest trajectory return, and take ``steps`` Adam steps of rate ``lr`` on the
+    behaviour-cloning loss of the actor's output head. D is the offline bank and ``replay_rollouts_per_task``
+    rollouts per task of the pre-trained (stochastic) policy, collected when its training ends."""
+
+    top_m: int = 256
+    keep_percent: float = 25.0
+    steps: int = 10
+    lr: float = 3e-4
+    lam: float = 1.0
+    replay_rollouts_per_task: int = 64
+
+    def __post_init__(self):
+        if self.top_m < 1 or self.steps < 0 or not 0 < self.keep_percent <= 100 or self.lr <= 0:
+            raise ValueError(f"gcttt needs top_m >= 1, steps >= 0, 0 < keep_percent <= 100 and lr > 0, got {self}")
+        if self.replay_rollouts_per_task < 0:
+            raise ValueError(f"replay_rollouts_per_task must be >= 0, got {self.replay_rollouts_per_task}")
+
+    @property
+    def keep(self) -> int:
+        """How many of the ``top_m`` relevant transitions the adaptation clones."""
+        return max(1, round(self.top_m * self.keep_percent / 100))
 
 
 ADMISSIONS = ("success", "success_near", "all")
@@ -164,6 +232,8 @@ class EFNConfig:
     method: MethodConfig = MethodConfig()
     bank: BankConfig = BankConfig()
     train: TrainConfig = TrainConfig()
+    r2a: R2AConfig = R2AConfig()
+    gcttt: GCTTTConfig = GCTTTConfig()
 
     def replace(self, **sections) -> "EFNConfig":
         """``cfg.replace(sac=dict(batch_size=64))`` updates fields inside a section."""
@@ -186,6 +256,8 @@ _SECTIONS = {
     "method": MethodConfig,
     "bank": BankConfig,
     "train": TrainConfig,
+    "r2a": R2AConfig,
+    "gcttt": GCTTTConfig,
 }
 
 
@@ -193,6 +265,11 @@ def _parse_field(text: str, current: Any, name: str):
     if text.lower() == "none":
         return None
     kind = type(current)
+    if kind is tuple:  # a comma list of integers
+        try:
+            return tuple(int(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise ValueError(f"{name} takes a comma list of integers, got {text!r}") from None
     if kind is bool:
         if text.lower() not in ("true", "false", "1", "0"):
             raise ValueError(f"{name} takes true or false, got {text!r}")
@@ -238,6 +315,9 @@ def from_dict(data: dict[str, Any]) -> EFNConfig:
     kwargs: dict[str, Any] = {"name": data.get("name", "default")}
     for key, cls in _SECTIONS.items():
         section = dict(data.get(key, {}))
+        if key == "method" and "use_retrieval" in section:  # configs written before ``learner`` existed
+            if not section.pop("use_retrieval"):
+                section.setdefault("learner", "resact")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(section) - known
         if unknown:
@@ -259,6 +339,8 @@ def smoke() -> EFNConfig:
         bank=BankConfig(rollouts_per_task=2),
         train=TrainConfig(num_envs=8, total_steps=8 * 2 * 5, steps_per_epoch=5, eval_episodes=16,
                           checkpoint_every=1),
+        r2a=R2AConfig(neighbours=4, key_dim=16, hidden=32),
+        gcttt=GCTTTConfig(top_m=32, steps=2, replay_rollouts_per_task=2),
     )
 
 
@@ -301,6 +383,51 @@ def sites() -> EFNConfig:
     return dataclasses.replace(
         config, name="sites", bank=BankConfig(rollouts_per_task=8),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed"))
+
+
+# ----------------------------------------------------------------------------------------------- learners, ablations
+# The settings ``train.py --method`` applies on top of a preset: each baseline of App. B.4 on the env reward alone
+# (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
+LEARNER_SETTINGS = {
+    "efn": {},
+    "resact": dict(method=dict(learner="resact", state_inputs=True, reward_source="env")),
+    "r2a": dict(method=dict(learner="r2a", reward_source="env")),
+    "gcttt": dict(method=dict(learner="gcttt", reward_source="env")),
+}
+
+DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
+
+# The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
+# ``fast`` preset's own addition. w/o SAC: the paper replaces SAC by "a value-style critic without the
+# entropy-regularized actor update"; here the actor stays and is deterministic (DDPG-style: it ascends min Q, with no
+# entropy term and no temperature, exploring with Gaussian noise of 0.1 x the residual range): a critic-only
+# controller would need the critic at deployment, and the exported policy holds the actor alone. w/o anti-idle drops
+# the anti-idling penalty (w_lazy); the motion term m_t, which Eq. 13 keeps "to avoid degenerate idling", stays.
+# Direct action: the actor's output is the whole latent action, within +-DIRECT_ACTION_SCALE so that it can express
+# every control (App. C.3: "the same lightweight MLP head").
+ABLATIONS = {
+    "no_sac": dict(method=dict(deterministic=True)),
+    "no_dense": dict(method=dict(reward_source="env")),
+    "no_instruction": dict(retrieval=dict(use_instruction_filter=False)),
+    "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
+    "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
+    "direct_action": dict(method=dict(direct_action=True), network=dict(residual_scale=DIRECT_ACTION_SCALE)),
+    "no_success_bonus": dict(method=dict(success_bonus=0.0)),
+}
+
+
+def with_learner(config: EFNConfig, learner: str) -> EFNConfig:
+    """``config`` trained as ``learner`` (``LEARNER_SETTINGS``)."""
+    if learner not in LEARNER_SETTINGS:
+        raise ValueError(f"unknown learner {learner!r}; choose one of {', '.join(LEARNER_SETTINGS)}")
+    return config.replace(**LEARNER_SETTINGS[learner])
+
+
+def ablate(config: EFNConfig, name: str) -> EFNConfig:
+    """``config`` with the part ``name`` of ``ABLATIONS`` removed (fields of other sections kept)."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; choose one of {', '.join(ABLATIONS)}")
+    return config.replace(**ABLATIONS[name])
 
 
 PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites}

@@ -1,24 +1,28 @@
-"""Frozen controllers for ``collect.run_episodes``: the base policy, kNN-RAG, the ResAct-style baseline and EFN
-(paper Sec. 4, App. B.4), and one controller that switches between them on a traced index.
+"""Frozen controllers for ``collect.run_episodes``: the base policy, kNN-RAG, EFN and the baselines of App. B.4
+(ResAct, R2A, GC-TTT; paper Sec. 4), and one controller that switches between them on a traced index.
 
 A controller maps ``(env_state, base_latent [E, T_a, D_a], memory, rng) -> (executed_latent, memory, EvalInfo)``.
-Every controller here carries the same ``memory`` (ResAct's previous frame and action, ``initial_memory``) and
-returns the same ``EvalInfo``, so any of them can be a branch of ``switch``: one compiled MJX rollout then serves
-every method. ``env_state.obs`` are the frozen tokens [E, L, C] and ``env_state.info["task_id"]`` the task ids.
+Every controller here carries the same ``memory`` (ResAct's previous frame and action, GC-TTT's adapted heads;
+``initial_memory``) and returns the same ``EvalInfo``, so any of them can be a branch of ``switch``: one compiled
+MJX rollout then serves every method. A controller may come with a ``prepare(env_state, memory, rng) -> memory``
+that runs once on the first frames before the episodes start (GC-TTT's test-time adaptation; ``switch_prepare``).
+``env_state.obs`` are the frozen tokens [E, L, C] and ``env_state.info["task_id"]`` the task ids.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 
-from efn_jax.act import act, resact_act, residual_of
+from efn_jax import gcttt as gcttt_lib
+from efn_jax import r2a
+from efn_jax.act import act, context, resact_act, residual_of, state_act
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Context, base_action, uses_transition
+from efn_jax.networks import Context, base_action, reads_state, uses_transition
 from efn_jax.retrieval import RetrievalConfig, Retrieved, retrieve
 
 
@@ -33,17 +37,24 @@ class EvalInfo(NamedTuple):
 
 
 class Memory(NamedTuple):
-    """The controllers' carry: ResAct's (F_{t-1}, a_{t-1}) and whether a decision was taken yet."""
+    """The controllers' carry: ResAct's (F_{t-1}, a_{t-1}), whether a decision was taken yet, and GC-TTT's head of
+    each env adapted for its episode (None where no GC-TTT policy runs)."""
 
     prev_tokens: jax.Array  # [E, L, C] float32
     prev_action: jax.Array  # [E, T_a, D_a] float32
     started: jax.Array  # [] bool
+    adapted: Any = None  # {name: {kernel, bias}} of networks.HEAD_LAYERS, each with a leading axis E
 
 
-def initial_memory(config: EFNConfig, num_envs: int) -> Memory:
+def initial_memory(config: EFNConfig, num_envs: int, gcttt_params=None) -> Memory:
+    """The carry before the first decision; with ``gcttt_params`` (a GC-TTT actor) room for its adapted heads,
+    filled with its pre-trained head."""
     s = config.shapes
+    adapted = None
+    if gcttt_params is not None:
+        adapted = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), gcttt_lib.head(gcttt_params))
     return Memory(jnp.zeros((num_envs,) + s.token_shape, jnp.float32),
-                  jnp.zeros((num_envs,) + s.action_shape, jnp.float32), jnp.zeros((), bool))
+                  jnp.zeros((num_envs,) + s.action_shape, jnp.float32), jnp.zeros((), bool), adapted)
 
 
 def _info(executed, found: Retrieved | None = None) -> EvalInfo:
@@ -128,23 +139,86 @@ def efn_current_frame(policy, config: EFNConfig, params) -> Callable:
     return control
 
 
-def resact(config: EFNConfig, params) -> Callable:
-    """The ResAct-style residual (``method.use_retrieval=False``, App. B.4) frozen: its inputs are the frame
-    difference F_t - F_{t-1} and the previous executed action, which start as (F_t, a0_t) as in training."""
+def resact(config: EFNConfig, params, policy=None) -> Callable:
+    """The ResAct-style residual (``method.learner="resact"``, App. B.4) frozen: its inputs are the frame
+    difference F_t - F_{t-1} and the previous executed action, which start as (F_t, a0_t) as in training (and, with
+    ``method.state_inputs``, f_prop and the instruction, which ``policy`` gives)."""
+    if reads_state(config) and policy is None:
+        raise ValueError("a ResAct policy with state_inputs reads the instruction: pass the base policy")
 
     def control(env_state, base_latent, memory, rng):
         tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
         prev_tokens = jnp.where(memory.started, memory.prev_tokens, tokens)
         prev_action = jnp.where(memory.started, memory.prev_action, base_latent)
-        executed = resact_act(params, tokens, base_latent, prev_tokens, prev_action, config)
-        return executed, Memory(tokens, executed, jnp.ones((), bool)), _info(executed)
+        instruction = _instructions(policy, env_state) if reads_state(config) else None
+        executed = resact_act(params, tokens, base_latent, prev_tokens, prev_action, config, instruction)
+        return executed, memory._replace(prev_tokens=tokens, prev_action=executed, started=jnp.ones((), bool)), \
+            _info(executed)
 
     return control
 
 
+def r2a_policy(policy, config: EFNConfig, params, bank: ExperienceBank) -> Callable:
+    """The R2A-style residual (App. B.4) frozen, its retrieval on: u_t over ``bank`` (the rows' frozen features
+    built once per rollout; each env keeps to its site), a0 + scale*tanh(mu(s_t, u_t))."""
+    rows = r2a.memory(bank, config.method.proprio_tokens)
+
+    def control(env_state, base_latent, memory, rng):
+        executed = state_act(params, env_state.obs, jnp.asarray(base_latent, jnp.float32),
+                             _instructions(policy, env_state), config, memory=rows, site=_site(env_state))
+        return executed, memory, _info(executed)
+
+    return control
+
+
+def gc_policy(policy, config: EFNConfig, params, deterministic: bool = True) -> Callable:
+    """GC-TTT's pre-trained goal-conditioned residual, not adapted: a0 + scale*tanh(mu(s_t, g)), or (not
+    ``deterministic``) a residual sampled from pi(. | s_t, g), as during its training."""
+
+    def control(env_state, base_latent, memory, rng):
+        executed = state_act(params, env_state.obs, jnp.asarray(base_latent, jnp.float32),
+                             _instructions(policy, env_state), config, deterministic=deterministic, rng=rng)
+        return executed, memory, _info(executed)
+
+    return control
+
+
+def gcttt(policy, config: EFNConfig, params) -> Callable:
+    """GC-TTT (App. B.4): the goal-conditioned residual with each env's head as ``gcttt_prepare`` adapted it for the
+    episode (``memory.adapted``); a0 + scale*tanh(mu)."""
+
+    def control(env_state, base_latent, memory, rng):
+        base_latent = jnp.asarray(base_latent, jnp.float32)
+        ctx = context(config, None, env_state.obs, base_latent, None, instruction=_instructions(policy, env_state))
+        executed = ctx.base_action + gcttt_lib.residual(config, params, memory.adapted, ctx)
+        return executed, memory, _info(executed)
+
+    return control
+
+
+def gcttt_prepare(policy, config: EFNConfig, params, replay: gcttt_lib.Replay) -> Callable:
+    """GC-TTT's test-time training before the episodes: every env's head adapted from the pre-trained one on the
+    transitions of ``replay`` (D) that its first frame and goal select (``gcttt.adapt_wave``); the pre-trained
+    weights themselves never change, so the next episode starts from them again."""
+
+    def prepare(env_state, memory, rng):
+        heads = gcttt_lib.adapt_wave(config, params, replay, env_state.obs, _instructions(policy, env_state))
+        return memory._replace(adapted=heads)
+
+    return prepare
+
+
 def frozen(policy, config: EFNConfig, params, bank: ExperienceBank) -> Callable:
-    """The frozen controller of a trained policy: ``efn`` for EFN, ``resact`` for a ResAct-style one."""
-    return efn(policy, config, params, bank) if config.method.use_retrieval else resact(config, params)
+    """The frozen controller of a trained policy, by its learner: ``efn``, ``resact``, ``r2a_policy`` or (GC-TTT's
+    pre-trained policy, not adapted) ``gc_policy``."""
+    learner = config.method.learner
+    if learner == "efn":
+        return efn(policy, config, params, bank)
+    if learner == "resact":
+        return resact(config, params, policy)
+    if learner == "r2a":
+        return r2a_policy(policy, config, params, bank)
+    return gc_policy(policy, config, params)
 
 
 def switch(branches: Sequence[Callable], index) -> Callable:
@@ -157,3 +231,17 @@ def switch(branches: Sequence[Callable], index) -> Callable:
         return jax.lax.switch(index, [run(b) for b in branches], memory)
 
     return control
+
+
+def switch_prepare(prepares: Sequence[Callable | None], index) -> Callable | None:
+    """The ``prepare`` of ``switch(branches, index)``: ``prepares[index]`` (None: the memory unchanged); None when
+    no branch prepares."""
+    if all(p is None for p in prepares):
+        return None
+    keep = lambda env_state, memory, rng: memory
+    branches = [keep if p is None else p for p in prepares]
+
+    def prepare(env_state, memory, rng):
+        return jax.lax.switch(index, [lambda m, p=p: p(env_state, m, rng) for p in branches], memory)
+
+    return prepare

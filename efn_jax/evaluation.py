@@ -7,10 +7,14 @@ waves retrieve from a larger bank. Nothing else changes between waves.
 
 ``Evaluator`` holds ONE jitted rollout for every method (``controllers.switch`` on a traced method index, so a
 suite compiles its MJX rollout once): ``base`` executes a0_t; ``knn_rag`` copies the nearest bank step's latent
-action; ``efn`` is ``efn_jax.act`` (argmax retrieval or a low-temperature sample, squashed-mean residual);
-``resact`` is the frozen ResAct-style residual of a checkpoint trained without retrieval. ``Evaluator.run`` is the
+action; ``efn`` is ``efn_jax.act`` (argmax retrieval or a low-temperature sample, squashed-mean residual); the
+baselines of App. B.4 come from their own checkpoints (``BASELINES``): ``resact`` the frozen ResAct-style residual,
+``r2a`` the frozen R2A-style residual with its retrieval context over the live bank, ``gcttt`` the GC-TTT-style
+residual whose output head every env adapts on its checkpoint's replay D before its episode (the adaptation is part
+of the compiled rollout; the pre-trained weights are what the next wave starts from). ``Evaluator.run`` is the
 host-side wave loop for one method, returning per-episode outcomes and the growth curve (success of each wave vs
-rollouts stored when it started).
+rollouts stored when it started). The retrieval-based methods (``GROWS``: kNN-RAG, R2A, EFN) grow the bank they
+retrieve from; GC-TTT's D stays what pre-training left.
 
 The module never imports ``envs``: ``env`` is any brax-style batched, auto-resetting env whose ``reset`` takes
 one key, and ``policy`` the frozen base policy (``efn_jax.interface.BasePolicy``).
@@ -23,14 +27,14 @@ import math
 import os
 import sys
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from efn_jax import bank as bank_lib
-from efn_jax import controllers, growth, report, runs
+from efn_jax import controllers, gcttt, growth, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
 from efn_jax.collect import run_episodes
 from efn_jax.config import EFNConfig
@@ -41,30 +45,58 @@ from efn_jax.retrieval import retrieve
 from efn_jax.reward import reward_along_rollout
 from efn_jax.sharding import device_name
 
-METHODS = ("base", "knn_rag", "resact", "efn")  # the rows of Table 1
-# controllers.switch index of each controller the rollout holds; efn_current (EFN with the current frame as its
-# retrieved context) serves efn_jax.dependence; resact exists where the Evaluator has a ResAct policy
-BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "efn_current": 3, "resact": 4}
-GROWS = ("knn_rag", "efn")  # the retrieval-based methods, which grow the bank
+METHODS = ("base", "knn_rag", "resact", "r2a", "gcttt", "efn")  # the rows of Table 1, in the paper's order
+BASELINES = ("resact", "r2a", "gcttt")  # the learned baselines of App. B.4, each from its own checkpoint
+# controllers.switch index of the controllers every rollout holds; efn_current (EFN with the current frame as its
+# retrieved context) serves efn_jax.dependence. The baselines an Evaluator holds follow, in BASELINES order
+# (``Evaluator.branch``).
+BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "efn_current": 3}
+GROWS = ("knn_rag", "r2a", "efn")  # the retrieval-based methods, which grow the bank they retrieve from
 WARMUP_STREAM = 1_000_003  # warm-up waves draw from their own key stream, disjoint from the scored waves'
 
 
-def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, *,
-                 resact_config: EFNConfig | None = None, retrieval_temperature: float | None = None):
-    """``rollout(bank, efn_params, resact_params, method, rng) -> Episodes`` (recorded, ``info``: EvalInfo
-    [T, E]), jitted once for every method. ``config``: the EFN checkpoint's (its retrieval settings serve kNN-RAG
-    too). Pass ``bank`` with ``vol=None`` (``with_vol(bank, None)``) so that banks under different caps share the
-    compiled program."""
+class Baseline(NamedTuple):
+    """A baseline's trained policy: its config, actor variables and (GC-TTT: the replay D's) bank."""
 
-    def rollout(bank, efn_params, resact_params, method, rng):
+    config: EFNConfig
+    params: Any
+    bank: Any = None
+
+
+def baseline_args(baselines: dict) -> dict:
+    """The baselines' arrays as the compiled rollout takes them: {name: actor variables}, GC-TTT's with its bank."""
+    return {name: dict(params=b.params, bank=b.bank) if name == "gcttt" else b.params for name, b in baselines.items()}
+
+
+def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, *,
+                 baselines: dict | None = None, retrieval_temperature: float | None = None):
+    """``rollout(bank, efn_params, baseline_args, method, rng) -> Episodes`` (recorded, ``info``: EvalInfo
+    [T, E]), jitted once for every method. ``config``: the EFN checkpoint's (its retrieval settings serve kNN-RAG
+    too); ``baselines``: {name: config} of the baselines it holds (``baseline_args`` gives their arrays). Pass
+    ``bank`` with ``vol=None`` (``with_vol(bank, None)``) so that banks under different caps share the compiled
+    program."""
+    configs = {name: (baselines or {})[name] for name in BASELINES if name in (baselines or {})}
+
+    def rollout(bank, efn_params, args, method, rng):
         branches = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
                     controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
                     controllers.efn_current_frame(policy, config, efn_params)]
-        if resact_config is not None:
-            branches.append(controllers.resact(resact_config, resact_params))
-        control = controllers.switch(branches, method)
-        return run_episodes(env, policy, control, controllers.initial_memory(config, num_envs), num_envs,
-                            num_steps, rng, record=True)
+        prepares = [None] * len(branches)
+        for name, cfg in configs.items():
+            if name == "resact":
+                branches.append(controllers.resact(cfg, args[name], policy))
+                prepares.append(None)
+            elif name == "r2a":
+                branches.append(controllers.r2a_policy(policy, cfg, args[name], bank))
+                prepares.append(None)
+            else:
+                replay = gcttt.replay(args[name]["bank"], cfg.sac.gamma)
+                branches.append(controllers.gcttt(policy, cfg, args[name]["params"]))
+                prepares.append(controllers.gcttt_prepare(policy, cfg, args[name]["params"], replay))
+        adapted = args["gcttt"]["params"] if "gcttt" in configs else None
+        return run_episodes(env, policy, controllers.switch(branches, method),
+                            controllers.initial_memory(config, num_envs, adapted), num_envs, num_steps, rng,
+                            record=True, prepare=controllers.switch_prepare(prepares, method))
 
     return jax.jit(rollout)
 
@@ -114,20 +146,34 @@ class Evaluator:
     """Holds one suite's jitted rollout (every method) and growth functions."""
 
     def __init__(self, env, policy, config: EFNConfig, efn_params, num_envs: int, num_steps: int, *,
-                 resact_config: EFNConfig | None = None, resact_params=None,
+                 baselines: dict | None = None, resact_config: EFNConfig | None = None, resact_params=None,
                  retrieval_temperature: float | None = None):
         """``config``/``efn_params``: the EFN checkpoint (its retrieval settings serve kNN-RAG too);
-        ``resact_config``/``resact_params``: the ResAct checkpoint, or None. Both parameter sets are arguments of
-        the compiled rollout, not constants baked into it."""
+        ``baselines``: {name in BASELINES: ``Baseline``} (``resact_config``/``resact_params``: the ResAct one alone).
+        Every parameter set is an argument of the compiled rollout, not a constant baked into it: assign new ones
+        to ``efn_params`` and ``baselines`` freely."""
         if (resact_config is None) != (resact_params is None):
             raise ValueError("pass both resact_config and resact_params, or neither")
+        baselines = dict(baselines or {})
+        if resact_config is not None:
+            baselines["resact"] = Baseline(resact_config, resact_params)
+        unknown = set(baselines) - set(BASELINES)
+        if unknown:
+            raise ValueError(f"unknown baseline(s) {sorted(unknown)}; valid: {', '.join(BASELINES)}")
         self.env, self.policy, self.config = env, policy, config
-        self.efn_params, self.resact_params = efn_params, resact_params
+        self.efn_params, self.baselines = efn_params, baselines
         self.num_envs, self.num_steps = int(num_envs), int(num_steps)
-        self.resact_config = resact_config
+        held = [b for b in BASELINES if b in baselines]
+        self.branch = dict(BRANCH, **{name: len(BRANCH) + i for i, name in enumerate(held)})
         self.rollout = make_rollout(env, policy, config, self.num_envs, self.num_steps,
-                                    resact_config=resact_config, retrieval_temperature=retrieval_temperature)
+                                    baselines={name: baselines[name].config for name in held},
+                                    retrieval_temperature=retrieval_temperature)
         self._grow: dict = {}
+
+    @property
+    def baseline_args(self) -> dict:
+        """The baselines' arrays as ``rollout`` takes them (``baseline_args``)."""
+        return baseline_args(self.baselines)
 
     def grow_fn(self, admit: str, detector: str, threshold: float):
         key = (admit, detector, float(threshold))
@@ -145,10 +191,10 @@ class Evaluator:
         wave (unless ``grow`` is False); the others leave it alone. ``warmup_waves`` (growth methods only) first
         run that many unscored waves that only grow the bank (their own key stream), so the scored waves start from
         a bank filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
-        if method not in BRANCH:
-            raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH)}")
-        if method == "resact" and self.resact_config is None:
-            raise ValueError("resact needs an Evaluator built with resact_config and resact_params")
+        if method not in BRANCH and method not in BASELINES:
+            raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH) + BASELINES}")
+        if method not in self.branch:
+            raise ValueError(f"{method} needs an Evaluator built with its checkpoint (baselines={{{method!r}: ...}})")
         t0 = time.time()
         task_ids = [int(t) for t in task_ids]
         planned = planned_waves(episodes_per_task, len(task_ids), self.num_envs, min_waves)
@@ -156,14 +202,14 @@ class Evaluator:
         grows = method in GROWS if grow is None else bool(grow)
         grow_fn = self.grow_fn(admit, detector, threshold) if grows else None
         live = with_vol(jax.tree.map(jnp.copy, bank), vol) if grows else with_vol(bank, None)
-        index = jnp.int32(BRANCH[method])
+        index = jnp.int32(self.branch[method])
         none = np.zeros(self.num_envs, bool)
 
         def wave_run(key):
             """One wave on the live bank, then its growth: (episodes, stored before, offered, admitted)."""
             nonlocal live
             stored = int(bank_lib.num_rollouts(live))
-            eps = self.rollout(with_vol(live, None), self.efn_params, self.resact_params, index, key)
+            eps = self.rollout(with_vol(live, None), self.efn_params, self.baseline_args, index, key)
             offered = admitted = none
             if grows:  # grow_fn donates the bank it is given
                 live, offered, admitted, _ = grow_fn(live, eps)
@@ -298,36 +344,49 @@ def _volume_curve(evaluator: Evaluator, offline: ExperienceBank, spec, settings:
     return points
 
 
+def load_baselines(spec, methods, templates: dict, env_version=None, log: Callable = print):
+    """({name: Baseline} of the baselines in ``methods`` whose checkpoint (``templates[name]``, {suite} allowed)
+    loads and fits ``spec``, {name: one-line reason} of those skipped)."""
+    loaded, skipped = {}, {}
+    for name in (m for m in methods if m in BASELINES):
+        policy, why = (None, f"no {name} checkpoint given") if not templates.get(name) else \
+            runs.load_baseline(templates[name], spec.name, name, env_version)
+        if policy is not None:
+            try:
+                spec.check_shapes(policy.config, f"the {name} checkpoint")
+            except UsageError as e:
+                policy, why = None, str(e)
+        if policy is None:
+            skipped[name] = why
+            log(f"{spec.name}: {name} skipped: {why}")
+        else:
+            loaded[name] = Baseline(policy.config, policy.params, policy.bank)
+    return loaded, skipped
+
+
 def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, suite_index: int = 0,
-                   resact_template: str | None = None, env_version=None, log: Callable = print) -> dict:
+                   resact_template: str | None = None, baseline_templates: dict | None = None, env_version=None,
+                   log: Callable = print) -> dict:
     """Every method of ``settings`` on one suite (``spec``, an ``EnvSpec``) for the trained run ``run``
     (``runs.read_run``), each from the run's offline bank grown live; the per-method summaries, growth curves and
-    figures (under ``out_dir/plots``). The ResAct row reads ``resact_template`` ({suite} allowed) and is skipped,
-    with its reason, where that run is missing or unusable."""
+    figures (under ``out_dir/plots``). A baseline's row reads ``baseline_templates[name]`` ({suite} allowed;
+    ``resact_template``: ResAct's) and is skipped, with its reason, where that run is missing or unusable."""
     from tqdm import tqdm
 
     methods, vols = list(settings.methods), list(settings.vol)
     main = runs.load_main(run, "efn" in methods)
     spec.check_shapes(main.config, f"checkpoint {run['path']!r}")
-    skipped, resact = {}, None
-    if "resact" in methods:
-        resact, why = runs.load_resact(resact_template, spec.name, env_version)
-        if resact is not None:
-            try:
-                spec.check_shapes(resact.config, "the resact checkpoint")
-            except UsageError as e:
-                resact, why = None, str(e)
-        if resact is None:
-            skipped["resact"] = why
-            log(f"{spec.name}: resact skipped: {why}")
+    templates = dict(baseline_templates or {})
+    if resact_template:
+        templates.setdefault("resact", resact_template)
+    baselines, skipped = load_baselines(spec, methods, templates, env_version, log)
     task_ids = list(spec.task_ids)
     offline = eval_bank(spec, main, settings)
     start = growth.starting_bank(offline, max_vol=max(vols), num_suite_tasks=len(task_ids), slot_len=spec.horizon,
                                  retention=settings.retention, seed=settings.seed, num_sites=spec.num_sites,
                                  per_task=None if settings.start_rollouts < 0 else settings.start_rollouts)
     evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, main.config, main.params,
-                          settings.wave_envs, spec.horizon, resact_config=resact.config if resact else None,
-                          resact_params=resact.params if resact else None,
+                          settings.wave_envs, spec.horizon, baselines=baselines,
                           retrieval_temperature=settings.retrieval_temperature or None)
     rows = report.method_rows(methods, vols)
     plot_key = next((k for k, m, _, _ in reversed(rows) if m == "efn"), None) or \
@@ -428,7 +487,7 @@ def suite_figures(spec, rows, results, method_runs, plot_key, config: EFNConfig,
 
 
 def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir: str, suite_index: int,
-               resact_template: str | None, env_version) -> tuple[dict, str]:
+               templates: dict, env_version) -> tuple[dict, str]:
     """One suite's evaluation and the device's name (in this process, or as a worker of ``evaluate``)."""
     import warnings
 
@@ -438,25 +497,28 @@ def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir
         spec = make_spec(suite, run["tasks"])
     except (ValueError, ImportError) as e:  # an unknown task or backend, a missing optional package
         raise UsageError(str(e)) from None
-    result = evaluate_suite(spec, run, settings, out_dir, suite_index=suite_index,
-                            resact_template=resact_template, env_version=env_version,
-                            log=lambda msg: print(msg, file=sys.stderr))
+    result = evaluate_suite(spec, run, settings, out_dir, suite_index=suite_index, baseline_templates=templates,
+                            env_version=env_version, log=lambda msg: print(msg, file=sys.stderr))
     result["wall_s"] = round(time.time() - t0, 1)
     return result, device_name()
 
 
 def evaluate(make_spec: Callable, plan, settings: EvalSettings, out_dir: str, *, suite_order=None,
-             resact_template: str | None = None, env_version=None, jobs: int = 1, command: str = "") -> dict:
+             resact_template: str | None = None, baseline_templates: dict | None = None, env_version=None,
+             jobs: int = 1, command: str = "") -> dict:
     """The whole evaluation (``eval.py``): every (suite, run) of ``plan`` (``runs.plan_suites``), its Table 1,
-    written to ``out_dir`` as results.json, results.md and plots/. ``make_spec(suite, tasks)`` gives each suite's
+    written to ``out_dir`` as results.json, results.md and plots/. ``baseline_templates``: {baseline: run
+    template} (``resact_template``: ResAct's alone). ``make_spec(suite, tasks)`` gives each suite's
     EnvSpec (picklable, e.g. ``functools.partial(envs.spec, physics="jax")``); ``suite_order`` (default: the
     plan's) numbers the suites for their key streams. ``jobs`` > 1 evaluates up to that many suites at once in
     worker processes (each compiles on its own; the results are those of one process); each worker gets
     0.9 / jobs of the GPU memory unless XLA_PYTHON_CLIENT_MEM_FRACTION is set."""
     os.makedirs(out_dir, exist_ok=True)
     order = list(suite_order or [s for s, _ in plan])
-    job_args = [(make_spec, s, run, settings, out_dir, order.index(s), resact_template, env_version)
-                for s, run in plan]
+    templates = dict(baseline_templates or {})
+    if resact_template:
+        templates.setdefault("resact", resact_template)
+    job_args = [(make_spec, s, run, settings, out_dir, order.index(s), templates, env_version) for s, run in plan]
     t0 = time.time()
     if jobs > 1 and len(plan) > 1:
         outputs = _in_workers(job_args, min(jobs, len(plan)))

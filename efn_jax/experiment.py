@@ -15,7 +15,9 @@ task ids. The library never imports ``envs``; the MJX suites build their spec wi
 
 A run directory holds config.json (the config and the spec's identity, written first), metrics.jsonl, tb/
 (TensorBoard), checkpoints/ (orbax, the whole training state for an exact resume), eval.json (EFN against the
-frozen base policy) and policy/ (the exported policy, ``efn_jax.checkpoint.load_policy``).
+frozen base policy) and policy/ (the exported policy, ``efn_jax.checkpoint.load_policy``). Every learner of
+``config.method.learner`` goes through the same pipeline; GC-TTT's exported bank is its replay D (the offline bank
+and rollouts of the pre-trained policy, ``gcttt_replay_bank``).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ import jax
 import jax.numpy as jnp
 
 from efn_jax import bank as bank_lib
-from efn_jax import checkpoint, controllers
+from efn_jax import checkpoint, controllers, growth
 from efn_jax import config as config_lib
 from efn_jax.collect import append_episodes, run_episodes
 from efn_jax.config import EFNConfig
@@ -47,7 +49,8 @@ from efn_jax.sharding import choose_bank_placement, device_name, make_mesh, tree
 
 LOSS_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mean_q", "entropy", "reward_train")
 RESUME_MAY_CHANGE = ("total_steps", "bank_placement", "bank_replicate_fraction")  # length and bank placement
-OFFLINE_STREAM, EVAL_STREAM = 10_000, 20_000  # seed offsets of the offline bank's and the final evaluation's keys
+# seed offsets of the keys of the offline bank, the final evaluation and GC-TTT's replay D
+OFFLINE_STREAM, EVAL_STREAM, REPLAY_STREAM = 10_000, 20_000, 30_000
 
 
 
@@ -160,6 +163,24 @@ def _read_origin(bank_dir: str) -> dict | None:
         return None
     except (OSError, ValueError) as e:
         raise UsageError(f"{os.path.join(bank_dir, ORIGIN_FILE)!r} cannot be read ({e})") from None
+
+
+def gcttt_replay_bank(config: EFNConfig, spec: EnvSpec, offline, params):
+    """GC-TTT's offline replay D "collected during pre-training" (App. B.4), as a bank: the offline bank's rollouts
+    and ``gcttt.replay_rollouts_per_task`` rollouts per task and site (on average) of the pre-trained policy
+    sampling its residual as SAC's behaviour policy does, every finished one kept (their executed latent actions
+    are the behaviour-cloning targets)."""
+    g = config.gcttt
+    n = g.replay_rollouts_per_task * len(spec.task_ids) * spec.num_sites
+    if n == 0:
+        return offline
+    env, policy = spec.make_env(n), spec.policy
+    run = jax.jit(lambda p, rng: run_episodes(env, policy, controllers.gc_policy(policy, config, p, deterministic=False),
+                                              (), n, spec.horizon, rng))
+    episodes = run(params, jax.random.key(config.train.seed + REPLAY_STREAM))
+    bank = growth.starting_bank(offline, max_vol=g.replay_rollouts_per_task, num_suite_tasks=len(spec.task_ids),
+                                slot_len=spec.horizon, num_sites=spec.num_sites, seed=config.train.seed)
+    return jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, episodes.finished)
 
 
 # ----------------------------------------------------------------------------------------------- evaluation
@@ -359,7 +380,12 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
         results = final_evaluation(config, spec, bank, params, t.eval_episodes, t.seed)
     else:
         results = dict(skipped="eval_episodes 0")
-    wall.update(eval_s=round(time.time() - t_eval, 1), total_s=round(time.time() - t_start, 1))
+    wall.update(eval_s=round(time.time() - t_eval, 1))
+    if config.method.learner == "gcttt":  # its exported bank is the replay D its test-time training reads
+        t_replay = time.time()
+        bank = gcttt_replay_bank(config, spec, bank, params)
+        wall["replay_s"] = round(time.time() - t_replay, 1)
+    wall["total_s"] = round(time.time() - t_start, 1)
     results.update(suite=spec.name, env_steps=result.env_steps, bank_dir=bank_dir, command=command,
                    device=_run_device(num_devices), wall=wall)
     with open(os.path.join(run_dir, "eval.json"), "w") as f:

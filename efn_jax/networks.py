@@ -16,6 +16,11 @@ how tokens are told apart; without them the cross-attention is blind to which se
 Critic (App. B.3, "actor--critic training"): MAP with one latent per view for the current and retrieved tokens,
 mean-pooled corrected and retrieved action tokens each through a linear projection, the four vectors
 concatenated, a float32 LayerNorm and an MLP to a scalar. ``TwinCritic`` holds two independent copies.
+
+The baselines of App. B.4 reuse both networks with other context segments (``config.method.learner``): ResAct
+puts F_t - F_{t-1} and a_{t-1} where EFN puts F_hat and a_hat, and with ``method.state_inputs`` adds the
+instruction l and the proprioception f_prop (one projected token each); R2A has no retrieved row and reads l,
+f_prop and its retrieval context u_t (``efn_jax.r2a``); GC-TTT reads l and f_prop.
 """
 from __future__ import annotations
 
@@ -27,6 +32,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from efn_jax import r2a
 from efn_jax.config import EFNConfig
 
 _LOG2 = math.log(2.0)
@@ -54,7 +60,9 @@ class Context(NamedTuple):
     ret_tokens: jax.Array  # F_hat (or F_t - F_{t-1} for ResAct) [..., L, C]
     ret_action: jax.Array  # a_hat (or a_{t-1} for ResAct) [..., T_a, D_a]
     ret_next_tokens: jax.Array | None = None  # F_hat+ [..., L, C], the retrieved step's successor ("transition")
-    instruction: jax.Array | None = None  # l [..., D_l] ("transition")
+    instruction: jax.Array | None = None  # l [..., D_l] ("transition", and the baselines' e(l): ``reads_state``)
+    memory: r2a.Memory | None = None  # R2A: the bank's rows (no batch dims: every query reads the same bank)
+    site: jax.Array | None = None  # R2A: the deployment site [...] int32 retrieval keeps to (None: every row)
 
 
 def uses_transition(config: EFNConfig) -> bool:
@@ -62,11 +70,57 @@ def uses_transition(config: EFNConfig) -> bool:
     return config.method.use_retrieval and config.method.experience_context == "transition"
 
 
+def reads_retrieved(config: EFNConfig) -> bool:
+    """Whether the context has the (F_hat, a_hat) slots: EFN's retrieved row, ResAct's (F_t - F_{t-1}, a_{t-1})."""
+    return config.method.learner in ("efn", "resact")
+
+
+def reads_state(config: EFNConfig) -> bool:
+    """Whether the networks read App. B.4's state parts e(l) and f_prop: R2A, GC-TTT, ResAct with ``state_inputs``."""
+    m = config.method
+    return m.learner in ("r2a", "gcttt") or (m.learner == "resact" and m.state_inputs)
+
+
+def reads_instruction(config: EFNConfig) -> bool:
+    """Whether ``Context.instruction`` is an input of the networks."""
+    return uses_transition(config) or reads_state(config)
+
+
+def _check_proprio(config: EFNConfig) -> None:
+    bad = [i for i in config.method.proprio_tokens if not 0 <= i < config.shapes.num_tokens]
+    if bad or not config.method.proprio_tokens:
+        raise ValueError(f"method.proprio_tokens {config.method.proprio_tokens} must name tokens of the "
+                         f"{config.shapes.num_tokens} per frame")
+
+
+def _state_features(module: nn.Module, config: EFNConfig, cur_tokens, instruction, memory, site, dt):
+    """The baselines' state segments, each [..., w]: e(l) and f_prop projected (``reads_state``), and R2A's u_t."""
+    if not reads_state(config):
+        return []
+    _check_proprio(config)
+    w, idx = config.network.width, config.method.proprio_tokens
+    feats = [nn.Dense(w, dtype=dt, name="instruction_proj")(instruction),
+             nn.Dense(w, dtype=dt, name="proprio_proj")(r2a.proprio(cur_tokens, idx))]
+    if config.method.learner == "r2a":
+        c = config.r2a
+        u = r2a.RetrievalContext(c.neighbours, c.key_dim, c.hidden, w, name="retrieval_context")(
+            r2a.visual_state(cur_tokens, idx), instruction, memory, site)
+        feats.append(u.astype(dt))
+    return feats
+
+
 def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None, train: bool = False):
     """Pre-tanh Gaussian (mean, log_std) of pi(Delta a | c_t), each ``[..., T_a, D_a]``."""
     kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
     return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
-                               ctx.ret_next_tokens, ctx.instruction, train=train, **kwargs)
+                               ctx.ret_next_tokens, ctx.instruction, train=train, memory=ctx.memory, site=ctx.site,
+                               **kwargs)
+
+
+def policy_features(config: EFNConfig, actor_params, ctx: Context):
+    """The actor's features before its output head (``actor_head``), [..., T_a, width] float32 (eval mode)."""
+    return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
+                               ctx.ret_next_tokens, ctx.instruction, memory=ctx.memory, site=ctx.site, features=True)
 
 
 def _scaled_lecun(scale: float):
@@ -177,7 +231,9 @@ class Actor(nn.Module):
     """EFN policy network (App. B.3): ``(F_t, a0_t, F_hat, a_hat) -> (mean, log_std)``, each ``[..., T_a, D_a]``.
 
     With ``uses_transition(config)`` the context gains two segments: F_hat+ pooled by the same MAP block as F_hat
-    (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens.
+    (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens. The
+    baselines' segments are in the module docstring. ``features=True`` returns the input of the output head
+    ([..., T_a, width], float32), which ``actor_head`` maps to (mean, log_std).
 
     ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
     Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is clipped to [log_std_min, log_std_max].
@@ -188,24 +244,27 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, cur_tokens, cur_action, ret_tokens, ret_action, ret_next_tokens=None, instruction=None,
-                 train: bool = False):
-        net, shapes = self.config.network, self.config.shapes
+                 train: bool = False, memory=None, site=None, features: bool = False):
+        net = self.config.network
         dt, w, heads = compute_dtype(self.config), net.width, net.num_heads
         hidden = net.ffn_multiplier * w
         t_a = cur_action.shape[-2]
         transition = uses_transition(self.config)
         cur_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_cur")(cur_tokens)
-        map_ret = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")
-        if transition:  # F_hat and F_hat+ through one pooling: [..., 2, M, w]
-            both = map_ret(jnp.stack([ret_tokens, ret_next_tokens], axis=-3))
-            ret_lat, next_lat = both[..., 0, :, :], both[..., 1, :, :]
-        else:
-            ret_lat = map_ret(ret_tokens)
+        parts = [cur_lat]
+        if reads_retrieved(self.config):
+            map_ret = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")
+            if transition:  # F_hat and F_hat+ through one pooling: [..., 2, M, w]
+                both = map_ret(jnp.stack([ret_tokens, ret_next_tokens], axis=-3))
+                ret_lat, next_lat = both[..., 0, :, :], both[..., 1, :, :]
+            else:
+                ret_lat = map_ret(ret_tokens)
+            parts += [ret_lat, nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)]
+            if transition:
+                parts += [next_lat, nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
         cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)
-        ret_a = nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)
-        parts = [cur_lat, ret_lat, ret_a]
-        if transition:
-            parts += [next_lat, nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
+        parts += [f[..., None, :] for f in _state_features(self, self.config, cur_tokens, instruction, memory, site,
+                                                           dt)]
         segments = _position_embedding(self, "context_segments", len(parts), w, dt)
         context = jnp.concatenate([p + segments[i] for i, p in enumerate(parts)], axis=-2)  # [..., 2M + T_a, w]
         x = cur_a + _position_embedding(self, "query_pos", t_a, w, dt)
@@ -217,41 +276,70 @@ class Actor(nn.Module):
         x = x + nn.Dropout(net.dropout)(h, deterministic=not train)
         for i in range(net.encoder_layers):
             x = EncoderLayer(w, heads, hidden, net.dropout, dt, name=f"encoder_{i}")(x, train)
-        return self._heads(nn.LayerNorm(dtype=dt, name="out_norm")(x), shapes.action_dim, dt)
+        x = nn.LayerNorm(dtype=dt, name="out_norm")(x)
+        layers = _head_layers(self.config)
+        if features:
+            if self.is_initializing():  # the head's parameters are part of the actor's whatever is returned
+                _apply_head(self.config, [layer(name=name) for name, layer in layers], x)
+            return x.astype(jnp.float32)
+        return _apply_head(self.config, [layer(name=name) for name, layer in layers], x)
 
-    def _heads(self, x, action_dim: int, dt):
-        """3-layer MLP per token: two hidden GELU layers, then the mean and log-std output layers (float32)."""
-        net = self.config.network
-        for i in range(2):
-            x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"head_{i}")(x))
-        x = x.astype(jnp.float32)
-        mean = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
-                        name="mean")(x)
-        log_std = nn.Dense(action_dim, dtype=jnp.float32, kernel_init=_scaled_lecun(net.mean_init_scale),
-                           bias_init=nn.initializers.constant(net.init_log_std), name="log_std")(x)
-        return mean, jnp.clip(log_std, net.log_std_min, net.log_std_max)
+
+HEAD_LAYERS = ("head_0", "head_1", "mean", "log_std")  # the actor's output head (GC-TTT adapts these alone)
+
+
+def _head_layers(config: EFNConfig):
+    """(name, Dense factory) of the output head: a 3-layer MLP per token, two hidden GELU layers, then the mean and
+    log-std output layers (float32)."""
+    net, dt = config.network, compute_dtype(config)
+    out = lambda **kw: functools.partial(nn.Dense, config.shapes.action_dim, dtype=jnp.float32,
+                                         kernel_init=_scaled_lecun(net.mean_init_scale), **kw)
+    return [("head_0", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
+            ("head_1", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
+            ("mean", out()), ("log_std", out(bias_init=nn.initializers.constant(net.init_log_std)))]
+
+
+def _apply_head(config: EFNConfig, layers, x):
+    """(mean, log_std) of the head ``layers`` (callables in ``HEAD_LAYERS`` order) on features ``x``."""
+    net = config.network
+    for layer in layers[:2]:
+        x = nn.gelu(layer(x))
+    x = x.astype(jnp.float32)
+    return layers[2](x), jnp.clip(layers[3](x), net.log_std_min, net.log_std_max)
+
+
+def actor_head(config: EFNConfig, head_params: dict, features):
+    """(mean, log_std) of the actor's output head with parameters ``head_params`` ({name: {kernel, bias}} of
+    ``HEAD_LAYERS``) on ``features`` (``policy_features``): ``Actor`` = ``actor_head`` after ``policy_features``."""
+    layers = [lambda x, f=factory, p=head_params[name]: f().apply({"params": p}, x)
+              for name, factory in _head_layers(config)]
+    return _apply_head(config, layers, features)
 
 
 class Critic(nn.Module):
     """One Q-network (App. B.3): ``(F_t, F_hat, a_t = a0 + Delta a, a_hat) -> Q [...]`` float32; with
-    ``uses_transition(config)`` also F_hat+ (pooled by F_hat's MAP block) and l (a linear projection)."""
+    ``uses_transition(config)`` also F_hat+ (pooled by F_hat's MAP block) and l (a linear projection). The baselines'
+    inputs are in the module docstring (without a retrieved row: F_t, a_t and their state segments)."""
 
     config: EFNConfig
 
     @nn.compact
-    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None):
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None,
+                 memory=None, site=None):
         net = self.config.network
         dt, w = compute_dtype(self.config), net.width
         hidden = net.ffn_multiplier * w
-        map_ret = MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_ret")
-        feats = [
-            MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_cur")(cur_tokens).mean(-2),
-            map_ret(ret_tokens).mean(-2),
-            nn.Dense(w, dtype=dt, name="action_proj")(jnp.mean(corrected_action, axis=-2)),
-            nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)),
-        ]
+        retrieved = reads_retrieved(self.config)
+        feats = [MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_cur")(cur_tokens).mean(-2)]
+        if retrieved:
+            map_ret = MAPBlock(w, net.num_heads, net.critic_latents, hidden, dt, name="map_ret")
+            feats.append(map_ret(ret_tokens).mean(-2))
+        feats.append(nn.Dense(w, dtype=dt, name="action_proj")(jnp.mean(corrected_action, axis=-2)))
+        if retrieved:
+            feats.append(nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)))
         if uses_transition(self.config):
             feats += [map_ret(ret_next_tokens).mean(-2), nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)]
+        feats += _state_features(self, self.config, cur_tokens, instruction, memory, site, dt)
         x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
         for i in range(2):
             x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x))
@@ -264,11 +352,12 @@ class TwinCritic(nn.Module):
     config: EFNConfig
 
     @nn.compact
-    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None):
+    def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None,
+                 memory=None, site=None):
         twin = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                        in_axes=None, out_axes=0, axis_size=2)
         return twin(self.config, name="critics")(cur_tokens, ret_tokens, corrected_action, ret_action,
-                                                 ret_next_tokens, instruction)
+                                                 ret_next_tokens, instruction, memory, site)
 
 
 # --------------------------------------------------------------------------- tanh-squashed Gaussian (Sec. 3.3)
@@ -326,12 +415,18 @@ def dummy_inputs(config: EFNConfig, batch_shape: tuple[int, ...] = ()):
 
 
 def dummy_context(config: EFNConfig, batch_shape: tuple[int, ...] = ()) -> Context:
-    """A zero ``Context`` of the config's shapes (with F_hat+ and l when ``uses_transition``)."""
+    """A zero ``Context`` of the config's inputs: F_hat+ and l when ``uses_transition``, l when ``reads_state``, and
+    for R2A a memory of ``r2a.neighbours`` rows."""
     tokens, action = dummy_inputs(config, batch_shape)
-    if not uses_transition(config):
-        return Context(tokens, action, tokens, action)
-    return Context(tokens, action, tokens, action, tokens,
-                   jnp.zeros(batch_shape + (config.shapes.instruction_dim,), jnp.float32))
+    instruction = jnp.zeros(batch_shape + (config.shapes.instruction_dim,), jnp.float32)
+    if uses_transition(config):
+        return Context(tokens, action, tokens, action, tokens, instruction)
+    if not reads_retrieved(config):
+        memory = None
+        if config.method.learner == "r2a":
+            memory = r2a.dummy_memory(config.shapes, config.method.proprio_tokens, config.r2a.neighbours)
+        return Context(tokens, action, None, None, None, instruction, memory)
+    return Context(tokens, action, tokens, action, None, instruction if reads_state(config) else None)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -339,7 +434,7 @@ def init_actor(config: EFNConfig, rng) -> dict:
     """Flax variables of ``Actor(config)`` (float32), for ``Actor(config).apply``."""
     ctx = dummy_context(config)
     return Actor(config).init(rng, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action, ctx.ret_next_tokens,
-                              ctx.instruction)
+                              ctx.instruction, memory=ctx.memory)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -347,7 +442,7 @@ def init_critic(config: EFNConfig, rng) -> dict:
     """Flax variables of ``TwinCritic(config)`` (float32, a leading axis of 2 on every leaf)."""
     ctx = dummy_context(config)
     return TwinCritic(config).init(rng, ctx.tokens, ctx.ret_tokens, ctx.base_action, ctx.ret_action,
-                                   ctx.ret_next_tokens, ctx.instruction)
+                                   ctx.ret_next_tokens, ctx.instruction, ctx.memory)
 
 
 def init_params(config: EFNConfig, rng) -> dict:

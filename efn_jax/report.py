@@ -7,7 +7,8 @@ import math
 
 from efn_jax.metrics import summarize
 
-LABELS = {"base": "Base", "knn_rag": "+kNN-RAG", "resact": "+ResAct"}
+LABELS = {"base": "Base", "knn_rag": "+kNN-RAG", "resact": "+ResAct", "r2a": "+R2A", "gcttt": "+GC-TTT"}
+GROWING = ("knn_rag", "r2a")  # the retrieval-based rows other than EFN's: they grow the bank under the largest Vol
 AVERAGE_LEGEND = "Average: mean of the suite columns (* = not every suite; for Step, of the suites with a success)."
 
 
@@ -18,7 +19,7 @@ def method_rows(methods: list[str], vols: list[int]) -> list[tuple[str, str, str
         if m == "efn":
             rows += [(f"efn_vol{v}", "efn", f"+EFN (Vol={v})", v) for v in vols]
         else:
-            rows.append((m, m, LABELS[m], max(vols) if m == "knn_rag" else None))
+            rows.append((m, m, LABELS[m], max(vols) if m in GROWING else None))
     return rows
 
 

@@ -128,26 +128,39 @@ def load_main(run: dict, needs_retrieval: bool) -> LoadedPolicy:
         loaded = load_policy(run["policy"])
     except CheckpointError as e:
         raise UsageError(str(e)) from None
-    if needs_retrieval and not loaded.config.method.use_retrieval:
-        raise UsageError(f"checkpoint {run['path']!r} is a ResAct-style policy (trained with --no_retrieval); pass it "
-                       "as the resact baseline and give an EFN checkpoint")
+    learner = loaded.config.method.learner
+    if needs_retrieval and learner != "efn":
+        raise UsageError(f"checkpoint {run['path']!r} is a {STYLES[learner]} policy (trained with "
+                         f"{TRAIN_FLAGS[learner]}); pass it as the {learner} baseline and give an EFN checkpoint")
     return loaded
 
 
-def load_resact(template: str, suite: str, env_version=None, all_suites: str = "all"):
-    """(ResAct-style policy, None) or (None, one-line reason it is skipped)."""
+TRAIN_FLAGS = {"resact": "--method resact (or --no_retrieval)", "r2a": "--method r2a", "gcttt": "--method gcttt"}
+STYLES = {"resact": "ResAct-style", "r2a": "R2A-style", "gcttt": "GC-TTT-style"}
+
+
+def load_baseline(template: str, suite: str, name: str, env_version=None, all_suites: str = "all"):
+    """(the baseline ``name``'s policy, None) or (None, one-line reason it is skipped): the run at ``template``
+    must have trained that learner (``config.method.learner``)."""
     path = resolve(template, suite)
     try:
         run = read_run(path, env_version)
     except UsageError as e:
         return None, str(e)
-    why = check_suite(run, suite, "resact checkpoint", all_suites)
+    why = check_suite(run, suite, f"{name} checkpoint", all_suites)
     if why:
         return None, why
     try:
         loaded = load_policy(run["policy"])
     except CheckpointError as e:
         return None, str(e)
-    if loaded.config.method.use_retrieval:
-        return None, f"{path!r} uses retrieval: a ResAct baseline is trained with train.py --no_retrieval"
+    learner = loaded.config.method.learner
+    if learner != name:
+        return None, (f"{path!r} trained learner {learner!r}: a {name} baseline is trained with train.py "
+                      f"{TRAIN_FLAGS.get(name, '--method ' + name)}")
     return loaded, None
+
+
+def load_resact(template: str, suite: str, env_version=None, all_suites: str = "all"):
+    """(ResAct-style policy, None) or (None, one-line reason it is skipped)."""
+    return load_baseline(template, suite, "resact", env_version, all_suites)

@@ -5,7 +5,8 @@ The context c_t of the paper (Sec. 3.3: enc(F_t, a0_t, F_hat, a_hat, l)) enters 
 ``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by ``act.context``), as in App. B.3, where the
 instruction l acts through retrieval's filter only; ``method.experience_context="transition"`` adds the retrieved
 step's successor F_hat+ and l (Sec. 3.3-3.4). The ResAct-style baseline fills the retrieved slots with
-(F_t - F_{t-1}, a_{t-1}) instead (App. B.4).
+(F_t - F_{t-1}, a_{t-1}) instead; R2A and GC-TTT read the state [F_t, f_prop, l], R2A with its retrieval context
+u_t (App. B.4). The same losses and steps train every one of them.
 """
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ class Transition(NamedTuple):
     mask: jax.Array  # 0 for transitions cut by an episode end that is not a terminal (truncation)
     success: jax.Array  # the env's sparse success flag, kept even when it is not the reward
     task_id: jax.Array  # the episode's task (float, exact below 2^24): l for the "transition" context
+    site: jax.Array | None = None  # the episode's deployment site (float; R2A only, whose u_t keeps to it)
 
 
 @struct.dataclass
@@ -118,7 +120,7 @@ def squash(config: EFNConfig, distribution, rng):
 def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
     """Q_theta_i(c_t, a0_t + Delta a_t) for both critics: [2, ...]."""
     return TwinCritic(config).apply(critic_params, ctx.tokens, ctx.ret_tokens, ctx.base_action + residual,
-                                    ctx.ret_action, ctx.ret_next_tokens, ctx.instruction)
+                                    ctx.ret_action, ctx.ret_next_tokens, ctx.instruction, ctx.memory, ctx.site)
 
 
 # ----------------------------------------------------------------------------- losses (Sec. 3.3)
@@ -179,7 +181,8 @@ def shared_policy_forward(config: EFNConfig, actor_params, ctx: Context, next_ct
     Returns ``(distribution at ctx, distribution at next_ctx (no gradient), pullback)``: ``pullback(g)`` maps the
     loss's cotangent ``g`` on the first distribution to the gradient with respect to ``actor_params``."""
     n = ctx.tokens.shape[0]
-    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), ctx, next_ctx)
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b], axis=0), ctx._replace(memory=None),
+                        next_ctx._replace(memory=None))._replace(memory=ctx.memory)  # one bank for both halves
 
     def forward(params):
         mean, log_std = policy_distribution(config, params, both)

@@ -12,6 +12,12 @@ The library does not import ``envs``: ``env`` is any brax-style batched env with
 the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
 ``policy`` is the frozen base policy (``efn_jax.interface.BasePolicy``).
 
+The baselines of App. B.4 (``config.method.learner``) run the same loop with their own contexts (``act.context``):
+ResAct reads the previous frame and action, R2A recomputes its retrieval context u_t over the bank (``r2a.Memory``,
+built once per epoch) for every sampled transition at t and t+1 with the current parameters, GC-TTT pre-trains
+its goal-conditioned residual. They train on the reward ``method.reward_source`` names (``train.py --method``: the
+env's).
+
 Data-parallel groups (``efn_jax.parallel``) run these same methods once per group under ``vmap`` inside
 ``shard_map``: with ``axis_name`` set, the gradients, the reward statistics, the update gate and the epoch
 metrics are reduced over all groups; with ``bank_axis`` set, the bank is row-sharded over that mesh axis. With
@@ -28,13 +34,14 @@ import jax.numpy as jnp
 from brax.training import replay_buffers
 from flax import struct
 
+from efn_jax import r2a
 from efn_jax import reward as reward_lib
 from efn_jax import sac
 from efn_jax.act import context, row_tokens
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import uses_transition
+from efn_jax.networks import reads_instruction
 from efn_jax.retrieval import Retrieved, retrieve, retrieve_sharded
 from efn_jax.replay import RingReplay
 from efn_jax.sharding import take_rows
@@ -46,6 +53,11 @@ def _where(pred, on_true, on_false):
     """``on_true`` where the scalar ``pred`` holds, else ``on_false``, leaf by leaf. For cheap branches in place of
     ``lax.cond``: an unbatched cond makes XLA's GPU runtime copy the predicate to the host and wait for the GPU."""
     return jax.tree.map(lambda a, b: jnp.where(pred, a, b), on_true, on_false)
+
+
+def _site(env_state):
+    """[E] int32: each env's deployment site (0 for an env without sites)."""
+    return env_state.info.get("site", jnp.zeros_like(env_state.info["task_id"])).astype(jnp.int32)
 
 
 @struct.dataclass
@@ -94,13 +106,26 @@ class Trainer:
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
             prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape),
             row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()),
-            task_id=zeros(()))
+            task_id=zeros(()), site=zeros(()) if self._r2a else None)
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
+    @property
+    def _r2a(self) -> bool:
+        return self.config.method.learner == "r2a"
+
     def _replay_prev_tokens(self, prev_tokens):
-        """F_{t-1} as the replay stores it: whole for the ResAct-style baseline, the only one that reads it; with
-        retrieval none of it (the channel axis cut to 0)."""
-        return prev_tokens[..., :0] if self.config.method.use_retrieval else prev_tokens
+        """F_{t-1} as the replay stores it: whole for the ResAct-style baseline, the only one that reads it; for the
+        others none of it (the channel axis cut to 0)."""
+        return prev_tokens if self.config.method.learner == "resact" else prev_tokens[..., :0]
+
+    def memory(self, bank) -> r2a.Memory | None:
+        """R2A's view of the bank's rows (None for the other learners); the bank is whole (R2A's neighbours are
+        searched over every row, which a row-sharded bank does not hold)."""
+        if not self._r2a:
+            return None
+        if self.bank_axis is not None:
+            raise ValueError("R2A retrieves from a whole bank; train it with a replicated bank")
+        return r2a.memory(bank, self.config.method.proprio_tokens)
 
     # ------------------------------------------------------------------ data-parallel reductions
     def _sum(self, x):
@@ -154,7 +179,7 @@ class Trainer:
                                             row_tokens(bank, ec.retrieved.row, self._take()),
                                             row_tokens(bank, ec.retrieved.successor, self._take()))
         dense, terms = reward_lib.shaped_reward(sims.s_next, sims.s_cur, sims.s_stay, cfg.reward, residual=residual)
-        keep = ~done & ec.retrieved.valid if cfg.method.use_retrieval else ~done
+        keep = ~done & ec.retrieved.valid if cfg.method.use_retrieval else ~done  # EFN learns from valid rows only
         norm = ts.reward_norm
         if cfg.method.reward_source == "env":
             reward = next_state.reward.astype(jnp.float32)
@@ -182,12 +207,15 @@ class Trainer:
         momentum = self.config.reward_norm.momentum
         return _where(kept > 0, reward_lib.update_norm_moments(norm, mean, var, momentum), norm)
 
-    def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry):
+    def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry, memory=None):
+        """One step of every env; ``memory``: ``self.memory(bank)`` (built here when None)."""
         cfg = self.config
         rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
+        memory = self.memory(bank) if memory is None else memory
+        site = _site(ec.env_state) if self._r2a else None
         with jax.named_scope("actor"):
             ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
-                          ec.prev_action, take=self._take(), instruction=ec.instruction)
+                          ec.prev_action, take=self._take(), instruction=ec.instruction, memory=memory, site=site)
             residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
             if cfg.method.deterministic:
                 scale = cfg.network.residual_scale
@@ -205,7 +233,8 @@ class Trainer:
             prev_tokens=self._replay_prev_tokens(ec.prev_tokens), prev_action=ec.prev_action,
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32),
-            task_id=ec.env_state.info["task_id"].astype(jnp.float32))
+            task_id=ec.env_state.info["task_id"].astype(jnp.float32),
+            site=site.astype(jnp.float32) if self._r2a else None)
         done = next_state.done.astype(bool)
         next_ec = EnvCarry(next_state, next_base, next_instruction, next_retrieved,
                            *previous_step(done, ec.env_state.obs, executed, next_state.obs, next_base))
@@ -219,37 +248,44 @@ class Trainer:
         return ts, next_ec, transition, logs
 
     # ------------------------------------------------------------------ learner-side pieces
-    def _batch_contexts(self, bank, batch: sac.Transition):
+    def _batch_contexts(self, bank, batch: sac.Transition, memory=None):
         """c_t and c_{t+1} of a replay batch. Both read the episode's instruction at t: where the episode ended at
-        t, c_{t+1} belongs to the next one, but such a transition is a terminal or masked out (``episode_ends``)."""
+        t, c_{t+1} belongs to the next one, but such a transition is a terminal or masked out (``episode_ends``).
+        R2A's contexts carry the bank rows (``memory``) and the episode's site: its networks compute u_t and u_{t+1}
+        from them with the parameters of the step that reads them."""
         cfg = self.config
-        instruction = None
-        if uses_transition(cfg):
+        instruction = site = None
+        if reads_instruction(cfg):
             instruction = jax.vmap(self.policy.instruction)(batch.task_id.astype(jnp.int32))
+        if self._r2a:
+            memory = self.memory(bank) if memory is None else memory
+            site = batch.site.astype(jnp.int32)
         ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
-                      batch.prev_action, take=self._take(), instruction=instruction)
+                      batch.prev_action, take=self._take(), instruction=instruction, memory=memory, site=site)
         executed = ctx.base_action + batch.residual
         next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
-                           batch.tokens, executed, take=self._take(), instruction=instruction)
+                           batch.tokens, executed, take=self._take(), instruction=instruction, memory=memory,
+                           site=site)
         return ctx, next_ctx
 
-    def _updates(self, bank, ts: sac.TrainingState, replay_state):
+    def _updates(self, bank, ts: sac.TrainingState, replay_state, memory=None):
         """``updates_per_step`` gradient steps, each on a fresh batch; returns (state, the replay's next sampling
         key, mean metrics). Only the key leaves: the buffer stays a read-only input of the learner's computation."""
         buffer = self.replay_buffer
+        memory = self.memory(bank) if memory is None else memory
 
         def one(carry, _):
             ts, key = carry
             with jax.named_scope("replay_sample"):
                 sampled, batch = buffer.sample(replay_state.replace(key=key))
-                ctx, next_ctx = self._batch_contexts(bank, batch)
+                ctx, next_ctx = self._batch_contexts(bank, batch, memory)
             ts, metrics = sac.sgd_step(self.config, ts, ctx, next_ctx, batch, axis_name=self.axis_name)
             return (ts, sampled.key), metrics
 
         (ts, key), metrics = jax.lax.scan(one, (ts, replay_state.key), None, length=self.config.sac.updates_per_step)
         return ts, key, jax.tree.map(jnp.mean, metrics)
 
-    def _learn(self, bank, ts: sac.TrainingState, replay_state):
+    def _learn(self, bank, ts: sac.TrainingState, replay_state, memory=None):
         """The gradient steps of one actor step, kept only once the replay holds a batch: (state, sampling key,
         metrics). The steps run unconditionally and a select keeps or drops them: a ``lax.cond`` here would make
         the GPU runtime copy its predicate to the host and wait, once per actor step, for the few steps at the
@@ -257,19 +293,20 @@ class Trainer:
         ready = self.replay_buffer.size(replay_state) >= self.config.sac.batch_size
         if self.axis_name is not None:  # every group stores as much; one gate for all (the updates reduce over them)
             ready = jax.lax.pmin(ready.astype(jnp.int32), self.axis_name) > 0
-        learned, key, metrics = self._updates(bank, ts, replay_state)
+        learned, key, metrics = self._updates(bank, ts, replay_state, memory)
         zero_metrics = jax.tree.map(jnp.zeros_like, metrics)
         ts, key, metrics = _where(ready, (learned, key, metrics), (ts, replay_state.key, zero_metrics))
         return ts, key, dict(metrics, updating=ready.astype(jnp.float32))
 
-    def _train_step(self, bank, carry: Carry):
+    def _train_step(self, bank, carry: Carry, memory=None):
         """One actor step and its gradient steps. The gradient steps learn from the replay as it stands before this
         actor step's transitions arrive, so that both depend only on the current parameters; the new transitions are
         sampled from the next actor step on."""
         learn_rng, act_rng = jax.random.split(carry.train.rng)
         with jax.named_scope("grad_steps"):
-            learned, replay_key, sgd_metrics = self._learn(bank, carry.train.replace(rng=learn_rng), carry.replay)
-        acted, ec, transition, logs = self._actor_step(bank, carry.train.replace(rng=act_rng), carry.env)
+            learned, replay_key, sgd_metrics = self._learn(bank, carry.train.replace(rng=learn_rng), carry.replay,
+                                                           memory)
+        acted, ec, transition, logs = self._actor_step(bank, carry.train.replace(rng=act_rng), carry.env, memory)
         with jax.named_scope("replay_insert"):
             replay_state = self.replay_buffer.insert(carry.replay.replace(key=replay_key), transition)
         ts = learned.replace(rng=acted.rng, reward_norm=acted.reward_norm, env_steps=acted.env_steps)
@@ -279,7 +316,8 @@ class Trainer:
     def epoch(self, carry: Carry, bank: ExperienceBank, num_steps: int):
         """``num_steps`` actor steps (each with its gradient steps) in one scan; returns epoch means/sums.
         Jit with ``static_argnums=2``."""
-        carry, logs = jax.lax.scan(lambda c, _: self._train_step(bank, c), carry, None, length=num_steps)
+        memory = self.memory(bank)  # R2A: the bank rows' frozen features, once for the whole epoch
+        carry, logs = jax.lax.scan(lambda c, _: self._train_step(bank, c, memory), carry, None, length=num_steps)
         summed = {k: self._sum(jnp.sum(logs[k])) for k in ("episodes", "successes", "episode_steps")}
         metrics = jax.tree.map(lambda x: self._mean(jnp.mean(x)), logs)
         metrics.update(summed)

@@ -133,7 +133,7 @@ def test_shape_mismatch_is_a_clear_error(cfg, act_fn):
 def test_a_resact_policy_is_refused(cfg, params, bank):
     """A --no_retrieval run's actor was trained on (F_t - F_{t-1}, a_{t-1}); act() would feed it (F_hat, a_hat)."""
     tokens, a0, instruction = _query(cfg)
-    resact = cfg.replace(method=dict(use_retrieval=False, reward_source="env"))
+    resact = cfg.replace(method=dict(learner="resact", reward_source="env"))
     with pytest.raises(ValueError, match="ResAct-style policy"):
         make_act_fn(params, bank, resact)(tokens, a0, instruction, jax.random.key(0))
 

@@ -1,8 +1,9 @@
 """Frozen evaluation with live bank growth (efn_jax.growth, efn_jax.evaluation, eval.py) on the real MJX spatial
 suite, CPU.
 
-One module fixture builds a smoke "run directory" (untrained smoke-preset EFN and ResAct actors exported with an
-offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method shares; a second
+One module fixture builds a smoke "run directory" (untrained smoke-preset EFN, ResAct, R2A and GC-TTT actors
+exported with an offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method
+shares; a second
 runs ``efn_jax.evaluation.evaluate`` (what eval.py calls) on it with the same shapes, which finds that program in
 the persistent compilation cache (tests/conftest.py). Episodes are cut at ``HORIZON`` decisions: every MJX
 rollout costs its length in CPU time. eval.py itself runs in subprocesses: one-line errors here, the whole
@@ -25,7 +26,7 @@ import pytest
 import envs
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, evaluation, growth, networks, report, runs
+from efn_jax import controllers, evaluation, gcttt, growth, networks, report, runs
 from efn_jax.act import act
 from efn_jax.checkpoint import export_policy, load_policy
 from efn_jax.errors import UsageError
@@ -40,7 +41,9 @@ HORIZON = 25  # spatial's successful base episodes take ~23 decisions on average
 E = 8  # envs per wave, in the fixture and in the end-to-end run (same compiled program)
 VOLS = (2, 4)  # the end-to-end run's --vol; the starting bank has room for max(VOLS) per task
 CFG = config_lib.smoke()
-RESACT_CFG = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))
+RESACT_CFG = config_lib.with_learner(CFG, "resact")  # App. B.4's inputs: with l and f_prop
+BASELINE_CFGS = {"resact": RESACT_CFG, "r2a": config_lib.with_learner(CFG, "r2a"),
+                 "gcttt": config_lib.with_learner(CFG, "gcttt")}
 TASK_IDS = list(envs.tasks.task_ids(SUITE))
 
 
@@ -66,26 +69,32 @@ def setup(tmp_path_factory):
     spec = envs.spec(SUITE, horizon=HORIZON)
     env, policy, horizon = spec.make_env(E), spec.policy, spec.horizon
     s = CFG.shapes
-    efn_params = networks.init_params(CFG, jax.random.key(0))["actor"]
-    resact_params = networks.init_params(RESACT_CFG, jax.random.key(1))["actor"]
-    # the program is compiled for the starting bank's shapes: E offline rollouts + max(VOLS) per task
+    efn_params = networks.init_actor(CFG, jax.random.key(0))
+    actors = {name: networks.init_actor(c, jax.random.key(i + 1)) for i, (name, c) in enumerate(BASELINE_CFGS.items())}
+    # the program is compiled for the starting bank's shapes: E offline rollouts + max(VOLS) per task; GC-TTT's replay
+    # D is a bank of the offline bank's shapes (its export below)
     placeholder = bank_lib.create((E + max(VOLS) * len(TASK_IDS)) * horizon, s.token_shape, s.action_shape,
                                   s.instruction_dim, E + max(VOLS) * len(TASK_IDS), num_tasks=len(envs.tasks.TASKS))
-    ev = evaluation.Evaluator(env, policy, CFG, efn_params, E, horizon, resact_config=RESACT_CFG,
-                              resact_params=resact_params)
-    wave = ev.rollout(placeholder, efn_params, resact_params, jnp.int32(evaluation.BRANCH["base"]),
+    empty = bank_lib.create(E * horizon, s.token_shape, s.action_shape, s.instruction_dim, E,
+                            num_tasks=len(envs.tasks.TASKS))
+    baselines = {name: evaluation.Baseline(c, actors[name], empty if name == "gcttt" else None)
+                 for name, c in BASELINE_CFGS.items()}
+    ev = evaluation.Evaluator(env, policy, CFG, efn_params, E, horizon, baselines=baselines)
+    wave = ev.rollout(placeholder, efn_params, ev.baseline_args, jnp.int32(evaluation.BRANCH["base"]),
                       jax.random.key(42))
-    offline = bank_lib.create(E * horizon, s.token_shape, s.action_shape, s.instruction_dim, E,
-                              num_tasks=len(envs.tasks.TASKS))
-    offline, _, _, _ = ev.grow_fn("all", "env", 0.9)(offline, wave)
+    offline, _, _, _ = ev.grow_fn("all", "env", 0.9)(jax.tree.map(jnp.copy, empty), wave)  # (it donates its bank)
     assert int(bank_lib.num_rollouts(offline)) == E
     _write_run(str(base_dir / "efn-spatial"), CFG, efn_params, offline)
-    _write_run(str(base_dir / "resact-spatial"), RESACT_CFG, resact_params, offline)
+    for name, c in BASELINE_CFGS.items():
+        _write_run(str(base_dir / f"{name}-spatial"), c, actors[name], offline)
     main = load_policy(str(base_dir / "efn-spatial" / "policy"))
     resact = load_policy(str(base_dir / "resact-spatial" / "policy"))
     start = growth.starting_bank(main.bank, max_vol=max(VOLS), num_suite_tasks=len(TASK_IDS), slot_len=horizon)
     # evaluate with the loaded parameters, as eval.py does (they are arguments of the compiled program)
-    ev.efn_params, ev.resact_params = main.params, resact.params
+    ev.efn_params = main.params
+    for name in BASELINE_CFGS:
+        loaded = load_policy(str(base_dir / f"{name}-spatial" / "policy"))
+        ev.baselines[name] = evaluation.Baseline(loaded.config, loaded.params, loaded.bank)
     rng = jax.random.key(7)
     knn = ev.run("knn_rag", start, rng, task_ids=TASK_IDS, episodes_per_task=1, vol=max(VOLS), keep_first_wave=True,
                  max_waves=1)
@@ -116,6 +125,27 @@ def test_starting_bank_copies_the_offline_rollouts_with_room_for_growth(setup):
         np.testing.assert_array_equal(act_o[ro:ro + n], act_s[rs:rs + n])
         np.testing.assert_array_equal(ins_o[so], ins_s[ss])
     assert growth.with_vol(start, 3).vol == 3 and growth.with_vol(start, 3).keys is start.keys
+
+
+def test_gcttt_adapts_each_env_before_its_episode(setup):
+    """GC-TTT on the real suite: before a wave's episodes, every env's output head is adapted on the replay D (its
+    checkpoint's bank) from its own first frame and goal (the rollout's ``prepare``); the pre-trained weights, which
+    the next wave starts from, are not touched."""
+    ev, env, policy = setup["evaluator"], setup["env"], setup["policy"]
+    gc = ev.baselines["gcttt"]
+    before = jax.tree.map(np.array, gc.params)
+    prepare = controllers.gcttt_prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
+    state = jax.jit(env.reset)(jax.random.key(5))
+    memory = jax.jit(prepare)(state, controllers.initial_memory(CFG, E, gc.params), jax.random.key(0))
+    pre = gcttt.head(gc.params)
+    for name in networks.HEAD_LAYERS:
+        got, want = np.asarray(memory.adapted[name]["kernel"]), np.asarray(pre[name]["kernel"])
+        assert got.shape == (E,) + want.shape
+        assert all(not np.allclose(got[e], want) for e in range(E)), name
+    assert any(not np.allclose(memory.adapted["mean"]["kernel"][0], memory.adapted["mean"]["kernel"][e])
+               for e in range(1, E))
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(gc.params)):
+        np.testing.assert_array_equal(a, np.asarray(b))
 
 
 def _rollouts(bank, task):
@@ -479,7 +509,9 @@ def test_checkpoint_checks_in_process(setup, tmp_path):
     loaded, why = runs.load_resact(str(base_dir / "efn-{suite}"), SUITE, v)
     assert loaded is None and "--no_retrieval" in why
     loaded, why = runs.load_resact(str(base_dir / "resact-{suite}"), SUITE, v)
-    assert why is None and not loaded.config.method.use_retrieval
+    assert why is None and loaded.config.method.learner == "resact"
+    loaded, why = runs.load_baseline(str(base_dir / "resact-{suite}"), SUITE, "r2a", v)
+    assert loaded is None and "--method r2a" in why
     # shapes that do not fit the suite's base policy
     other = CFG.replace(shapes=dict(token_dim=32))
     with pytest.raises(UsageError, match="tokens"):
@@ -507,9 +539,9 @@ def evaluated(setup, tmp_path_factory):
     template = str(setup["base_dir"] / "efn-{suite}")
     plan = runs.plan_suites(template, [SUITE], envs.list_suites(), env_version=envs.ENV_VERSION)
     settings = evaluation.EvalSettings(vol=VOLS, episodes_per_task=1, wave_envs=E, seed=0)
+    templates = {name: runs.sibling_template(template, name) for name in evaluation.BASELINES}
     results = evaluation.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(out),
-                                  suite_order=envs.list_suites(), resact_template=runs.sibling_template(template,
-                                                                                                     "resact"),
+                                  suite_order=envs.list_suites(), baseline_templates=templates,
                                   env_version=envs.ENV_VERSION, command="python eval.py ...")
     return dict(out=out, results=results)
 
@@ -518,18 +550,19 @@ def test_evaluation_writes_table_json_and_plots(setup, evaluated, monkeypatch):
     out, results = evaluated["out"], evaluated["results"]
     assert json.loads((out / "results.json").read_text()) == report.jsonable(results)
     methods = results["suites"][SUITE]["methods"]
-    assert list(methods) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
+    assert list(methods) == ["base", "knn_rag", "resact", "r2a", "gcttt", "efn_vol2", "efn_vol4"]
     for key, m in methods.items():
         assert "skipped" not in m, (key, m)
         assert m["summary"]["episodes"] >= len(TASK_IDS) and all(t["episodes"] >= 1 for t in m["per_task"].values())
         assert 0.0 <= m["summary"]["success"] <= 100.0
-    assert methods["knn_rag"]["vol"] == 4 and methods["efn_vol2"]["vol"] == 2
+    assert methods["knn_rag"]["vol"] == methods["r2a"]["vol"] == 4 and methods["efn_vol2"]["vol"] == 2
+    assert "final_bank" in methods["r2a"] and "final_bank" not in methods["gcttt"]  # R2A grows its bank, GC-TTT not
     assert methods["efn_vol4"]["final_bank"]["rollouts"] >= E
     assert results["settings"]["vol"] == list(VOLS) and results["device"] == "cpu"
     md = (out / "results.md").read_text()
     assert "| Method | Spatial Succ. ↑ | Spatial Step ↓ | Average Succ. ↑ | Average Step ↓ |" in md
-    assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+EFN (Vol=2)",
-                                                        "+EFN (Vol=4)"]
+    assert [r[0] for r in results["table"]["rows"]] == ["Base", "+kNN-RAG", "+ResAct", "+R2A", "+GC-TTT",
+                                                        "+EFN (Vol=2)", "+EFN (Vol=4)"]
     assert "Spatial" in report.format_console(results["table"])
     plots = results["suites"][SUITE]["plots"]
     assert set(plots) == {"growth", "reward", "topk", "residual_pca"}
@@ -555,7 +588,8 @@ def test_eval_py_end_to_end_writes_table_json_and_plots(setup, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Spatial" in proc.stdout and "+EFN (Vol=4)" in proc.stdout and "+kNN-RAG" in proc.stdout
     results = json.loads((out / "results.json").read_text())
-    assert list(results["suites"][SUITE]["methods"]) == ["base", "knn_rag", "resact", "efn_vol2", "efn_vol4"]
+    assert list(results["suites"][SUITE]["methods"]) == ["base", "knn_rag", "resact", "r2a", "gcttt", "efn_vol2",
+                                                         "efn_vol4"]
     assert set(results["suites"][SUITE]["plots"]) == {"growth", "reward", "topk", "residual_pca"}
     assert results["command"].startswith("python eval.py --checkpoint")
 

@@ -144,18 +144,25 @@ def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
 
 
 def test_only_the_resact_replay_stores_the_previous_frame(setup):
-    """EFN's replay rows hold no F_{t-1} (only the ResAct-style inputs read it); ResAct's hold all of it. The
-    ResAct epoch is traced, not compiled: its insert must accept the rows its actor step builds."""
+    """EFN's replay rows hold no F_{t-1} (only the ResAct-style inputs read it); ResAct's hold all of it, R2A's the
+    episode's site (its u_t keeps to the site's rows) and GC-TTT's neither. The baselines' epochs on the real suite are
+    traced, not compiled: each insert must accept the rows its actor step builds, and each sampled batch must build
+    its learner's contexts (R2A's retrieval context over the bank, GC-TTT's state and goal)."""
     trainer, bank = setup["trainer"], setup["bank"]
-    resact = Trainer(CFG.replace(method=dict(use_retrieval=False, reward_source="env")), trainer.env, trainer.policy,
-                     E)
     width = lambda t: t.replay_buffer._data_shape[1]
-    assert width(resact) - width(trainer) == CFG.shapes.num_tokens * CFG.shapes.token_dim
-    carry = jax.eval_shape(resact.init, jax.random.key(0), bank)
-    after, _ = jax.eval_shape(lambda c, b: resact.epoch(c, b, 1), carry, bank)
-    assert after.replay.data.shape == (CFG.sac.replay_capacity, width(resact))
-    _, batch = jax.eval_shape(resact.replay_buffer.sample, after.replay)
-    assert batch.prev_tokens.shape == (CFG.sac.batch_size, *CFG.shapes.token_shape)
+    extra = dict(resact=CFG.shapes.num_tokens * CFG.shapes.token_dim, r2a=1, gcttt=0)
+    for name, cfg in (("resact", CFG.replace(method=dict(learner="resact", reward_source="env"))),
+                      ("r2a", config_lib.with_learner(CFG, "r2a")), ("gcttt", config_lib.with_learner(CFG, "gcttt"))):
+        t = Trainer(cfg, trainer.env, trainer.policy, E)
+        assert width(t) - width(trainer) == extra[name], name
+        carry = jax.eval_shape(t.init, jax.random.key(0), bank)
+        after, metrics = jax.eval_shape(lambda c, b: t.epoch(c, b, 1), carry, bank)
+        assert after.replay.data.shape == (CFG.sac.replay_capacity, width(t))
+        assert {"critic_loss", "actor_loss", "success_rate"} <= set(metrics)
+        _, batch = jax.eval_shape(t.replay_buffer.sample, after.replay)
+        frames = CFG.shapes.token_shape if name == "resact" else (CFG.shapes.num_tokens, 0)
+        assert batch.prev_tokens.shape == (CFG.sac.batch_size, *frames)
+        assert (batch.site is not None) == (name == "r2a")
 
 
 def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
@@ -316,15 +323,16 @@ def test_bad_input_gives_one_line_errors(setup, tmp_path):
 
 
 def test_train_py_maps_every_ablation_flag_to_its_config_field():
-    """--print_config shows what the flags built: each ablation switch sets its field and nothing else, an explicit
-    --reward wins over --no_retrieval's env reward, and --set is applied last."""
+    """--print_config shows what the flags built: each ablation switch sets its fields (config.ABLATIONS) and nothing
+    else, an explicit --reward wins over --no_retrieval's env reward, and --set is applied last."""
     out = run_train("--print_config", "--no_retrieval", "--reward", "dense", "--no_sac", "--direct_action",
                     "--no_anti_idle", "--no_instruction_filter", "--no_efficiency_prior", "--admission", "success",
                     "--seed", "4", "--total_steps", "80", "--set", "method.success_bonus=2")
     assert out.returncode == 0, out.stderr[-2000:]
-    want = CFG.replace(method=dict(use_retrieval=False, reward_source="dense", deterministic=True, direct_action=True,
+    want = CFG.replace(method=dict(learner="resact", reward_source="dense", deterministic=True, direct_action=True,
                                    success_bonus=2.0),
-                       reward=dict(w_lazy=0.0, w_mot=0.0), bank=dict(admission="success"),
+                       reward=dict(w_lazy=0.0), bank=dict(admission="success"),
+                       network=dict(residual_scale=config_lib.DIRECT_ACTION_SCALE),
                        train=dict(seed=4, total_steps=80),
                        retrieval=dict(use_instruction_filter=False, use_efficiency_prior=False))
     assert config_lib.from_dict(json.loads(out.stdout)) == want
@@ -359,7 +367,7 @@ def test_a_bank_without_candidates_is_refused(setup):
         with pytest.raises(UsageError, match="holds no step with a successor"):
             experiment.require_candidates(CFG, bank, "b")
     experiment.require_candidates(CFG, setup["bank"], "b")
-    experiment.require_candidates(CFG.replace(method=dict(use_retrieval=False)), empty, "b")  # ResAct reads no row
+    experiment.require_candidates(CFG.replace(method=dict(learner="resact")), empty, "b")  # ResAct reads no row
 
 
 def test_a_bank_of_another_origin_is_refused(setup):
@@ -434,7 +442,7 @@ def test_resact_inputs_restart_with_every_episode(params):
     from efn_jax.act import context, resact_act
     from efn_jax.training import previous_step
 
-    resact = CFG.replace(method=dict(use_retrieval=False, reward_source="env"))  # the same actor, other inputs
+    resact = CFG.replace(method=dict(learner="resact", reward_source="env"))  # the same actor, other inputs
     rng = np.random.default_rng(2)
     frame, executed, next_frame, next_base = (jnp.asarray(rng.normal(size=(2,) + shape), jnp.float32) for shape in
                                               (CFG.shapes.token_shape, CFG.shapes.action_shape) * 2)
