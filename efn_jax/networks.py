@@ -93,8 +93,9 @@ def _check_proprio(config: EFNConfig) -> None:
                          f"{config.shapes.num_tokens} per frame")
 
 
-def _state_features(module: nn.Module, config: EFNConfig, cur_tokens, instruction, memory, site, dt):
-    """The baselines' state segments, each [..., w]: e(l) and f_prop projected (``reads_state``), and R2A's u_t."""
+def _state_features(config: EFNConfig, cur_tokens, instruction, memory, site, dt):
+    """The baselines' state segments, each [..., w]: e(l) and f_prop projected (``reads_state``), and R2A's u_t.
+    Called inside an ``nn.compact`` method, whose module owns the layers made here."""
     if not reads_state(config):
         return []
     _check_proprio(config)
@@ -263,8 +264,7 @@ class Actor(nn.Module):
             if transition:
                 parts += [next_lat, nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
         cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)
-        parts += [f[..., None, :] for f in _state_features(self, self.config, cur_tokens, instruction, memory, site,
-                                                           dt)]
+        parts += [f[..., None, :] for f in _state_features(self.config, cur_tokens, instruction, memory, site, dt)]
         segments = _position_embedding(self, "context_segments", len(parts), w, dt)
         context = jnp.concatenate([p + segments[i] for i, p in enumerate(parts)], axis=-2)  # [..., 2M + T_a, w]
         x = cur_a + _position_embedding(self, "query_pos", t_a, w, dt)
@@ -339,7 +339,7 @@ class Critic(nn.Module):
             feats.append(nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)))
         if uses_transition(self.config):
             feats += [map_ret(ret_next_tokens).mean(-2), nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)]
-        feats += _state_features(self, self.config, cur_tokens, instruction, memory, site, dt)
+        feats += _state_features(self.config, cur_tokens, instruction, memory, site, dt)
         x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
         for i in range(2):
             x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x))
