@@ -285,6 +285,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.eval = args.eval or os.path.join(QUICK, "eval", "results.json")
         args.train = args.train or [os.path.join(QUICK, "efn-all"), os.path.join(QUICK, "resact-all")]
+        args.tables = args.tables or os.path.join(REPO, "bench", "results", "tables")
         args.out = args.out or os.path.join(tempfile.mkdtemp(prefix="efn-results-md-"), "RESULTS.md")
     elif args.eval is None:
         ap.error("--eval is required (or --quick)")

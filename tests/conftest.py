@@ -55,7 +55,7 @@ def append_batch():
 
 
 LONGEST_FIRST = ("test_training.py", "test_eval.py", "test_envs.py", "test_sac.py", "test_learning.py",
-                 "test_parallel.py", "test_retrieval.py", "test_bench.py")
+                 "test_parallel.py", "test_retrieval.py", "test_bench.py", "test_baselines.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -47,7 +47,7 @@ SLOW_SCRIPTS = {
     "bench/probes/optimizer_layout.py", "bench/probes/residual_bc.py", "bench/probes/residual_ceiling.py",
     "bench/probes/reward_alignment.py", "bench/probes/step_profile.py",
 }
-NOT_BENCHMARKS = {"bench/_util.py", "bench/brax_compat.py"}  # helpers the benchmarks import
+NOT_BENCHMARKS = {"bench/_util.py", "bench/brax_compat.py", "bench/tables.py"}  # helpers (tables: results_md's)
 
 
 def _params():
@@ -86,8 +86,16 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
                           timeout=60)
     assert proc.returncode == 0, proc.stderr
     totals = dict(re.findall(r"^(\w+) \(steps' limits sum to (\d+) s\):$", proc.stdout, re.M))
-    assert set(totals) == {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence", "sites_train",
-                           "sites_eval", "sites_resact", "sites_vol", "sites_check", "base_sites"}
+    from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
+
+    tables = {f"t1_{suite}_s{seed}_{what}" for suite in ("object", "long") for seed in range(3)
+              for what in (*LEARNER_SETTINGS, "eval")}
+    tables |= {f"growth_object_s{seed}" for seed in range(3)}
+    tables |= {f"abl_object_{name}_s{seed}" for name in ABLATIONS for seed in range(3)}  # every ablation, 3 seeds
+    assert set(totals) == tables | {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence",
+                                    "sites_train", "sites_eval", "sites_resact", "sites_vol", "sites_check",
+                                    "base_sites"}
+    assert list(totals)[:len(tables)] == [p for p in totals if p in tables]  # the paper's tables come first
     assert all(int(t) <= 570 for t in totals.values()), totals  # + install and packing < 600 s
     bad = subprocess.run(["bash", "bench/gpu_queue.sh", "no_such_part"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == 2 and "usage" in bad.stderr
