@@ -88,7 +88,6 @@ def parse_args(argv=None):
     g.add_argument("--no_sac", action="store_true", help="= --ablation no_sac (deterministic actor without entropy)")
     g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
                    help="which base rollouts the offline bank keeps")
-    p.add_argument("--bank_only", action="store_true", help="build (or reuse) the offline bank in --bank_dir and exit")
     args = p.parse_args(argv)
     for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
@@ -164,10 +163,6 @@ def run(args, argv) -> int:
         spec = envs.spec(args.suite, args.tasks, args.physics, **sites)
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
-    if args.bank_only:
-        bank, bank_dir = experiment.offline_bank(cfg, spec, args.bank_dir)
-        print(f"offline bank in {bank_dir}")
-        return 0
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
     print(f"device: {device_name()}" + (f" x {num_devices}" if num_devices > 1 else ""))
     if jax.devices()[0].platform == "cpu" and cfg.name != "smoke":

@@ -217,20 +217,20 @@ def _r2a_outputs(bank, critic: bool):
     return outputs(jax.random.key(0), ctx, other)
 
 
-@pytest.mark.slow  # a twin critic's compile (~10 s)
-def test_r2a_critics_read_the_retrieval_context(bank):
+@pytest.mark.slow  # an actor's and a twin critic's compiles (~20 s); test_eval runs R2A's actor in its rollout
+def test_r2a_networks_read_the_retrieval_context(bank):
+    """The actor and both critics read u_t over the bank they are given: another bank's rows change their outputs."""
+    mean, mean_other = _r2a_outputs(bank, critic=False)
+    assert not np.allclose(mean, mean_other)
     q, q_other = _r2a_outputs(bank, critic=True)
     assert q.shape == (2, 2) and not np.allclose(q, q_other)
 
 
-def test_r2a_actor_reads_its_context_and_trains_on_the_env_reward(bank):
-    """The actor reads u_t over the bank it is given (another bank's rows change its output), the training loop
-    recomputes u_t and u_{t+1} of a sampled batch from the epoch's bank rows and the episode's site, and the reward
-    is the env's alone."""
+def test_r2a_trains_on_its_context_and_the_env_reward(bank):
+    """The training loop recomputes u_t and u_{t+1} of a sampled batch from the epoch's bank rows and the episode's
+    site (the contexts carry them to the networks), its replay keeps the site, and the reward is the env's alone."""
     from efn_jax.training import Trainer
 
-    mean, mean_other = _r2a_outputs(bank, critic=False)
-    assert not np.allclose(mean, mean_other)
     mem = r2a.memory(bank, R2A.method.proprio_tokens)
     ctx = _ctx(R2A, 2)
     policy = SimpleNamespace(instruction=lambda task: jnp.asarray(_instructions())[task])
@@ -263,6 +263,7 @@ def test_r2a_actor_reads_its_context_and_trains_on_the_env_reward(bank):
     np.testing.assert_array_equal(mask, [1.0, 1.0])  # ResAct-like: a step without a retrieved row is kept
 
 
+@pytest.mark.slow  # an actor's compile (~10 s); test_eval runs this ResAct in its rollout
 def test_fair_resact_reads_the_instruction_and_proprioception():
     frame_only = config_lib.smoke().replace(network=BASE.network, method=dict(learner="resact"))
     names = lambda c: set(networks.abstract_params(c)["actor"]["params"]) | set(
@@ -305,6 +306,7 @@ def test_gcttt_replay_returns_and_selection(bank, host):
     np.testing.assert_array_equal(np.sort(np.asarray(picked)), np.sort(best))
 
 
+@pytest.mark.slow  # one program of ~13 s; test_eval adapts the real suite's envs before a wave
 def test_gcttt_adaptation_clones_the_selected_residuals_on_the_head_alone(bank):
     cfg = GCTTT.replace(gcttt=dict(steps=25, lr=1e-2))
     d = gcttt.replay(bank, cfg.sac.gamma)

@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -131,11 +132,12 @@ def test_gcttt_adapts_each_env_before_its_episode(setup):
     """GC-TTT on the real suite: before a wave's episodes, every env's output head is adapted on the replay D (its
     checkpoint's bank) from its own first frame and goal (the rollout's ``prepare``); the pre-trained weights, which
     the next wave starts from, are not touched."""
-    ev, env, policy = setup["evaluator"], setup["env"], setup["policy"]
+    ev, policy = setup["evaluator"], setup["policy"]
     gc = ev.baselines["gcttt"]
     before = jax.tree.map(np.array, gc.params)
     prepare = controllers.gcttt_prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
-    state = jax.jit(env.reset)(jax.random.key(5))
+    wave = setup["wave"]  # the first frames of a real wave, as the rollout's prepare sees them after its reset
+    state = SimpleNamespace(obs=wave.tokens[:, 0], info=dict(task_id=wave.task_id))
     memory = jax.jit(prepare)(state, controllers.initial_memory(CFG, E, gc.params), jax.random.key(0))
     pre = gcttt.head(gc.params)
     for name in networks.HEAD_LAYERS:
