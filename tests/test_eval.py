@@ -137,8 +137,9 @@ def test_gcttt_adapts_each_env_before_its_episode(setup):
     before = jax.tree.map(np.array, gc.params)
     prepare = controllers.gcttt_prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
     wave = setup["wave"]  # the first frames of a real wave, as the rollout's prepare sees them after its reset
-    state = SimpleNamespace(obs=wave.tokens[:, 0], info=dict(task_id=wave.task_id))
-    memory = jax.jit(prepare)(state, controllers.initial_memory(CFG, E, gc.params), jax.random.key(0))
+    adapt = jax.jit(lambda obs, task_id, memory: prepare(SimpleNamespace(obs=obs, info=dict(task_id=task_id)), memory,
+                                                         jax.random.key(0)))
+    memory = adapt(wave.tokens[:, 0], wave.task_id, controllers.initial_memory(CFG, E, gc.params))
     pre = gcttt.head(gc.params)
     for name in networks.HEAD_LAYERS:
         got, want = np.asarray(memory.adapted[name]["kernel"]), np.asarray(pre[name]["kernel"])
