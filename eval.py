@@ -90,6 +90,8 @@ def parse_args(argv=None):
                    "the bank is then collected there, as --fresh_bank; default: %(default)s)")
     p.add_argument("--site_count", type=int, default=None, help="use only the first N sites of --sites (a deployment "
                    "of one site grows its own bank fastest; default: all of them)")
+    p.add_argument("--base", default=None, help="the frozen base policy the checkpoints must have trained on: "
+                   "scripted or bc (default: the run's own, from its config.json)")
     p.add_argument("--fresh_bank", action="store_true", help="start from a bank of base-policy rollouts collected "
                    "at the evaluated envs instead of the policy's own offline bank")
     p.add_argument("--volume_curve", default="", help="comma list of V: also score EFN and kNN-RAG frozen, without "
@@ -159,6 +161,9 @@ def run(args, argv) -> int:
     templates = baseline_templates(args)
     plan = runs.plan_suites(args.checkpoint, _csv(args.suites) if args.suites else None, envs.list_suites(),
                             env_version=envs.READS_VERSIONS, all_suites=envs.ALL)
+    for _, run_ in plan:
+        if why := runs.check_base(run_, args.base):
+            raise UsageError(why)
     out_dir = args.out or runs.default_out(args.checkpoint)
     try:
         os.makedirs(out_dir, exist_ok=True)

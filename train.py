@@ -6,6 +6,7 @@
     python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
     python train.py --preset fast --method r2a           # a baseline of App. B.4: resact | r2a | gcttt
     python train.py --preset fast --ablation no_sac      # a row of the paper's ablation table
+    python train.py --preset fast --base bc --suite goal # on the learned (behaviour-cloned) base policy
     python train.py --num_envs 8192                      # data-parallel over all local GPUs (--devices auto)
     python train.py --distributed ...                    # several hosts (README.md, "Scaling out")
 
@@ -44,6 +45,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang: pip install -e '.[warp]')")
+    p.add_argument("--base", default="scripted", help="the frozen base policy: scripted (the scripted controller) or "
+                   "bc (the shipped behaviour-cloned network, envs/bc_policy.py); eval.py reads it from the run")
     p.add_argument("--sites", choices=("none", "train"), default="none", help="none: one fixed scene; train: every "
                    "episode at one of the training deployment sites (envs.sites: a per-site camera shift the frame "
                    "cannot reveal; use --preset sites)")
@@ -160,7 +163,7 @@ def run(args, argv) -> int:
     cfg = build_config(args, groups)
     try:
         sites = dict(sites=envs.sites.TRAIN_SITES) if args.sites == "train" else {}
-        spec = envs.spec(args.suite, args.tasks, args.physics, **sites)
+        spec = envs.spec(args.suite, args.tasks, args.physics, base=args.base, **sites)
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")

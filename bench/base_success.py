@@ -3,6 +3,7 @@
     python bench/base_success.py --episodes 1024 --num_envs 1024 --out bench/results/base_success.json
     python bench/base_success.py --quick --out /tmp/base_success.json     # CPU check of the script
     python bench/base_success.py --sites train --out bench/results/base_success_sites.json   # at the sites
+    python bench/base_success.py --base bc --seed 1000 --out bench/results/bc_base/base_success.json  # BC base
 
 Prints a Markdown table (suite, episodes, success % with its 95% Wilson interval, success-
 conditioned mean decision steps and control steps) and the per-task breakdown, plus the JAX
@@ -11,70 +12,27 @@ device; writes the same numbers as JSON to --out and the tables to --md.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import envs
+from envs import rollout
 from _util import add_cache_argument, device_kind, device_name, use_compilation_cache, write_json, write_text
 from efn_jax.metrics import wilson_interval
-
-
-def make_runner(env, chunk: int):
-    """Jitted (reset(keys), run(state, key, t0)) for a batched rollout of the base policy.
-
-    `run` advances every env by `chunk` decisions and returns the per-decision done and success
-    flags [chunk, B]; the step does not depend on the suite, so its compile is shared."""
-    policy = env.base_policy
-
-    def one(state, key):
-        keys = jax.random.split(key, state.done.shape[0])
-        action = jax.vmap(policy.control)(state, keys)
-        nstate = jax.vmap(env.step)(state, action)
-        return nstate, (nstate.done > 0.5, nstate.info["success"])
-
-    def run(state, key, t0):
-        keys = jax.vmap(lambda t: jax.random.fold_in(key, t))(t0 + jnp.arange(chunk))
-        return jax.lax.scan(one, state, keys)
-
-    return jax.jit(jax.vmap(env.reset)), jax.jit(run)
 
 
 SITES = {"none": None, "train": envs.TRAIN_SITES, "heldout": envs.HELD_OUT_SITES}
 
 
-def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: int, sites=None) -> dict:
-    """Runs `episodes` episodes (in batches of `num_envs`) and returns per-episode outcomes; ``sites``: the
-    deployment-site range (first, count) the episodes draw from, or None for the fixed scene."""
-    env = envs.make(suite, **({} if sites is None else dict(sites=sites)))
-    reset, run = make_runner(env, chunk)
-    horizon = int(np.max(env.task_table.horizon[env.task_ids]))
-    out = dict(task=[], success=[], steps=[])
-    key = jax.random.key(seed)
-    for b in range(math.ceil(episodes / num_envs)):
-        k_reset, k_run = jax.random.split(jax.random.fold_in(key, b))
-        n = min(num_envs, episodes - b * num_envs)
-        state = reset(jax.random.split(k_reset, num_envs))
-        first = np.full(num_envs, -1)
-        succ = np.zeros(num_envs, bool)
-        task = np.asarray(state.info["task_id"])
-        for t0 in range(0, horizon, chunk):
-            state, (done, ok) = run(state, k_run, t0)
-            done, ok = np.asarray(done), np.asarray(ok)
-            for i in range(done.shape[0]):
-                new = done[i] & (first < 0)
-                first[new] = t0 + i + 1
-                succ[new] = ok[i][new]
-            if np.all(first >= 0):
-                break
-        out["task"] += task[:n].tolist()
-        out["success"] += succ[:n].tolist()
-        out["steps"] += first[:n].tolist()
-    return out
+def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: int, sites=None,
+                  base: str = "scripted") -> dict:
+    """Per-episode outcomes of ``episodes`` episodes (envs.rollout.base_outcomes); ``sites``: the deployment-site
+    range (first, count) the episodes draw from, or None for the fixed scene; ``base``: the base policy."""
+    env = envs.make(suite, base=base, **({} if sites is None else dict(sites=sites)))
+    return rollout.base_outcomes(env, episodes, num_envs, seed, chunk)
 
 
 def summarize(name: str, res: dict, action_tokens: int) -> dict:
@@ -105,6 +63,7 @@ def main(argv=None) -> int:
     parser.add_argument("--chunk", type=int, default=10, help="decisions per jitted call")
     parser.add_argument("--sites", choices=tuple(SITES), default="none", help="deployment sites the episodes draw "
                         "from (envs.sites): none (the fixed scene), train or heldout")
+    parser.add_argument("--base", choices=envs.BASES, default="scripted", help="the frozen base policy")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     parser.add_argument("--out", default=None, help="JSON output path")
     parser.add_argument("--md", default=None, help="Markdown tables path")
@@ -122,7 +81,7 @@ def main(argv=None) -> int:
     suites, per_task = [], []
     for suite in args.suites:
         t = time.time()
-        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites])
+        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites], args.base)
         a_tok = envs.make(suite).action_tokens
         suites.append(summarize(suite, res, a_tok) | dict(seconds=time.time() - t))
         names = envs.list_tasks(None)
@@ -133,9 +92,9 @@ def main(argv=None) -> int:
         print(f"{suite}: {100 * suites[-1]['success']:.1f}% of {suites[-1]['episodes']} "
               f"({time.time() - t:.0f}s)", flush=True)
         # after every suite, so a run cut short keeps its results
-        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed,
+        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed, base=args.base,
                                   suites=suites, tasks=per_task, argv=sys.argv[1:] if argv is None else list(argv)))
-    text = "\n".join([f"Base policy success ({device_kind()}, seed {args.seed})", "", head, "|---|---|---|---|---|",
+    text = "\n".join([f"Base policy ({args.base}) success ({device_kind()}, seed {args.seed})", "", head, "|---|---|---|---|---|",
                       *(_row(s) for s in suites), "", "Per task", "", head.replace("| suite", "| task"),
                       "|---|---|---|---|---|", *(_row(s) for s in per_task)])
     print("\n" + text)

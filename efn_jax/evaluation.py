@@ -350,7 +350,8 @@ def load_baselines(spec, methods, templates: dict, env_version=None, log: Callab
     loaded, skipped = {}, {}
     for name in (m for m in methods if m in BASELINES):
         policy, why = (None, f"no {name} checkpoint given") if not templates.get(name) else \
-            runs.load_baseline(templates[name], spec.name, name, env_version)
+            runs.load_baseline(templates[name], spec.name, name, env_version,
+                               base=spec.identity.get("base", runs.DEFAULT_BASE))
         if policy is not None:
             try:
                 spec.check_shapes(policy.config, f"the {name} checkpoint")
@@ -494,7 +495,7 @@ def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir
     warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
     t0 = time.time()
     try:
-        spec = make_spec(suite, run["tasks"])
+        spec = make_spec(suite, run["tasks"], base=run.get("base", runs.DEFAULT_BASE))
     except (ValueError, ImportError) as e:  # an unknown task or backend, a missing optional package
         raise UsageError(str(e)) from None
     result = evaluate_suite(spec, run, settings, out_dir, suite_index=suite_index, baseline_templates=templates,

@@ -64,12 +64,24 @@ def read_run(path: str, env_version=None) -> dict:
     else:
         raise UsageError(f"{path!r} holds no exported policy (no policy/config.json: the training run did not finish?)")
     suite = tasks = None
+    base = DEFAULT_BASE
     if os.path.isfile(os.path.join(run_dir, "config.json")):
         saved = read_run_config(run_dir)
-        suite, tasks = saved.get("suite"), saved.get("tasks")
+        suite, tasks, base = saved.get("suite"), saved.get("tasks"), saved.get("base", DEFAULT_BASE)
         if env_version is not None:
             check_env_version(saved, env_version, repr(path))
-    return dict(path=path, policy=policy, suite=suite, tasks=tasks)
+    return dict(path=path, policy=policy, suite=suite, tasks=tasks, base=base)
+
+
+DEFAULT_BASE = "scripted"  # the base policy of a run whose spec identity names none
+
+
+def check_base(run: dict, base: str | None, what: str = "checkpoint") -> str | None:
+    """None when ``run`` was trained on the base policy ``base`` (None: any), else why not (one line)."""
+    if base is None or run["base"] == base:
+        return None
+    return (f"{what} {run['path']!r} was trained on the {run['base']} base policy, not the {base} one: its tokens "
+            f"and latent actions are another policy's (train one with train.py --base {base})")
 
 
 def check_suite(run: dict, suite: str, what: str, all_suites: str = "all") -> str | None:
@@ -139,15 +151,16 @@ TRAIN_FLAGS = {"resact": "--method resact (or --no_retrieval)", "r2a": "--method
 STYLES = {"resact": "ResAct-style", "r2a": "R2A-style", "gcttt": "GC-TTT-style"}
 
 
-def load_baseline(template: str, suite: str, name: str, env_version=None, all_suites: str = "all"):
+def load_baseline(template: str, suite: str, name: str, env_version=None, all_suites: str = "all",
+                  base: str | None = None):
     """(the baseline ``name``'s policy, None) or (None, one-line reason it is skipped): the run at ``template``
-    must have trained that learner (``config.method.learner``)."""
+    must have trained that learner (``config.method.learner``) on the base policy ``base`` (None: any)."""
     path = resolve(template, suite)
     try:
         run = read_run(path, env_version)
     except UsageError as e:
         return None, str(e)
-    why = check_suite(run, suite, f"{name} checkpoint", all_suites)
+    why = check_suite(run, suite, f"{name} checkpoint", all_suites) or check_base(run, base, f"{name} checkpoint")
     if why:
         return None, why
     try:
@@ -161,6 +174,6 @@ def load_baseline(template: str, suite: str, name: str, env_version=None, all_su
     return loaded, None
 
 
-def load_resact(template: str, suite: str, env_version=None, all_suites: str = "all"):
+def load_resact(template: str, suite: str, env_version=None, all_suites: str = "all", base: str | None = None):
     """(ResAct-style policy, None) or (None, one-line reason it is skipped)."""
-    return load_baseline(template, suite, "resact", env_version, all_suites)
+    return load_baseline(template, suite, "resact", env_version, all_suites, base)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from brax.envs.wrappers.training import VmapWrapper
 
-from envs import sites, tasks
+from envs import bc_policy, sites, tasks
 from envs.sites import HELD_OUT_SITES, TRAIN_SITES, view_shift
 from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
 from envs.suite import spec
@@ -27,7 +27,7 @@ from envs.wrappers import FreshAutoResetWrapper
 
 __all__ = ["ENV_VERSION", "make", "make_batched", "spec", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
            "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "READS_VERSIONS",
-           "sites", "TRAIN_SITES", "HELD_OUT_SITES", "view_shift"]
+           "BASES", "sites", "TRAIN_SITES", "HELD_OUT_SITES", "view_shift"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (efn_jax.experiment.bank_fingerprint).
@@ -81,17 +81,48 @@ def _resolve(name: str) -> tuple[int, ...]:
     raise ValueError(f"{why} {name!r}; valid names:\n  {listing}")
 
 
-def make(task_or_suite: str, controller: ControllerConfig | None = None, **overrides) -> TabletopEnv:
+BASES = ("scripted", "bc")  # the frozen base policies: envs.base_policy's controller, envs.bc_policy's network
+
+
+def make(task_or_suite: str, controller: ControllerConfig | None = None, base="scripted", **overrides) -> TabletopEnv:
     """Builds the env of a suite (a task drawn per episode) or of one task, with its base policy
-    attached as ``env.base_policy``. Unknown names raise ValueError listing the valid ones."""
+    attached as ``env.base_policy``: ``base`` "scripted" (the scripted controller, tokens from the frozen scene
+    encoder), "bc" (the shipped behaviour-cloned network, whose last hidden tokens are ``state.obs``) or a
+    `envs.bc_policy.BCPolicy` of other weights. Unknown names raise ValueError listing the valid ones."""
     unknown = set(overrides) - set(_ENV_KEYS) - set(_POLICY_KEYS)
     if unknown:
         raise TypeError(f"unknown overrides {sorted(unknown)}; valid: {_ENV_KEYS + _POLICY_KEYS}")
     ids = _resolve(task_or_suite)
-    env = TabletopEnv(ids, name=task_or_suite, **{k: v for k, v in overrides.items() if k in _ENV_KEYS})
-    env.base_policy = BasePolicy(env, config=controller or ControllerConfig(),
-                                 **{k: v for k, v in overrides.items() if k in _POLICY_KEYS})
+    env_kw = {k: v for k, v in overrides.items() if k in _ENV_KEYS}
+    policy_kw = {k: v for k, v in overrides.items() if k in _POLICY_KEYS}
+    if base == "scripted":
+        env = TabletopEnv(ids, name=task_or_suite, **env_kw)
+        env.base_policy = BasePolicy(env, config=controller or ControllerConfig(), **policy_kw)
+        return env
+    policy = _bc_policy(base, controller, env_kw, policy_kw)
+    env = TabletopEnv(ids, name=task_or_suite, observer=policy, **env_kw)
+    env.base_policy = policy
     return env
+
+
+def _bc_policy(base, controller, env_kw: dict, policy_kw: dict):
+    """The BC base policy ``base`` names ("bc": the shipped weights), checked against the overrides."""
+    if isinstance(base, bc_policy.BCPolicy):
+        policy = base
+    elif base == "bc":
+        policy = bc_policy.shipped()
+    else:
+        raise ValueError(f"unknown base policy {base!r}; valid: {', '.join(BASES)}")
+    if controller is not None:
+        raise ValueError("controller configures the scripted base policy; the BC one has none")
+    s = policy.shapes
+    fixed = dict(num_tokens=s.num_tokens, token_dim=s.token_dim, action_tokens=s.action_tokens,
+                 action_dim=s.action_dim, instruction_dim=s.instruction_dim)
+    clash = {k: v for k, v in {**env_kw, **policy_kw}.items() if k in fixed and v != fixed[k]}
+    if clash:
+        raise ValueError(f"the BC base policy has {', '.join(f'{k}={fixed[k]}' for k in clash)}; "
+                         f"got {', '.join(f'{k}={v}' for k, v in clash.items())}")
+    return policy
 
 
 def make_batched(task_or_suite: str, num_envs: int, **overrides) -> FreshAutoResetWrapper:

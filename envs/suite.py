@@ -4,6 +4,7 @@
     spec = envs.spec("long", tasks="red_cube_red_plate_then_green_box_tray")
     spec = envs.spec("all", physics="warp")             # every task of every suite, MJX's Warp backend
     spec = envs.spec("object", sites=envs.TRAIN_SITES)  # each episode at one of the training sites (envs/sites.py)
+    spec = envs.spec("goal", base="bc")                 # the learned base policy (envs/bc_policy.py)
 """
 from __future__ import annotations
 
@@ -12,10 +13,12 @@ import functools
 from efn_jax.interface import EnvSpec
 
 
-def spec(suite: str, tasks: str | None = None, physics: str = "jax", **overrides) -> EnvSpec:
-    """The EnvSpec of ``suite`` (or of one of its ``tasks``) on the MJX backend ``physics`` ("jax" or "warp");
-    ``overrides`` go to ``envs.make`` (e.g. ``horizon=30`` for short test episodes) and into the spec's identity.
-    Unknown names and a missing warp-lang raise ValueError / ImportError naming the valid choices."""
+def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str = "scripted", **overrides) -> EnvSpec:
+    """The EnvSpec of ``suite`` (or of one of its ``tasks``) on the MJX backend ``physics`` ("jax" or "warp") with
+    the frozen base policy ``base`` ("scripted" or "bc", `envs.BASES`); ``overrides`` go to ``envs.make`` (e.g.
+    ``horizon=30`` for short test episodes) and into the spec's identity. The identity names a non-scripted base
+    (so offline banks and runs of the two bases never mix) and is unchanged for the scripted one. Unknown names and
+    a missing warp-lang raise ValueError / ImportError naming the valid choices."""
     import envs
 
     task_names = envs.list_tasks(suite)
@@ -29,20 +32,23 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", **overrides
     if "sites" in overrides:  # (first, count) as a list, as identities read back from JSON have it; None: no sites,
         sites = overrides.pop("sites")  # the identity of a spec without the option
         overrides = dict(overrides, **({} if sites is None else {"sites": list(envs.sites.site_range(sites))}))
-    policy = envs.make(name, impl=physics, **overrides).base_policy  # raises here on a bad backend or override
+    if base not in envs.BASES:
+        raise ValueError(f"unknown base policy {base!r}; valid: {', '.join(envs.BASES)}")
+    policy = envs.make(name, impl=physics, base=base, **overrides).base_policy  # raises on a bad backend or override
     full = [envs.tasks.full_name(t) for t in envs.tasks.TASKS]
     return EnvSpec(
-        name=suite, make_env=functools.partial(_batched, name, physics, overrides), policy=policy,
+        name=suite, make_env=functools.partial(_batched, name, physics, base, overrides), policy=policy,
         horizon=overrides.get("horizon") or max(envs.tasks.TASKS[full.index(n)].horizon for n in task_names),
         num_task_ids=len(envs.tasks.TASKS), task_ids=tuple(full.index(n) for n in task_names),
         task_names=tuple(task_names),
         identity=dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, physics=physics,
+                      **({} if base == "scripted" else {"base": base}),
                       **({"overrides": dict(sorted(overrides.items()))} if overrides else {})),
         splits_into_groups=physics == "jax",  # Warp keeps every env's contacts in shared arrays
         num_sites=overrides["sites"][1] if "sites" in overrides else 1)
 
 
-def _batched(name: str, physics: str, overrides: dict, num_envs: int):
+def _batched(name: str, physics: str, base: str, overrides: dict, num_envs: int):
     import envs
 
-    return envs.make_batched(name, num_envs, impl=physics, **overrides)
+    return envs.make_batched(name, num_envs, impl=physics, base=base, **overrides)

@@ -84,6 +84,7 @@ class TabletopEnv(Env):
         impl: str = "jax",
         num_worlds: int | None = None,
         sites: tuple[int, int] | None = None,
+        observer=None,
     ):
         if len(task_ids) == 0:
             raise ValueError("an env needs at least one task")
@@ -96,12 +97,16 @@ class TabletopEnv(Env):
         self.substeps = int(substeps)
         self.sites = None if sites is None else sites_lib.site_range(sites)  # (first, count) or None
         self._template = scene.make_data(self.scene, num_worlds)
+        # a base policy whose own features are the tokens (``scene_tokens(data, info)`` and ``shapes``;
+        # envs.make(base="bc")); None: the frozen scene encoder's
+        self.observer = observer
+        self._obs_shape = None if observer is None else tuple(observer.shapes.token_shape)
 
     # ---- brax Env interface -------------------------------------------------------------------
     @property
     def observation_size(self):
         """Shape (L, C) of the token observation."""
-        return (self.encoder.num_tokens, self.encoder.token_dim)
+        return self._obs_shape or (self.encoder.num_tokens, self.encoder.token_dim)
 
     @property
     def action_size(self) -> int:
@@ -172,7 +177,9 @@ class TabletopEnv(Env):
 
     def encode(self, data, info) -> jax.Array:
         """The scene tokens of `data` as the episode's camera sees them (``info['view_shift']``; without the
-        ``sites`` option the encoder is called as in ENV_VERSION 5, with no shift)."""
+        ``sites`` option the encoder is called as in ENV_VERSION 5, with no shift); with an ``observer``, its tokens."""
+        if self.observer is not None:
+            return self.observer.scene_tokens(data, info)
         return self.encoder.encode(data, None if self.sites is None else info["view_shift"])
 
     # ---- physics and checks -------------------------------------------------------------------

@@ -391,14 +391,9 @@ def test_the_baselines_train_export_and_evaluate_end_to_end(tmp_path):
 
 
 def _tables_script():
-    import importlib.util
-    import os
+    from scripts import load_script
 
-    path = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench", "tables.py")
-    spec = importlib.util.spec_from_file_location("tables", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("tables", "bench", "tables.py")
 
 
 def test_the_paper_tables_render_from_the_parts_outputs(tmp_path, monkeypatch):

@@ -11,7 +11,6 @@ evaluation under ``-m slow``.
 """
 import dataclasses
 import functools
-import importlib.util
 import json
 import os
 import shutil
@@ -35,6 +34,7 @@ from efn_jax.keys import mean_max_key
 from efn_jax.metrics import summarize, wilson_interval
 from efn_jax.retrieval import candidate_scores
 from efn_jax.similarity import sinkhorn_similarity
+from scripts import load_script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUITE = "spatial"
@@ -46,14 +46,6 @@ RESACT_CFG = config_lib.with_learner(CFG, "resact")  # App. B.4's inputs: with l
 BASELINE_CFGS = {"resact": RESACT_CFG, "r2a": config_lib.with_learner(CFG, "r2a"),
                  "gcttt": config_lib.with_learner(CFG, "gcttt")}
 TASK_IDS = list(envs.tasks.task_ids(SUITE))
-
-
-def _load_script(name: str, *path: str):
-    """A script of the repo (not a package module) imported as ``name``, from ``ROOT/path``."""
-    spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, *path))
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 
@@ -624,7 +616,7 @@ def test_jobs_gives_the_table_of_one_process(setup, tmp_path):
 
 
 def _results_md():
-    return _load_script("results_md", "bench", "results_md.py")
+    return load_script("results_md", "bench", "results_md.py")
 
 
 def test_results_md_checks_the_bar_cell_by_cell():
@@ -750,7 +742,7 @@ def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_p
 
 
 def test_eval_sites_flags_pick_the_site_range_or_say_why_not():
-    cli = _load_script("eval_cli", "eval.py")
+    cli = load_script("eval_cli", "eval.py")
     spec_of = lambda *flags: cli.make_spec(cli.parse_args(["--checkpoint", "x", *flags]))
     assert spec_of().keywords == dict(physics="jax")
     assert spec_of("--sites", "heldout").keywords["sites"] == envs.HELD_OUT_SITES
