@@ -8,7 +8,7 @@
 #                                      # growth_object_sSEED | abl_object_NAME_sSEED; then tt256 | tt1024 | tt4096 |
 #                                      # profile | kernels | warp | dependence | base_sites | sites_check |
 #                                      # sites_train | sites_eval | sites_resact | sites_vol |
-#                                      # bc_SUITE (EFN on the learned base policy)
+#                                      # bc_SUITE_{train,eval} (EFN on the learned base policy)
 # sites_eval, sites_resact and sites_vol read the run sites_train leaves in /tmp/runs: run them right after it on the
 # same machine (sites_vol after sites_resact).
 #
@@ -27,9 +27,9 @@
 # * abl_object_NAME_sSEED (the ablation table): EFN with one part removed (train.py --ablation NAME; config.ABLATIONS)
 #   trained with Table 1's budget and seed, then scored as Table 1 scores EFN at Vol=1000 (same evaluation seed, so
 #   its row compares with the t1 run's); self-contained.
-# * bc_SUITE (issue: the learned base policy): EFN trained on the BC base policy (train.py --base bc, envs/bc_policy.py)
-#   with Table 1's EFN budget and seed 0, then the frozen base and EFN at Vol=1000 on evaluation seed 2000 (256
-#   episodes per task, 1,024 per suite); self-contained.
+# * bc_SUITE_train, bc_SUITE_eval (the learned base policy): EFN trained on the BC base policy (train.py --base bc,
+#   envs/bc_policy.py) with Table 1's EFN budget and seed 0, then the frozen base and EFN at Vol=1000 on evaluation
+#   seed 2000 (256 episodes per task, 1,024 per suite): the two parts of a suite in order on one machine.
 # A part first installs the wheels carried in .whl/ into /tmp/site, as bench/gpu.sh does, with PYTHONPATH = the repo
 # and /tmp/site. Every output goes under $OUT (default /tmp/out): each step's console is $OUT/PART/STEP.txt, next to
 # its result files. After every step $OUT/PART is packed into ONE archive, $OUT/PART.tar.gz (a step killed at its
@@ -57,7 +57,7 @@ tables_parts() {
   for seed in $SEEDS; do for a in $ABLATION_NAMES; do printf 'abl_object_%s_s%s ' "$a" "$seed"; done; done
 }
 BC_SUITES="goal spatial object long"
-PARTS="$(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s ' "$s"; done)tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
+PARTS="$(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
 sites_vol sites_check base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
@@ -136,20 +136,24 @@ table_steps() {  # the parts of the paper's tables: t1_SUITE_sSEED_X, growth_obj
   esac
 }
 
-bc_steps() {  # bc_steps SUITE: train as t1's EFN (its limits: 420 s, long 480 s; the BC network's forward in every
-  # env step not yet timed) and score base and EFN (start 10 s + compile ~70 s + 2 x 2 waves of 512 envs ~8 s each;
-  # long ~18 s), x 1.5
-  local suite=$1 run=/tmp/runs/bc-$1-s0 limit=420 eval_limit=170
-  [ "$suite" = long ] && limit=480 && eval_limit=230
-  echo "train:$limit:$T1_TRAIN --base bc --suite $suite --seed 0 --run_dir $run --bank_dir /tmp/banks/bc-$suite-s0 \
-&& mkdir -p \$P/$(basename "$run") && cp $run/*.json* \$P/$(basename "$run")/"
-  echo "eval:$eval_limit:python3 eval.py --checkpoint $run --methods base,efn --vol 1000 --seed 2000 \
---episodes_per_task 256 --wave_envs 512 --no_plots --out \$P/eval"
+bc_steps() {  # bc_steps SUITE train|eval: train as t1's EFN (its limits: 420 s, long 480 s; the BC network's forward
+  # in every env step not yet timed), then score base and EFN (start 10 s + compile ~70 s + 2 x 2 waves of 512 envs
+  # ~8 s each; long ~18 s), x 1.5
+  local suite=$1 run=/tmp/runs/bc-$1-s0
+  if [ "$2" = train ]; then
+    echo "train:$([ "$suite" = long ] && echo 480 || echo 420):$T1_TRAIN --base bc --suite $suite --seed 0 \
+--run_dir $run --bank_dir /tmp/banks/bc-$suite-s0 && mkdir -p \$P/$(basename "$run") && cp $run/*.json* \$P/$(basename "$run")/"
+  else
+    echo "eval:$([ "$suite" = long ] && echo 230 || echo 170):test -f $run/policy/config.json || { echo '$run is \
+missing: run part bc_${suite}_train on this machine first'; exit 3; }; python3 eval.py --checkpoint $run \
+--methods base,efn --vol 1000 --seed 2000 --episodes_per_task 256 --wave_envs 512 --no_plots --out \$P/eval"
+  fi
 }
 
 steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is the part's output folder
   case "$1" in
-    bc_*) member "${1#bc_}" "$BC_SUITES" || return 1; bc_steps "${1#bc_}" ;;
+    bc_*_train|bc_*_eval) local rest=${1#bc_}; member "${rest%_*}" "$BC_SUITES" || return 1
+      bc_steps "${rest%_*}" "${rest##*_}" ;;
     t1_*|growth_*|abl_*) table_steps "$1" ;;
     tt256)  # EFN vs brax SAC vs raw stepping: (239 s + 40 s bank build on a fresh machine) x 1.5
       echo "tt256:420:$TT --num_envs 256 --out \$P/train_throughput_256.json --md \$P/train_throughput_256.md" ;;

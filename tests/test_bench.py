@@ -94,7 +94,8 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
     tables |= {f"abl_object_{name}_s{seed}" for name in ABLATIONS for seed in range(3)}  # every ablation, 3 seeds
     assert set(totals) == tables | {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence",
                                     "sites_train", "sites_eval", "sites_resact", "sites_vol", "sites_check",
-                                    "base_sites"}
+                                    "base_sites"} | {f"bc_{suite}_{what}" for suite in ("spatial", "object", "goal",
+                                                                                    "long") for what in ("train", "eval")}
     assert list(totals)[:len(tables)] == [p for p in totals if p in tables]  # the paper's tables come first
     assert all(int(t) <= 570 for t in totals.values()), totals  # + install and packing < 600 s
     bad = subprocess.run(["bash", "bench/gpu_queue.sh", "no_such_part"], cwd=ROOT, capture_output=True, text=True)
