@@ -237,12 +237,10 @@ _SLOW = pytest.mark.slow
 def test_site_scoped_retrieval_equals_the_bank_of_that_site(site_banks, retrieve_fn, impl, name):
     cfg = dataclasses.replace(CONFIGS[name], impl=impl)
     sb, key = site_banks, jax.random.key(5)
-    # the XLA impls score every row with the same bits in both banks; the Pallas kernel's dot products round
-    # with its tiles, which follow the query batch (SITES + 1 rows here, one there): the last bit may differ
-    if impl == "pallas_interpret":
-        same = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
-    else:
-        same = np.testing.assert_array_equal
+    # the rows, validity and order must agree exactly; scores and probabilities to the last bits only: the Pallas
+    # kernel's dot products round with its tiles, which follow the query batch (SITES + 1 rows here, one there),
+    # and XLA may vectorise the batched program's softmax differently from the single query's (seen: 1.4e-7)
+    same = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     got = retrieve_fn(sb["whole"], sb["keys"], sb["instr"], key, cfg, deterministic=True, site=sb["sites"])
     got = jax.tree.map(np.asarray, got)
     for s in range(SITES + 1):

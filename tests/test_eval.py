@@ -541,6 +541,7 @@ def evaluated(setup, tmp_path_factory):
     return dict(out=out, results=results)
 
 
+@pytest.mark.slow  # every method's wave and the plots (~45 s on 2 cores); the default suite checks the pieces
 def test_evaluation_writes_table_json_and_plots(setup, evaluated, monkeypatch):
     out, results = evaluated["out"], evaluated["results"]
     assert json.loads((out / "results.json").read_text()) == report.jsonable(results)

@@ -143,6 +143,7 @@ def test_replay_stores_rows_and_reconstructs_retrieved_tokens(setup):
     np.testing.assert_array_equal(np.asarray(ctx.ret_action), np.asarray(bank.actions)[rows.astype(int)])
 
 
+@pytest.mark.slow  # the ResAct epoch's own compile (~16 s); tests/test_baselines.py trains ResAct end to end
 def test_only_the_resact_replay_stores_the_previous_frame(setup):
     """EFN's replay rows hold no F_{t-1} (only the ResAct-style inputs read it); ResAct's hold all of it, R2A's the
     episode's site (its u_t keeps to the site's rows) and GC-TTT's neither. The baselines' epochs on the real suite are
