@@ -452,17 +452,10 @@ def run_eval(*args, timeout=900):
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
-def _one_error_line(proc):
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    assert "Traceback" not in proc.stderr
-    errors = [line for line in proc.stderr.splitlines() if line.startswith("eval.py: error:")]
-    assert len(errors) == 1, proc.stderr
-    return errors[0]
-
-
-def test_missing_checkpoint_is_a_one_line_error(tmp_path):
-    line = _one_error_line(run_eval("--checkpoint", str(tmp_path / "nope")))
-    assert "no checkpoint" in line
+def test_missing_checkpoint_is_a_one_line_error(tmp_path, capsys):
+    assert load_script("eval_cli", "eval.py").main(["--checkpoint", str(tmp_path / "nope")]) == 2
+    errors = capsys.readouterr().err.strip().splitlines()
+    assert len(errors) == 1 and errors[0].startswith("eval.py: error:") and "no checkpoint" in errors[0], errors
     with pytest.raises(UsageError, match="no checkpoint"):
         runs.plan_suites(str(tmp_path / "efn-{suite}"), None, envs.list_suites())
 

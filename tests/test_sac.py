@@ -81,6 +81,7 @@ def test_actor_loss_is_alpha_logp_minus_min_q(rng, state, sample_and_q):
     np.testing.assert_allclose(np.asarray(logp), np.asarray(logp_ref), rtol=1e-6)
 
 
+@pytest.mark.slow  # its two reference forwards compile on their own (~13 s); test_sgd_step_updates_every_part runs it
 def test_shared_policy_forward_gives_both_distributions_and_the_actor_gradient(rng, state):
     """sgd_step's one actor forward over [ctx; next_ctx] (dropout 0) against two separate forwards and the
     gradient of actor_loss itself."""

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import envs
+from scripts import load_script
 from efn_jax import bank as bank_lib, config as config_lib, controllers, experiment
 from efn_jax.act import context
 from efn_jax.collect import run_episodes
@@ -290,14 +291,19 @@ def test_sigint_saves_a_loadable_checkpoint_and_resume_continues(interrupted_the
     assert "eval    efn: success" in r["resumed"].stdout and "bank: reusing" in r["resumed"].stdout
 
 
-def test_bad_input_gives_one_line_errors(setup, tmp_path):
+def test_bad_input_gives_one_line_errors(setup, tmp_path, capsys):
     """What a user can get wrong is refused before any work, in one line: train.py prints it without a traceback
     and exits 2 (checked on an argparse error and a bad env name); the library raises UsageError for the rest."""
+    cli = load_script("train_cli", "train.py")
     for args, said in ((["--eval_episodes", "-1"], "--eval_episodes must be >= 0"),
                        (["--suite", "nonexistent", "--physics", "mujoco"], "unknown suite")):
-        out = run_train(*args, "--run_dir", str(tmp_path / "x"))
-        assert out.returncode == 2 and said in out.stderr and "Traceback" not in out.stderr, out.stderr[-2000:]
-        assert len([line for line in out.stderr.splitlines() if "error" in line]) == 1, out.stderr
+        try:
+            code = cli.main([*args, "--run_dir", str(tmp_path / "x")])
+        except SystemExit as e:  # argparse's own exit
+            code = e.code
+        err = capsys.readouterr().err
+        assert code == 2 and said in err and "Traceback" not in err, err[-2000:]
+        assert len([line for line in err.splitlines() if "error" in line]) == 1, err
     spec = setup["spec"]
     with pytest.raises(ValueError, match="unknown MJX backend 'mujoco'"):
         envs.spec(SUITE, physics="mujoco")

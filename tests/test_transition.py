@@ -71,7 +71,8 @@ def test_the_transition_networks_read_the_successor_and_the_instruction(params):
         assert float(jnp.max(jnp.abs(moved_q - q))) > 1e-4, field
 
 
-@pytest.mark.parametrize("cfg", [pytest.param(TRANSITION, marks=pytest.mark.slow), EXECUTED],
+@pytest.mark.slow  # act's own compile with the transition context (~15 s); the context's inputs are checked above
+@pytest.mark.parametrize("cfg", [TRANSITION, EXECUTED],
                          ids=["base_action", "executed_action"])
 def test_act_hands_the_actor_the_retrieved_step_its_successor_and_l(params, cfg):
     bank, instruction = _bank()
