@@ -100,13 +100,14 @@ class TabletopEnv(Env):
         # a base policy whose own features are the tokens (``scene_tokens(data, info)`` and ``shapes``;
         # envs.make(base="bc")); None: the frozen scene encoder's
         self.observer = observer
-        self._obs_shape = None if observer is None else tuple(observer.shapes.token_shape)
 
     # ---- brax Env interface -------------------------------------------------------------------
     @property
     def observation_size(self):
         """Shape (L, C) of the token observation."""
-        return self._obs_shape or (self.encoder.num_tokens, self.encoder.token_dim)
+        if self.observer is not None:
+            return tuple(self.observer.shapes.token_shape)
+        return (self.encoder.num_tokens, self.encoder.token_dim)
 
     @property
     def action_size(self) -> int:
