@@ -1,8 +1,11 @@
 """Shared pytest setup: a persistent XLA compilation cache under .jax_cache (MJX programs take tens of
 seconds to compile on CPU; reruns, and the second program of a test run that builds the same computation, load
-them from disk), and LLVM codegen at -O0 on CPU. The suite is compile-bound: on a 2-core CPU the smoke training
-epoch compiles in 42 s at -O0 instead of 74 s, and runs in 1.3 s instead of 0.4 s. Subprocesses (train.py,
-eval.py) inherit both settings.
+them from disk), and two XLA CPU settings that trade run time for compile time. The suite is compile-bound: on a
+2-core CPU the smoke training epoch compiles in 42 s at LLVM -O0 instead of 74 s, and runs in 1.3 s instead of
+0.4 s; XLA's older loop emitters (``--xla_cpu_use_fusion_emitters=false``) compile the base policy's 25-decision
+rollout in 14 s instead of 20 s and take the whole suite from 337 s to 291 s. Subprocesses (train.py, eval.py)
+inherit these settings. One consequence for the tests: a function compiled into two programs (the env's tokens in
+its step, and the same encoder jitted alone) agrees to float32 rounding, not bit for bit.
 
 `make test` runs the files in two worker processes (pytest-xdist, whole files per worker); the files with the
 longest compiles are collected first so that they start first."""
@@ -13,8 +16,11 @@ import pytest
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(_ROOT, ".jax_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+for _flag in _FAST_COMPILE:
+    if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()
+
 
 @pytest.fixture(scope="session")
 def cfg():

@@ -68,7 +68,9 @@ def test_interface_shapes_dtypes_and_the_obs_are_its_tokens(env, states, fns):
         assert tokens.shape == (E,) + s.token_shape and tokens.dtype == jnp.float32
         assert latent.shape == (E,) + s.action_shape and latent.dtype == jnp.float32
         assert control.shape == (E, s.action_tokens, 4) and bool(jnp.all(jnp.abs(control) <= 1.0))
-        np.testing.assert_array_equal(tokens, state.obs)  # what the pipeline reads is the network's features
+        # what the pipeline reads is the network's features: the same function compiled into the env's program,
+        # which XLA fuses its own way, so equal to float32 rounding rather than bit for bit
+        np.testing.assert_allclose(tokens, state.obs, rtol=1e-5, atol=1e-5)
     instr = policy.instruction(jnp.int32(5))
     assert instr.shape == (384,) and abs(float(jnp.linalg.norm(instr)) - 1) < 1e-5
 

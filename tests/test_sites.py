@@ -163,11 +163,13 @@ def test_two_cameras_on_one_physical_state(resets, policy_fns):
     np.testing.assert_array_equal(a[:, same], b[:, same])
     np.testing.assert_allclose(a[:, 5:9], b[:, 5:9], atol=1e-5)
     assert np.all(np.abs(a[:, 9:13] - b[:, 9:13]).max(axis=-1) > 1e-2)  # object relative to the gripper
-    # no shift and a zero shift see what the encoder saw before sites
-    np.testing.assert_array_equal(np.asarray(enc(data, jnp.zeros((B, 2)))), np.asarray(resets["default"].obs))
-    # the frozen base policy's tokens are the env's obs, through the site's camera
-    np.testing.assert_array_equal(np.asarray(policy_fns["tokens"](state)), np.asarray(state.obs))
-    np.testing.assert_array_equal(a, np.asarray(state.obs))
+    # no shift and a zero shift see what the encoder saw before sites (in the default env's own program)
+    np.testing.assert_allclose(np.asarray(enc(data, jnp.zeros((B, 2)))), np.asarray(resets["default"].obs),
+                               rtol=1e-6, atol=1e-6)
+    # the frozen base policy's tokens are the env's obs, through the site's camera (the env computed them in its own
+    # program, which XLA fuses its own way: equal to float32 rounding rather than bit for bit)
+    np.testing.assert_allclose(np.asarray(policy_fns["tokens"](state)), np.asarray(state.obs), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(a, np.asarray(state.obs), rtol=1e-6, atol=1e-6)
 
 
 def test_base_policy_perceives_through_the_site_camera(resets, policy_fns):
