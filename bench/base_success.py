@@ -4,6 +4,7 @@
     python bench/base_success.py --quick --out /tmp/base_success.json     # CPU check of the script
     python bench/base_success.py --sites train --out bench/results/base_success_sites.json   # at the sites
     python bench/base_success.py --base bc --seed 1000 --out bench/results/bc_base/base_success.json  # BC base
+    python bench/base_success.py --workers 2 ...      # two suites at a time, each in its own process (CPU)
 
 Prints a Markdown table (suite, episodes, success % with its 95% Wilson interval, success-
 conditioned mean decision steps and control steps) and the per-task breakdown, plus the JAX
@@ -35,6 +36,12 @@ def rollout_suite(suite: str, episodes: int, num_envs: int, seed: int, chunk: in
     return rollout.base_outcomes(env, episodes, num_envs, seed, chunk)
 
 
+def timed_rollout_suite(*args) -> tuple[dict, float]:
+    """(``rollout_suite(*args)``, its seconds)."""
+    t = time.time()
+    return rollout_suite(*args), time.time() - t
+
+
 def summarize(name: str, res: dict, action_tokens: int) -> dict:
     """Success rate, Wilson interval and success-conditioned mean steps of a set of episodes."""
     succ = np.asarray(res["success"], bool)
@@ -64,6 +71,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sites", choices=tuple(SITES), default="none", help="deployment sites the episodes draw "
                         "from (envs.sites): none (the fixed scene), train or heldout")
     parser.add_argument("--base", choices=envs.BASES, default="scripted", help="the frozen base policy")
+    parser.add_argument("--workers", type=int, default=1, help="suites rolled out side by side, each in its own "
+                        "process (envs.rollout.in_processes; CPU: up to one per core)")
     parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
     parser.add_argument("--out", default=None, help="JSON output path")
     parser.add_argument("--md", default=None, help="Markdown tables path")
@@ -75,25 +84,36 @@ def main(argv=None) -> int:
     args.num_envs = args.num_envs or (4 if q else 1024)
     use_compilation_cache(args.cache_dir)
 
-    device = device_name()
+    device, t0 = device_name(), time.time()
     print(f"device: {device}", flush=True)
     head = "| suite | episodes | success % [95% CI] | mean decision steps (success) | mean control steps (success) |"
-    suites, per_task = [], []
-    for suite in args.suites:
-        t = time.time()
-        res = rollout_suite(suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites], args.base)
-        a_tok = envs.make(suite).action_tokens
-        suites.append(summarize(suite, res, a_tok) | dict(seconds=time.time() - t))
-        names = envs.list_tasks(None)
-        for tid in sorted(set(res["task"])):
-            sel = [i for i, x in enumerate(res["task"]) if x == tid]
-            sub = {k: [v[i] for i in sel] for k, v in res.items()}
-            per_task.append(summarize(names[tid], sub, a_tok))
-        print(f"{suite}: {100 * suites[-1]['success']:.1f}% of {suites[-1]['episodes']} "
-              f"({time.time() - t:.0f}s)", flush=True)
-        # after every suite, so a run cut short keeps its results
-        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed, base=args.base,
-                                  suites=suites, tasks=per_task, argv=sys.argv[1:] if argv is None else list(argv)))
+    if args.workers < 1:
+        parser.error(f"--workers must be positive, got {args.workers}")
+    jobs = {suite: (suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites], args.base)
+            for suite in args.suites}
+    # side by side: every suite at once in processes, the longest episodes first; else one after the other, the
+    # results written after each, so a run cut short keeps them
+    longest_first = sorted(args.suites, key=lambda s: -max(t.horizon for t in envs.tasks.TASKS if t.suite == s))
+    batches = [longest_first] if args.workers > 1 else [[suite] for suite in args.suites]
+    done = {}
+    for batch in batches:
+        done |= dict(zip(batch, rollout.in_processes(timed_rollout_suite, [jobs[s] for s in batch], args.workers)))
+        suites, per_task = [], []
+        for suite in (s for s in args.suites if s in done):
+            res, seconds = done[suite]
+            a_tok = envs.make(suite).action_tokens
+            suites.append(summarize(suite, res, a_tok) | dict(seconds=seconds))
+            names = envs.list_tasks(None)
+            for tid in sorted(set(res["task"])):
+                sel = [i for i, x in enumerate(res["task"]) if x == tid]
+                sub = {k: [v[i] for i in sel] for k, v in res.items()}
+                per_task.append(summarize(names[tid], sub, a_tok))
+        for suite in batch:
+            row = next(r for r in suites if r["name"] == suite)
+            print(f"{suite}: {100 * row['success']:.1f}% of {row['episodes']} ({row['seconds']:.0f}s)", flush=True)
+        write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed,
+                                  base=args.base, workers=args.workers, seconds=time.time() - t0, suites=suites,
+                                  tasks=per_task, argv=sys.argv[1:] if argv is None else list(argv)))
     text = "\n".join([f"Base policy ({args.base}) success ({device_kind()}, seed {args.seed})", "", head, "|---|---|---|---|---|",
                       *(_row(s) for s in suites), "", "Per task", "", head.replace("| suite", "| task"),
                       "|---|---|---|---|---|", *(_row(s) for s in per_task)])

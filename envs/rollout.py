@@ -1,12 +1,16 @@
 """Batched rollouts of an env's frozen base policy alone: its success per episode (bench/base_success.py, the BC
-trainer's manifest) and the frames of its episodes (the BC trainer's demonstrations).
+trainer's manifest) and the frames of its episodes (the BC trainer's demonstrations); suites side by side in
+processes (``in_processes``).
 
     out = rollout.base_outcomes(envs.make("spatial", base="bc"), episodes=1024, num_envs=256, seed=1000)
     out["success"], out["steps"], out["task"]          # one entry per episode
 """
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import multiprocessing
+import os
 
 import jax
 import jax.numpy as jnp
@@ -74,3 +78,21 @@ def base_outcomes(env, episodes: int, num_envs: int, seed: int, chunk: int = 10,
     if record is None:
         del out["frames"], out["alive"]
     return out
+
+
+def in_processes(fn, jobs: list, workers: int) -> list:
+    """``[fn(*job) for job in jobs]``, up to ``workers`` jobs at a time, each in its own process (spawned, so each
+    compiles the very programs a serial run compiles: the results are the same bit for bit). On a 2-core CPU one MJX
+    rollout already keeps about 1.4 cores busy, so two side by side gain less than twice. Jobs start in the order
+    given: put the longest first."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    with concurrent.futures.ProcessPoolExecutor(min(workers, len(jobs)),
+                                                mp_context=multiprocessing.get_context("spawn")) as pool:
+        return [f.result() for f in [pool.submit(fn, *job) for job in jobs]]
+
+
+def default_workers(jobs: int) -> int:
+    """Processes for ``jobs`` rollouts side by side: one per core on the CPU (at most one per job), one on an
+    accelerator (whose memory a process takes)."""
+    return min(os.cpu_count() or 1, jobs) if jax.default_backend() == "cpu" else 1

@@ -1,8 +1,11 @@
 """Trains the BC base policy (`envs.bc_policy`) and writes the shipped weights with their manifest.
 
-    python -m envs.train_bc                       # the shipped size (2-core CPU: see the manifest's seconds)
+    python -m envs.train_bc                       # the shipped weights (2-core CPU: see the manifest's seconds)
     python -m envs.train_bc --demos_per_task 64 --steps 2000 --out /tmp/bc   # a smaller one elsewhere
     python -m envs.train_bc --demo_file /tmp/demos.npz     # keep the demonstrations: a rerun only trains
+
+Collection and the manifest's evaluation run the suites side by side in ``--workers`` processes (default: one per
+CPU core), the same episodes as one after the other.
 
 Demonstrations: successful episodes of the scripted controller with its systematic perception errors and its
 premature release switched off (``DEMO_CONTROLLER``), its per-episode grasp and placement noise and its
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -42,7 +46,7 @@ DEMO_CONTROLLER = ControllerConfig(systematic_errors=0.0, premature_prob=0.0)
 
 @dataclasses.dataclass(frozen=True)
 class BCTrainConfig:
-    demos_per_task: tuple[int, ...] = (48, 48, 48, 48)  # successful demonstrations per task, per suite (SUITES order)
+    demos_per_task: tuple[int, ...] = (32, 96, 32, 96)  # successful demonstrations per task, per suite (SUITES order)
     steps: int = 6000  # gradient steps
     batch_size: int = 256
     learning_rate: float = 1e-3
@@ -62,13 +66,16 @@ def _record(state, action):
 def collect_demos(suite: str, demos_per_task: int, num_envs: int, seed: int, log=print) -> dict:
     """{"entities" [N, 10, F], "task" [N], "action" [N, T_a, ctrl], "demo" [N]}: the decisions of
     ``demos_per_task`` successful episodes per task of ``suite`` by ``DEMO_CONTROLLER`` ("demo": the episode's rank
-    among its task's demonstrations), plus "episodes" and "successes" tried."""
+    among its task's demonstrations), plus "episodes" and "successes" tried, in batches of ``num_envs`` episodes.
+    (The batch size is part of the data: MJX rounds a batch of another size differently, and the episodes drift
+    apart.)"""
     env = envs.make(suite, controller=DEMO_CONTROLLER)
     ids = list(env.task_ids)
     need = {int(t): demos_per_task for t in ids}
+    runner = rollout.make_runner(env, 10, _record)  # one compile for every batch
     parts, tried, won, batch = [], 0, 0, 0
     while any(n > 0 for n in need.values()):
-        out = rollout.base_outcomes(env, num_envs, num_envs, seed * 7919 + batch, record=_record)
+        out = rollout.base_outcomes(env, num_envs, num_envs, seed * 7919 + batch, record=_record, runner=runner)
         batch += 1
         frames, alive = out["frames"][0], out["alive"][0]
         tried += len(out["success"])
@@ -129,16 +136,25 @@ def train(data: dict, cfg: BCTrainConfig, log=print) -> tuple[dict, list]:
     return params, curve
 
 
-def success_per_suite(policy, episodes: int, num_envs: int, seed: int, suites=tasks.SUITES) -> dict:
-    """{suite: {"episodes", "successes", "success" %, "ci95" [%, %]}} of ``policy`` alone."""
-    out = {}
-    for suite in suites:
-        res = rollout.base_outcomes(envs.make(suite, base=policy), episodes, num_envs, seed)
-        k, n = int(np.sum(res["success"])), len(res["success"])
-        lo, hi = wilson_interval(k, n)
-        out[suite] = dict(episodes=n, successes=k, success=round(100 * k / n, 2),
-                          ci95=[round(100 * lo, 2), round(100 * hi, 2)])
-    return out
+def suite_success(params, network: bc_policy.BCConfig, suite: str, episodes: int, num_envs: int, seed: int) -> dict:
+    """{"episodes", "successes", "success" %, "ci95" [%, %]} of the BC policy ``params`` alone on ``suite``."""
+    res = rollout.base_outcomes(envs.make(suite, base=bc_policy.BCPolicy(params, network)), episodes, num_envs, seed)
+    k, n = int(np.sum(res["success"])), len(res["success"])
+    lo, hi = wilson_interval(k, n)
+    return dict(episodes=n, successes=k, success=round(100 * k / n, 2), ci95=[round(100 * lo, 2), round(100 * hi, 2)])
+
+
+def success_per_suite(params, network: bc_policy.BCConfig, episodes: int, num_envs: int, seed: int,
+                      suites=tasks.SUITES, workers: int = 1) -> dict:
+    """{suite: ``suite_success``}, the suites in ``workers`` processes (the longest episodes first)."""
+    host = jax.tree.map(np.asarray, params)
+    order = sorted(suites, key=_suite_horizon, reverse=True)
+    got = rollout.in_processes(suite_success, [(host, network, s, episodes, num_envs, seed) for s in order], workers)
+    return {s: dict(zip(order, got))[s] for s in suites}
+
+
+def _suite_horizon(suite: str) -> int:
+    return int(max(t.horizon for t in tasks.TASKS if t.suite == suite))
 
 
 CHECK_SUITE, CHECK_EPISODES = "spatial", 8
@@ -150,11 +166,16 @@ def reproduction_check(policy, seed: int) -> dict:
     return dict(suite=CHECK_SUITE, episodes=CHECK_EPISODES, seed=seed, success=res["success"], steps=res["steps"])
 
 
-def collect_all(cfg: BCTrainConfig, log=print) -> tuple[dict, dict]:
-    """(the demonstrations of every suite, {suite: episodes tried, successes, decisions kept, demos_per_task})."""
+def collect_all(cfg: BCTrainConfig, log=print, workers: int = 1) -> tuple[dict, dict]:
+    """(the demonstrations of every suite, {suite: episodes tried, successes, decisions kept, demos_per_task}); the
+    suites in ``workers`` processes, the most decisions to collect first."""
+    jobs = {suite: (suite, k, cfg.collect_envs, cfg.data_seed + tasks.SUITES.index(suite), log)
+            for suite, k in zip(tasks.SUITES, cfg.demos_per_task)}
+    order = sorted(jobs, key=lambda s: jobs[s][1] * _suite_horizon(s), reverse=True)
+    got = dict(zip(order, rollout.in_processes(collect_demos, [jobs[s] for s in order], workers)))
     parts, stats = [], {}
     for suite, k in zip(tasks.SUITES, cfg.demos_per_task):
-        d = collect_demos(suite, k, cfg.collect_envs, cfg.data_seed + tasks.SUITES.index(suite), log)
+        d = got[suite]
         stats[suite] = dict(episodes=d.pop("episodes"), successes=d.pop("successes"), decisions=int(d["task"].shape[0]),
                             demos_per_task=k)
         parts.append(d)
@@ -167,7 +188,7 @@ def _collection_key(cfg: BCTrainConfig) -> dict:
                 collect_envs=cfg.collect_envs, data_seed=cfg.data_seed)
 
 
-def demonstrations(cfg: BCTrainConfig, path: str | None, log=print) -> tuple[dict, dict, float]:
+def demonstrations(cfg: BCTrainConfig, path: str | None, log=print, workers: int = 1) -> tuple[dict, dict, float]:
     """(data, stats, collection seconds) for ``cfg``: from ``path`` (an .npz ``collect_all`` wrote, with the same
     collection key and at least ``cfg``'s demonstrations per task: its first ones, the very episodes collecting them
     would give) or collected (and then written to ``path`` when given)."""
@@ -187,7 +208,7 @@ def demonstrations(cfg: BCTrainConfig, path: str | None, log=print) -> tuple[dic
         log(f"demonstrations: the first of {path} ({int(keep.sum())} of {keep.size} decisions)")
         return {k: v[keep] for k, v in data.items()}, dict(meta["stats"], file=os.path.basename(path)), meta["seconds"]
     t0 = time.time()
-    data, stats = collect_all(cfg, log)
+    data, stats = collect_all(cfg, log, workers)
     seconds = round(time.time() - t0, 1)
     if path:
         np.savez(path, **data)
@@ -197,16 +218,18 @@ def demonstrations(cfg: BCTrainConfig, path: str | None, log=print) -> tuple[dic
 
 
 def run(cfg: BCTrainConfig, eval_episodes: int, eval_seed: int, out_dir: str | None, log=print,
-        demo_file: str | None = None) -> dict:
+        demo_file: str | None = None, workers: int = 1) -> dict:
     """Collects (or reads from ``demo_file``, `demonstrations`), trains, evaluates and (with ``out_dir``) writes
-    ``bc_policy.msgpack`` and ``bc_policy.json``."""
-    data, demo_stats, t_collect = demonstrations(cfg, demo_file, log)
+    ``bc_policy.msgpack`` and ``bc_policy.json``; collection and evaluation run the suites in ``workers``
+    processes."""
+    data, demo_stats, t_collect = demonstrations(cfg, demo_file, log, workers)
     log(f"demonstrations: {data['task'].shape[0]} decisions (collected in {t_collect:.0f}s)")
     t0 = time.time()
     params, curve = train(data, cfg, log)
     t_train = time.time() - t0
     policy = bc_policy.BCPolicy(params, cfg.network)
-    success = success_per_suite(policy, eval_episodes, min(eval_episodes, 256), eval_seed) if eval_episodes else {}
+    success = (success_per_suite(params, cfg.network, eval_episodes, min(eval_episodes, 256), eval_seed,
+                                 workers=workers) if eval_episodes else {})
     check = reproduction_check(policy, eval_seed)
     manifest = dict(
         format="efn_jax.bc_policy", env_version=envs.ENV_VERSION, network=dataclasses.asdict(cfg.network),
@@ -217,7 +240,7 @@ def run(cfg: BCTrainConfig, eval_episodes: int, eval_seed: int, out_dir: str | N
         check=check, final_loss=curve[-1][1], loss_curve=curve[:: max(len(curve) // 20, 1)],
         success=dict(seed=eval_seed, episodes_per_suite=eval_episodes, per_suite=success),
         seconds=dict(collect=t_collect, train=round(t_train, 1), evaluate=round(time.time() - t0 - t_train, 1)),
-        device=jax.devices()[0].device_kind, jax=jax.__version__,
+        workers=workers, device=jax.devices()[0].device_kind, jax=jax.__version__,
         command="python -m envs.train_bc " + " ".join(sys.argv[1:]))
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
@@ -240,9 +263,11 @@ def main(argv=None) -> int:
     p.add_argument("--data_seed", type=int, default=d.data_seed)
     p.add_argument("--init_seed", type=int, default=d.init_seed)
     p.add_argument("--layers", type=int, default=d.network.layers)
-    p.add_argument("--eval_episodes", type=int, default=256, help="episodes per suite for the manifest (0: none)")
+    p.add_argument("--eval_episodes", type=int, default=128, help="episodes per suite for the manifest (0: none)")
     p.add_argument("--eval_seed", type=int, default=2000, help="evaluation seed (>= 1000: reported, never tuned on)")
     p.add_argument("--out", default=scene_dir(), help="where bc_policy.msgpack and bc_policy.json go")
+    p.add_argument("--workers", type=int, default=0, help="processes that collect and evaluate suites side by side "
+                   "(0: one per CPU core, up to one per suite; 1 on an accelerator)")
     a = p.parse_args(argv)
     try:
         demos = tuple(int(x) for x in a.demos_per_task.split(","))
@@ -255,11 +280,16 @@ def main(argv=None) -> int:
     for name in ("steps", "batch_size"):
         if getattr(a, name) <= 0:
             p.error(f"--{name} must be positive, got {getattr(a, name)}")
+    if a.steps <= d.warmup:
+        p.error(f"--steps must exceed the learning-rate warm-up's {d.warmup} steps, got {a.steps}")
+    if a.workers < 0:
+        p.error(f"--workers must be 0 (one per core) or a positive count, got {a.workers}")
     cfg = BCTrainConfig(demos_per_task=demos, steps=a.steps, batch_size=a.batch_size,
                         learning_rate=a.learning_rate, data_seed=a.data_seed, init_seed=a.init_seed,
                         network=dataclasses.replace(d.network, layers=a.layers))
     try:
-        manifest = run(cfg, a.eval_episodes, a.eval_seed, a.out, demo_file=a.demo_file)
+        manifest = run(cfg, a.eval_episodes, a.eval_seed, a.out, log=functools.partial(print, flush=True),
+                       demo_file=a.demo_file, workers=a.workers or rollout.default_workers(len(tasks.SUITES)))
     except ValueError as e:
         p.exit(2, f"train_bc: error: {e}\n")
     print(json.dumps(manifest["success"], indent=1))

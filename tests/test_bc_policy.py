@@ -199,9 +199,14 @@ def test_train_bc_rejects_bad_counts(capsys):
             train_bc.main(["--demos_per_task", bad])
         assert e.value.code == 2
     assert "--demos_per_task must be one positive count or 4" in capsys.readouterr().err
+    for flags, message in ((["--steps", "100"], "--steps must exceed the learning-rate warm-up's 200 steps, got 100"),
+                           (["--workers", "-1"], "--workers must be 0 (one per core) or a positive count, got -1")):
+        with pytest.raises(SystemExit) as e:
+            train_bc.main(flags)
+        assert e.value.code == 2 and message in capsys.readouterr().err
 
 
-@pytest.mark.slow  # a demonstration collection's compile and 300 BC steps (~2 min on 2 cores)
+@pytest.mark.slow  # a demonstration collection's compile (in this process, then in two others) and 300 BC steps
 def test_behaviour_cloning_fits_the_demonstrations_and_the_demo_file_replays_them(tmp_path):
     from envs import tasks, train_bc
 
@@ -217,5 +222,9 @@ def test_behaviour_cloning_fits_the_demonstrations_and_the_demo_file_replays_the
         np.testing.assert_array_equal(again[key], data[key][first])
     with pytest.raises(ValueError, match="fewer demonstrations per task than asked on spatial"):
         train_bc.demonstrations(dataclasses.replace(cfg, demos_per_task=(3, 1, 1, 1)), path)
+    side_by_side, side_stats = train_bc.collect_all(cfg, workers=2)  # the suites in two processes: the same episodes
+    assert side_stats == stats
+    for key in data:
+        np.testing.assert_array_equal(side_by_side[key], data[key])
     params, curve = train_bc.train(data, cfg)
     assert curve[-1][1] < 0.3 * curve[0][1]  # the fit: MSE well below its value after the first 100 steps
