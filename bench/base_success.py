@@ -54,6 +54,17 @@ def summarize(name: str, res: dict, action_tokens: int) -> dict:
                 mean_control_steps_success=None if mean_steps is None else mean_steps * action_tokens)
 
 
+def suite_rows(suite: str, res: dict, seconds: float) -> tuple[dict, list]:
+    """(``summarize`` of the suite's episodes with their seconds, ``summarize`` of each task's)."""
+    a_tok = envs.make(suite).action_tokens
+    names = envs.list_tasks(None)
+    per_task = []
+    for tid in sorted(set(res["task"])):
+        sel = [i for i, x in enumerate(res["task"]) if x == tid]
+        per_task.append(summarize(names[tid], {k: [v[i] for i in sel] for k, v in res.items()}, a_tok))
+    return summarize(suite, res, a_tok) | dict(seconds=seconds), per_task
+
+
 def _row(s: dict) -> str:
     fmt = lambda x: "-" if x is None else f"{x:.1f}"
     return (f"| {s['name']} | {s['episodes']} | {100 * s['success']:.1f} "
@@ -78,6 +89,8 @@ def main(argv=None) -> int:
     parser.add_argument("--md", default=None, help="Markdown tables path")
     add_cache_argument(parser)
     args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error(f"--workers must be positive, got {args.workers}")
     q = args.quick
     args.suites = args.suites or (["spatial"] if q else list(envs.list_suites()))
     args.episodes = args.episodes or (4 if q else 1024)
@@ -87,30 +100,23 @@ def main(argv=None) -> int:
     device, t0 = device_name(), time.time()
     print(f"device: {device}", flush=True)
     head = "| suite | episodes | success % [95% CI] | mean decision steps (success) | mean control steps (success) |"
-    if args.workers < 1:
-        parser.error(f"--workers must be positive, got {args.workers}")
     jobs = {suite: (suite, args.episodes, args.num_envs, args.seed, args.chunk, SITES[args.sites], args.base)
             for suite in args.suites}
     # side by side: every suite at once in processes, the longest episodes first; else one after the other, the
     # results written after each, so a run cut short keeps them
-    longest_first = sorted(args.suites, key=lambda s: -max(t.horizon for t in envs.tasks.TASKS if t.suite == s))
-    batches = [longest_first] if args.workers > 1 else [[suite] for suite in args.suites]
-    done = {}
+    if args.workers > 1:
+        batches = [sorted(args.suites, key=envs.tasks.suite_horizon, reverse=True)]
+    else:
+        batches = [[suite] for suite in args.suites]
+    rows = {}  # suite: (its row, its tasks' rows)
     for batch in batches:
-        done |= dict(zip(batch, rollout.in_processes(timed_rollout_suite, [jobs[s] for s in batch], args.workers)))
-        suites, per_task = [], []
-        for suite in (s for s in args.suites if s in done):
-            res, seconds = done[suite]
-            a_tok = envs.make(suite).action_tokens
-            suites.append(summarize(suite, res, a_tok) | dict(seconds=seconds))
-            names = envs.list_tasks(None)
-            for tid in sorted(set(res["task"])):
-                sel = [i for i, x in enumerate(res["task"]) if x == tid]
-                sub = {k: [v[i] for i in sel] for k, v in res.items()}
-                per_task.append(summarize(names[tid], sub, a_tok))
-        for suite in batch:
-            row = next(r for r in suites if r["name"] == suite)
-            print(f"{suite}: {100 * row['success']:.1f}% of {row['episodes']} ({row['seconds']:.0f}s)", flush=True)
+        for suite, (res, seconds) in zip(batch, rollout.in_processes(timed_rollout_suite, [jobs[s] for s in batch],
+                                                                      args.workers)):
+            rows[suite] = suite_rows(suite, res, seconds)
+            print(f"{suite}: {100 * rows[suite][0]['success']:.1f}% of {rows[suite][0]['episodes']} ({seconds:.0f}s)",
+                  flush=True)
+        suites = [rows[s][0] for s in args.suites if s in rows]
+        per_task = [row for s in args.suites if s in rows for row in rows[s][1]]
         write_json(args.out, dict(device=device, device_kind=device_kind(), jax=jax.__version__, seed=args.seed,
                                   base=args.base, workers=args.workers, seconds=time.time() - t0, suites=suites,
                                   tasks=per_task, argv=sys.argv[1:] if argv is None else list(argv)))

@@ -131,7 +131,7 @@ def evaluate(make_spec, plan, settings: EvalSettings, out_dir: str, *, suite_ord
     suites = {}
     for suite, run in plan:
         try:
-            spec = make_spec(suite, run["tasks"], base=run.get("base", runs.DEFAULT_BASE))
+            spec = make_spec(suite, run["tasks"], base=run["base"])
         except (ValueError, ImportError) as e:
             raise UsageError(str(e)) from None
         suites[suite] = evaluate_suite(spec, run, settings, suite_index=order.index(suite))

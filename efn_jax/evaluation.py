@@ -495,7 +495,7 @@ def _suite_job(make_spec, suite: str, run: dict, settings: EvalSettings, out_dir
     warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
     t0 = time.time()
     try:
-        spec = make_spec(suite, run["tasks"], base=run.get("base", runs.DEFAULT_BASE))
+        spec = make_spec(suite, run["tasks"], base=run["base"])
     except (ValueError, ImportError) as e:  # an unknown task or backend, a missing optional package
         raise UsageError(str(e)) from None
     result = evaluate_suite(spec, run, settings, out_dir, suite_index=suite_index, baseline_templates=templates,

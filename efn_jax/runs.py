@@ -51,6 +51,9 @@ def _is_policy(file: str) -> bool:
         return False
 
 
+DEFAULT_BASE = "scripted"  # the base policy of a run whose spec identity names none
+
+
 def read_run(path: str, env_version=None) -> dict:
     """``{"path", "policy": dir, "suite": str|None, "tasks": str|None}`` for a run directory (or an exported policy
     directory inside one). Raises UsageError when there is no exported policy, or when the run recorded an env
@@ -71,9 +74,6 @@ def read_run(path: str, env_version=None) -> dict:
         if env_version is not None:
             check_env_version(saved, env_version, repr(path))
     return dict(path=path, policy=policy, suite=suite, tasks=tasks, base=base)
-
-
-DEFAULT_BASE = "scripted"  # the base policy of a run whose spec identity names none
 
 
 def check_base(run: dict, base: str | None, what: str = "checkpoint") -> str | None:

@@ -22,7 +22,8 @@ def make_runner(env, chunk: int, record=None):
 
     ``run`` advances every env by ``chunk`` decisions and returns (state, (done [chunk, B], success [chunk, B],
     recorded)), where ``recorded`` is ``record(state, action)`` of the state each decision was taken in (None when
-    ``record`` is None). The step does not depend on the suite, so its compile is shared."""
+    ``record`` is None). Every call builds new programs: pass one runner to ``base_outcomes`` for all the batches of
+    an env, and they compile once."""
     policy = env.base_policy
 
     def one(state, key):

@@ -98,6 +98,11 @@ def task_ids(suite: str) -> tuple[int, ...]:
     return tuple(i for i, t in enumerate(TASKS) if t.suite == suite)
 
 
+def suite_horizon(suite: str) -> int:
+    """The longest horizon (decision steps) of a suite's tasks."""
+    return max(t.horizon for t in TASKS if t.suite == suite)
+
+
 def full_name(task: Task) -> str:
     return f"{task.suite}/{task.name}"
 

@@ -148,13 +148,10 @@ def success_per_suite(params, network: bc_policy.BCConfig, episodes: int, num_en
                       suites=tasks.SUITES, workers: int = 1) -> dict:
     """{suite: ``suite_success``}, the suites in ``workers`` processes (the longest episodes first)."""
     host = jax.tree.map(np.asarray, params)
-    order = sorted(suites, key=_suite_horizon, reverse=True)
-    got = rollout.in_processes(suite_success, [(host, network, s, episodes, num_envs, seed) for s in order], workers)
-    return {s: dict(zip(order, got))[s] for s in suites}
-
-
-def _suite_horizon(suite: str) -> int:
-    return int(max(t.horizon for t in tasks.TASKS if t.suite == suite))
+    order = sorted(suites, key=tasks.suite_horizon, reverse=True)
+    got = dict(zip(order, rollout.in_processes(suite_success, [(host, network, s, episodes, num_envs, seed)
+                                                               for s in order], workers)))
+    return {s: got[s] for s in suites}
 
 
 CHECK_SUITE, CHECK_EPISODES = "spatial", 8
@@ -171,7 +168,7 @@ def collect_all(cfg: BCTrainConfig, log=print, workers: int = 1) -> tuple[dict, 
     suites in ``workers`` processes, the most decisions to collect first."""
     jobs = {suite: (suite, k, cfg.collect_envs, cfg.data_seed + tasks.SUITES.index(suite), log)
             for suite, k in zip(tasks.SUITES, cfg.demos_per_task)}
-    order = sorted(jobs, key=lambda s: jobs[s][1] * _suite_horizon(s), reverse=True)
+    order = sorted(jobs, key=lambda s: jobs[s][1] * tasks.suite_horizon(s), reverse=True)
     got = dict(zip(order, rollout.in_processes(collect_demos, [jobs[s] for s in order], workers)))
     parts, stats = [], {}
     for suite, k in zip(tasks.SUITES, cfg.demos_per_task):
