@@ -39,7 +39,7 @@ import sys
 
 from efn_jax.errors import UsageError
 
-SITES = ("none", "train", "heldout")
+SITES = ("none", "train", "heldout", "heldout2")
 
 
 def _csv(text: str) -> list[str]:
@@ -58,7 +58,9 @@ SETTING_FLAGS = (
     ("similarity_threshold", "Sinkhorn similarity the similarity detector needs"),
     ("retrieval_temperature", "EFN retrieval: 0 = argmax; > 0 samples softmax(score / T) over the top-k"),
     ("seed", "evaluation seed"),
-    ("start_rollouts", "the bank starts with at most this many offline rollouts per task and site (-1: all)"))
+    ("start_rollouts", "the bank starts with at most this many offline rollouts per task and site (-1: all)"),
+    ("site_demos", "the bank starts with this many site demonstrations per task and site, collected at the "
+                   "evaluated sites by the suite's demonstrator (-1: off); --volume_curve then counts them"))
 
 
 def parse_args(argv=None):
@@ -86,8 +88,8 @@ def parse_args(argv=None):
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang; default: %(default)s)")
     p.add_argument("--sites", default="none", choices=SITES, help="deployment sites of the envs: none (one fixed "
-                   "scene), train (the sites site-trained policies train on) or heldout (sites no policy trained on; "
-                   "the bank is then collected there, as --fresh_bank; default: %(default)s)")
+                   "scene), train (the sites site-trained policies train on), heldout or heldout2 (two ranges of sites "
+                   "no policy trained on; the bank is then collected there, as --fresh_bank; default: %(default)s)")
     p.add_argument("--site_count", type=int, default=None, help="use only the first N sites of --sites (a deployment "
                    "of one site grows its own bank fastest; default: all of them)")
     p.add_argument("--base", default=None, help="the frozen base policy the checkpoints must have trained on: "
@@ -135,7 +137,8 @@ def settings_from(args):
     except ValueError:
         raise UsageError(f"--volume_curve must be a comma list of integers, got {args.volume_curve!r}") from None
     return evaluation.EvalSettings(methods=tuple(_csv(args.methods)), vol=parse_vols(args.vol),
-                                   plots=not args.no_plots, fresh_bank=args.fresh_bank or args.sites == "heldout",
+                                   plots=not args.no_plots,
+                                   fresh_bank=args.fresh_bank or args.sites in ("heldout", "heldout2"),
                                    volume_curve=curve, **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
 
 
@@ -147,7 +150,8 @@ def make_spec(args):
         if args.site_count is not None:
             raise UsageError("--site_count needs --sites train or heldout")
         return functools.partial(envs.spec, physics=args.physics)
-    first, count = envs.sites.TRAIN_SITES if args.sites == "train" else envs.sites.HELD_OUT_SITES
+    first, count = dict(train=envs.sites.TRAIN_SITES, heldout=envs.sites.HELD_OUT_SITES,
+                        heldout2=envs.sites.HELD_OUT_SITES_2)[args.sites]
     if args.site_count is not None and not 1 <= args.site_count <= count:
         raise UsageError(f"--site_count must be in [1, {count}] for --sites {args.sites}, got {args.site_count}")
     return functools.partial(envs.spec, physics=args.physics, sites=(first, args.site_count or count))

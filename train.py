@@ -91,7 +91,12 @@ def parse_args(argv=None):
     g.add_argument("--no_sac", action="store_true", help="= --ablation no_sac (deterministic actor without entropy)")
     g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
                    help="which base rollouts the offline bank keeps")
+    g.add_argument("--site_demos", type=int, default=None, metavar="N", help="the training bank holds site "
+                   "demonstrations instead of base rollouts: 0 to N per task, varied over the sites (0, 1, 2, 4, ..., "
+                   "N; the sites preset: 16)")
     args = p.parse_args(argv)
+    if args.site_demos is not None and args.site_demos < 0:
+        p.error(f"--site_demos must be >= 0, got {args.site_demos}")
     for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
@@ -117,6 +122,8 @@ def build_config(args, groups: int | None = None):
              if getattr(args, k) is not None}
     train.update(seed=args.seed, **({"groups": groups} if groups else {}))
     bank = {"admission": args.admission} if args.admission else {}
+    if args.site_demos is not None:
+        bank.update(source="demos", demo_levels=config_lib.demo_levels(args.site_demos))
     ablations = list(dict.fromkeys(args.ablation + [a for flag, a in ABLATION_FLAGS.items() if getattr(args, flag)]))
     try:
         if args.no_retrieval and args.method != "efn":

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 from _util import device_kind, latency_ms, write_json, write_text
 from efn_jax import config as cfglib
 from efn_jax import networks as nets
+from efn_jax import residual as residual_lib
 from efn_jax.act import act
 from efn_jax.bank import ExperienceBank
 
@@ -123,7 +124,7 @@ def actor_critic_fn(cfg):
 
     def step(params, tokens, a0, ret_tokens, ret_action):
         mean, _ = actor.apply(params["actor"], tokens, a0, ret_tokens, ret_action)
-        corrected = a0 + nets.deterministic_residual(mean, cfg.network.residual_scale)
+        corrected = a0 + residual_lib.deterministic(mean, cfg.network.residual_scale)
         return corrected, critic.apply(params["critic"], tokens, ret_tokens, corrected, ret_action)
     return jax.jit(step)
 

@@ -29,8 +29,9 @@ import jax.numpy as jnp
 from efn_jax import r2a
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import (Context, base_action, deterministic_residual, policy_distribution, reads_state,
-                              sample_residual, uses_transition)
+from efn_jax import residual as residual_lib
+from efn_jax.networks import (Context, base_action, policy_distribution, reads_state, uses_correction,
+                              uses_transition)
 from efn_jax.retrieval import retrieve
 
 
@@ -103,7 +104,11 @@ def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=No
     if not uses_transition(config):
         return Context(tokens, base, *step)
     instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
-    return Context(tokens, base, *step, row_tokens(bank, successor_rows(bank, rows, take), take), instruction)
+    correction = None
+    if uses_correction(config):
+        correction = row_actions(bank, rows, "executed", take) - row_actions(bank, rows, "base", take)
+    return Context(tokens, base, *step, row_tokens(bank, successor_rows(bank, rows, take), take), instruction,
+                   ret_correction=correction)
 
 
 def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
@@ -154,10 +159,10 @@ def residual_of(params, ctx: Context, config: EFNConfig, deterministic: bool = T
     """Delta a [..., T_a, D_a] for the context ``ctx``: scale*tanh(mu) (``deterministic``), or a squashed sample
     drawn with ``rng`` (Sec. 3.3)."""
     mean, log_std = policy_distribution(config, actor_variables(params), ctx)
-    scale = config.network.residual_scale
+    scale = residual_lib.scale(config)
     if deterministic:
-        return deterministic_residual(mean, scale)
-    return sample_residual(mean, log_std, rng, scale)[0]
+        return residual_lib.deterministic(mean, scale)
+    return residual_lib.sample(mean, log_std, rng, scale)[0]
 
 
 def resact_act(params, tokens, latent_action, prev_tokens, prev_action, config: EFNConfig, instruction=None):

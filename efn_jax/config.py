@@ -8,6 +8,7 @@ checkpoints and exported policies.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from efn_jax.retrieval import RetrievalConfig
@@ -46,9 +47,13 @@ class NetworkConfig:
     head_hidden: int = 256  # hidden width of the 3-layer MLP heads
     dropout: float = 0.0  # dropout in the actor's feed-forward block (train mode only)
     residual_scale: float = 0.5  # |residual| <= residual_scale (tanh-squashed), in latent units
+    # The bound in control units: training derives residual_scale = residual_control / the decoder's gain
+    # (efn_jax.residual.derive_scale), so that a saturated residual moves any base policy's control alike. None:
+    # residual_scale as given.
+    residual_control: float | None = None
     log_std_min: float = -20.0
     log_std_max: float = 2.0
-    mean_init_scale: float = 1e-3  # the mean head starts near zero, so training starts at the base policy
+    mean_init_scale: float = 0.0  # the mean head starts at zero: at init the deterministic EFN executes a0 exactly
     init_log_std: float = 0.0  # bias of the log-std head at init (pre-tanh std = exp(init_log_std))
     dtype: str = "float32"  # compute dtype; params stay float32
 
@@ -70,6 +75,14 @@ class SACConfig:
     batch_size: int = 256
     updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
     replay_capacity: int = 200_000
+    # Gradient steps in which only the critics learn (the actor and alpha stay as initialised): the critic first
+    # learns the value of the base policy's actions before the actor moves away from them.
+    actor_warmup: int = 0
+    # The entropy target as the pre-tanh std it asks for, relative to the residual's range: H_target = dim *
+    # (log(target_std * residual_scale) + log(2 pi e) / 2), so the exploration noise settles at that fraction of the
+    # range whatever the base policy. None: the paper's -entropy_kappa * dim (absolute: the same noise in latent
+    # units for every decoder).
+    target_std: float | None = None
     # Adam over the actor's (and the critics') parameters concatenated into one vector (optax.flatten) instead of
     # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
     # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
@@ -77,7 +90,7 @@ class SACConfig:
 
 
 REWARD_SOURCES = ("dense", "env")
-EXPERIENCE_CONTEXTS = ("step", "transition")
+EXPERIENCE_CONTEXTS = ("step", "transition", "correction")
 RETRIEVED_ACTIONS = ("base", "executed")
 # What is trained (paper Sec. 4, App. B.4): EFN, or one of the residual baselines on the same frozen base policy
 LEARNERS = ("efn", "resact", "r2a", "gcttt")
@@ -104,7 +117,9 @@ class MethodConfig:
     # terminal (discount 0). 0 = the paper's dense reward alone; with it, the env's success flag enters the return.
     success_bonus: float = 0.0
     # What the networks read of the retrieved experience: "step", App. B.3's (F_hat, a_hat); "transition", Sec.
-    # 3.3-3.4's (F_hat, a_hat, F_hat+) and the instruction l (``networks.uses_transition``). EFN only, as the next.
+    # 3.3-3.4's (F_hat, a_hat, F_hat+) and the instruction l (``networks.uses_transition``); "correction", the
+    # transition plus what the retrieved step did differently from the base policy there, a_hat - a0_hat, and how
+    # its frame differs from the current one, F_hat - F_t (``networks.uses_correction``). EFN only, as the next.
     experience_context: str = "step"
     # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
     # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
@@ -177,22 +192,40 @@ class GCTTTConfig:
 
 
 ADMISSIONS = ("success", "success_near", "all")
+BANK_SOURCES = ("base", "demos")
 
 
 @dataclasses.dataclass(frozen=True)
 class BankConfig:
-    """The offline bank (App. C.1): ``rollouts_per_task`` base-policy rollouts per task, of which ``admission``
-    decides which are kept. It holds every admitted rollout (one slot each), so no cap or retention rule acts on
-    it; the growing evaluation bank takes its cap and rule from the evaluation settings."""
+    """The training bank. ``source="base"`` (App. C.1): ``rollouts_per_task`` base-policy rollouts per task (and
+    site), of which ``admission`` decides which are kept. ``source="demos"``: successful demonstrations of the
+    spec's demonstrator (a controller that sees what the base policy cannot, e.g. a deployment site's camera
+    shift), the i-th site of the spec's range holding ``demo_levels[i % len(demo_levels)]`` per task, so that the
+    actor trains with every bank size it meets at deployment (``efn_jax.demos``). Either holds every admitted
+    rollout (one slot each): no cap or retention rule acts on it.
+
+    ``grow``: the actor's own successful training episodes join the bank as training goes (their executed
+    action a0 + Delta a), up to ``grow_cap`` of them per task and site (``efn_jax.training``, one group only)."""
 
     rollouts_per_task: int = 64
     admission: str = "all"  # "success", "success_near" or "all" rollouts
+    source: str = "base"
+    demo_levels: tuple[int, ...] = (0, 1, 2, 4, 8, 16)
+    grow: bool = False
+    grow_cap: int = 8
 
     def __post_init__(self):
         if self.admission not in ADMISSIONS:
             raise ValueError(f"unknown admission {self.admission!r}; use one of {', '.join(ADMISSIONS)}")
+        if self.source not in BANK_SOURCES:
+            raise ValueError(f"unknown bank source {self.source!r}; use one of {', '.join(BANK_SOURCES)}")
         if self.rollouts_per_task < 1:
             raise ValueError(f"rollouts_per_task must be >= 1, got {self.rollouts_per_task}")
+        object.__setattr__(self, "demo_levels", tuple(int(v) for v in self.demo_levels))
+        if not self.demo_levels or min(self.demo_levels) < 0:
+            raise ValueError(f"demo_levels must be counts >= 0, got {self.demo_levels}")
+        if self.grow_cap < 1:
+            raise ValueError(f"grow_cap must be >= 1, got {self.grow_cap}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -289,8 +322,12 @@ def _parse_field(text: str, current: Any, name: str):
 
 def override(config: EFNConfig, assignments) -> EFNConfig:
     """``override(cfg, ["sac.batch_size=128", "network.residual_scale=0.2"])``: set fields by dotted name,
-    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them."""
+    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them. A residual
+    scale given in latent units turns off its derivation from ``residual_control`` (unless that is set too)."""
     sections: dict[str, dict] = {}
+    names = [item.partition("=")[0].strip() for item in assignments]
+    if "network.residual_scale" in names and "network.residual_control" not in names:
+        sections["network"] = {"residual_control": None}
     for item in assignments:
         name, sep, text = item.partition("=")
         section, dot, field = name.strip().partition(".")
@@ -333,7 +370,8 @@ def smoke() -> EFNConfig:
     """Tiny shapes and budgets for CPU tests."""
     return EFNConfig(
         name="smoke",
-        network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32),
+        # a mean head near zero rather than at it, so that the CPU tests' residual equations see a residual
+        network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32, mean_init_scale=1e-3),
         retrieval=RetrievalConfig(k=4, top_n_rollouts=8),
         sac=SACConfig(batch_size=32, updates_per_step=1, replay_capacity=4_096),
         bank=BankConfig(rollouts_per_task=2),
@@ -344,9 +382,24 @@ def smoke() -> EFNConfig:
     )
 
 
+# The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
+# exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
+# target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
+# policy's more sensitive head gets the same start as the scripted one (efn_jax.residual).
+RESIDUAL_CONTROL = 0.125
+EXPLORATION_STD = 0.38
+
+
+def _bounded(network: NetworkConfig = NetworkConfig(), control: float = RESIDUAL_CONTROL,
+             std: float = EXPLORATION_STD) -> NetworkConfig:
+    """``network`` with its residual bounded in control units and its initial exploration std ``std``."""
+    return dataclasses.replace(network, residual_control=control, init_log_std=math.log(std))
+
+
 def default() -> EFNConfig:
-    """Small shapes for the shipped MJX suites: 256 envs train fast on one GPU."""
-    return EFNConfig(name="default")
+    """Small shapes for the shipped MJX suites: 256 envs train fast on one GPU. The residual is bounded in control
+    units and explores with a fixed fraction of its range (``RESIDUAL_CONTROL``, ``EXPLORATION_STD``)."""
+    return EFNConfig(name="default", network=_bounded(), sac=SACConfig(target_std=EXPLORATION_STD))
 
 
 def paper() -> EFNConfig:
@@ -369,19 +422,35 @@ def fast() -> EFNConfig:
     and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
     gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
     five changes matters has not been measured."""
-    return EFNConfig(name="fast", sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3,
-                                                critic_lr=1e-3, init_alpha=0.01),
+    return EFNConfig(name="fast", network=_bounded(),
+                     sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
+                                   init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
                      method=MethodConfig(success_bonus=5.0))
 
 
+FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
+
+
+SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
+SITE_EXPLORATION_STD = 0.05
+
+
 def sites() -> EFNConfig:
-    """``fast`` for deployment sites (envs' ``sites`` option): the networks read the retrieved transition (F_hat,
-    a_hat, F_hat+) and l, and a_hat is the action executed there, so that experience of a site can tell the
-    residual what the current frame cannot (README "Deployment sites"). The offline bank holds 8 base rollouts per
-    task and site (2,048 for a suite of 4 tasks at 64 sites)."""
+    """``fast`` for deployment sites (envs' ``sites`` option), where only a site's experience tells the residual
+    what the current frame cannot (README "Deployment sites"). The training bank holds the spec's site
+    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``), and grows with the
+    actor's own successes; retrieval keeps to the episode's site and exact task and takes the best row in training
+    as at evaluation; the networks read the retrieved transition (F_hat, a_hat, F_hat+) and l, a_hat as executed
+    there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
+    bench/results/README.md "Site demonstrations"). The residual may move the control by a
+    whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
+    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range."""
     config = fast()
     return dataclasses.replace(
-        config, name="sites", bank=BankConfig(rollouts_per_task=8),
+        config, name="sites", bank=BankConfig(source="demos", grow=True),
+        network=_bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD),
+        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD),
+        retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed"))
 
 
@@ -411,9 +480,18 @@ ABLATIONS = {
     "no_instruction": dict(retrieval=dict(use_instruction_filter=False)),
     "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
     "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
-    "direct_action": dict(method=dict(direct_action=True), network=dict(residual_scale=DIRECT_ACTION_SCALE)),
+    "direct_action": dict(method=dict(direct_action=True),
+                          network=dict(residual_scale=DIRECT_ACTION_SCALE, residual_control=None)),
     "no_success_bonus": dict(method=dict(success_bonus=0.0)),
 }
+
+
+def demo_levels(most: int) -> tuple[int, ...]:
+    """The demonstrations per task the training sites hold for ``train.py --site_demos N``: 0, the powers of two
+    below N, and N (16: 0, 1, 2, 4, 8, 16)."""
+    if most < 0:
+        raise ValueError(f"site demonstrations must be >= 0, got {most}")
+    return tuple(sorted({0, most} | {2 ** k for k in range(most.bit_length()) if 2 ** k < most}))
 
 
 def with_learner(config: EFNConfig, learner: str) -> EFNConfig:

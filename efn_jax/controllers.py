@@ -22,7 +22,7 @@ from efn_jax.act import act, context, resact_act, residual_of, state_act
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Context, base_action, reads_state, uses_transition
+from efn_jax.networks import Context, base_action, reads_state, uses_correction, uses_transition
 from efn_jax.retrieval import RetrievalConfig, Retrieved, retrieve
 
 
@@ -34,6 +34,9 @@ class EvalInfo(NamedTuple):
     successor: jax.Array  # [E] int32 its successor row (0 when none)
     prob: jax.Array  # [E] float32 retrieval probability of the row
     valid: jax.Array  # [E] bool: a row was retrieved
+    # [E] float32 cos of the current and the retrieved frame's token of the target's relation to the gripper (NaN
+    # where no row was retrieved; None where the env names no such token: ``with_relation``)
+    relation: jax.Array | None = None
 
 
 class Memory(NamedTuple):
@@ -133,6 +136,8 @@ def efn_current_frame(policy, config: EFNConfig, params) -> Callable:
         ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
         if uses_transition(config):
             ctx = ctx._replace(ret_next_tokens=tokens, instruction=_instructions(policy, env_state))
+        if uses_correction(config):  # the current step as its own experience: no correction
+            ctx = ctx._replace(ret_correction=jnp.zeros_like(base_latent))
         executed = ctx.base_action + residual_of(params, ctx, config)
         return executed, memory, _info(executed)
 
@@ -219,6 +224,24 @@ def frozen(policy, config: EFNConfig, params, bank: ExperienceBank) -> Callable:
     if learner == "r2a":
         return r2a_policy(policy, config, params, bank)
     return gc_policy(policy, config, params)
+
+
+def with_relation(controller: Callable, bank: ExperienceBank, relation_token: Callable) -> Callable:
+    """``controller`` whose ``EvalInfo.relation`` reports how closely each retrieved step's relation to the task's
+    target matches the current one: the cosine of the token ``relation_token(env_state)`` (one env's state ->
+    int32 token index, e.g. the target object relative to the gripper) in the current frame and in the retrieved
+    row's frame, NaN where nothing was retrieved."""
+
+    def control(env_state, base_latent, memory, rng):
+        executed, memory, info = controller(env_state, base_latent, memory, rng)
+        index = jax.vmap(relation_token)(env_state)
+        take = lambda tokens: jnp.take_along_axis(tokens, index[:, None, None], axis=1)[:, 0]
+        cur, ret = take(env_state.obs.astype(jnp.float32)), take(bank.tokens[info.row].astype(jnp.float32))
+        unit = lambda x: x / (jnp.linalg.norm(x, axis=-1, keepdims=True) + 1e-6)
+        cos = jnp.sum(unit(cur) * unit(ret), axis=-1)
+        return executed, memory, info._replace(relation=jnp.where(info.valid, cos, jnp.nan))
+
+    return control
 
 
 def switch(branches: Sequence[Callable], index) -> Callable:

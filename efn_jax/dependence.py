@@ -13,7 +13,8 @@ Variants (``VARIANTS``):
                    id), so the instruction filter hands each task another task's experience
     other_site     (a bank of several deployment sites) every stored rollout relabelled as the next site's, so
                    each episode retrieves another site's experience of its task
-    empty          no row at all: every decision falls back to the base action
+    empty          no row at all: every decision falls back to the base action (the residual is off: this row is
+                   the base policy, not evidence that the policy reads its bank)
     current_frame  the real bank, but the actor's retrieved context is the current frame and base action
 """
 from __future__ import annotations
@@ -25,7 +26,7 @@ import numpy as np
 from efn_jax import bank as bank_lib
 from efn_jax import report, runs
 from efn_jax.bank import ExperienceBank
-from efn_jax.evaluation import EvalSettings, Evaluator
+from efn_jax.evaluation import EvalSettings, Evaluator, retrieval_quality
 
 VARIANTS = ("real", "permuted", "other_task", "other_site", "empty", "current_frame")
 STREAM = 3_000_017  # the variants' waves draw from their own key stream (the same for every variant)
@@ -104,13 +105,14 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int 
     bank = eval_bank(spec, loaded, settings)
     rng = jax.random.fold_in(jax.random.fold_in(jax.random.key(settings.seed), STREAM), suite_index)
     evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, loaded.config, loaded.params,
-                          settings.wave_envs, spec.horizon)
+                          settings.wave_envs, spec.horizon, relation_token=spec.relation_token)
     task_ids = list(spec.task_ids)
     rows = {}
     for name, (method, variant) in variant_banks(bank, spec, jax.random.fold_in(rng, 1)).items():
         result = evaluator.run(method, variant, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
                                min_waves=settings.min_waves, grow=False)
-        rows[name] = dict(waves=result.waves, **report.summarize_run(result, task_ids, spec.task_names))
+        rows[name] = dict(waves=result.waves, retrieval=retrieval_quality(result.retrieval),
+                          **report.summarize_run(result, task_ids, spec.task_names))
     real = rows["real"]["summary"]
     beats = {name: gap_outside_intervals(real, r["summary"]) for name, r in rows.items() if name != "real"}
     return dict(checkpoint=run["path"], variants=rows, real_beats=beats,
@@ -157,7 +159,8 @@ def markdown(results: dict) -> str:
         for s in suites.values():
             m = s["variants"].get(name, {}).get("summary")
             cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]" if m else "-")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        label = "empty (residual off)" if name == "empty" else name
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines.append("")
     for suite, s in suites.items():
         verdict = "reads its retrieved experience" if s["reads_retrieval"] else (

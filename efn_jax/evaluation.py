@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from efn_jax import bank as bank_lib
-from efn_jax import controllers, gcttt, growth, report, runs
+from efn_jax import controllers, demos, gcttt, growth, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
 from efn_jax.collect import run_episodes
 from efn_jax.config import EFNConfig
@@ -52,6 +52,40 @@ BASELINES = ("resact", "r2a", "gcttt")  # the learned baselines of App. B.4, eac
 # (``Evaluator.branch``).
 BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "efn_current": 3}
 GROWS = ("knn_rag", "r2a", "efn")  # the retrieval-based methods, which grow the bank they retrieve from
+RETRIEVES = ("knn_rag", "efn")  # the methods whose every decision reads one retrieved bank row
+
+
+def retrieval_sums(bank: ExperienceBank, episodes) -> dict:
+    """What a wave's decisions retrieved (host floats, to be summed over waves; ``retrieval_quality`` divides):
+    decisions, those that found a row, of those the rows from a rollout of the episode's own task and from a
+    successful rollout, and the sum (and count) of ``EvalInfo.relation`` where the env reports it."""
+    info = episodes.info
+    t = info.row.shape[0]
+    alive = np.arange(t)[:, None] < np.asarray(episodes.steps)[None, :]  # [T, E]
+    found = alive & np.asarray(info.valid)
+    slots = np.asarray(info.row) // bank.slot_len
+    same_task = np.asarray(bank.rollout_task)[slots] == np.asarray(episodes.task_id)[None, :]
+    success = np.asarray(bank.rollout_success)[slots]
+    out = dict(decisions=float(alive.sum()), retrieved=float(found.sum()), same_task=float((found & same_task).sum()),
+               from_success=float((found & success).sum()))
+    if info.relation is not None:
+        rel = np.asarray(info.relation)
+        ok = found & np.isfinite(rel)
+        out.update(relation_sum=float(np.where(ok, rel, 0.0).sum()), relation_count=float(ok.sum()))
+    return out
+
+
+def retrieval_quality(sums: dict | None) -> dict | None:
+    """Shares (%) of the decisions that retrieved a row, and of those retrieved from the episode's own task and
+    from successful rollouts, and the mean relation cosine (``retrieval_sums``)."""
+    if not sums:
+        return None
+    found = max(sums["retrieved"], 1.0)
+    out = dict(retrieved=100.0 * sums["retrieved"] / max(sums["decisions"], 1.0),
+               same_task=100.0 * sums["same_task"] / found, from_success=100.0 * sums["from_success"] / found)
+    if sums.get("relation_count"):
+        out["relation_cos"] = sums["relation_sum"] / sums["relation_count"]
+    return out
 WARMUP_STREAM = 1_000_003  # warm-up waves draw from their own key stream, disjoint from the scored waves'
 
 
@@ -69,12 +103,14 @@ def baseline_args(baselines: dict) -> dict:
 
 
 def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, *,
-                 baselines: dict | None = None, retrieval_temperature: float | None = None):
+                 baselines: dict | None = None, retrieval_temperature: float | None = None,
+                 relation_token: Callable | None = None):
     """``rollout(bank, efn_params, baseline_args, method, rng) -> Episodes`` (recorded, ``info``: EvalInfo
     [T, E]), jitted once for every method. ``config``: the EFN checkpoint's (its retrieval settings serve kNN-RAG
     too); ``baselines``: {name: config} of the baselines it holds (``baseline_args`` gives their arrays). Pass
     ``bank`` with ``vol=None`` (``with_vol(bank, None)``) so that banks under different caps share the compiled
-    program."""
+    program. ``relation_token`` (the spec's): ``EvalInfo.relation`` compares the retrieved step's relation to the
+    target with the current one (``controllers.with_relation``)."""
     configs = {name: (baselines or {})[name] for name in BASELINES if name in (baselines or {})}
 
     def rollout(bank, efn_params, args, method, rng):
@@ -94,7 +130,10 @@ def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, 
                 branches.append(controllers.gcttt(policy, cfg, args[name]["params"]))
                 prepares.append(controllers.gcttt_prepare(policy, cfg, args[name]["params"], replay))
         adapted = args["gcttt"]["params"] if "gcttt" in configs else None
-        return run_episodes(env, policy, controllers.switch(branches, method),
+        control = controllers.switch(branches, method)
+        if relation_token is not None:
+            control = controllers.with_relation(control, bank, relation_token)
+        return run_episodes(env, policy, control,
                             controllers.initial_memory(config, num_envs, adapted), num_envs, num_steps, rng,
                             record=True, prepare=controllers.switch_prepare(prepares, method))
 
@@ -114,6 +153,7 @@ class MethodRun:
     first_bank: Any = None  # the bank that wave retrieved from
     bank: Any = None  # the bank after the last wave (retrieval-based methods)
     wall_s: float = 0.0
+    retrieval: dict | None = None  # sums over the scored decisions that retrieved a row (``retrieval_sums``)
 
     @property
     def waves(self) -> int:
@@ -147,7 +187,7 @@ class Evaluator:
 
     def __init__(self, env, policy, config: EFNConfig, efn_params, num_envs: int, num_steps: int, *,
                  baselines: dict | None = None, resact_config: EFNConfig | None = None, resact_params=None,
-                 retrieval_temperature: float | None = None):
+                 retrieval_temperature: float | None = None, relation_token: Callable | None = None):
         """``config``/``efn_params``: the EFN checkpoint (its retrieval settings serve kNN-RAG too);
         ``baselines``: {name in BASELINES: ``Baseline``} (``resact_config``/``resact_params``: the ResAct one alone).
         Every parameter set is an argument of the compiled rollout, not a constant baked into it: assign new ones
@@ -167,7 +207,7 @@ class Evaluator:
         self.branch = dict(BRANCH, **{name: len(BRANCH) + i for i, name in enumerate(held)})
         self.rollout = make_rollout(env, policy, config, self.num_envs, self.num_steps,
                                     baselines={name: baselines[name].config for name in held},
-                                    retrieval_temperature=retrieval_temperature)
+                                    retrieval_temperature=retrieval_temperature, relation_token=relation_token)
         self._grow: dict = {}
 
     @property
@@ -205,11 +245,16 @@ class Evaluator:
         index = jnp.int32(self.branch[method])
         none = np.zeros(self.num_envs, bool)
 
-        def wave_run(key):
+        quality: dict = {}
+
+        def wave_run(key, scored: bool = False):
             """One wave on the live bank, then its growth: (episodes, stored before, offered, admitted)."""
             nonlocal live
             stored = int(bank_lib.num_rollouts(live))
             eps = self.rollout(with_vol(live, None), self.efn_params, self.baseline_args, index, key)
+            if scored and method in RETRIEVES:
+                for name, value in retrieval_sums(live, eps).items():
+                    quality[name] = quality.get(name, 0.0) + value
             offered = admitted = none
             if grows:  # grow_fn donates the bank it is given
                 live, offered, admitted, _ = grow_fn(live, eps)
@@ -230,7 +275,7 @@ class Evaluator:
         while wave < max_waves and (wave < planned or counts.min() < episodes_per_task):
             if keep_first_wave and wave == 0:  # the bank the first scored wave retrieves from (before growth)
                 first_bank = jax.tree.map(jnp.copy, live) if grows else live
-            eps, stored, offered, admitted = wave_run(wave_key(rng, wave))
+            eps, stored, offered, admitted = wave_run(wave_key(rng, wave), scored=True)
             if keep_first_wave and wave == 0:
                 first = eps
             host = {k: np.asarray(getattr(eps, k)) for k in out}
@@ -243,7 +288,7 @@ class Evaluator:
             if on_wave is not None:
                 on_wave(curve[-1])
         result = MethodRun(**{k: np.concatenate(v) for k, v in out.items()}, curve=curve, first_wave=first,
-                           first_bank=first_bank, bank=live if grows else None)
+                           first_bank=first_bank, bank=live if grows else None, retrieval=quality or None)
         result.wall_s = time.time() - t0
         return result
 
@@ -279,6 +324,10 @@ class EvalSettings:
     # The volume curve (Fig. "threeplots"): EFN and kNN-RAG frozen, without growth, from a bank of the first V offline
     # rollouts of each task and site, for each V here
     volume_curve: tuple[int, ...] = ()
+    # >= 0: the deployment starts from this many site demonstrations per task and site (``efn_jax.demos``: the
+    # spec's demonstrator, collected at the evaluated envs from the evaluation seed) instead of base rollouts, and
+    # the volume curve counts demonstrations. -1: off
+    site_demos: int = -1
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -298,6 +347,10 @@ class EvalSettings:
             raise UsageError("warmup_waves and retrieval_temperature must be >= 0")
         if self.start_rollouts < -1:
             raise UsageError(f"start_rollouts must be >= 0 (or -1: the whole offline bank), got {self.start_rollouts}")
+        if self.site_demos < -1:
+            raise UsageError(f"site_demos must be >= 0 (or -1: no demonstrations), got {self.site_demos}")
+        if self.site_demos >= 0 and self.start_rollouts >= 0:
+            raise UsageError("site_demos and start_rollouts both set the starting bank; give one")
         object.__setattr__(self, "volume_curve", tuple(sorted(set(int(v) for v in self.volume_curve))))
         if self.volume_curve and self.volume_curve[0] < 0:
             raise UsageError(f"volume_curve takes rollout counts >= 0, got {self.volume_curve}")
@@ -316,15 +369,29 @@ FRESH_BANK_STREAM = 40_000  # the seed offset of a bank collected at evaluation 
 
 
 def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
-    """The offline bank an evaluation starts from: the one exported with the policy ``main`` (a ``LoadedPolicy``),
-    or, with ``settings.fresh_bank``, the base policy's rollouts on ``spec`` collected as training collects its
-    own (``experiment.offline_bank``: the policy's bank settings) from the evaluation seed, cached under runs/banks."""
+    """The offline bank an evaluation starts from (``start_per_task`` of it per task and site): the one exported
+    with the policy ``main`` (a ``LoadedPolicy``); with ``settings.site_demos`` the spec's site demonstrations,
+    as many per task and site as the start and the volume curve need, from the evaluation seed; or, with
+    ``settings.fresh_bank``, the base policy's rollouts on ``spec`` collected as training collects its own
+    (``experiment.offline_bank``: the policy's bank settings, a base-rollout source) from the evaluation seed,
+    cached under runs/banks."""
+    log = lambda msg: print(msg, file=sys.stderr)
+    if settings.site_demos >= 0:
+        most = max((settings.site_demos,) + settings.volume_curve)
+        return demos.bank(spec, demos.per_site(spec, most), settings.seed + FRESH_BANK_STREAM, log=log)
     if not settings.fresh_bank:
         return main.bank
     from efn_jax import experiment
 
-    config = main.config.replace(train=dict(seed=settings.seed + FRESH_BANK_STREAM))
-    return experiment.offline_bank(config, spec, log=lambda msg: print(msg, file=sys.stderr))[0]
+    config = main.config.replace(train=dict(seed=settings.seed + FRESH_BANK_STREAM), bank=dict(source="base"))
+    return experiment.offline_bank(config, spec, log=log)[0]
+
+
+def start_per_task(settings: EvalSettings) -> int | None:
+    """How many of the offline bank's rollouts per task and site the deployment starts from (None: all)."""
+    if settings.site_demos >= 0:
+        return settings.site_demos
+    return None if settings.start_rollouts < 0 else settings.start_rollouts
 
 
 def _volume_curve(evaluator: Evaluator, offline: ExperienceBank, spec, settings: EvalSettings, rng, bar) -> list:
@@ -332,7 +399,14 @@ def _volume_curve(evaluator: Evaluator, offline: ExperienceBank, spec, settings:
     rollouts of each task and site (fewer where the offline bank holds fewer: tasks and sites are drawn per episode),
     for each V of ``settings.volume_curve``: [{method, rollouts: V, stored: rollouts in the bank, summary, ...}]."""
     task_ids, points = list(spec.task_ids), []
+    methods = [m for m in ("base", "knn_rag", "efn") if m in settings.methods]
+    if "base" in methods:  # the base policy reads no bank: one score serves every V
+        mrun = evaluator.run("base", offline, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
+                             min_waves=settings.min_waves, grow=False)
+        base_row = dict(method="base", waves=mrun.waves, **report.summarize_run(mrun, task_ids, spec.task_names))
     for v in settings.volume_curve:
+        if "base" in methods:
+            points.append(dict(base_row, rollouts=v))
         bank = growth.starting_bank(offline, max_vol=max(settings.vol), num_suite_tasks=len(task_ids),
                                     slot_len=spec.horizon, per_task=v, num_sites=spec.num_sites)  # the rows' shape
         for method in (m for m in ("knn_rag", "efn") if m in settings.methods):
@@ -340,6 +414,7 @@ def _volume_curve(evaluator: Evaluator, offline: ExperienceBank, spec, settings:
             mrun = evaluator.run(method, bank, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
                                  min_waves=settings.min_waves, grow=False)
             points.append(dict(method=method, rollouts=v, stored=int(bank_lib.num_rollouts(bank)), waves=mrun.waves,
+                               retrieval=retrieval_quality(mrun.retrieval),
                                **report.summarize_run(mrun, task_ids, spec.task_names)))
     return points
 
@@ -385,10 +460,11 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
     offline = eval_bank(spec, main, settings)
     start = growth.starting_bank(offline, max_vol=max(vols), num_suite_tasks=len(task_ids), slot_len=spec.horizon,
                                  retention=settings.retention, seed=settings.seed, num_sites=spec.num_sites,
-                                 per_task=None if settings.start_rollouts < 0 else settings.start_rollouts)
+                                 per_task=start_per_task(settings))
     evaluator = Evaluator(spec.make_env(settings.wave_envs), spec.policy, main.config, main.params,
                           settings.wave_envs, spec.horizon, baselines=baselines,
-                          retrieval_temperature=settings.retrieval_temperature or None)
+                          retrieval_temperature=settings.retrieval_temperature or None,
+                          relation_token=spec.relation_token)
     rows = report.method_rows(methods, vols)
     plot_key = next((k for k, m, _, _ in reversed(rows) if m == "efn"), None) or \
         next((k for k, m, _, _ in rows if m == "knn_rag"), None)
@@ -417,7 +493,8 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
                              warmup_waves=settings.warmup_waves, keep_first_wave=(key == plot_key), on_wave=on_wave)
         method_runs[key] = mrun
         results[key] = dict(label=label, method=method, vol=vol, waves=mrun.waves, wall_s=round(mrun.wall_s, 2),
-                            curve=mrun.curve, **report.summarize_run(mrun, task_ids, spec.task_names))
+                            curve=mrun.curve, retrieval=retrieval_quality(mrun.retrieval),
+                            **report.summarize_run(mrun, task_ids, spec.task_names))
         if mrun.bank is not None:
             results[key]["final_bank"] = dict(rollouts=int(bank_lib.num_rollouts(mrun.bank)),
                                               per_task=counts(mrun.bank))

@@ -33,10 +33,12 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from efn_jax import bank as bank_lib
-from efn_jax import checkpoint, controllers, growth
+from efn_jax import checkpoint, controllers, demos, growth
 from efn_jax import config as config_lib
+from efn_jax import residual as residual_lib
 from efn_jax.collect import append_episodes, run_episodes
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
@@ -75,15 +77,19 @@ def require_candidates(config: EFNConfig, bank, where: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- offline bank
-ORIGIN_FILE = "origin.json"  # beside the bank's own files: what it was collected from (bank_origin)
+ORIGIN_FILE = "origin.json"
+GROWN_BANK = "grown_bank"  # in the run directory: the training bank grown with the policy's successes (bank.grow)  # beside the bank's own files: what it was collected from (bank_origin)
 
 
 def bank_origin(config: EFNConfig, spec: EnvSpec) -> dict:
     """What decides an offline bank's contents: the spec's identity, the shapes, the rollouts per task, the
     admission rule and the seed."""
+    b = config.bank
+    source = {} if b.source == "base" else dict(source=b.source, demo_levels=list(b.demo_levels),
+                                                 grow_room=b.grow_cap if b.grow else 0)
     return json.loads(json.dumps(dict(spec.identity, shapes=dataclasses.asdict(config.shapes),
-                                      rollouts=config.bank.rollouts_per_task, admission=config.bank.admission,
-                                      seed=config.train.seed)))
+                                      rollouts=b.rollouts_per_task, admission=b.admission, seed=config.train.seed,
+                                      **source)))
 
 
 def bank_fingerprint(config: EFNConfig, spec: EnvSpec) -> str:
@@ -91,10 +97,18 @@ def bank_fingerprint(config: EFNConfig, spec: EnvSpec) -> str:
     return hashlib.sha1(json.dumps(bank_origin(config, spec), sort_keys=True).encode()).hexdigest()[:10]
 
 
-def collect_offline_bank(config: EFNConfig, spec: EnvSpec):
+def collect_offline_bank(config: EFNConfig, spec: EnvSpec, log: Callable = print):
     """(bank, base success rate): ``bank.rollouts_per_task`` rollouts of the frozen base policy per task (App. C.1)
     and deployment site (on average: tasks and sites are drawn per episode), those ``bank.admission`` admits
-    stored, one slot each (the bank is never full)."""
+    stored, one slot each (the bank is never full). With ``bank.source="demos"`` the spec's site demonstrations
+    instead (``efn_jax.demos``: ``bank.demo_levels`` per task, by site), with free slots for the policy's own
+    successes when the bank grows in training (the success rate is then the demonstrations', 1)."""
+    if config.bank.source == "demos":
+        b = config.bank
+        room = demos.room_for_growth(spec, b.grow_cap) if b.grow else 0
+        bank = demos.bank(spec, demos.levels(spec, b.demo_levels), config.train.seed + OFFLINE_STREAM, room=room,
+                          log=log)
+        return bank, 1.0
     n = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
     env, policy, s = spec.make_env(n), spec.policy, config.shapes
     episodes = jax.jit(lambda rng: run_episodes(env, policy, controllers.base(), (), n, spec.horizon, rng))(
@@ -142,14 +156,19 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
             raise UsageError(f"bank directory {bank_dir!r} exists but holds no bank (no meta.json)")
         spec.check_shapes(config, f"config {config.name!r}")
         t0 = time.time()
-        bank, rate = collect_offline_bank(config, spec)
+        bank, rate = collect_offline_bank(config, spec, log)
         if write:
             bank_lib.save(bank, bank_dir)
             with open(os.path.join(bank_dir, ORIGIN_FILE), "w") as f:
                 json.dump(origin, f, indent=1, sort_keys=True)
-        episodes = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
-        log(f"bank: built {bank_dir} from {episodes} base rollouts (base success {100 * rate:.1f}%, "
-            f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
+        if config.bank.source == "demos":
+            log(f"bank: built {bank_dir} from {int(bank_lib.num_rollouts(bank))} site demonstrations "
+                f"({int(bank_lib.num_rows(bank))} steps, levels {config.bank.demo_levels} per task by site) in "
+                f"{time.time() - t0:.0f}s")
+        else:
+            episodes = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+            log(f"bank: built {bank_dir} from {episodes} base rollouts (base success {100 * rate:.1f}%, "
+                f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
     require_candidates(config, bank, bank_dir)
     return bank, bank_dir
 
@@ -213,7 +232,11 @@ def _check_resumable(saved: dict, config: EFNConfig, spec: EnvSpec, run_dir: str
     if saved_groups != config.train.groups:
         raise UsageError(f"resume: the run in {run_dir!r} trained {saved_groups} data-parallel group(s); use "
                               f"{saved_groups} groups (on any number of devices that divides it)")
-    strip = lambda c: {**c, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
+    def strip(c):  # the run's length and bank placement, and a residual scale derived at start (see ``derive``)
+        network = {k: v for k, v in c["network"].items()
+                   if not (k == "residual_scale" and c["network"].get("residual_control") is not None)}
+        return {**c, "network": network, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
+
     try:
         saved_config = config_lib.to_dict(config_lib.from_dict(saved["config"]))
     except (TypeError, ValueError) as e:
@@ -272,17 +295,37 @@ def first_nonfinite(metrics: dict) -> str | None:
     return next((name for name in LOSS_METRICS if name in metrics and not math.isfinite(metrics[name])), None)
 
 
+def derive_residual(config: EFNConfig, spec: EnvSpec, bank, log: Callable = print) -> EFNConfig:
+    """``config`` with its latent residual scale derived from ``network.residual_control`` and the base policy's
+    decoder at the offline bank's base actions (``residual.derive_scale``; at most 1,024 of them), logged."""
+    if config.network.residual_control is None:
+        return config
+    rows = np.flatnonzero(np.asarray(bank.valid))[:DERIVE_ROWS]
+    if len(rows) == 0:
+        raise UsageError("the offline bank holds no step to measure the decoder's gain at; set "
+                         "network.residual_control=none and network.residual_scale")
+    derived, gain = residual_lib.derive_scale(config, spec.policy.decode, np.asarray(bank.actions)[rows])
+    log(f"residual: +-{config.network.residual_control:g} control units = +-{derived.network.residual_scale:.4g} "
+        f"latent units (the decoder moves the control {gain:.4g} per latent unit at the base actions)")
+    return derived
+
+
+DERIVE_ROWS = 1024
+
+
 def make_trainer(config: EFNConfig, spec: EnvSpec, bank, num_devices: int = 1):
     """(ParallelTrainer over ``num_devices`` with ``config.train.groups`` groups, the bank placed for it)."""
     t = config.train
     if not spec.splits_into_groups and t.groups > 1:
         raise UsageError(f"{spec.name!r} trains one group on one device; got {t.groups} groups")
+    if config.bank.grow and t.groups > 1:
+        raise UsageError(f"a bank that grows in training (bank.grow) needs one data-parallel group; got {t.groups}")
     spec.check_shapes(config, f"config {config.name!r}")
     mesh = make_mesh(num_devices)
     try:
         placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)
         trainer = ParallelTrainer(config, spec.make_env(t.num_envs // t.groups), spec.policy, mesh,
-                                  bank_sharded=placement == "sharded")
+                                  bank_sharded=placement == "sharded", horizon=spec.horizon)
     except ValueError as e:
         raise UsageError(str(e)) from None
     return trainer, trainer.place_bank(bank), placement
@@ -312,6 +355,9 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
     t_start = time.time()
     bank, bank_dir = offline_bank(config, spec, bank_dir, write=main, log=log)
     wall = dict(bank_s=round(time.time() - t_start, 1))
+    config = derive_residual(config, spec, bank, log)
+    if main:  # the config as trained, with its derived residual scale
+        _write_run_config(config, spec, run_dir, False, command, num_devices, main)
     trainer, train_bank, placement = make_trainer(config, spec, bank, num_devices)
     t = config.train
     if t.groups > 1:
@@ -330,7 +376,19 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
         carry = checkpoint.restore_checkpoint(ckpt_dir, carry, epoch)
         log(f"resumed from epoch {epoch} ({int(carry.train.env_steps)} env steps)")
     epoch_fn = jit_epoch(trainer)
-    save = lambda: checkpoint.save_checkpoint(ckpt_dir, epoch, carry)
+    grow_fn, grown_dir = None, os.path.join(run_dir, GROWN_BANK)
+    if config.bank.grow:  # the policy's own successes join the bank between epochs; the bank is saved beside them
+        first_own = int(bank.num_inserted)  # the offline bank's rollouts come first, the policy's own after
+        grow_fn = jax.jit(lambda b, c: trainer.trainer.grow_bank(b, c, first_own), donate_argnums=(0, 1))
+        if resume and os.path.exists(os.path.join(grown_dir, "meta.json")):
+            train_bank = bank_lib.load(grown_dir)
+            log(f"resumed the grown bank ({int(bank_lib.num_rollouts(train_bank))} rollouts)")
+
+    def save():
+        checkpoint.save_checkpoint(ckpt_dir, epoch, carry)
+        if grow_fn is not None and main:
+            bank_lib.save(jax.device_get(train_bank), grown_dir)
+
     writer = SummaryWriter(os.path.join(run_dir, "tb")) if main else _NullWriter()
     status, message = "done", ""
     bar = tqdm(total=epochs * epoch_steps, initial=epoch * epoch_steps, unit="step", unit_scale=True,
@@ -342,6 +400,9 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
             t0 = time.time()
             carry, metrics = epoch_fn(carry, train_bank, steps_per_epoch)
             m = {k: float(v) for k, v in metrics.items()}
+            if grow_fn is not None:
+                train_bank, carry, admitted = grow_fn(train_bank, carry)
+                m.update(bank_admitted=float(admitted), bank_rollouts=float(bank_lib.num_rollouts(train_bank)))
             epoch += 1
             m.update(epoch=epoch, sps=epoch_steps / (time.time() - t0), wall=time.time())
             metrics_log.write(json.dumps(m) + "\n")
@@ -354,7 +415,8 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
             if main and epoch % t.log_every == 0:
                 bar.write(f"epoch {epoch}/{epochs} steps {int(m['env_steps'])} sps {m['sps']:.0f} "
                           f"success {m['success_rate']:.3f} reward {m['reward_raw']:.4f} alpha {m['alpha']:.3g} "
-                          f"critic {m['critic_loss']:.3g} residual {m['residual_norm']:.3f}")
+                          f"critic {m['critic_loss']:.3g} residual {m['residual_norm']:.3f}"
+                          + (f" bank {int(m['bank_rollouts'])} (+{int(m['bank_admitted'])})" if grow_fn else ""))
             bad = first_nonfinite(m)
             if bad is not None or interrupted.flag:
                 save()
@@ -376,6 +438,8 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
         return result
     t_eval = time.time()
     params = jax.device_get(carry.train.actor_params)  # off the mesh: evaluation runs on one device
+    if grow_fn is not None:  # evaluated and exported with the experience it gathered
+        bank = train_bank
     if t.eval_episodes:
         results = final_evaluation(config, spec, bank, params, t.eval_episodes, t.seed)
     else:

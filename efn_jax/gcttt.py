@@ -30,8 +30,8 @@ import optax
 
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import (HEAD_LAYERS, Context, actor_head, deterministic_residual, policy_features,
-                              residual_log_prob)
+from efn_jax import residual as residual_lib
+from efn_jax.networks import HEAD_LAYERS, Context, actor_head, policy_features
 
 
 class Replay(NamedTuple):
@@ -93,7 +93,7 @@ def head(actor_params) -> dict:
 def bc_loss(head_params, config: EFNConfig, features, residual, ok):
     """-mean over the ``ok`` transitions of log pi(residual | features) under the head ``head_params``."""
     mean, log_std = actor_head(config, head_params, features)
-    nll = -residual_log_prob(mean, log_std, residual, config.network.residual_scale)
+    nll = -residual_lib.log_prob(mean, log_std, residual, residual_lib.scale(config))
     return jnp.sum(jnp.where(ok, nll, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
 
 
@@ -130,4 +130,4 @@ def residual(config: EFNConfig, actor_params, heads, ctx: Context):
     with a leading axis E) on its context ``ctx`` (leading axis E)."""
     features = policy_features(config, actor_params, ctx)
     mean, _ = jax.vmap(lambda h, f: actor_head(config, h, f))(heads, features)
-    return deterministic_residual(mean, config.network.residual_scale)
+    return residual_lib.deterministic(mean, residual_lib.scale(config))

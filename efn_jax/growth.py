@@ -20,6 +20,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from efn_jax import bank as bank_lib
 from efn_jax.bank import ExperienceBank
@@ -167,3 +168,70 @@ def make_grow(policy, admit: str = "success", detector: str = "env",
         return bank, offered, admitted, success
 
     return jax.jit(grow_fn, donate_argnums=0)
+
+
+# ----------------------------------------------------------------------------------------------- growth in training
+
+@struct.dataclass
+class EpisodeRecord:
+    """Every training env's episode as it is played, so that its successes can join the training bank
+    (``BankConfig.grow``). Two slots per env: one records the running episode, the other keeps the last episode
+    that ended in success (``pending``) whole until ``grow_from_record`` appends it."""
+
+    tokens: jax.Array  # [E, 2, H, L, C] the frame before each decision
+    base: jax.Array  # [E, 2, H, T_a, D_a] a0 at that frame
+    executed: jax.Array  # [E, 2, H, T_a, D_a] a0 + Delta a executed there
+    slot: jax.Array  # [E] int32 the slot the running episode records into
+    length: jax.Array  # [E] int32 decisions of the running episode so far
+    pending: jax.Array  # [E] bool: the other slot holds a successful episode not yet appended
+    pending_length: jax.Array  # [E] int32
+    pending_task: jax.Array  # [E] int32
+    pending_site: jax.Array  # [E] int32
+
+
+def empty_record(num_envs: int, horizon: int, token_shape, action_shape) -> EpisodeRecord:
+    """A record with nothing in it."""
+    e, z = int(num_envs), lambda shape: jnp.zeros(shape, jnp.float32)
+    i32 = lambda: jnp.zeros((e,), jnp.int32)
+    return EpisodeRecord(z((e, 2, horizon) + tuple(token_shape)), z((e, 2, horizon) + tuple(action_shape)),
+                         z((e, 2, horizon) + tuple(action_shape)), i32(), i32(), jnp.zeros((e,), bool), i32(), i32(),
+                         i32())
+
+
+def record_step(record: EpisodeRecord, tokens, base, executed, done, success, task, site) -> EpisodeRecord:
+    """The record after one decision of every env: its frame and actions written at the running episode's next step
+    (steps past the record's horizon are not kept); where the decision ended the episode in success, that episode
+    becomes the pending one and the next episode records into the other slot."""
+    e, h = record.length.shape[0], record.tokens.shape[2]
+    envs, t = jnp.arange(e), jnp.minimum(record.length, h - 1)
+    fits = (record.length < h)[:, None, None]
+    put = lambda array, x: array.at[envs, record.slot, t].set(jnp.where(fits, x, array[envs, record.slot, t]))
+    done, won = done.astype(bool), done.astype(bool) & success.astype(bool)
+    steps = jnp.minimum(record.length + 1, h)
+    return record.replace(
+        tokens=put(record.tokens, tokens), base=put(record.base, base), executed=put(record.executed, executed),
+        slot=jnp.where(won, 1 - record.slot, record.slot), length=jnp.where(done, 0, record.length + 1),
+        pending=record.pending | won, pending_length=jnp.where(won, steps, record.pending_length),
+        pending_task=jnp.where(won, task, record.pending_task), pending_site=jnp.where(won, site, record.pending_site))
+
+
+def grow_from_record(bank: ExperienceBank, record: EpisodeRecord, instructions, cap: int, first_own_uid: int):
+    """Appends every env's pending successful episode, in env order, while its task and site hold fewer than
+    ``cap`` rollouts of the policy's own (those inserted as uid >= ``first_own_uid``); the others are dropped.
+    ``instructions [E, D_l]`` of the pending tasks. Returns (bank, record with nothing pending, admitted [E])."""
+    own = bank.rollout_valid & (bank.rollout_uid >= first_own_uid)
+    group = lambda task, site: (task[:, None] == bank.rollout_task[None]) & (site[:, None] == bank.rollout_site[None])
+    stored = jnp.sum(own[None] & group(record.pending_task, record.pending_site), axis=1)
+    same = (record.pending_task[:, None] == record.pending_task[None]) & \
+        (record.pending_site[:, None] == record.pending_site[None])
+    e = record.pending.shape[0]
+    earlier = jnp.sum(same & record.pending[None] & (jnp.arange(e)[None] < jnp.arange(e)[:, None]), axis=1)
+    admit = record.pending & (stored + earlier < cap)
+    done_slot = 1 - record.slot
+    take = lambda x: x[jnp.arange(e), done_slot]
+    t = min(record.tokens.shape[2], bank.slot_len)
+    bank, admitted, _ = bank_lib.append_rollouts_info(
+        bank, take(record.tokens)[:, :t], take(record.base)[:, :t], instructions, jnp.ones((e,), bool),
+        record.pending_task, jnp.minimum(record.pending_length, t), admit=admit, executed=take(record.executed)[:, :t],
+        sites=record.pending_site)
+    return bank, record.replace(pending=jnp.zeros_like(record.pending)), admitted

@@ -44,6 +44,16 @@ class EnvSpec:
     # Deployment sites its episodes draw from (``info['site']``, e.g. envs' ``sites`` option): retrieval keeps to an
     # episode's own site, and the offline bank collects ``rollouts_per_task`` per task and site. 1: one scene.
     num_sites: int = 1
+    # The first site of that range: its sites are first_site .. first_site + num_sites - 1.
+    first_site: int = 0
+    # A frozen controller that sees what the base policy cannot (at a deployment site, where objects really are):
+    # ``demonstrator(state, rng) -> latent action [T_a, D_a]`` in the base policy's latent space, whose successful
+    # episodes are the site demonstrations of ``efn_jax.demos``. None: the env family has none.
+    demonstrator: Callable[[Any, jax.Array], jax.Array] | None = None
+    # ``relation_token(state) -> int32``: the index of the token that holds the current target's relation to the
+    # gripper (the evaluation's retrieval-quality report compares it in the current and the retrieved frame). None:
+    # the tokens name no such entity.
+    relation_token: Callable[[Any], jax.Array] | None = None
 
     def check_shapes(self, config, what: str) -> None:
         """``config``'s token, action and instruction shapes must be the ones this spec's base policy produces."""

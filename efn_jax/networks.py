@@ -1,4 +1,4 @@
-"""EFN actor and twin critic (paper App. B.3) in Flax linen, plus the tanh-squashed Gaussian (Sec. 3.3).
+"""EFN actor and twin critic (paper App. B.3) in Flax linen, whose output the residual squash (``efn_jax.residual``) turns into Delta a.
 
 Shapes (``config.shapes``): tokens ``[..., L, C]``, latent actions ``[..., T_a, D_a]``; any number of leading
 batch dims (including none). Parameters are float32; the compute dtype is ``config.network.dtype``
@@ -35,9 +35,6 @@ import jax.numpy as jnp
 from efn_jax import r2a
 from efn_jax.config import EFNConfig
 
-_LOG2 = math.log(2.0)
-
-
 def compute_dtype(config: EFNConfig):
     """The activation dtype named by ``config.network.dtype`` (parameters stay float32)."""
     return jnp.dtype(config.network.dtype)
@@ -63,11 +60,20 @@ class Context(NamedTuple):
     instruction: jax.Array | None = None  # l [..., D_l] ("transition", and the baselines' e(l): ``reads_state``)
     memory: r2a.Memory | None = None  # R2A: the bank's rows (no batch dims: every query reads the same bank)
     site: jax.Array | None = None  # R2A: the deployment site [...] int32 retrieval keeps to (None: every row)
+    ret_correction: jax.Array | None = None  # a_hat - a0_hat [..., T_a, D_a]: what the retrieved step did beyond
+    # the base policy there ("correction")
 
 
 def uses_transition(config: EFNConfig) -> bool:
-    """Whether the networks read F_hat+ and l (``method.experience_context == "transition"``, EFN only)."""
-    return config.method.use_retrieval and config.method.experience_context == "transition"
+    """Whether the networks read F_hat+ and l (``method.experience_context`` "transition" or "correction", EFN
+    only)."""
+    return config.method.use_retrieval and config.method.experience_context in ("transition", "correction")
+
+
+def uses_correction(config: EFNConfig) -> bool:
+    """Whether the networks also read the retrieved step's correction a_hat - a0_hat and the frame difference
+    F_hat - F_t (``method.experience_context == "correction"``, EFN only)."""
+    return config.method.use_retrieval and config.method.experience_context == "correction"
 
 
 def reads_retrieved(config: EFNConfig) -> bool:
@@ -115,13 +121,14 @@ def policy_distribution(config: EFNConfig, actor_params, ctx: Context, rng=None,
     kwargs = {"rngs": {"dropout": rng}} if (train and config.network.dropout > 0) else {}
     return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
                                ctx.ret_next_tokens, ctx.instruction, train=train, memory=ctx.memory, site=ctx.site,
-                               **kwargs)
+                               ret_correction=ctx.ret_correction, **kwargs)
 
 
 def policy_features(config: EFNConfig, actor_params, ctx: Context):
     """The actor's features before its output head (``actor_head``), [..., T_a, width] float32 (eval mode)."""
     return Actor(config).apply(actor_params, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action,
-                               ctx.ret_next_tokens, ctx.instruction, memory=ctx.memory, site=ctx.site, features=True)
+                               ctx.ret_next_tokens, ctx.instruction, memory=ctx.memory, site=ctx.site,
+                               ret_correction=ctx.ret_correction, features=True)
 
 
 def _scaled_lecun(scale: float):
@@ -232,8 +239,9 @@ class Actor(nn.Module):
     """EFN policy network (App. B.3): ``(F_t, a0_t, F_hat, a_hat) -> (mean, log_std)``, each ``[..., T_a, D_a]``.
 
     With ``uses_transition(config)`` the context gains two segments: F_hat+ pooled by the same MAP block as F_hat
-    (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens. The
-    baselines' segments are in the module docstring. ``features=True`` returns the input of the output head
+    (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens; with
+    ``uses_correction(config)`` two more, F_hat - F_t pooled by that block and a_hat - a0_hat projected (T_a
+    tokens): 4M + 2 T_a + 1. The baselines' segments are in the module docstring. ``features=True`` returns the input of the output head
     ([..., T_a, width], float32), which ``actor_head`` maps to (mean, log_std).
 
     ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
@@ -245,24 +253,25 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, cur_tokens, cur_action, ret_tokens, ret_action, ret_next_tokens=None, instruction=None,
-                 train: bool = False, memory=None, site=None, features: bool = False):
+                 train: bool = False, memory=None, site=None, features: bool = False, ret_correction=None):
         net = self.config.network
         dt, w, heads = compute_dtype(self.config), net.width, net.num_heads
         hidden = net.ffn_multiplier * w
         t_a = cur_action.shape[-2]
-        transition = uses_transition(self.config)
+        transition, correction = uses_transition(self.config), uses_correction(self.config)
         cur_lat = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_cur")(cur_tokens)
         parts = [cur_lat]
         if reads_retrieved(self.config):
             map_ret = MAPBlock(w, heads, net.actor_latents, hidden, dt, name="map_ret")
-            if transition:  # F_hat and F_hat+ through one pooling: [..., 2, M, w]
-                both = map_ret(jnp.stack([ret_tokens, ret_next_tokens], axis=-3))
-                ret_lat, next_lat = both[..., 0, :, :], both[..., 1, :, :]
-            else:
-                ret_lat = map_ret(ret_tokens)
-            parts += [ret_lat, nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)]
+            views = [ret_tokens] + ([ret_next_tokens] if transition else []) + \
+                ([ret_tokens - cur_tokens] if correction else [])
+            # the retrieved views through one pooling: [..., V, M, w]
+            pooled = map_ret(jnp.stack(views, axis=-3)) if len(views) > 1 else map_ret(ret_tokens)[..., None, :, :]
+            parts += [pooled[..., 0, :, :], nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)]
             if transition:
-                parts += [next_lat, nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
+                parts += [pooled[..., 1, :, :], nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
+            if correction:
+                parts += [pooled[..., 2, :, :], nn.Dense(w, dtype=dt, name="correction_proj")(ret_correction)]
         cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)
         parts += [f[..., None, :] for f in _state_features(self.config, cur_tokens, instruction, memory, site, dt)]
         segments = _position_embedding(self, "context_segments", len(parts), w, dt)
@@ -292,11 +301,15 @@ def _head_layers(config: EFNConfig):
     """(name, Dense factory) of the output head: a 3-layer MLP per token, two hidden GELU layers, then the mean and
     log-std output layers (float32)."""
     net, dt = config.network, compute_dtype(config)
-    out = lambda **kw: functools.partial(nn.Dense, config.shapes.action_dim, dtype=jnp.float32,
-                                         kernel_init=_scaled_lecun(net.mean_init_scale), **kw)
+    out = lambda scale, **kw: functools.partial(nn.Dense, config.shapes.action_dim, dtype=jnp.float32,
+                                                kernel_init=_scaled_lecun(scale), **kw)
     return [("head_0", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
             ("head_1", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
-            ("mean", out()), ("log_std", out(bias_init=nn.initializers.constant(net.init_log_std)))]
+            ("mean", out(net.mean_init_scale)),
+            ("log_std", out(LOG_STD_INIT_SCALE, bias_init=nn.initializers.constant(net.init_log_std)))]
+
+
+LOG_STD_INIT_SCALE = 1e-3  # the log-std head starts near its bias (the initial exploration), not at it
 
 
 def _apply_head(config: EFNConfig, layers, x):
@@ -325,7 +338,7 @@ class Critic(nn.Module):
 
     @nn.compact
     def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None,
-                 memory=None, site=None):
+                 memory=None, site=None, ret_correction=None):
         net = self.config.network
         dt, w = compute_dtype(self.config), net.width
         hidden = net.ffn_multiplier * w
@@ -339,6 +352,9 @@ class Critic(nn.Module):
             feats.append(nn.Dense(w, dtype=dt, name="ret_action_proj")(jnp.mean(ret_action, axis=-2)))
         if uses_transition(self.config):
             feats += [map_ret(ret_next_tokens).mean(-2), nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)]
+        if uses_correction(self.config):
+            feats += [map_ret(ret_tokens - cur_tokens).mean(-2),
+                      nn.Dense(w, dtype=dt, name="correction_proj")(jnp.mean(ret_correction, axis=-2))]
         feats += _state_features(self.config, cur_tokens, instruction, memory, site, dt)
         x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
         for i in range(2):
@@ -353,57 +369,11 @@ class TwinCritic(nn.Module):
 
     @nn.compact
     def __call__(self, cur_tokens, ret_tokens, corrected_action, ret_action, ret_next_tokens=None, instruction=None,
-                 memory=None, site=None):
+                 memory=None, site=None, ret_correction=None):
         twin = nn.vmap(Critic, variable_axes={"params": 0}, split_rngs={"params": True},
                        in_axes=None, out_axes=0, axis_size=2)
         return twin(self.config, name="critics")(cur_tokens, ret_tokens, corrected_action, ret_action,
-                                                 ret_next_tokens, instruction, memory, site)
-
-
-# --------------------------------------------------------------------------- tanh-squashed Gaussian (Sec. 3.3)
-
-def _gaussian_log_prob(u, mean, log_std):
-    z = (u - mean) * jnp.exp(-log_std)
-    return -0.5 * jnp.square(z) - log_std - 0.5 * math.log(2.0 * math.pi)
-
-
-def _log_tanh_jacobian(u, scale):
-    """log |d(scale tanh u)/du| = log scale + log(1 - tanh^2 u), computed stably as
-    log(1 - tanh^2 u) = 2 (log 2 - u - softplus(-2u))."""
-    return jnp.log(scale) + 2.0 * (_LOG2 - u - jax.nn.softplus(-2.0 * u))
-
-
-def _squashed_log_prob(u, mean, log_std, scale):
-    """log pi(Delta a) = sum_{T_a, D_a} [log N(u; mean, std) - log|J|] for Delta a = scale * tanh(u)."""
-    per_dim = _gaussian_log_prob(u, mean, log_std) - _log_tanh_jacobian(u, scale)
-    return jnp.sum(per_dim, axis=(-2, -1))
-
-
-def sample_residual(mean, log_std, rng, scale):
-    """Reparameterised sample Delta a = scale * tanh(mean + std * eps) and its log-probability.
-
-    ``mean``/``log_std [..., T_a, D_a]`` -> ``(residual [..., T_a, D_a], log_prob [...])`` float32; ``scale`` a
-    scalar or an array broadcasting against ``mean`` (the residual range).
-    """
-    mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
-    scale = jnp.asarray(scale, jnp.float32)
-    u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, jnp.float32)
-    residual = jnp.clip(scale * jnp.tanh(u), -scale, scale)
-    return residual, _squashed_log_prob(u, mean, log_std, scale)
-
-
-def residual_log_prob(mean, log_std, residual, scale, eps: float = 1e-6):
-    """log pi(residual) under the squashed Gaussian; the residual is clipped to (1 - eps) * scale before atanh."""
-    mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
-    scale = jnp.asarray(scale, jnp.float32)
-    u = jnp.arctanh(jnp.clip(residual.astype(jnp.float32) / scale, -1.0 + eps, 1.0 - eps))
-    return _squashed_log_prob(u, mean, log_std, scale)
-
-
-def deterministic_residual(mean, scale):
-    """The evaluation residual scale * tanh(mean) (the squashed mean), clipped to [-scale, scale]."""
-    scale = jnp.asarray(scale, jnp.float32)
-    return jnp.clip(scale * jnp.tanh(mean.astype(jnp.float32)), -scale, scale)
+                                                 ret_next_tokens, instruction, memory, site, ret_correction)
 
 
 # --------------------------------------------------------------------------- parameters
@@ -420,7 +390,8 @@ def dummy_context(config: EFNConfig, batch_shape: tuple[int, ...] = ()) -> Conte
     tokens, action = dummy_inputs(config, batch_shape)
     instruction = jnp.zeros(batch_shape + (config.shapes.instruction_dim,), jnp.float32)
     if uses_transition(config):
-        return Context(tokens, action, tokens, action, tokens, instruction)
+        return Context(tokens, action, tokens, action, tokens, instruction,
+                       ret_correction=action if uses_correction(config) else None)
     if not reads_retrieved(config):
         memory = None
         if config.method.learner == "r2a":
@@ -434,7 +405,7 @@ def init_actor(config: EFNConfig, rng) -> dict:
     """Flax variables of ``Actor(config)`` (float32), for ``Actor(config).apply``."""
     ctx = dummy_context(config)
     return Actor(config).init(rng, ctx.tokens, ctx.base_action, ctx.ret_tokens, ctx.ret_action, ctx.ret_next_tokens,
-                              ctx.instruction, memory=ctx.memory)
+                              ctx.instruction, memory=ctx.memory, ret_correction=ctx.ret_correction)
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -442,7 +413,7 @@ def init_critic(config: EFNConfig, rng) -> dict:
     """Flax variables of ``TwinCritic(config)`` (float32, a leading axis of 2 on every leaf)."""
     ctx = dummy_context(config)
     return TwinCritic(config).init(rng, ctx.tokens, ctx.ret_tokens, ctx.base_action, ctx.ret_action,
-                                   ctx.ret_next_tokens, ctx.instruction, ctx.memory)
+                                   ctx.ret_next_tokens, ctx.instruction, ctx.memory, ret_correction=ctx.ret_correction)
 
 
 def init_params(config: EFNConfig, rng) -> dict:

@@ -39,6 +39,12 @@ class RetrievalConfig:
     beta: float = 1.0  # g(L) = exp(-beta * L / ref_length)
     ref_length: float | None = None  # L-bar; None: the mean length of the candidate rollouts
     use_instruction_filter: bool = True
+    # The instruction filter: "top_n", the paper's ``top_n_rollouts`` rollouts closest to l*; "exact", every
+    # rollout of the same instruction (cos(l*, l_tau) >= 1 - EXACT_MATCH), whatever the bank's size
+    task_match: str = "top_n"
+    # How training draws the row the actor reads: "sample" from softmax(s-tilde / tau) (Sec. 3.2), or "argmax", the
+    # rule of the frozen evaluation, so that training and deployment read the same row
+    selection: str = "sample"
     use_efficiency_prior: bool = True
     impl: str = "two_stage"  # shortlist algorithm, see the module docstring; all return the same rows
     top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
@@ -55,6 +61,15 @@ class RetrievalConfig:
             raise ValueError(f"retrieval lam must be in [0, 1], got {self.lam}")
         if self.impl not in IMPLS:
             raise ValueError(f"unknown retrieval impl {self.impl!r}; use one of {IMPLS}")
+        for name, value, valid in (("task_match", self.task_match, TASK_MATCHES),
+                                   ("selection", self.selection, SELECTIONS)):
+            if value not in valid:
+                raise ValueError(f"retrieval {name} must be one of {valid}, got {value!r}")
+
+
+TASK_MATCHES = ("top_n", "exact")
+SELECTIONS = ("sample", "argmax")
+EXACT_MATCH = 1e-4  # 1 - cos of the same instruction is ~1e-7; the suites' closest two instructions: 0.014
 
 
 IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")
@@ -132,12 +147,22 @@ def _combine(lam, cos, prior):
     return jnp.maximum(lam * cos, -1e30) + prior
 
 
+def same_instruction(bank: ExperienceBank, instruction, site=None):
+    """[R] bool: the stored rollouts (of ``site``, when given) whose instruction is the query's, cos(l*, l_tau) >=
+    1 - EXACT_MATCH: the exact task match, however many rollouts the bank holds."""
+    cos = _unit(bank.rollout_instruction) @ _unit(instruction)
+    return site_rollouts(bank, site) & (cos >= 1.0 - EXACT_MATCH)
+
+
 def candidate_rollouts(bank: ExperienceBank, instruction, config: RetrievalConfig, site=None):
     """[R] bool: the rollouts one query's candidates come from, the instruction filter R_n (Sec. 3.4) if
-    enabled, else every stored rollout; only ``site``'s when given (applied before the filter's top-n)."""
-    if config.use_instruction_filter:
-        return instruction_filter(bank, instruction, config.top_n_rollouts, site)
-    return site_rollouts(bank, site)
+    enabled (``task_match``: the top-n, or the exact instruction), else every stored rollout; only ``site``'s when
+    given (applied before the filter)."""
+    if not config.use_instruction_filter:
+        return site_rollouts(bank, site)
+    if config.task_match == "exact":
+        return same_instruction(bank, instruction, site)
+    return instruction_filter(bank, instruction, config.top_n_rollouts, site)
 
 
 def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, site=None):

@@ -10,6 +10,7 @@ u_t (App. B.4). The same losses and steps train every one of them.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -18,8 +19,8 @@ import optax
 from flax import struct
 
 from efn_jax.config import EFNConfig
-from efn_jax.networks import (Context, TwinCritic, deterministic_residual, init_params, policy_distribution,
-                              sample_residual)
+from efn_jax import residual as residual_lib
+from efn_jax.networks import Context, TwinCritic, init_params, policy_distribution
 from efn_jax.reward import RunningNorm, initial_norm
 
 
@@ -67,8 +68,13 @@ def optimizers(config: EFNConfig):
 
 
 def target_entropy(config: EFNConfig) -> float:
-    """H_target = -kappa * dim(Delta a) (App. B.2)."""
-    return -config.sac.entropy_kappa * config.shapes.action_tokens * config.shapes.action_dim
+    """H_target = -kappa * dim(Delta a) (App. B.2); with ``sac.target_std`` the entropy of a Gaussian of that
+    pre-tanh std times the residual's range per dimension, dim * (log(target_std * scale) + log(2 pi e) / 2),
+    so that the exploration settles at a fixed fraction of the range."""
+    dim = config.shapes.action_tokens * config.shapes.action_dim
+    if config.sac.target_std is None:
+        return -config.sac.entropy_kappa * dim
+    return dim * (math.log(config.sac.target_std * residual_lib.scale(config)) + 0.5 * math.log(2 * math.pi * math.e))
 
 
 def init_training_state(config: EFNConfig, rng) -> TrainingState:
@@ -109,18 +115,15 @@ def sample_action(config: EFNConfig, actor_params, ctx: Context, rng, train: boo
 
 def squash(config: EFNConfig, distribution, rng):
     """``sample_action`` from the actor's output ``(mean, log_std)``; ``rng`` is the key ``sample_action`` takes."""
-    mean, log_std = distribution
     _, noise_rng = jax.random.split(rng)
-    scale = config.network.residual_scale
-    if config.method.deterministic:
-        return deterministic_residual(mean, scale), jnp.zeros(mean.shape[:-2], jnp.float32)
-    return sample_residual(mean, log_std, noise_rng, scale)
+    return residual_lib.squash(config, distribution, noise_rng)
 
 
 def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
     """Q_theta_i(c_t, a0_t + Delta a_t) for both critics: [2, ...]."""
     return TwinCritic(config).apply(critic_params, ctx.tokens, ctx.ret_tokens, ctx.base_action + residual,
-                                    ctx.ret_action, ctx.ret_next_tokens, ctx.instruction, ctx.memory, ctx.site)
+                                    ctx.ret_action, ctx.ret_next_tokens, ctx.instruction, ctx.memory, ctx.site,
+                                    ctx.ret_correction)
 
 
 # ----------------------------------------------------------------------------- losses (Sec. 3.3)
@@ -244,6 +247,11 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
         al_grad = mean(al_grad)
         al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, al_update)
+    if config.sac.actor_warmup > 0:  # critic-only steps first: the actor and alpha keep their initial values
+        actor_moves = state.grad_steps >= config.sac.actor_warmup
+        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(actor_moves, a, b), new, old)
+        actor_params, actor_opt_state = keep((actor_params, actor_opt_state), (state.actor_params, state.actor_opt_state))
+        log_alpha, alpha_opt_state = keep((log_alpha, alpha_opt_state), (state.log_alpha, state.alpha_opt_state))
 
     with jax.named_scope("target_update"):
         target_critic_params = polyak(state.target_critic_params, critic_params, config.sac.tau)

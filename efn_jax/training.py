@@ -34,7 +34,8 @@ import jax.numpy as jnp
 from brax.training import replay_buffers
 from flax import struct
 
-from efn_jax import r2a
+from efn_jax import growth, r2a
+from efn_jax import residual as residual_lib
 from efn_jax import reward as reward_lib
 from efn_jax import sac
 from efn_jax.act import context, row_tokens
@@ -60,6 +61,15 @@ def _site(env_state):
     return env_state.info.get("site", jnp.zeros_like(env_state.info["task_id"])).astype(jnp.int32)
 
 
+def retrieval_logs(bank, retrieved: Retrieved, task_id) -> dict:
+    """Over the envs whose retrieval found a row: the share whose row belongs to a rollout of the env's own task,
+    and the mean probability the drawn row had (1 under argmax selection only where the shortlist is one row)."""
+    ok = retrieved.valid.astype(jnp.float32)
+    same = (bank.rollout_task[bank.row_slot(retrieved.row)] == task_id).astype(jnp.float32)
+    n = jnp.maximum(jnp.sum(ok), 1.0)
+    return dict(retrieval_same_task=jnp.sum(ok * same) / n, retrieval_prob=jnp.sum(ok * retrieved.prob) / n)
+
+
 @struct.dataclass
 class EnvCarry:
     env_state: Any  # batched brax State
@@ -68,6 +78,7 @@ class EnvCarry:
     retrieved: Retrieved  # for the current frame
     prev_tokens: jax.Array  # F_{t-1} (ResAct inputs)
     prev_action: jax.Array  # a_{t-1} executed (ResAct inputs)
+    record: growth.EpisodeRecord | None = None  # the episodes as played, for the bank's growth (``bank.grow``)
 
 
 def previous_step(done, tokens, executed, next_tokens, next_base):
@@ -96,6 +107,12 @@ class Trainer:
     num_envs: int
     axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.parallel)
     bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
+    horizon: int | None = None  # the env's longest episode: how much of each episode the growth record keeps
+
+    def __post_init__(self):
+        if self.config.bank.grow and (self.horizon is None or self.axis_name is not None):
+            raise ValueError("a bank that grows in training (bank.grow) needs one data-parallel group and the "
+                             "env's horizon")
 
     @property
     def replay_buffer(self):
@@ -160,9 +177,18 @@ class Trainer:
                                              axis_name=self.bank_axis, site=site)
         return base, instruction, retrieved
 
+    @property
+    def _argmax(self) -> bool:
+        """Whether training reads the best-scoring row, as the frozen evaluation does (``retrieval.selection``)."""
+        return self.config.retrieval.selection == "argmax"
+
     def _env_carry(self, bank, env_state, rng) -> EnvCarry:
-        base, instruction, retrieved = self._observe(bank, env_state, rng, deterministic=False)
-        return EnvCarry(env_state, base, instruction, retrieved, env_state.obs, base)
+        base, instruction, retrieved = self._observe(bank, env_state, rng, deterministic=self._argmax)
+        record = None
+        if self.config.bank.grow:
+            s = self.config.shapes
+            record = growth.empty_record(self.num_envs, self.horizon, s.token_shape, s.action_shape)
+        return EnvCarry(env_state, base, instruction, retrieved, env_state.obs, base, record)
 
     def init(self, rng, bank: ExperienceBank) -> Carry:
         env_rng, state_rng, obs_rng, replay_rng = jax.random.split(rng, 4)
@@ -218,13 +244,14 @@ class Trainer:
                           ec.prev_action, take=self._take(), instruction=ec.instruction, memory=memory, site=site)
             residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
             if cfg.method.deterministic:
-                scale = cfg.network.residual_scale
+                scale = residual_lib.scale(cfg)
                 noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
                 residual = jnp.clip(residual + noise, -scale, scale)
             executed = ctx.base_action + residual
         with jax.named_scope("env_step"):
             next_state = self.env.step(ec.env_state, jax.vmap(self.policy.decode)(executed))
-        next_base, next_instruction, next_retrieved = self._observe(bank, next_state, obs_rng, deterministic=False)
+        next_base, next_instruction, next_retrieved = self._observe(bank, next_state, obs_rng,
+                                                                     deterministic=self._argmax)
         with jax.named_scope("reward"):
             reward, discount, mask, success, norm, logs = self._rewards(bank, ts, ec, next_state, residual)
         transition = sac.Transition(
@@ -236,14 +263,20 @@ class Trainer:
             task_id=ec.env_state.info["task_id"].astype(jnp.float32),
             site=site.astype(jnp.float32) if self._r2a else None)
         done = next_state.done.astype(bool)
+        record = ec.record
+        if record is not None:
+            record = growth.record_step(record, ec.env_state.obs, ec.base_action, executed, done,
+                                        next_state.info["last_success"], ec.env_state.info["task_id"],
+                                        _site(ec.env_state))
         next_ec = EnvCarry(next_state, next_base, next_instruction, next_retrieved,
-                           *previous_step(done, ec.env_state.obs, executed, next_state.obs, next_base))
+                           *previous_step(done, ec.env_state.obs, executed, next_state.obs, next_base), record)
         episodes = jnp.sum(done)
         logs.update(
             episodes=episodes.astype(jnp.float32), successes=jnp.sum(success).astype(jnp.float32),
             episode_steps=jnp.sum(jnp.where(done, next_state.info["last_steps"], 0)).astype(jnp.float32),
             residual_norm=jnp.mean(jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1)))),
-            retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)))
+            retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)),
+            **retrieval_logs(bank, ec.retrieved, ec.env_state.info["task_id"]))
         ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self._sum(self.num_envs))
         return ts, next_ec, transition, logs
 
@@ -312,6 +345,18 @@ class Trainer:
         ts = learned.replace(rng=acted.rng, reward_norm=acted.reward_norm, env_steps=acted.env_steps)
         logs.update(sgd_metrics)
         return Carry(ts, ec, replay_state), logs
+
+    def grow_bank(self, bank: ExperienceBank, carry: Carry, first_own_uid: int):
+        """The training bank after the epoch: each env's last successful episode appended while its task and site
+        hold fewer than ``bank.grow_cap`` of the policy's own rollouts (``growth.grow_from_record``). Returns (bank,
+        carry with nothing pending, rollouts admitted). Rows already stored never change, so the replay's rows keep
+        pointing at what they retrieved. Jit with ``static_argnums=2`` and the bank donated."""
+        record = carry.env.record
+        instructions = jax.vmap(self.policy.instruction)(record.pending_task)
+        bank, record, admitted = growth.grow_from_record(bank, record, instructions, self.config.bank.grow_cap,
+                                                         first_own_uid)
+        carry = carry.replace(env=carry.env.replace(record=record))
+        return bank, carry, jnp.sum(admitted)
 
     def epoch(self, carry: Carry, bank: ExperienceBank, num_steps: int):
         """``num_steps`` actor steps (each with its gradient steps) in one scan; returns epoch means/sums.

@@ -19,7 +19,7 @@ from __future__ import annotations
 from brax.envs.wrappers.training import VmapWrapper
 
 from envs import bc_policy, sites, tasks
-from envs.sites import HELD_OUT_SITES, TRAIN_SITES, view_shift
+from envs.sites import HELD_OUT_SITES, HELD_OUT_SITES_2, TRAIN_SITES, view_shift
 from envs.base_policy import BasePolicy, ControllerConfig, PolicyShapes
 from envs.suite import spec
 from envs.tabletop import TabletopEnv
@@ -27,7 +27,7 @@ from envs.wrappers import FreshAutoResetWrapper
 
 __all__ = ["ENV_VERSION", "make", "make_batched", "spec", "list_suites", "list_tasks", "TabletopEnv", "BasePolicy",
            "ControllerConfig", "PolicyShapes", "FreshAutoResetWrapper", "READS_VERSIONS",
-           "BASES", "sites", "TRAIN_SITES", "HELD_OUT_SITES", "view_shift"]
+           "BASES", "sites", "TRAIN_SITES", "HELD_OUT_SITES", "HELD_OUT_SITES_2", "view_shift"]
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
 # offline banks built by an older version are rebuilt instead of reused (efn_jax.experiment.bank_fingerprint).

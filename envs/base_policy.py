@@ -45,6 +45,7 @@ REGION_BIAS = np.array([[0.004, 0.006], [0.024, 0.0], [-0.006, -0.026], [-0.02, 
 # point (m). At a site a grasp that really is on the object sees it the site's shift away, so
 # `envs.sites.SITE_SHIFT_MAX` stays below this radius: a corrected grasp is always recognised as one.
 NEAR_XY = 0.03
+RELATIVE_TOKENS = 9  # the relational encoder's first object-relative-to-gripper token (envs/encoder.py)
 
 
 # The latent interface's shapes are the library's own (one definition of L, C, T_a, D_a, D_l).
@@ -74,6 +75,16 @@ class ControllerConfig:
     premature_dist: float = 0.05  # ... as soon as the held object is this close (xy) to its target
     action_noise: float = 0.03  # per-decision std of the move commands (in [-1, 1] units)
     systematic_errors: float = 1.0  # multiplies OBJECT_OFFSET and REGION_BIAS (0: an "oracle" without them)
+    # True: the controller knows the deployment site's camera shift and perceives objects and regions where they
+    # are (the site demonstrator of envs.demos); the tokens still look through the site's camera
+    sees_site: bool = False
+
+
+# The site demonstrator (envs.spec's ``demonstrator``, the person who shows the robot a task at a new site): it knows
+# the site's camera shift and has none of the base policy's perception errors, so its executed actions carry the
+# correction a site needs. At the 16 held-out sites it succeeds in 128 of 128 object episodes (CPU, seed 5).
+DEMONSTRATOR = ControllerConfig(systematic_errors=0.0, premature_prob=0.0, grasp_noise=0.0, place_noise=0.0,
+                                sees_site=True)
 
 
 def load_instructions(path: str = INSTRUCTIONS_FILE) -> dict:
@@ -160,6 +171,11 @@ class BasePolicy:
         v = self._perceive(state.pipeline_state, state.info)
         return v["p_hat"], v["r_hat"]
 
+    def relation_token(self, state) -> jax.Array:
+        """The index of the token holding the current stage's target object relative to the gripper (the
+        relational encoder's tokens 9-12, ``envs.encoder``), int32."""
+        return (RELATIVE_TOKENS + self._perceive(state.pipeline_state, state.info)["obj"]).astype(jnp.int32)
+
     def phase(self, state) -> jax.Array:
         """Index into `PHASES` of the controller's current phase (for logging and tests)."""
         return self._plan(state.pipeline_state, state.info)[2]
@@ -182,7 +198,7 @@ class BasePolicy:
         reg = jnp.maximum(info["target_region"][stage], 0)
         g = scene.gripper_pos(data)
         p = scene.object_pos(data)[obj]
-        shift = info.get("view_shift")
+        shift = None if cfg.sees_site else info.get("view_shift")
         seen = p if shift is None else p.at[:2].add(shift)  # the target object as the camera sees it
         closure = jnp.mean(scene.finger_closure(data))
         near = (jnp.linalg.norm(seen[:2] - g[:2]) < NEAR_XY) & (jnp.abs(p[2] - g[2]) < 0.04)

@@ -31,6 +31,9 @@ SITE_SEED = 20250611  # the fixed seed of every site's shift (a site's shift nev
 
 TRAIN_SITES = (0, 64)  # (first, count): the sites training runs draw from
 HELD_OUT_SITES = (1000, 16)  # (first, count): sites never used in training, for evaluation on unseen calibrations
+# A second held-out range, fixed on 2026-12-23 before any run evaluated the site demonstrations: results reported on
+# HELD_OUT_SITES are confirmed on it, so that no choice made while looking at the first range carries over
+HELD_OUT_SITES_2 = (2000, 16)
 
 
 def view_shift(site) -> jax.Array:

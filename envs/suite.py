@@ -34,7 +34,8 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str =
         overrides = dict(overrides, **({} if sites is None else {"sites": list(envs.sites.site_range(sites))}))
     if base not in envs.BASES:
         raise ValueError(f"unknown base policy {base!r}; valid: {', '.join(envs.BASES)}")
-    policy = envs.make(name, impl=physics, base=base, **overrides).base_policy  # raises on a bad backend or override
+    env = envs.make(name, impl=physics, base=base, **overrides)  # raises on a bad backend or override
+    policy = env.base_policy
     full = [envs.tasks.full_name(t) for t in envs.tasks.TASKS]
     return EnvSpec(
         name=suite, make_env=functools.partial(_batched, name, physics, base, overrides), policy=policy,
@@ -45,7 +46,26 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str =
                       **({} if base == "scripted" else {"base": base}),
                       **({"overrides": dict(sorted(overrides.items()))} if overrides else {})),
         splits_into_groups=physics == "jax",  # Warp keeps every env's contacts in shared arrays
-        num_sites=overrides["sites"][1] if "sites" in overrides else 1)
+        num_sites=overrides["sites"][1] if "sites" in overrides else 1,
+        first_site=overrides["sites"][0] if "sites" in overrides else 0,
+        demonstrator=_demonstrator(env, base, overrides),
+        relation_token=policy.relation_token if _relational(env, base) else None)
+
+
+def _relational(env, base: str) -> bool:
+    """Whether the tokens hold the object-relative-to-gripper entities (the scripted base's relational encoder)."""
+    return base == "scripted" and env.encoder.token_set == "relational" and env.encoder.num_tokens >= 13
+
+
+def _demonstrator(env, base: str, overrides: dict):
+    """The scripted site demonstrator's latent action (``envs.base_policy.DEMONSTRATOR``) on the scripted base; None
+    on the BC base, whose latent space no scripted controller can write into."""
+    if base != "scripted":
+        return None
+    from envs.base_policy import DEMONSTRATOR, BasePolicy
+
+    policy_kw = {k: overrides[k] for k in ("action_dim", "instruction_dim") if k in overrides}
+    return BasePolicy(env, config=DEMONSTRATOR, **policy_kw).latent_action
 
 
 def _batched(name: str, physics: str, base: str, overrides: dict, num_envs: int):

@@ -13,6 +13,7 @@ import pytest
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax import gcttt, networks, r2a, reward as reward_lib, sac
+from efn_jax import residual as residual_lib
 from efn_jax.keys import mean_max_key
 from efn_jax.retrieval import candidate_scores
 
@@ -328,9 +329,9 @@ def test_gcttt_adaptation_clones_the_selected_residuals_on_the_head_alone(bank):
                    head_mean=networks.actor_head(cfg, gcttt.head(params), feats)[0], target=target,
                    loss=gcttt.bc_loss(gcttt.head(params), cfg, feats, target, ok),
                    adapted_loss=gcttt.bc_loss(first, cfg, feats, target, ok),
-                   residual=networks.deterministic_residual(networks.actor_head(cfg, gcttt.head(params), feats)[0],
+                   residual=residual_lib.deterministic(networks.actor_head(cfg, gcttt.head(params), feats)[0],
                                                             cfg.network.residual_scale),
-                   adapted=networks.deterministic_residual(networks.actor_head(cfg, first, feats)[0],
+                   adapted=residual_lib.deterministic(networks.actor_head(cfg, first, feats)[0],
                                                            cfg.network.residual_scale),
                    wave=gcttt.residual(cfg, params, heads, ctx._replace(
                        tokens=ctx.tokens[:1].repeat(2, 0), base_action=ctx.base_action[:1].repeat(2, 0),

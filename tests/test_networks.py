@@ -8,6 +8,7 @@ import pytest
 
 from efn_jax import config as cfglib
 from efn_jax import networks as nets
+from efn_jax import residual as residual_lib
 
 
 @pytest.fixture(scope="module")
@@ -123,12 +124,12 @@ def test_log_prob_matches_float64_reference(scale):
     k1, k2, k3 = jax.random.split(jax.random.key(scale.__hash__() % 1000), 3)
     mean = jax.random.uniform(k1, (6, 4, 16), minval=-1.5, maxval=1.5)
     log_std = jax.random.uniform(k2, (6, 4, 16), minval=-2.0, maxval=0.0)
-    residual, log_prob = jax.jit(nets.sample_residual)(mean, log_std, k3, scale)
+    residual, log_prob = jax.jit(residual_lib.sample)(mean, log_std, k3, scale)
     assert residual.shape == mean.shape and log_prob.shape == (6,)
     assert float(jnp.max(jnp.abs(residual))) <= scale
     ref = _reference_log_prob(mean, log_std, residual, scale)
     np.testing.assert_allclose(log_prob, ref, rtol=2e-4, atol=2e-2)
-    again = nets.residual_log_prob(mean, log_std, residual, scale)
+    again = residual_lib.log_prob(mean, log_std, residual, scale)
     np.testing.assert_allclose(again, ref, rtol=2e-4, atol=2e-2)
 
 
@@ -137,7 +138,7 @@ def test_squashed_density_integrates_to_one():
     grid = np.linspace(-scale, scale, 200_001)[1:-1]
     residual = jnp.asarray(grid, jnp.float32).reshape(-1, 1, 1)
     mean, log_std = jnp.full_like(residual, 0.4), jnp.full_like(residual, -0.5)
-    density = np.exp(np.asarray(nets.residual_log_prob(mean, log_std, residual, scale), np.float64))
+    density = np.exp(np.asarray(residual_lib.log_prob(mean, log_std, residual, scale), np.float64))
     integral = np.sum(0.5 * (density[1:] + density[:-1]) * np.diff(grid))  # trapezoid rule (numpy 1.x and 2.x)
     assert abs(integral - 1.0) < 1e-3
 
@@ -145,9 +146,9 @@ def test_squashed_density_integrates_to_one():
 def test_residual_range_and_deterministic_mode():
     mean = jnp.array([[-50.0, -1.0, 0.0, 0.3, 80.0]])
     log_std = jnp.full_like(mean, 2.0)
-    residual, log_prob = nets.sample_residual(mean, log_std, jax.random.key(0), 0.25)
+    residual, log_prob = residual_lib.sample(mean, log_std, jax.random.key(0), 0.25)
     assert float(jnp.max(jnp.abs(residual))) <= 0.25 and bool(jnp.isfinite(log_prob))
-    det = nets.deterministic_residual(mean, 0.25)
+    det = residual_lib.deterministic(mean, 0.25)
     np.testing.assert_allclose(det, 0.25 * np.tanh(np.asarray(mean)), rtol=1e-6)
     assert float(jnp.max(jnp.abs(det))) <= 0.25
 

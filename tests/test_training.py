@@ -390,7 +390,7 @@ def test_initial_exploration_is_small_in_control_units():
     exp(init_log_std); test_networks checks the near-zero mean head), decoded by the suite's codec, must
     perturb the executed control by far less than the control range (so that training-time episodes still
     succeed) yet visibly (so that there is exploration). See envs/codec.py (LATENT_GAIN)."""
-    from efn_jax.networks import sample_residual
+    from efn_jax.residual import sample as sample_residual
 
     net = config_lib.default().network
     policy = envs.make("spatial").base_policy

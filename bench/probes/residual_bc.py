@@ -33,7 +33,8 @@ from efn_jax import config as config_lib, controllers, experiment  # noqa: E402
 from efn_jax.act import bank_rows  # noqa: E402
 from efn_jax.collect import run_episodes  # noqa: E402
 from efn_jax.keys import mean_max_key  # noqa: E402
-from efn_jax.networks import Actor, deterministic_residual, init_actor  # noqa: E402
+from efn_jax.networks import Actor, init_actor
+from efn_jax.residual import deterministic as deterministic_residual  # noqa: E402
 from efn_jax.retrieval import retrieve  # noqa: E402
 from residual_ceiling import corrective_controller, success_row  # noqa: E402
 
