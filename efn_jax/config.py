@@ -433,23 +433,31 @@ FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor s
 
 SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
 SITE_EXPLORATION_STD = 0.05
+# The actor's Adam step and its critic-only start at sites: with a range 8x the fixed scene's, fast's actor step
+# (1e-3) drove the zero-initialised mean head to saturation within 600 updates (residual norm 7.3 in the first
+# epoch, the frozen policy at 0% on the held-out sites; bench/results/README.md "Site demonstrations")
+SITE_ACTOR_LR = 3e-5
+SITE_ACTOR_WARMUP = 2048
+SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
 
 
 def sites() -> EFNConfig:
     """``fast`` for deployment sites (envs' ``sites`` option), where only a site's experience tells the residual
     what the current frame cannot (README "Deployment sites"). The training bank holds the spec's site
-    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``), and grows with the
-    actor's own successes; retrieval keeps to the episode's site and exact task and takes the best row in training
+    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``; ``bank.grow`` adds the
+    actor's own successes); retrieval keeps to the episode's site and exact task and takes the best row in training
     as at evaluation; the networks read the retrieved transition (F_hat, a_hat, F_hat+) and l, a_hat as executed
     there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
     bench/results/README.md "Site demonstrations"). The residual may move the control by a
     whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
     base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range."""
     config = fast()
+    network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
-        config, name="sites", bank=BankConfig(source="demos", grow=True),
-        network=_bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD),
-        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD),
+        config, name="sites", bank=BankConfig(source="demos"),
+        network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX),
+        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
+                                actor_warmup=SITE_ACTOR_WARMUP),
         retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed"))
 

@@ -400,11 +400,13 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
             t0 = time.time()
             carry, metrics = epoch_fn(carry, train_bank, steps_per_epoch)
             m = {k: float(v) for k, v in metrics.items()}
-            if grow_fn is not None:
-                train_bank, carry, admitted = grow_fn(train_bank, carry)
-                m.update(bank_admitted=float(admitted), bank_rollouts=float(bank_lib.num_rollouts(train_bank)))
             epoch += 1
             m.update(epoch=epoch, sps=epoch_steps / (time.time() - t0), wall=time.time())
+            if grow_fn is not None:
+                t_grow = time.time()
+                train_bank, carry, admitted = grow_fn(train_bank, carry)
+                m.update(bank_admitted=float(admitted), bank_rollouts=float(bank_lib.num_rollouts(train_bank)),
+                         grow_s=time.time() - t_grow)
             metrics_log.write(json.dumps(m) + "\n")
             metrics_log.flush()
             for k, v in m.items():
