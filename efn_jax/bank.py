@@ -165,6 +165,22 @@ def create(capacity: int, token_shape, action_shape, instruction_dim: int, max_r
     )
 
 
+def estimate_bytes(capacity: int, token_shape, action_shape, instruction_dim: int, max_rollouts: int,
+                   token_dtype=jnp.float32, *, num_tasks: int = 1) -> int:
+    """The bytes of the arrays ``create`` allocates for these arguments, exactly (the sum of their ``nbytes``),
+    by arithmetic alone: nothing is allocated, so a bank that cannot fit can be refused before it is built. Per
+    row: the key [C] float32, the tokens [L, C] ``token_dtype`` (these dominate), the base and executed actions
+    [T_a, D_a] float32, three int32 fields and a bool; per slot: the instruction [D_l] float32, five int32 fields
+    and two bools; then ``task_seen`` [num_tasks] int32, two int32 scalars and the PRNG key."""
+    (tokens, channels), (action_tokens, action_dim) = (int(d) for d in token_shape), (int(d) for d in action_shape)
+    i32, f32 = 4, 4
+    row = (channels * f32 + tokens * channels * np.dtype(token_dtype).itemsize + 2 * action_tokens * action_dim * f32
+           + 3 * i32 + 1)
+    slot = int(instruction_dim) * f32 + 5 * i32 + 2
+    key = jax.eval_shape(lambda: jax.random.PRNGKey(0))  # uint32[2] (threefry) or [4] (rbg): its shape only
+    return int(capacity) * row + int(max_rollouts) * slot + int(num_tasks) * i32 + 2 * i32 + key.size * 4
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Queries
 # ----------------------------------------------------------------------------------------------------------

@@ -98,6 +98,8 @@ def _data_to_keys(restored, target):
     orbax read it into): jit compiles separate programs for committed and uncommitted arguments, and a resumed
     run must run (and find in the persistent compilation cache) the program of the run it continues."""
     def leaf(ref, data):
+        if ref is None:  # an absent part of the state (e.g. no growth record)
+            return None
         if data is None:  # a zero-size leaf, not stored
             return jnp.zeros(ref.shape, ref.dtype)
         if _is_uncommitted(ref):

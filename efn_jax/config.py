@@ -25,6 +25,16 @@ class Shapes:
     action_dim: int = 16  # D_a: channels per latent action token
     instruction_dim: int = 384  # D_l: instruction embedding (MiniLM-L6 gives 384)
 
+    def __post_init__(self):
+        for name in ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim"):
+            value = getattr(self, name)
+            try:
+                good = bool(value >= 1)
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"shapes.{name} must be >= 1, got {value!r}")
+
     @property
     def token_shape(self) -> tuple[int, int]:
         return (self.num_tokens, self.token_dim)
@@ -57,6 +67,33 @@ class NetworkConfig:
     init_log_std: float = 0.0  # bias of the log-std head at init (pre-tanh std = exp(init_log_std))
     dtype: str = "float32"  # compute dtype; params stay float32
 
+    def __post_init__(self):
+        section, finite, dtypes = "network", math.isfinite, ("float32", "bfloat16", "float16")
+        for name, ok, want in (
+                ("width", lambda v: v >= 1, ">= 1"), ("num_heads", lambda v: v >= 1, ">= 1"),
+                ("actor_latents", lambda v: v >= 1, ">= 1"), ("critic_latents", lambda v: v >= 1, ">= 1"),
+                ("encoder_layers", lambda v: v >= 0, ">= 0"), ("ffn_multiplier", lambda v: v >= 1, ">= 1"),
+                ("head_hidden", lambda v: v >= 1, ">= 1"), ("dropout", lambda v: 0 <= v < 1, "in [0, 1)"),
+                ("residual_scale", lambda v: finite(v) and v > 0, "finite and > 0"),
+                ("residual_control", lambda v: v is None or (finite(v) and v > 0), "none or finite and > 0"),
+                ("log_std_min", finite, "finite"), ("log_std_max", finite, "finite"),
+                ("mean_init_scale", lambda v: finite(v) and v >= 0, "finite and >= 0"),
+                ("init_log_std", finite, "finite"),
+                ("dtype", lambda v: v in dtypes, f"one of {', '.join(dtypes)}")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+        if self.width % self.num_heads:
+            raise ValueError(f"network.width ({self.width}) must be a multiple of network.num_heads "
+                             f"({self.num_heads})")
+        if not self.log_std_min < self.log_std_max:
+            raise ValueError(f"network.log_std_min must be < network.log_std_max ({self.log_std_max}), got "
+                             f"{self.log_std_min}")
+
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
@@ -87,6 +124,28 @@ class SACConfig:
     # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
     # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
     flat_optimizer: bool = False
+
+    def __post_init__(self):
+        section, finite = "sac", math.isfinite
+        positive = lambda v: finite(v) and v > 0
+        for name, ok, want in (
+                ("gamma", lambda v: 0 <= v <= 1, "in [0, 1]"), ("tau", lambda v: 0 < v <= 1, "in (0, 1]"),
+                ("actor_lr", positive, "finite and > 0"), ("critic_lr", positive, "finite and > 0"),
+                ("alpha_lr", positive, "finite and > 0"), ("init_alpha", positive, "finite and > 0"),
+                ("entropy_kappa", lambda v: finite(v) and v >= 0, "finite and >= 0"),
+                ("batch_size", lambda v: v >= 1, ">= 1"), ("updates_per_step", lambda v: v >= 1, ">= 1"),
+                ("replay_capacity", lambda v: v >= self.batch_size, f"at least sac.batch_size ({self.batch_size})"),
+                ("actor_warmup", lambda v: v >= 0, ">= 0"),
+                ("target_std", lambda v: v is None or positive(v), "none or finite and > 0")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+        if self.flat_optimizer not in (True, False):
+            raise ValueError(f"sac.flat_optimizer must be true or false, got {self.flat_optimizer!r}")
 
 
 REWARD_SOURCES = ("dense", "env")
@@ -139,10 +198,25 @@ class MethodConfig:
                                    ("retrieved_action", self.retrieved_action, RETRIEVED_ACTIONS)):
             if value not in valid:
                 raise ValueError(f"{name} must be one of {valid}, got {value!r}")
+        for name in ("direct_action", "deterministic", "state_inputs"):
+            if getattr(self, name) not in (True, False):
+                raise ValueError(f"method.{name} must be true or false, got {getattr(self, name)!r}")
+        if self.proprio_tokens is None or isinstance(self.proprio_tokens, str):
+            raise ValueError(f"method.proprio_tokens must be token indices, got {self.proprio_tokens!r}")
         object.__setattr__(self, "proprio_tokens", tuple(int(i) for i in self.proprio_tokens))
         if self.state_inputs and self.learner == "efn":
             raise ValueError("state_inputs is a ResAct switch (R2A and GC-TTT always read l and f_prop; EFN reads l "
                              "through retrieval, or with experience_context='transition')")
+        section = "method"
+        for name, ok, want in (("success_bonus", math.isfinite, "finite"),
+                               ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
 
     @property
     def use_retrieval(self) -> bool:
@@ -160,6 +234,10 @@ class R2AConfig:
     hidden: int = 128  # hidden width of f_key = f_query
 
     def __post_init__(self):
+        for name in ("neighbours", "key_dim", "hidden"):  # numbers, for the comparisons below
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"r2a.{name} must be a number, got {value!r}")
         if min(self.neighbours, self.key_dim, self.hidden) < 1:
             raise ValueError(f"r2a sizes must be positive, got {self}")
 
@@ -180,10 +258,25 @@ class GCTTTConfig:
     replay_rollouts_per_task: int = 64
 
     def __post_init__(self):
+        # numbers, for the comparisons below
+        for name in ("top_m", "keep_percent", "steps", "lr", "replay_rollouts_per_task"):
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"gcttt.{name} must be a number, got {value!r}")
         if self.top_m < 1 or self.steps < 0 or not 0 < self.keep_percent <= 100 or self.lr <= 0:
             raise ValueError(f"gcttt needs top_m >= 1, steps >= 0, 0 < keep_percent <= 100 and lr > 0, got {self}")
         if self.replay_rollouts_per_task < 0:
             raise ValueError(f"replay_rollouts_per_task must be >= 0, got {self.replay_rollouts_per_task}")
+        section, finite = "gcttt", math.isfinite
+        for name, ok, want in (("keep_percent", finite, "finite"), ("lr", finite, "finite"),
+                               ("lam", lambda v: finite(v) and v >= 0, "finite and >= 0")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
 
     @property
     def keep(self) -> int:
@@ -219,13 +312,21 @@ class BankConfig:
             raise ValueError(f"unknown admission {self.admission!r}; use one of {', '.join(ADMISSIONS)}")
         if self.source not in BANK_SOURCES:
             raise ValueError(f"unknown bank source {self.source!r}; use one of {', '.join(BANK_SOURCES)}")
+        for name in ("rollouts_per_task", "grow_cap"):  # numbers, for the comparisons below
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"bank.{name} must be a number, got {value!r}")
         if self.rollouts_per_task < 1:
             raise ValueError(f"rollouts_per_task must be >= 1, got {self.rollouts_per_task}")
+        if self.demo_levels is None or isinstance(self.demo_levels, str):
+            raise ValueError(f"bank.demo_levels must be counts >= 0, got {self.demo_levels!r}")
         object.__setattr__(self, "demo_levels", tuple(int(v) for v in self.demo_levels))
         if not self.demo_levels or min(self.demo_levels) < 0:
             raise ValueError(f"demo_levels must be counts >= 0, got {self.demo_levels}")
         if self.grow_cap < 1:
             raise ValueError(f"grow_cap must be >= 1, got {self.grow_cap}")
+        if self.grow not in (True, False):
+            raise ValueError(f"bank.grow must be true or false, got {self.grow!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,10 +348,28 @@ class TrainConfig:
     bank_replicate_fraction: float = 0.25  # auto: replicate while the bank takes <= this of one device's memory
 
     def __post_init__(self):
+        for name in ("groups", "num_envs"):  # numbers, for the comparisons below
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"train.{name} must be a number, got {value!r}")
         if self.groups < 1 or self.num_envs % self.groups:
             raise ValueError(f"groups ({self.groups}) must be >= 1 and divide num_envs ({self.num_envs})")
         if self.bank_placement not in ("auto", "replicated", "sharded"):
             raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
+        section = "train"
+        for name, ok, want in (
+                ("num_envs", lambda v: v >= 1, ">= 1"), ("total_steps", lambda v: v >= 1, ">= 1"),
+                ("steps_per_epoch", lambda v: v >= 1, ">= 1"), ("seed", lambda v: v == int(v), "an integer"),
+                ("eval_episodes", lambda v: v >= 0, ">= 0 (0 skips the final evaluation)"),
+                ("log_every", lambda v: v >= 1, ">= 1"), ("checkpoint_every", lambda v: v >= 1, ">= 1"),
+                ("bank_replicate_fraction", lambda v: 0 < v <= 1, "in (0, 1]")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,16 +569,20 @@ def sites() -> EFNConfig:
     there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
     bench/results/README.md "Site demonstrations"). The residual may move the control by a
     whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
-    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range."""
+    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
+    that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
+    after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
+    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs."""
     config = fast()
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
-        config, name="sites", bank=BankConfig(source="demos"),
+        config, name="sites", bank=BankConfig(source="demos"), reward=RewardConfig(),
         network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX),
         sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
                                 actor_warmup=SITE_ACTOR_WARMUP),
         retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
-        method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed"))
+        method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
+                                   reward_source="env"))
 
 
 # ----------------------------------------------------------------------------------------------- learners, ablations

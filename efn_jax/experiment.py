@@ -97,12 +97,99 @@ def bank_fingerprint(config: EFNConfig, spec: EnvSpec) -> str:
     return hashlib.sha1(json.dumps(bank_origin(config, spec), sort_keys=True).encode()).hexdigest()[:10]
 
 
+def offline_bank_bytes(config: EFNConfig, spec: EnvSpec) -> dict:
+    """The device memory ``collect_offline_bank`` needs, by arithmetic (nothing is built): ``bank``, the bytes of
+    the bank it creates (``bank.estimate_bytes``); ``recorded``, the bytes of the rollouts it records at once
+    ([n, horizon, L, C] float32 tokens and two [n, horizon, T_a, D_a] latent actions: the base policy's ``n``
+    rollouts, or one wave of demonstrations); ``peak``, what is held at once: for base rollouts the recorded
+    rollouts and the bank twice (``append_episodes`` fills a copy of the empty bank), at least the recorded frames
+    twice while they are collected (stacked by the scan, then transposed); for demonstrations the bank (filled in
+    place) and three waves (the last one's, and the next one's stacked and transposed). The envs' own state comes
+    on top."""
+    b, s, horizon = config.bank, config.shapes, spec.horizon
+    if b.source == "demos":
+        need = demos.levels(spec, b.demo_levels)
+        total = sum(need.values())
+        slots = max(total + (demos.room_for_growth(spec, b.grow_cap) if b.grow else 0), 1)
+        envs_at_once = 0 if total == 0 else min(4096, max(64, 2 * total + 8 * len(need)))  # demos.bank's waves
+        rollouts = total
+    else:
+        slots = envs_at_once = rollouts = b.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+    bank = bank_lib.estimate_bytes(slots * horizon, s.token_shape, s.action_shape, s.instruction_dim, slots,
+                                   num_tasks=spec.num_task_ids)
+    per_step = 4 * (s.num_tokens * s.token_dim + 2 * s.action_tokens * s.action_dim)  # float32 frames, a0, a
+    recorded = envs_at_once * horizon * per_step
+    peak = bank + 3 * recorded if b.source == "demos" else max(recorded + 2 * bank, 2 * recorded)
+    return dict(bank=bank, recorded=recorded, peak=peak, rollouts=rollouts, slots=slots, rows=slots * horizon)
+
+
+def available_memory(device=None) -> tuple[int | None, str]:
+    """(bytes free for new arrays on ``device`` (default: the first local device, where the offline bank is
+    built), what they are): the allocator's limit less what is in use on a GPU or TPU, the host's available
+    memory (MemAvailable) on the CPU; None where neither is known."""
+    device = device or jax.local_devices()[0]
+    try:
+        stats = device.memory_stats() or {}
+    except Exception:  # backends without memory statistics
+        stats = {}
+    if "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0)), f"{device.device_kind} memory"
+    if device.platform == "cpu":
+        try:
+            with open("/proc/meminfo") as f:
+                info = {k: v for k, _, v in (line.partition(":") for line in f)}
+            return int(info["MemAvailable"].split()[0]) * 1024, "host memory (CPU)"
+        except (OSError, KeyError, ValueError):
+            try:
+                return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"), "host memory (CPU)"
+            except (OSError, ValueError):
+                return None, "host memory (CPU)"
+    return None, f"{device.device_kind} memory"
+
+
+def check_bank_fits(config: EFNConfig, spec: EnvSpec, available: int | None = None) -> None:
+    """Refuses, in one line and before anything is built, an offline bank whose collection needs more memory than
+    ``available`` bytes (default: ``available_memory()``; not checked where unknown): its size, the memory there
+    is, and how to shrink it."""
+    where = "memory"
+    if available is None:
+        available, where = available_memory()
+        if available is None:
+            return
+    need = offline_bank_bytes(config, spec)
+    if need["peak"] <= available:
+        return
+    gb = lambda x: f"{x / 1e9:.1f} GB" if x >= 1e8 else f"{x / 1e6:.1f} MB"
+    b = config.bank
+    if b.source == "demos":
+        what = f"{need['rollouts']:,} site demonstrations"
+        shrink = ("smaller demonstration counts (--site_demos N, --set bank.demo_levels=...), a smaller "
+                  "bank.grow_cap, fewer tasks or sites (--tasks, --sites)")
+    else:
+        what = (f"{need['rollouts']:,} base rollouts ({b.rollouts_per_task} per task x {len(spec.task_ids)} tasks"
+                + (f" x {spec.num_sites} sites)" if spec.num_sites > 1 else ")"))
+        # the largest count that leaves a fifth of the memory to the envs and the rest (the need is ~linear in it)
+        peak = lambda r: offline_bank_bytes(config.replace(bank=dict(rollouts_per_task=r)), spec)["peak"]
+        fits = min(b.rollouts_per_task - 1, int(b.rollouts_per_task * FIT_FRACTION * available // need["peak"]))
+        while fits >= 1 and peak(fits) > FIT_FRACTION * available:
+            fits -= 1
+        shrink = (f"--set bank.rollouts_per_task={fits} (now {b.rollouts_per_task})" if fits >= 1 else
+                  "fewer than 1 rollout per task (none fits)") + ", fewer tasks or sites (--tasks, --sites)"
+    raise UsageError(f"the offline bank does not fit: {what} of {spec.horizon} steps make a {gb(need['bank'])} "
+                     f"bank ({need['rows']:,} rows) and need {gb(need['peak'])} at once while collected, but "
+                     f"{gb(available)} of {where} is available; shrink it with {shrink}, or a shorter horizon")
+
+
+FIT_FRACTION = 0.8  # the share of the available memory a suggested smaller bank may take
+
+
 def collect_offline_bank(config: EFNConfig, spec: EnvSpec, log: Callable = print):
     """(bank, base success rate): ``bank.rollouts_per_task`` rollouts of the frozen base policy per task (App. C.1)
     and deployment site (on average: tasks and sites are drawn per episode), those ``bank.admission`` admits
     stored, one slot each (the bank is never full). With ``bank.source="demos"`` the spec's site demonstrations
     instead (``efn_jax.demos``: ``bank.demo_levels`` per task, by site), with free slots for the policy's own
     successes when the bank grows in training (the success rate is then the demonstrations', 1)."""
+    check_bank_fits(config, spec)
     if config.bank.source == "demos":
         b = config.bank
         room = demos.room_for_growth(spec, b.grow_cap) if b.grow else 0

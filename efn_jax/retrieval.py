@@ -50,6 +50,18 @@ class RetrievalConfig:
     top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
 
     def __post_init__(self):
+        import math
+
+        for name in ("k", "temperature", "top_n_rollouts", "lam", "beta"):  # numbers, for the comparisons below
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"retrieval.{name} must be a number, got {value!r}")
+        for name in ("use_instruction_filter", "use_efficiency_prior"):
+            if getattr(self, name) not in (True, False):
+                raise ValueError(f"retrieval.{name} must be true or false, got {getattr(self, name)!r}")
+        for name in ("ref_length", "top_k_block"):
+            if isinstance(getattr(self, name), str):
+                raise ValueError(f"retrieval.{name} must be none or a number > 0, got {getattr(self, name)!r}")
         positive = dict(k=self.k, temperature=self.temperature, top_n_rollouts=self.top_n_rollouts,
                         # a traced L-bar (retrieve_sharded's, computed over every shard) is not checked
                         ref_length=self.ref_length if isinstance(self.ref_length, (int, float)) else 1.0,
@@ -59,6 +71,10 @@ class RetrievalConfig:
             raise ValueError(f"retrieval config needs positive {', '.join(f'{n} (got {v})' for n, v in bad.items())}")
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"retrieval lam must be in [0, 1], got {self.lam}")
+        if not math.isfinite(self.temperature):
+            raise ValueError(f"retrieval.temperature must be finite, got {self.temperature}")
+        if not (math.isfinite(self.beta) and self.beta >= 0):
+            raise ValueError(f"retrieval.beta must be finite and >= 0, got {self.beta}")
         if self.impl not in IMPLS:
             raise ValueError(f"unknown retrieval impl {self.impl!r}; use one of {IMPLS}")
         for name, value, valid in (("task_match", self.task_match, TASK_MATCHES),

@@ -24,6 +24,18 @@ class RewardConfig:
     lam_time: float = 0.01  # a constant cost per step
     lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
 
+    def __post_init__(self):
+        import math
+
+        for name in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res"):
+            value = getattr(self, name)
+            try:
+                good = math.isfinite(value) and value >= 0
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"reward.{name} must be finite and >= 0, got {value!r}")
+
 
 @dataclasses.dataclass(frozen=True)
 class RewardNormConfig:
@@ -35,6 +47,22 @@ class RewardNormConfig:
     momentum: float = 0.002
     gain: float = 1.0
     clip: float = 4.0
+
+    def __post_init__(self):
+        import math
+
+        if self.enabled not in (True, False):
+            raise ValueError(f"reward_norm.enabled must be true or false, got {self.enabled!r}")
+        for name, ok, want in (("momentum", lambda v: 0 < v <= 1, "in (0, 1]"),
+                               ("gain", lambda v: math.isfinite(v) and v > 0, "finite and > 0"),
+                               ("clip", lambda v: v > 0, "> 0")):
+            value = getattr(self, name)
+            try:
+                good = bool(ok(value))
+            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
+                good = False
+            if not good:
+                raise ValueError(f"reward_norm.{name} must be {want}, got {value!r}")
 
 
 class Similarities(NamedTuple):

@@ -37,6 +37,7 @@ QUICK = {
     "bench/probes/residual_ceiling.py": (["--out", "{tmp}/ceiling.json"], ["ceiling.json"]),
     "bench/probes/reward_alignment.py": (["--out", "{tmp}/alignment.json"], ["alignment.json"]),
     "bench/probes/sinkhorn_bf16_precision.py": (["--out", "{tmp}/bf16.md"], ["bf16.md"]),
+    "bench/probes/site_correction.py": (["--out", "{tmp}/site.json"], ["site.json"]),
     "bench/probes/step_profile.py": (["--out", "{tmp}/profile.json", "--md", "{tmp}/profile.md"],
                                      ["profile.json", "profile.md"]),
 }
@@ -45,7 +46,7 @@ SLOW_SCRIPTS = {
     "bench/retrieval.py", "bench/similarity.py", "bench/probes/replay_insert.py", "bench/env_throughput.py", "bench/train_throughput.py", "bench/act_latency.py",
     "bench/scaling.py", "bench/warp_step.py", "bench/base_success.py", "bench/probes/critic_action_view.py",
     "bench/probes/optimizer_layout.py", "bench/probes/residual_bc.py", "bench/probes/residual_ceiling.py",
-    "bench/probes/reward_alignment.py", "bench/probes/step_profile.py",
+    "bench/probes/reward_alignment.py", "bench/probes/step_profile.py", "bench/probes/site_correction.py",
 }
 NOT_BENCHMARKS = {"bench/_util.py", "bench/brax_compat.py", "bench/tables.py"}  # helpers (tables: results_md's)
 
@@ -92,11 +93,17 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
               for what in (*LEARNER_SETTINGS, "eval")}
     tables |= {f"growth_object_s{seed}" for seed in range(3)}
     tables |= {f"abl_object_{name}_s{seed}" for name in ABLATIONS for seed in range(3)}  # every ablation, 3 seeds
-    assert set(totals) == tables | {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence",
-                                    "sites_train", "sites_eval", "sites_resact", "sites_vol", "sites_check",
-                                    "base_sites"} | {f"bc_{suite}_{what}" for suite in ("spatial", "object", "goal",
-                                                                                    "long") for what in ("train", "eval")}
-    assert list(totals)[:len(tables)] == [p for p in totals if p in tables]  # the paper's tables come first
+    demos = {f"demo_{suite}_{what}" for suite in ("object", "long") for what in ("train", "dep", "resact", "eval",
+                                                                                 "eval2")} | {"demo_object_dense"}
+    assert set(totals) == tables | demos | {"tt256", "tt1024", "tt4096", "profile", "kernels", "warp", "dependence",
+                                            "sites_train", "sites_eval", "sites_resact", "sites_vol", "sites_check",
+                                            "base_sites"} | {f"bc_{suite}_{what}" for suite in ("spatial", "object",
+                                                                                            "goal", "long")
+                                                             for what in ("train", "eval")}
+    # the site-demonstration runs first (experience that carries the correction), then the paper's tables
+    order = list(totals)
+    assert order[:len(demos)] == [p for p in totals if p in demos]
+    assert order[len(demos):len(demos) + len(tables)] == [p for p in totals if p in tables]
     assert all(int(t) <= 570 for t in totals.values()), totals  # + install and packing < 600 s
     bad = subprocess.run(["bash", "bench/gpu_queue.sh", "no_such_part"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == 2 and "usage" in bad.stderr
