@@ -29,11 +29,19 @@ def _env_int(name: str) -> int | None:
     return int(value) if value not in (None, "") else None
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad flag is refused in one line (``train.py: error: ...``, status 2) instead of the usage
+    text followed by the error: ``--help`` shows the usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def parse_args(argv=None):
     from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = _Parser(prog="train.py", description=__doc__.split("\n")[0],
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every "
                    "suite)")
@@ -198,7 +206,10 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     try:
-        return print_config(args) if args.print_config else run(args, argv)
+        if args.print_config:
+            return print_config(args)
+        build_config(args, args.groups)  # every flag and --set value checked before any device or env is set up
+        return run(args, argv)
     except UsageError as e:
         print(f"train.py: error: {e}", file=sys.stderr)
         return 2

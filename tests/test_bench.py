@@ -38,6 +38,7 @@ QUICK = {
     "bench/probes/reward_alignment.py": (["--out", "{tmp}/alignment.json"], ["alignment.json"]),
     "bench/probes/sinkhorn_bf16_precision.py": (["--out", "{tmp}/bf16.md"], ["bf16.md"]),
     "bench/probes/site_correction.py": (["--out", "{tmp}/site.json"], ["site.json"]),
+    "bench/probes/retrieval_keys.py": (["--out", "{tmp}/keys.json"], ["keys.json"]),
     "bench/probes/step_profile.py": (["--out", "{tmp}/profile.json", "--md", "{tmp}/profile.md"],
                                      ["profile.json", "profile.md"]),
 }
@@ -47,6 +48,7 @@ SLOW_SCRIPTS = {
     "bench/scaling.py", "bench/warp_step.py", "bench/base_success.py", "bench/probes/critic_action_view.py",
     "bench/probes/optimizer_layout.py", "bench/probes/residual_bc.py", "bench/probes/residual_ceiling.py",
     "bench/probes/reward_alignment.py", "bench/probes/step_profile.py", "bench/probes/site_correction.py",
+    "bench/probes/retrieval_keys.py",
 }
 NOT_BENCHMARKS = {"bench/_util.py", "bench/brax_compat.py", "bench/tables.py"}  # helpers (tables: results_md's)
 

@@ -162,13 +162,19 @@ def build_bank(rng):
 
 def train(config, bank, seed, env=None, policy=POLICY):
     """The actor parameters after ``config.train.total_steps`` env steps of the library's training loop on ``env``
-    (default: a ``PointEnv`` of ``config.train.num_envs`` envs) with the frozen ``policy``."""
+    (default: a ``PointEnv`` of ``config.train.num_envs`` envs) with the frozen ``policy``; with ``bank.grow`` the
+    bank (which must have free slots) grows with the policy's successes between epochs, as in
+    ``experiment.train``."""
     t = config.train
-    trainer = Trainer(config, env or PointEnv(t.num_envs), policy, t.num_envs)
+    trainer = Trainer(config, env or PointEnv(t.num_envs), policy, t.num_envs, horizon=HORIZON)
     carry = jax.jit(trainer.init)(jax.random.key(seed), bank)
     epoch = experiment.jit_epoch(trainer)
+    first = int(bank.num_inserted)
+    grow = jax.jit(lambda b, c: trainer.grow_bank(b, c, first)) if config.bank.grow else None
     for _ in range(t.total_steps // (t.num_envs * t.steps_per_epoch)):
         carry, metrics = epoch(carry, bank, t.steps_per_epoch)
+        if grow is not None:
+            bank, carry, _ = grow(bank, carry)
     return carry.train.actor_params, {k: float(v) for k, v in metrics.items()}
 
 

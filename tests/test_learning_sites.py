@@ -138,9 +138,22 @@ def evaluate(config, params, bank, seed):
     return results
 
 
+# The sites preset's retrieval and start on the toy (config.sites): the exact task filter, the best row in training
+# as at evaluation, a mean head at zero, and the training bank growing with the policy's own successes. Measured
+# (2-core CPU, 2026-12-23, real / other_site / base %): seeds 0, 1, 2: 100.0 / 56.2 / 22.3, 100.0 / 60.5 / 28.1,
+# 100.0 / 55.7 / 23.4 (CONFIG, the paper's sampled top-n retrieval: 92.6 / 53.5 / 22.3 on seed 0 at this code). The
+# "correction" context (a_hat - a0_hat and F_hat - F_t as inputs too) did worse: 85.0 / 36.7 with these settings,
+# 30.3 / 25.6 with CONFIG's (seed 0), and is not the preset's.
+SITES_PATH = CONFIG.replace(retrieval=dict(task_match="exact", selection="argmax"), network=dict(mean_init_scale=0.0),
+                            bank=dict(grow=True, grow_cap=8))
+
+
 def run(config=CONFIG, seed=SEED) -> dict:
     train_bank, oracle_success = build_bank(TRAIN_SITES, jax.random.key(seed + 2))
     eval_bank, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3))
+    if config.bank.grow:  # room for the policy's own successes beside the demonstrations
+        train_bank = growth.starting_bank(train_bank, max_vol=config.bank.grow_cap, num_suite_tasks=len(toy.GOALS),
+                                          slot_len=toy.HORIZON, num_sites=TRAIN_SITES[1])
     params, metrics = toy.train(config, train_bank, seed, SiteEnv(config.train.num_envs, TRAIN_SITES), POLICY)
     return dict(evaluate(config, params, eval_bank, seed), oracle_success=float(oracle_success), metrics=metrics,
                 params=params)
@@ -225,6 +238,14 @@ def test_efn_follows_its_sites_experience(transition):
     assert gap_outside_intervals(r["real"], r["base"]), _line(r)
     assert gap_outside_intervals(r["real"], r["other_site"]), _line(r)
     assert gap_outside_intervals(r["real"], r["empty"]), _line(r)
+
+
+@pytest.mark.slow  # ~90 s of training on 2 cores
+def test_the_sites_preset_path_follows_its_sites_experience():
+    r = run(SITES_PATH)
+    assert gap_outside_intervals(r["real"], r["base"]), _line(r)
+    assert gap_outside_intervals(r["real"], r["other_site"]), _line(r)
+    assert r["real"]["success"] >= 90.0, _line(r)
 
 
 @pytest.mark.slow  # ~70 s: the training of ``transition`` and six waves of growth

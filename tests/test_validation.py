@@ -1,0 +1,194 @@
+"""Validation before any work (issue 42): every config value with a range is refused in one line that names its
+field; train.py prints that line and exits 2 before it touches a device or an env; the offline bank's size is
+computed before it is allocated and a bank that cannot fit is refused in one line. No env is built and nothing is
+compiled beyond a tiny jit: every test here takes milliseconds."""
+import dataclasses
+import math
+import re
+import types
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from efn_jax import bank as bank_lib
+from efn_jax import config as config_lib
+from efn_jax import experiment
+from efn_jax.errors import UsageError
+from efn_jax.retrieval import RetrievalConfig
+from scripts import load_script
+
+nan, inf = math.nan, math.inf
+
+BAD = [  # (section, field, value): each must be refused with a ValueError naming the field
+    *(("shapes", f, 0) for f in ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim")),
+    ("shapes", "token_dim", None),
+    ("network", "width", 0), ("network", "width", None), ("network", "num_heads", 0), ("network", "num_heads", 3),
+    ("network", "actor_latents", 0), ("network", "critic_latents", 0), ("network", "encoder_layers", -1),
+    ("network", "ffn_multiplier", 0), ("network", "head_hidden", 0), ("network", "dropout", 1.0),
+    ("network", "dropout", -0.1), ("network", "residual_scale", -1.0), ("network", "residual_scale", 0.0),
+    ("network", "residual_scale", nan), ("network", "residual_control", -2.0), ("network", "residual_control", 0.0),
+    ("network", "residual_control", "abc"), ("network", "log_std_min", 5.0), ("network", "log_std_max", -inf),
+    ("network", "mean_init_scale", -1.0), ("network", "init_log_std", inf), ("network", "dtype", "int8"),
+    ("sac", "gamma", 1.5), ("sac", "gamma", -0.1), ("sac", "gamma", nan), ("sac", "tau", 0.0), ("sac", "tau", 1.5),
+    ("sac", "actor_lr", 0.0), ("sac", "critic_lr", -1.0), ("sac", "alpha_lr", nan), ("sac", "init_alpha", 0.0),
+    ("sac", "entropy_kappa", -1.0), ("sac", "batch_size", 0), ("sac", "updates_per_step", 0),
+    ("sac", "replay_capacity", 10), ("sac", "actor_warmup", -1), ("sac", "target_std", 0.0),
+    ("sac", "target_std", "x"), ("sac", "flat_optimizer", None),
+    ("train", "num_envs", 0), ("train", "num_envs", None), ("train", "total_steps", 0),
+    ("train", "steps_per_epoch", 0), ("train", "eval_episodes", -1), ("train", "log_every", 0),
+    ("train", "checkpoint_every", 0), ("train", "bank_replicate_fraction", 0.0),
+    ("train", "bank_replicate_fraction", 1.5), ("train", "seed", 1.5), ("train", "seed", None),
+    ("train", "groups", 0), ("train", "bank_placement", "everywhere"),
+    ("method", "success_bonus", nan), ("method", "proprio_tokens", (-1,)), ("method", "proprio_tokens", None),
+    ("method", "deterministic", None), ("method", "learner", "dqn"),
+    ("bank", "rollouts_per_task", 0), ("bank", "rollouts_per_task", None), ("bank", "grow_cap", 0),
+    ("bank", "demo_levels", (-1,)), ("bank", "demo_levels", None), ("bank", "grow", None),
+    ("bank", "admission", "best"),
+    ("r2a", "neighbours", 0), ("r2a", "key_dim", 0), ("r2a", "hidden", 0), ("r2a", "hidden", None),
+    ("gcttt", "top_m", 0), ("gcttt", "steps", -1), ("gcttt", "keep_percent", 0.0), ("gcttt", "keep_percent", 101.0),
+    ("gcttt", "lr", 0.0), ("gcttt", "lr", inf), ("gcttt", "lam", -1.0), ("gcttt", "replay_rollouts_per_task", -1),
+    ("gcttt", "top_m", None),
+    ("retrieval", "k", 0), ("retrieval", "k", None), ("retrieval", "temperature", 0.0),
+    ("retrieval", "temperature", inf), ("retrieval", "top_n_rollouts", 0), ("retrieval", "lam", 1.5),
+    ("retrieval", "beta", -1.0), ("retrieval", "ref_length", -1.0), ("retrieval", "ref_length", "abc"),
+    ("retrieval", "top_k_block", 0), ("retrieval", "use_efficiency_prior", None),
+    *(("reward", f, -1.0) for f in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res")),
+    ("reward", "w_prog", nan), ("reward", "w_mot", inf), ("reward", "lam_time", None),
+    ("reward_norm", "momentum", 0.0), ("reward_norm", "momentum", 1.5), ("reward_norm", "gain", 0.0),
+    ("reward_norm", "gain", inf), ("reward_norm", "clip", 0.0), ("reward_norm", "enabled", None),
+]
+
+
+@pytest.mark.parametrize("section, field, value", BAD, ids=[f"{s}.{f}={v!r}" for s, f, v in BAD])
+def test_bad_config_value_is_refused_in_one_line_naming_its_field(section, field, value):
+    current = getattr(config_lib.default(), section)
+    with pytest.raises(ValueError, match=field) as info:
+        dataclasses.replace(current, **{field: value})
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("section, field, value", [
+    ("sac", "gamma", 0.0), ("sac", "gamma", 1.0), ("sac", "tau", 1.0), ("sac", "target_std", None),
+    ("sac", "replay_capacity", 256), ("network", "dropout", 0.0), ("network", "encoder_layers", 0),
+    ("network", "residual_control", None), ("network", "mean_init_scale", 0.0), ("train", "eval_episodes", 0),
+    ("train", "bank_replicate_fraction", 1.0), ("train", "seed", -3), ("retrieval", "lam", 0.0),
+    ("retrieval", "ref_length", None), ("retrieval", "beta", 0.0), ("reward", "w_lazy", 0.0),
+    ("reward_norm", "momentum", 1.0), ("gcttt", "steps", 0), ("gcttt", "replay_rollouts_per_task", 0),
+    ("bank", "demo_levels", (0,))])
+def test_edge_values_in_range_are_accepted(section, field, value):
+    dataclasses.replace(getattr(config_lib.default(), section), **{field: value})
+
+
+def test_every_preset_ablation_and_learner_builds_and_round_trips():
+    for name in config_lib.PRESETS:
+        cfg = config_lib.get_preset(name)
+        assert config_lib.from_dict(config_lib.to_dict(cfg)) == cfg
+        for ablation in config_lib.ABLATIONS:
+            config_lib.ablate(cfg, ablation)
+        for learner in config_lib.LEARNER_SETTINGS:
+            config_lib.with_learner(cfg, learner)
+
+
+def test_override_refuses_a_bad_value_naming_it():
+    with pytest.raises(ValueError, match=r"network\.residual_scale must be finite and > 0, got -1\.0"):
+        config_lib.override(config_lib.default(), ["network.residual_scale=-1"])
+    with pytest.raises(ValueError, match=r"train\.num_envs must be a number, got None"):
+        config_lib.override(config_lib.default(), ["train.num_envs=none"])
+
+
+def test_a_traced_reference_length_is_not_checked():
+    """retrieve_sharded replaces ref_length by a traced L-bar inside jit: the config must still construct."""
+    assert jax.jit(lambda x: dataclasses.replace(RetrievalConfig(), ref_length=x).k)(3.0) == RetrievalConfig().k
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--set", "network.residual_scale=-1"], "network.residual_scale must be finite and > 0, got -1.0"),
+    (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1], got 1.5"),
+    (["--set", "network.width=0"], "network.width must be >= 1, got 0"),
+    (["--set", "sac.replay_capacity=10"], "sac.replay_capacity must be at least sac.batch_size (256), got 10"),
+    (["--set", "retrieval.temperature=0"], "positive temperature"),
+    (["--preset", "nope"], "unknown preset 'nope'"),
+    (["--num_envs", "0"], "--num_envs must be positive, got 0"),  # argparse's own error, one line too
+    (["--bogus"], "unrecognized arguments: --bogus")])
+def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
+    cli = load_script("train_cli", "train.py")
+    try:
+        code = cli.main([*argv, "--run_dir", str(tmp_path / "run")])
+    except SystemExit as e:  # argparse exits itself
+        code = e.code
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("train.py: error: ") and said in lines[0], captured.err
+    assert captured.out == "" and not (tmp_path / "run").exists()  # refused before anything was set up
+
+
+@pytest.mark.parametrize("capacity, max_rollouts, token_shape, action_shape, instruction_dim, token_dtype, tasks", [
+    (12, 3, (4, 8), (2, 3), 5, jnp.float32, 1), (110 * 7, 7, (16, 64), (4, 16), 384, jnp.float32, 16),
+    (20, 4, (3, 5), (1, 2), 7, jnp.bfloat16, 3)])
+def test_estimate_bytes_is_exactly_what_create_allocates(capacity, max_rollouts, token_shape, action_shape,
+                                                          instruction_dim, token_dtype, tasks):
+    bank = bank_lib.create(capacity, token_shape, action_shape, instruction_dim, max_rollouts, num_tasks=tasks,
+                           token_dtype=token_dtype)
+    real = sum(x.nbytes for x in jax.tree.leaves(bank))
+    assert bank_lib.estimate_bytes(capacity, token_shape, action_shape, instruction_dim, max_rollouts, token_dtype,
+                                   num_tasks=tasks) == real
+
+
+def fake_spec(tasks=3, sites=2, horizon=10):
+    """What ``experiment.offline_bank_bytes`` reads of an EnvSpec (no env is built)."""
+    return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
+                                 horizon=horizon)
+
+
+def test_offline_bank_estimate_is_the_bank_collect_offline_bank_creates():
+    cfg, spec = config_lib.smoke(), fake_spec()
+    n = cfg.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites  # as collect_offline_bank sizes it
+    s = cfg.shapes
+    bank = bank_lib.create(n * spec.horizon, s.token_shape, s.action_shape, s.instruction_dim, n,
+                           num_tasks=spec.num_task_ids)
+    need = experiment.offline_bank_bytes(cfg, spec)
+    assert need["bank"] == sum(x.nbytes for x in jax.tree.leaves(bank)) and need["rows"] == n * spec.horizon
+    per_step = 4 * (s.num_tokens * s.token_dim + 2 * s.action_tokens * s.action_dim)  # [n, T, L, C] frames, a0, a
+    assert need["recorded"] == n * spec.horizon * per_step
+    assert need["peak"] == need["recorded"] + 2 * need["bank"]
+
+
+def test_a_bank_that_cannot_fit_is_refused_in_one_line_with_its_size():
+    cfg, spec = config_lib.smoke(), fake_spec()
+    need = experiment.offline_bank_bytes(cfg, spec)
+    experiment.check_bank_fits(cfg, spec, available=need["peak"])  # fits exactly
+    with pytest.raises(UsageError) as info:
+        experiment.check_bank_fits(cfg, spec, available=1000)
+    message = str(info.value)
+    assert "\n" not in message and f"{need['bank'] / 1e6:.1f} MB bank" in message and "0.0 MB of memory" in message
+    assert "fewer than 1 rollout per task" in message
+
+
+def test_the_issue_case_is_refused_with_a_count_that_fits():
+    """train.py --sites train --suite all --num_envs 3 on a 24 GB machine: 64 rollouts per task x 16 tasks x 64
+    sites of 110 steps, whose 29.5 GB of recorded frames used to fail to allocate after minutes of work."""
+    cfg, spec = config_lib.default().replace(train=dict(num_envs=3)), fake_spec(tasks=16, sites=64, horizon=110)
+    need = experiment.offline_bank_bytes(cfg, spec)
+    assert need["rows"] == 7_208_960 and need["rows"] * 16 * 64 * 4 == 29_527_900_160  # the tokens: 29.5 GB
+    with pytest.raises(UsageError, match=r"35\.3 GB bank \(7,208,960 rows\) and need 103\.7 GB at once.* 24\.0 GB"
+                                         r" of memory is available; shrink it with --set bank\.rollouts_per_task="
+                                         r"(\d+) \(now 64\)") as info:
+        experiment.check_bank_fits(cfg, spec, available=24 * 10**9)
+    fits = int(re.search(r"rollouts_per_task=(\d+)", str(info.value)).group(1))
+    assert fits >= 1
+    experiment.check_bank_fits(cfg.replace(bank=dict(rollouts_per_task=fits)), spec, available=24 * 10**9)
+
+
+def test_a_demonstration_bank_that_cannot_fit_is_refused():
+    cfg, spec = config_lib.sites(), fake_spec(tasks=4, sites=12, horizon=20)
+    need = experiment.offline_bank_bytes(cfg, spec)
+    assert need["rollouts"] == 4 * 2 * sum(config_lib.sites().bank.demo_levels)  # 12 sites: each level twice
+    with pytest.raises(UsageError, match=r"site demonstrations .*--site_demos"):
+        experiment.check_bank_fits(cfg, spec, available=need["peak"] - 1)
+
+
+def test_available_memory_is_known_on_this_device():
+    available, where = experiment.available_memory()
+    assert available is None or available > 0, (available, where)
