@@ -112,19 +112,12 @@ def check_order(results: dict) -> list[dict]:
 
 def same_episodes(results: dict, keys: list[str]) -> bool:
     """Whether the EFN rows ``keys`` scored the same episodes on every suite: no cap took effect on a scored wave."""
+    from efn_jax.report import caps_never_bound
+
     if not all(k.startswith("efn") for k in keys):
         return False
     return all(caps_never_bound(s["methods"][k]["curve"]) for s in results["suites"].values() for k in keys
                if k in s["methods"])
-
-
-def caps_never_bound(curve: list) -> bool:
-    """True when a growth curve shows every offered rollout admitted without replacing one (stored count grows by
-    the admitted count) in every wave but the last: the per-task cap had no effect on any scored episode."""
-    for w, nxt in zip(curve, curve[1:]):
-        if w["admitted"] != w["offered"] or nxt["stored_rollouts"] != w["stored_rollouts"] + w["admitted"]:
-            return False
-    return True
 
 
 def vol_lines(results: dict) -> list[str]:

@@ -78,15 +78,6 @@ def cell(summaries: list) -> tuple[str, str, float | None]:
             f"{statistics.mean(steps):.1f}" if steps else "—", mean)
 
 
-def caps_never_bound(curve: list) -> bool:
-    """True when a growth curve shows every offered rollout admitted without replacing one (stored count grows by
-    the admitted count) in every wave but the last: the per-task cap had no effect on any scored episode."""
-    for w, nxt in zip(curve, curve[1:]):
-        if w["admitted"] != w["offered"] or nxt["stored_rollouts"] != w["stored_rollouts"] + w["admitted"]:
-            return False
-    return True
-
-
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(header) + " |", "|:---|" + "---:|" * (len(header) - 1)] + \
         ["| " + " | ".join(r) + " |" for r in rows]
@@ -111,6 +102,8 @@ def _budgets(d: str, suite: str) -> list[str]:
 
 
 def table1(d: str) -> list[str]:
+    from efn_jax.report import caps_never_bound
+
     per_key = {key: {suite: [] for suite in SUITES} for key, _ in T1_ROWS}
     same = {suite: [] for suite in SUITES}  # per seed: the two EFN rows scored the same episodes
     for suite in SUITES:

@@ -115,7 +115,7 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int 
                           **report.summarize_run(result, task_ids, spec.task_names))
     real = rows["real"]["summary"]
     beats = {name: gap_outside_intervals(real, r["summary"]) for name, r in rows.items() if name != "real"}
-    return dict(checkpoint=run["path"], variants=rows, real_beats=beats,
+    return dict(checkpoint=run["path"], base=run["base"], identity=spec.identity, variants=rows, real_beats=beats,
                 reads_retrieval=all(beats[k] for k in ("permuted", "other_task", "other_site") if k in beats))
 
 
@@ -161,6 +161,16 @@ def markdown(results: dict) -> str:
             cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]" if m else "-")
         label = "empty (residual off)" if name == "empty" else name
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "What each variant retrieved (% of the decisions that found a row: from the episode's own task, from a "
+              "successful rollout; relation: cos of the target-to-gripper token in the current and the retrieved "
+              "frame, 1 = the same relation):", "", "| Variant | suite | same task | from success | relation |",
+              "|:---|:---|---:|---:|---:|"]
+    for suite, s in suites.items():
+        for name, v in s["variants"].items():
+            q = v.get("retrieval")
+            if q:
+                rel = f"{q['relation_cos']:.3f}" if "relation_cos" in q else "-"
+                lines.append(f"| {name} | {suite} | {q['same_task']:.1f} | {q['from_success']:.1f} | {rel} |")
     lines.append("")
     for suite, s in suites.items():
         verdict = "reads its retrieved experience" if s["reads_retrieval"] else (

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from efn_jax import bank as bank_lib
+from efn_jax import config as config_lib
 from efn_jax import controllers, demos, gcttt, growth, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
 from efn_jax.collect import run_episodes
@@ -509,9 +510,12 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
             path = plots.plot_volume_curve(volume, os.path.join(out_dir, "plots", f"{spec.name}_volume.png"),
                                            f"{spec.name}: success vs stored rollouts per task and site (frozen)")
             figures["volume"] = os.path.relpath(path, out_dir)
-    return dict(checkpoint=run["path"], tasks=list(spec.task_names), horizon=spec.horizon, volume_curve=volume,
-                offline_bank=dict(rollouts=int(bank_lib.num_rollouts(start)), steps=int(bank_lib.num_rows(start)),
-                                  per_task=counts(start)),
+    return dict(checkpoint=run["path"], base=run["base"], identity=spec.identity,
+                config=config_lib.to_dict(main.config), tasks=list(spec.task_names), horizon=spec.horizon,
+                volume_curve=volume, offline_bank=dict(rollouts=int(bank_lib.num_rollouts(start)),
+                                                       steps=int(bank_lib.num_rows(start)), per_task=counts(start),
+                                                       source="site demonstrations" if settings.site_demos >= 0
+                                                       else "offline rollouts"),
                 waves_planned=planned, methods=results, rows=[r[0] for r in rows], plots=figures)
 
 

@@ -138,11 +138,38 @@ def results_markdown(results: dict, tab: dict) -> str:
                     cells.append(f"{m['success']:.1f} ({m['episodes']} ep., {_steps(m['steps'])} st.)")
             out.append(f"| {task} | " + " | ".join(cells) + " |")
         out.append("")
+        out += retrieval_markdown(r)
         out += volume_markdown(r.get("volume_curve") or [])
         for name, path in r.get("plots", {}).items():
             out.append(f"![{suite} {name}]({path})")
         out.append("")
     return "\n".join(out)
+
+
+def caps_never_bound(curve: list) -> bool:
+    """True when a growth curve shows every offered rollout admitted without replacing one (stored count grows by
+    the admitted count) in every wave but the last: the per-task cap had no effect on any scored episode."""
+    for w, nxt in zip(curve, curve[1:]):
+        if w["admitted"] != w["offered"] or nxt["stored_rollouts"] != w["stored_rollouts"] + w["admitted"]:
+            return False
+    return True
+
+
+def retrieval_markdown(suite: dict) -> list[str]:
+    """What the retrieval-based rows retrieved (lines; ``evaluation.retrieval_quality``), over their scored
+    decisions and those of the volume curve."""
+    rows = [(v["label"], v["retrieval"]) for v in suite["methods"].values() if v.get("retrieval")]
+    rows += [(f"{p['method']} V={p['rollouts']}", p["retrieval"]) for p in suite.get("volume_curve") or []
+             if p.get("retrieval") and p["retrieval"]["retrieved"] > 0]
+    if not rows:
+        return []
+    out = ["Retrieval (% of decisions that found a row; of those, % from the episode's own task and from a successful "
+           "rollout; relation: mean cos of the target-to-gripper token in the current and the retrieved frame):", "",
+           "| Row | found | same task | from success | relation |", "|:---|---:|---:|---:|---:|"]
+    for label, q in rows:
+        rel = f"{q['relation_cos']:.3f}" if "relation_cos" in q else "-"
+        out.append(f"| {label} | {q['retrieved']:.1f} | {q['same_task']:.1f} | {q['from_success']:.1f} | {rel} |")
+    return out + [""]
 
 
 def volume_markdown(points: list) -> list[str]:
