@@ -644,9 +644,9 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
     def wave(stored, offered, admitted):
         return dict(stored_rollouts=stored, offered=offered, admitted=admitted, warmup=False)
 
-    assert md.caps_never_bound([wave(64, 30, 30), wave(94, 28, 28), wave(122, 30, 12)])  # the last wave may hit it
-    assert not md.caps_never_bound([wave(64, 30, 20), wave(84, 28, 28)])  # a refusal before the last wave
-    assert not md.caps_never_bound([wave(64, 30, 30), wave(90, 28, 28)])  # 4 admitted rollouts replaced others
+    assert report.caps_never_bound([wave(64, 30, 30), wave(94, 28, 28), wave(122, 30, 12)])  # the last wave may hit it
+    assert not report.caps_never_bound([wave(64, 30, 20), wave(84, 28, 28)])  # a refusal before the last wave
+    assert not report.caps_never_bound([wave(64, 30, 30), wave(90, 28, 28)])  # 4 admitted rollouts replaced others
     curve_small = [wave(64, 30, 30), wave(94, 28, 28)]
     methods = dict(base={}, knn_rag={}, resact={},
                    efn_vol300=dict(vol=300, label="+EFN (Vol=300)", curve=curve_small,
