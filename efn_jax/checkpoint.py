@@ -12,7 +12,7 @@ Exported policy (``export_policy`` / ``load_policy``), one directory:
     config.json        {"format": "efn_jax.policy", "format_version": 1, "config": efn_jax.config.to_dict,
                         "params": {"file", "shapes", "dtypes"}, "bank": "bank"}      (written last)
     actor_params.npz   the actor's Flax variables, flattened with "/" keys
-    bank/              efn_jax.bank.save layout (the paper's one-JSON-line-per-step form, App. B.1)
+    bank/              efn_jax.bank_io.save layout (the paper's one-JSON-line-per-step form, App. B.1)
 
 ``load_policy`` checks every part against the config and raises ``CheckpointError`` naming the problem.
 """
@@ -32,6 +32,7 @@ import orbax.checkpoint as ocp
 from flax import traverse_util
 
 from efn_jax import bank as banklib
+from efn_jax import bank_io
 from efn_jax import config as cfglib
 from efn_jax.act import actor_variables, make_act_fn
 from efn_jax.errors import UsageError
@@ -215,7 +216,7 @@ def _flat_params(params) -> dict[str, np.ndarray]:
 
 def _write_policy(directory: str, flat: dict, config: cfglib.EFNConfig, bank) -> None:
     np.savez(os.path.join(directory, PARAMS_FILE), **{k: _storage(v) for k, v in flat.items()})
-    banklib.save(bank, os.path.join(directory, BANK_DIR))
+    bank_io.save(bank, os.path.join(directory, BANK_DIR))
     manifest = {
         "format": POLICY_FORMAT, "format_version": POLICY_FORMAT_VERSION, "config": cfglib.to_dict(config),
         "params": {"file": PARAMS_FILE, "shapes": {k: list(v.shape) for k, v in flat.items()},
@@ -325,8 +326,8 @@ def _read_bank(path: str, manifest: dict):
         raise CheckpointError(f"{path!r} is not a complete exported policy: the bank directory "
                               f"{os.path.basename(directory)}/ is missing")
     try:
-        return banklib.load(directory)
-    except banklib.BankFormatError as e:
+        return bank_io.load(directory)
+    except bank_io.BankFormatError as e:
         raise CheckpointError(f"the bank in {path!r} cannot be loaded: {e}") from e
 
 

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from efn_jax import bank as bank_lib
+from efn_jax import bank_io
 from efn_jax import checkpoint, controllers, demos, growth
 from efn_jax import config as config_lib
 from efn_jax import residual as residual_lib
@@ -228,8 +229,8 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
                              + ", ".join(f"{k} {saved.get(k)!r}, not {origin.get(k)!r}" for k in differ)
                              + "); pass another bank directory")
         try:
-            bank = bank_lib.load(bank_dir)
-        except bank_lib.BankFormatError as e:
+            bank = bank_io.load(bank_dir)
+        except bank_io.BankFormatError as e:
             raise UsageError(f"bank at {bank_dir!r} cannot be used: {e}") from None
         if (bank.token_shape, bank.action_shape, bank.instruction_dim) != (s.token_shape, s.action_shape,
                                                                              s.instruction_dim):
@@ -245,7 +246,7 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
         t0 = time.time()
         bank, rate = collect_offline_bank(config, spec, log)
         if write:
-            bank_lib.save(bank, bank_dir)
+            bank_io.save(bank, bank_dir)
             with open(os.path.join(bank_dir, ORIGIN_FILE), "w") as f:
                 json.dump(origin, f, indent=1, sort_keys=True)
         if config.bank.source == "demos":
@@ -261,7 +262,7 @@ def offline_bank(config: EFNConfig, spec: EnvSpec, bank_dir: str | None = None, 
 
 
 def _read_origin(bank_dir: str) -> dict | None:
-    """The bank's recorded origin, or None for a bank saved without one (``bank.save`` by hand)."""
+    """The bank's recorded origin, or None for a bank saved without one (``bank_io.save`` by hand)."""
     try:
         with open(os.path.join(bank_dir, ORIGIN_FILE)) as f:
             return json.load(f)
@@ -468,13 +469,13 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
         first_own = int(bank.num_inserted)  # the offline bank's rollouts come first, the policy's own after
         grow_fn = jax.jit(lambda b, c: trainer.trainer.grow_bank(b, c, first_own), donate_argnums=(0, 1))
         if resume and os.path.exists(os.path.join(grown_dir, "meta.json")):
-            train_bank = bank_lib.load(grown_dir)
+            train_bank = bank_io.load(grown_dir)
             log(f"resumed the grown bank ({int(bank_lib.num_rollouts(train_bank))} rollouts)")
 
     def save():
         checkpoint.save_checkpoint(ckpt_dir, epoch, carry)
         if grow_fn is not None and main:
-            bank_lib.save(jax.device_get(train_bank), grown_dir)
+            bank_io.save(jax.device_get(train_bank), grown_dir)
 
     writer = SummaryWriter(os.path.join(run_dir, "tb")) if main else _NullWriter()
     status, message = "done", ""

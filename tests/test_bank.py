@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from efn_jax import bank as B
+from efn_jax import bank_io as BIO
 
 R, SLOT, L, C, TA, DA, DL, TASKS = 8, 6, 3, 5, 2, 3, 4, 3
 CAP = R * SLOT
@@ -430,8 +431,8 @@ def filled_bank(append_info):
 
 
 def test_save_load_round_trip(tmp_path, filled_bank, append_info):
-    B.save(filled_bank, tmp_path / "bank")
-    loaded = B.load(tmp_path / "bank")
+    BIO.save(filled_bank, tmp_path / "bank")
+    loaded = BIO.load(tmp_path / "bank")
     assert_banks_equal(loaded, filled_bank)
     assert sorted(os.listdir(tmp_path)) == ["bank"]  # no temp dir left behind
     # the paper's layout: one JSON line per stored step, naming an array file and a row in it
@@ -455,10 +456,10 @@ def test_save_load_round_trip(tmp_path, filled_bank, append_info):
 
 def test_save_load_empty_bank_and_overwrite(tmp_path, filled_bank):
     empty = new_bank(vol=2, retention="fifo", seed=4)
-    B.save(empty, tmp_path / "bank")
-    assert_banks_equal(B.load(tmp_path / "bank"), empty)
-    B.save(filled_bank, tmp_path / "bank")  # overwrite an existing bank
-    assert_banks_equal(B.load(tmp_path / "bank"), filled_bank)
+    BIO.save(empty, tmp_path / "bank")
+    assert_banks_equal(BIO.load(tmp_path / "bank"), empty)
+    BIO.save(filled_bank, tmp_path / "bank")  # overwrite an existing bank
+    assert_banks_equal(BIO.load(tmp_path / "bank"), filled_bank)
     assert sorted(os.listdir(tmp_path)) == ["bank"]
 
 
@@ -467,24 +468,24 @@ def test_save_load_bfloat16_tokens(tmp_path):
     bank = new_bank(token_dtype=jnp.bfloat16)
     tok, act, ins = rollout(rng)
     bank = jax.jit(B.append_rollout)(bank, tok, act, ins, True, 0, 5)
-    B.save(bank, tmp_path / "bank")
-    loaded = B.load(tmp_path / "bank")
+    BIO.save(bank, tmp_path / "bank")
+    loaded = BIO.load(tmp_path / "bank")
     assert loaded.tokens.dtype == jnp.bfloat16
     assert_banks_equal(loaded, bank)
 
 
 def test_interrupted_save_leaves_old_bank(tmp_path, filled_bank, monkeypatch):
     empty = new_bank(vol=2, retention="reservoir")
-    B.save(empty, tmp_path / "bank")
+    BIO.save(empty, tmp_path / "bank")
 
     def boom(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(B, "_write_jsonl", boom)
+    monkeypatch.setattr(BIO, "_write_jsonl", boom)
     with pytest.raises(KeyboardInterrupt):
-        B.save(filled_bank, tmp_path / "bank")
+        BIO.save(filled_bank, tmp_path / "bank")
     assert sorted(os.listdir(tmp_path)) == ["bank"]
-    assert_banks_equal(B.load(tmp_path / "bank"), empty)
+    assert_banks_equal(BIO.load(tmp_path / "bank"), empty)
 
 
 # --- corruption: every case raises BankFormatError naming the file --------------------------------------
@@ -558,7 +559,7 @@ CORRUPTIONS = {
 @pytest.fixture(scope="module")
 def saved_dir(tmp_path_factory, filled_bank):
     d = tmp_path_factory.mktemp("saved") / "bank"
-    B.save(filled_bank, d)
+    BIO.save(filled_bank, d)
     return d
 
 
@@ -567,14 +568,14 @@ def test_corruption_raises_bank_format_error(tmp_path, saved_dir, case):
     file, corrupt = CORRUPTIONS[case]
     d = tmp_path / "bank"
     shutil.copytree(saved_dir, d)
-    B.load(d)  # the pristine copy loads
+    BIO.load(d)  # the pristine copy loads
     corrupt(d)
-    with pytest.raises(B.BankFormatError, match=file.replace(".", r"\.")) as info:
-        B.load(d)
+    with pytest.raises(BIO.BankFormatError, match=file.replace(".", r"\.")) as info:
+        BIO.load(d)
     assert isinstance(info.value, ValueError)
     assert str(info.value).startswith(file + ":"), str(info.value)
 
 
 def test_load_missing_directory(tmp_path):
-    with pytest.raises(B.BankFormatError, match=r"meta\.json"):
-        B.load(tmp_path / "nope")
+    with pytest.raises(BIO.BankFormatError, match=r"meta\.json"):
+        BIO.load(tmp_path / "nope")

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from efn_jax import bank as B
+from efn_jax import bank_io as BIO
 from efn_jax.retrieval import TIE_BREAK, RetrievalConfig, instruction_filter, retrieve, retrieve_sharded
 
 L, C, TA, DA, DL = 2, 8, 2, 3, 4
@@ -118,9 +119,9 @@ def test_executed_and_site_round_trip_through_append_and_save_load(tmp_path, app
     assert bool(admitted) and int(slot) == R - 1
     assert_banks_equal(one, bank, skip=("task_seen",))  # the batch offered the last rollout twice
     # save -> load is exact; version 2 writes executed.npy and a "site" per rollout line
-    B.save(bank, tmp_path / "bank")
-    assert_banks_equal(B.load(tmp_path / "bank"), bank)
-    assert json.loads((tmp_path / "bank" / "meta.json").read_text())["version"] == B.FORMAT_VERSION == 2
+    BIO.save(bank, tmp_path / "bank")
+    assert_banks_equal(BIO.load(tmp_path / "bank"), bank)
+    assert json.loads((tmp_path / "bank" / "meta.json").read_text())["version"] == BIO.FORMAT_VERSION == 2
     lines = [json.loads(x) for x in (tmp_path / "bank" / "rollouts.jsonl").read_text().splitlines()]
     assert [x["site"] for x in lines] == ro["site"].tolist()
     np.testing.assert_array_equal(np.load(tmp_path / "bank" / "executed.npy"),
@@ -151,14 +152,14 @@ def _edit_rollout_line(d, **changes):
 
 def test_version_1_bank_loads_with_executed_as_actions_and_site_0(tmp_path, append_batch):
     bank, _ = build(append_batch, make_rollouts(2))
-    B.save(bank, tmp_path / "v1")
+    BIO.save(bank, tmp_path / "v1")
     downgrade_to_v1(tmp_path / "v1")
-    old = B.load(tmp_path / "v1")
+    old = BIO.load(tmp_path / "v1")
     assert_banks_equal(old, bank, skip=("executed", "rollout_site"))
     np.testing.assert_array_equal(np.asarray(old.executed), np.asarray(old.actions))
     np.testing.assert_array_equal(np.asarray(old.rollout_site), np.where(np.asarray(bank.rollout_valid), 0, -1))
-    B.save(old, tmp_path / "again")  # and it saves as version 2
-    assert_banks_equal(B.load(tmp_path / "again"), old)
+    BIO.save(old, tmp_path / "again")  # and it saves as version 2
+    assert_banks_equal(BIO.load(tmp_path / "again"), old)
     # version 2 needs both; the error names the file
     corruptions = [("executed.npy", lambda d: (d / "executed.npy").unlink()),
                    ("executed.npy", lambda d: np.save(d / "executed.npy", np.load(d / "executed.npy")[:1])),
@@ -166,10 +167,10 @@ def test_version_1_bank_loads_with_executed_as_actions_and_site_0(tmp_path, appe
                    ("rollouts.jsonl", lambda d: _edit_rollout_line(d, site="1"))]
     for i, (file, corrupt) in enumerate(corruptions):
         d = tmp_path / f"bad{i}"
-        B.save(bank, d)
+        BIO.save(bank, d)
         corrupt(d)
-        with pytest.raises(B.BankFormatError) as info:
-            B.load(d)
+        with pytest.raises(BIO.BankFormatError) as info:
+            BIO.load(d)
         assert str(info.value).startswith(file + ":"), str(info.value)
 
 

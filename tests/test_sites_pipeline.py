@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank as bank_lib
+from efn_jax import bank_io
 from efn_jax import config as config_lib
 from efn_jax import dependence, evaluation, experiment, runs
 
@@ -35,7 +35,7 @@ def test_sites_train_then_evaluate_at_held_out_sites(trained, tmp_path, monkeypa
     assert trained["result"].status == "done"
     spec = trained["spec"]
     assert spec.num_sites == 2 and spec.identity["overrides"]["sites"] == list(TRAIN)
-    bank = bank_lib.load(str(trained["base"] / "bank"))
+    bank = bank_io.load(str(trained["base"] / "bank"))
     sites = set(np.asarray(bank.rollout_site)[np.asarray(bank.rollout_valid)].tolist())
     assert sites <= set(range(*TRAIN)) and len(sites) >= 1  # the offline bank was collected at the training sites
     monkeypatch.chdir(tmp_path)  # the fresh bank is cached under runs/banks
@@ -44,7 +44,7 @@ def test_sites_train_then_evaluate_at_held_out_sites(trained, tmp_path, monkeypa
     settings = evaluation.EvalSettings(methods=("base", "efn"), vol=(4,), episodes_per_task=4, wave_envs=8,
                                        start_rollouts=1, fresh_bank=True, volume_curve=(0, 1), plots=False)
     out = evaluation.evaluate_suite(held, run, settings, str(tmp_path / "eval"))
-    fresh = bank_lib.load(next(str(p.parent) for p in (tmp_path / "runs" / "banks").glob("*/meta.json")))
+    fresh = bank_io.load(next(str(p.parent) for p in (tmp_path / "runs" / "banks").glob("*/meta.json")))
     fresh_sites = set(np.asarray(fresh.rollout_site)[np.asarray(fresh.rollout_valid)].tolist())
     assert fresh_sites and fresh_sites <= set(range(HELD_OUT[0], sum(HELD_OUT)))  # never a training site
     assert [(p["method"], p["rollouts"]) for p in out["volume_curve"]] == [("efn", 0), ("efn", 1)]
