@@ -50,6 +50,12 @@ def _controller(demonstrator, num_envs: int):
     return control
 
 
+def wave_size(need: dict) -> int:
+    """Envs per demonstration wave: about twice the demonstrations asked for plus 8 per group (a group's episodes
+    come at random), between 64 and 4,096."""
+    return min(4096, max(64, 2 * sum(need.values()) + 8 * len(need)))
+
+
 def bank(spec, need: dict, seed: int, *, room: int = 0, wave_envs: int | None = None, log=None):
     """A bank of ``need[(task, site)]`` successful demonstrations per group, with free slots for ``room`` more
     rollouts (growth). Raises UsageError when the spec has no demonstrator, or when the groups cannot be filled
@@ -63,8 +69,7 @@ def bank(spec, need: dict, seed: int, *, room: int = 0, wave_envs: int | None = 
                           max(total + room, 1), num_tasks=spec.num_task_ids, seed=seed)
     if total == 0:
         return out
-    groups = len(need)
-    n = int(wave_envs or min(4096, max(64, 2 * total + 8 * groups)))
+    n = int(wave_envs or wave_size(need))
     env = spec.make_env(n)
     run = jax.jit(lambda rng: run_episodes(env, policy, _controller(spec.demonstrator, n), None, n, spec.horizon,
                                            rng))

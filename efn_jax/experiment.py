@@ -112,7 +112,7 @@ def offline_bank_bytes(config: EFNConfig, spec: EnvSpec) -> dict:
         need = demos.levels(spec, b.demo_levels)
         total = sum(need.values())
         slots = max(total + (demos.room_for_growth(spec, b.grow_cap) if b.grow else 0), 1)
-        envs_at_once = 0 if total == 0 else min(4096, max(64, 2 * total + 8 * len(need)))  # demos.bank's waves
+        envs_at_once = 0 if total == 0 else demos.wave_size(need)
         rollouts = total
     else:
         slots = envs_at_once = rollouts = b.rollouts_per_task * len(spec.task_ids) * spec.num_sites
