@@ -11,6 +11,7 @@ import dataclasses
 import math
 from typing import Any
 
+from efn_jax.errors import check_fields
 from efn_jax.retrieval import RetrievalConfig
 from efn_jax.reward import RewardConfig, RewardNormConfig
 
@@ -26,14 +27,8 @@ class Shapes:
     instruction_dim: int = 384  # D_l: instruction embedding (MiniLM-L6 gives 384)
 
     def __post_init__(self):
-        for name in ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim"):
-            value = getattr(self, name)
-            try:
-                good = bool(value >= 1)
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"shapes.{name} must be >= 1, got {value!r}")
+        check_fields("shapes", self, ((name, lambda v: v >= 1, ">= 1") for name in
+                                      ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim")))
 
     @property
     def token_shape(self) -> tuple[int, int]:
@@ -69,7 +64,7 @@ class NetworkConfig:
 
     def __post_init__(self):
         section, finite, dtypes = "network", math.isfinite, ("float32", "bfloat16", "float16")
-        for name, ok, want in (
+        check_fields(section, self, (
                 ("width", lambda v: v >= 1, ">= 1"), ("num_heads", lambda v: v >= 1, ">= 1"),
                 ("actor_latents", lambda v: v >= 1, ">= 1"), ("critic_latents", lambda v: v >= 1, ">= 1"),
                 ("encoder_layers", lambda v: v >= 0, ">= 0"), ("ffn_multiplier", lambda v: v >= 1, ">= 1"),
@@ -79,14 +74,7 @@ class NetworkConfig:
                 ("log_std_min", finite, "finite"), ("log_std_max", finite, "finite"),
                 ("mean_init_scale", lambda v: finite(v) and v >= 0, "finite and >= 0"),
                 ("init_log_std", finite, "finite"),
-                ("dtype", lambda v: v in dtypes, f"one of {', '.join(dtypes)}")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+                ("dtype", lambda v: v in dtypes, f"one of {', '.join(dtypes)}")))
         if self.width % self.num_heads:
             raise ValueError(f"network.width ({self.width}) must be a multiple of network.num_heads "
                              f"({self.num_heads})")
@@ -128,7 +116,7 @@ class SACConfig:
     def __post_init__(self):
         section, finite = "sac", math.isfinite
         positive = lambda v: finite(v) and v > 0
-        for name, ok, want in (
+        check_fields(section, self, (
                 ("gamma", lambda v: 0 <= v <= 1, "in [0, 1]"), ("tau", lambda v: 0 < v <= 1, "in (0, 1]"),
                 ("actor_lr", positive, "finite and > 0"), ("critic_lr", positive, "finite and > 0"),
                 ("alpha_lr", positive, "finite and > 0"), ("init_alpha", positive, "finite and > 0"),
@@ -136,14 +124,7 @@ class SACConfig:
                 ("batch_size", lambda v: v >= 1, ">= 1"), ("updates_per_step", lambda v: v >= 1, ">= 1"),
                 ("replay_capacity", lambda v: v >= self.batch_size, f"at least sac.batch_size ({self.batch_size})"),
                 ("actor_warmup", lambda v: v >= 0, ">= 0"),
-                ("target_std", lambda v: v is None or positive(v), "none or finite and > 0")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+                ("target_std", lambda v: v is None or positive(v), "none or finite and > 0")))
         if self.flat_optimizer not in (True, False):
             raise ValueError(f"sac.flat_optimizer must be true or false, got {self.flat_optimizer!r}")
 
@@ -208,15 +189,8 @@ class MethodConfig:
             raise ValueError("state_inputs is a ResAct switch (R2A and GC-TTT always read l and f_prop; EFN reads l "
                              "through retrieval, or with experience_context='transition')")
         section = "method"
-        for name, ok, want in (("success_bonus", math.isfinite, "finite"),
-                               ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+        check_fields(section, self, (("success_bonus", math.isfinite, "finite"),
+                               ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0")))
 
     @property
     def use_retrieval(self) -> bool:
@@ -268,15 +242,8 @@ class GCTTTConfig:
         if self.replay_rollouts_per_task < 0:
             raise ValueError(f"replay_rollouts_per_task must be >= 0, got {self.replay_rollouts_per_task}")
         section, finite = "gcttt", math.isfinite
-        for name, ok, want in (("keep_percent", finite, "finite"), ("lr", finite, "finite"),
-                               ("lam", lambda v: finite(v) and v >= 0, "finite and >= 0")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+        check_fields(section, self, (("keep_percent", finite, "finite"), ("lr", finite, "finite"),
+                               ("lam", lambda v: finite(v) and v >= 0, "finite and >= 0")))
 
     @property
     def keep(self) -> int:
@@ -357,19 +324,12 @@ class TrainConfig:
         if self.bank_placement not in ("auto", "replicated", "sharded"):
             raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
         section = "train"
-        for name, ok, want in (
+        check_fields(section, self, (
                 ("num_envs", lambda v: v >= 1, ">= 1"), ("total_steps", lambda v: v >= 1, ">= 1"),
                 ("steps_per_epoch", lambda v: v >= 1, ">= 1"), ("seed", lambda v: v == int(v), "an integer"),
                 ("eval_episodes", lambda v: v >= 0, ">= 0 (0 skips the final evaluation)"),
                 ("log_every", lambda v: v >= 1, ">= 1"), ("checkpoint_every", lambda v: v >= 1, ">= 1"),
-                ("bank_replicate_fraction", lambda v: 0 < v <= 1, "in (0, 1]")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"{section}.{name} must be {want}, got {value!r}")
+                ("bank_replicate_fraction", lambda v: 0 < v <= 1, "in (0, 1]")))
 
 
 @dataclasses.dataclass(frozen=True)

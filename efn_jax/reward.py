@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from efn_jax.errors import check_fields
 from efn_jax.similarity import sinkhorn_similarity
 
 
@@ -27,14 +28,8 @@ class RewardConfig:
     def __post_init__(self):
         import math
 
-        for name in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res"):
-            value = getattr(self, name)
-            try:
-                good = math.isfinite(value) and value >= 0
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"reward.{name} must be finite and >= 0, got {value!r}")
+        check_fields("reward", self, ((name, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
+                                      for name in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res")))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,16 +48,9 @@ class RewardNormConfig:
 
         if self.enabled not in (True, False):
             raise ValueError(f"reward_norm.enabled must be true or false, got {self.enabled!r}")
-        for name, ok, want in (("momentum", lambda v: 0 < v <= 1, "in (0, 1]"),
+        check_fields("reward_norm", self, (("momentum", lambda v: 0 < v <= 1, "in (0, 1]"),
                                ("gain", lambda v: math.isfinite(v) and v > 0, "finite and > 0"),
-                               ("clip", lambda v: v > 0, "> 0")):
-            value = getattr(self, name)
-            try:
-                good = bool(ok(value))
-            except (TypeError, ValueError, OverflowError):  # None, a string, a huge int
-                good = False
-            if not good:
-                raise ValueError(f"reward_norm.{name} must be {want}, got {value!r}")
+                               ("clip", lambda v: v > 0, "> 0")))
 
 
 class Similarities(NamedTuple):
