@@ -107,6 +107,8 @@ def counts(bank_: bank_lib.ExperienceBank) -> dict:
     return out
 
 
-def room_for_growth(spec, cap: int) -> int:
-    """Rollout slots for ``cap`` of the policy's own per task and site (``BankConfig.grow_cap``)."""
-    return int(cap) * len(spec.task_ids) * spec.num_sites
+def training_plan(spec, bank_config) -> tuple[dict, int]:
+    """(demonstrations per (task, site), free rollout slots) of the training bank a ``BankConfig`` asks for:
+    ``demo_levels`` by site, and room for ``grow_cap`` of the policy's own per task and site when it grows."""
+    room = bank_config.grow_cap * len(spec.task_ids) * spec.num_sites if bank_config.grow else 0
+    return levels(spec, bank_config.demo_levels), room

@@ -78,8 +78,8 @@ def require_candidates(config: EFNConfig, bank, where: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------- offline bank
-ORIGIN_FILE = "origin.json"
-GROWN_BANK = "grown_bank"  # in the run directory: the training bank grown with the policy's successes (bank.grow)  # beside the bank's own files: what it was collected from (bank_origin)
+ORIGIN_FILE = "origin.json"  # beside the bank's own files: what it was collected from (bank_origin)
+GROWN_BANK = "grown_bank"  # in the run directory: the training bank grown with the policy's successes (bank.grow)
 
 
 def bank_origin(config: EFNConfig, spec: EnvSpec) -> dict:
@@ -109,9 +109,9 @@ def offline_bank_bytes(config: EFNConfig, spec: EnvSpec) -> dict:
     on top."""
     b, s, horizon = config.bank, config.shapes, spec.horizon
     if b.source == "demos":
-        need = demos.levels(spec, b.demo_levels)
+        need, room = demos.training_plan(spec, b)
         total = sum(need.values())
-        slots = max(total + (demos.room_for_growth(spec, b.grow_cap) if b.grow else 0), 1)
+        slots = max(total + room, 1)
         envs_at_once = 0 if total == 0 else demos.wave_size(need)
         rollouts = total
     else:
@@ -192,10 +192,8 @@ def collect_offline_bank(config: EFNConfig, spec: EnvSpec, log: Callable = print
     successes when the bank grows in training (the success rate is then the demonstrations', 1)."""
     check_bank_fits(config, spec)
     if config.bank.source == "demos":
-        b = config.bank
-        room = demos.room_for_growth(spec, b.grow_cap) if b.grow else 0
-        bank = demos.bank(spec, demos.levels(spec, b.demo_levels), config.train.seed + OFFLINE_STREAM, room=room,
-                          log=log)
+        need, room = demos.training_plan(spec, config.bank)
+        bank = demos.bank(spec, need, config.train.seed + OFFLINE_STREAM, room=room, log=log)
         return bank, 1.0
     n = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
     env, policy, s = spec.make_env(n), spec.policy, config.shapes
