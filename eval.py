@@ -64,20 +64,18 @@ SETTING_FLAGS = (
 
 
 def parse_args(argv=None):
+    from efn_jax import cli
     from efn_jax.evaluation import CHOICES, EvalSettings
 
     defaults = EvalSettings()
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = cli.Parser(prog="eval.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="train.py run directory; may contain {suite} (see above)")
     p.add_argument("--suites", default=None, help="comma list of spatial,object,goal,long (default: every suite "
                    "whose checkpoint exists)")
     p.add_argument("--methods", default=",".join(defaults.methods), help="comma list (default: %(default)s)")
     p.add_argument("--vol", default=",".join(map(str, defaults.vol)), help="per-task bank caps in rollouts, one EFN "
                    "row each (default: %(default)s)")
-    for name, what in SETTING_FLAGS:
-        default = getattr(defaults, name)
-        p.add_argument(f"--{name}", type=type(default), default=default, choices=CHOICES.get(name),
-                       help=f"{what} (default: %(default)s)")
+    cli.field_flags(p, defaults, SETTING_FLAGS, CHOICES)
     p.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval)")
     p.add_argument("--baseline_checkpoints", default=None, help="comma list of name=path ({suite} allowed); "
                    "name: resact, r2a or gcttt (default: <checkpoint's parent>/<name>-{suite})")
@@ -103,6 +101,8 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
     if args.jobs <= 0:
         p.error(f"--jobs must be positive, got {args.jobs}")
+    if args.site_count is not None and args.site_count < 1:
+        p.error(f"--site_count must be positive, got {args.site_count}")
     return args
 
 
@@ -192,6 +192,7 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
     try:
+        settings_from(args)  # every setting checked before the envs are imported or a checkpoint is read
         return run(args, argv)
     except UsageError as e:
         print(f"eval.py: error: {e}", file=sys.stderr)

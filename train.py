@@ -16,7 +16,6 @@ that eval.py loads).
 """
 from __future__ import annotations
 
-import argparse
 import os
 import shlex
 import sys
@@ -29,28 +28,64 @@ def _env_int(name: str) -> int | None:
     return int(value) if value not in (None, "") else None
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse, but a bad flag is refused in one line (``train.py: error: ...``, status 2) instead of the usage
-    text followed by the error: ``--help`` shows the usage."""
+# The flags that set one config field, by group: (flag, section.field, what it is, what an unset flag leaves). Their
+# type and choices are the config's; unset (None) they leave the field to the preset (or, for --groups, to the
+# devices), except --seed, whose default is the config's (0)
+PRESET = "the preset's"
+CONFIG_FLAGS = {
+    "main": (("num_envs", "train.num_envs", "parallel envs", PRESET),
+             ("total_steps", "train.total_steps", "env decision steps over all envs", PRESET),
+             ("steps_per_epoch", "train.steps_per_epoch", "actor steps per jitted epoch", PRESET),
+             ("seed", "train.seed", "training seed (it names the default run directory too)", None),
+             ("log_every", "train.log_every", "epochs between log lines", PRESET),
+             ("checkpoint_every", "train.checkpoint_every", "epochs between checkpoints", PRESET),
+             ("eval_episodes", "train.eval_episodes", "final evaluation episodes (EFN and base); 0 skips it (eval.py "
+              "evaluates the export)", PRESET)),
+    "scaling": (("groups", "train.groups", "data-parallel groups G: G groups train alike (to float rounding) on any "
+                 "number of devices", "the number of devices; a multiple of it"),
+                ("bank_placement", "train.bank_placement", "experience bank on every device, or split by rows "
+                 "(auto: by its size)", PRESET)),
+    "method": (("reward", "method.reward_source", "env = sparse success (w/o dense)", "the preset's and --method's"),
+               ("admission", "bank.admission", "which base rollouts the offline bank keeps", PRESET)),
+}
 
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+def config_flags(parser, group: str) -> None:
+    """Adds the config flags of ``group`` (``CONFIG_FLAGS``) to ``parser``."""
+    from efn_jax import cli
+    from efn_jax import config as config_lib
+
+    config = config_lib.EFNConfig()
+    for flag, path, what, unset in CONFIG_FLAGS[group]:
+        section, field = path.split(".")
+        cli.field_flag(parser, getattr(config, section), field, what, flag=flag, choices=config_lib.CHOICES.get(path),
+                       unset=unset)
+
+
+def flag_updates(args, groups: int | None = None) -> dict:
+    """{section: {field: value}} of the config flags that are set, with ``groups`` for --groups (the resolved
+    count; None: the preset's)."""
+    updates: dict = {}
+    for flag, path, _, _ in (item for items in CONFIG_FLAGS.values() for item in items):
+        value = groups if flag == "groups" else getattr(args, flag)
+        if value is not None:
+            section, field = path.split(".")
+            updates.setdefault(section, {})[field] = value
+    return updates
 
 
 def parse_args(argv=None):
+    from efn_jax import cli
     from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
 
-    p = _Parser(prog="train.py", description=__doc__.split("\n")[0],
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--num_envs", type=int, default=None, help="parallel envs (default: the preset's)")
+    p = cli.Parser(prog="train.py", description=__doc__.split("\n")[0],
+                   formatter_class=cli.DefaultsFormatter)
+    config_flags(p, "main")
     p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every "
                    "suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
     p.add_argument("--preset", default="default", help="smoke | default | fast | sites | paper (paper has the paper's "
                    "shapes, for the networks and act latency; the shipped MJX suites need those of the others)")
-    p.add_argument("--total_steps", type=int, default=None, help="env decision steps over all envs")
-    p.add_argument("--steps_per_epoch", type=int, default=None, help="actor steps per jitted epoch")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang: pip install -e '.[warp]')")
     p.add_argument("--base", default="scripted", help="the frozen base policy: scripted (the scripted controller) or "
@@ -61,10 +96,6 @@ def parse_args(argv=None):
     p.add_argument("--run_dir", default=None, help="default: runs/<suite>-<preset>-s<seed>")
     p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if present)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
-    p.add_argument("--log_every", type=int, default=None, help="epochs between log lines")
-    p.add_argument("--checkpoint_every", type=int, default=None, help="epochs between checkpoints")
-    p.add_argument("--eval_episodes", type=int, default=None,
-                   help="final evaluation episodes (EFN and base); 0 skips it (eval.py evaluates the export)")
     p.add_argument("--max_minutes", type=float, default=None,
                    help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
@@ -73,10 +104,7 @@ def parse_args(argv=None):
     s = p.add_argument_group("scaling out (README.md, 'Scaling out')")
     s.add_argument("--devices", default="auto", help="devices to train on: auto = all (every process's under "
                    "--distributed), or a count (the first N local devices)")
-    s.add_argument("--groups", type=int, default=None, help="data-parallel groups G (default: the number of devices;"
-                   " a multiple of it). G groups train alike (to float rounding) on any number of devices")
-    s.add_argument("--bank_placement", choices=("auto", "replicated", "sharded"), default=None,
-                   help="experience bank on every device, or split by rows (auto: by its size)")
+    config_flags(s, "scaling")
     s.add_argument("--distributed", action="store_true", help="multi-host: jax.distributed.initialize first")
     s.add_argument("--coordinator_address", default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
                    help="host:port of process 0 (env JAX_COORDINATOR_ADDRESS; auto-detected on SLURM etc.)")
@@ -90,15 +118,13 @@ def parse_args(argv=None):
                    "EFN (a row of the paper's ablation table; repeatable)")
     g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual on (F_t, F_t - F_{t-1}, a_{t-1}) "
                    "alone, env reward (the RESULTS.md runs; --method resact adds l and f_prop)")
-    g.add_argument("--reward", choices=("dense", "env"), default=None, help="env = sparse success (w/o dense)")
     g.add_argument("--no_instruction_filter", action="store_true", help="= --ablation no_instruction")
     g.add_argument("--no_efficiency_prior", action="store_true", help="= --ablation no_efficiency")
     g.add_argument("--no_anti_idle", action="store_true", help="= --ablation no_anti_idle (w_lazy = 0)")
     g.add_argument("--direct_action", action="store_true", help="= --ablation direct_action (no base action: the "
                    "actor outputs the action)")
     g.add_argument("--no_sac", action="store_true", help="= --ablation no_sac (deterministic actor without entropy)")
-    g.add_argument("--admission", choices=("success", "success_near", "all"), default=None,
-                   help="which base rollouts the offline bank keeps")
+    config_flags(g, "method")
     g.add_argument("--site_demos", type=int, default=None, metavar="N", help="the training bank holds site "
                    "demonstrations instead of base rollouts: 0 to N per task, varied over the sites (0, 1, 2, 4, ..., "
                    "N; the sites preset: 16)")
@@ -120,16 +146,13 @@ ABLATION_FLAGS = {"no_sac": "no_sac", "no_instruction_filter": "no_instruction",
 
 
 def build_config(args, groups: int | None = None):
-    """The preset with the flags applied: train fields, the learner (--method, --no_retrieval), the ablations, an
-    explicit --reward, then every --set."""
+    """The preset with the flags applied: the site demonstrations, the learner (--method, --no_retrieval), the
+    ablations, the config flags (an explicit --reward overrides the learner's and the ablations'), then every
+    --set."""
     from efn_jax import config as config_lib
     from efn_jax.errors import UsageError
 
-    train = {k: getattr(args, k) for k in ("num_envs", "total_steps", "steps_per_epoch", "log_every",
-                                           "checkpoint_every", "eval_episodes", "bank_placement")
-             if getattr(args, k) is not None}
-    train.update(seed=args.seed, **({"groups": groups} if groups else {}))
-    bank = {"admission": args.admission} if args.admission else {}
+    bank = {}
     if args.site_demos is not None:
         bank.update(source="demos", demo_levels=config_lib.demo_levels(args.site_demos))
     ablations = list(dict.fromkeys(args.ablation + [a for flag, a in ABLATION_FLAGS.items() if getattr(args, flag)]))
@@ -137,14 +160,12 @@ def build_config(args, groups: int | None = None):
         if args.no_retrieval and args.method != "efn":
             raise ValueError(f"--no_retrieval trains the frame-only ResAct; it cannot be combined with --method "
                              f"{args.method}")
-        cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(train=train, bank=bank), args.method)
+        cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(bank=bank), args.method)
         if args.no_retrieval:
             cfg = cfg.replace(method=dict(learner="resact", reward_source="env"))
         for name in ablations:
             cfg = config_lib.ablate(cfg, name)
-        if args.reward:
-            cfg = cfg.replace(method=dict(reward_source=args.reward))
-        return config_lib.override(cfg, args.set)
+        return config_lib.override(cfg.replace(**flag_updates(args, groups)), args.set)
     except ValueError as e:
         raise UsageError(str(e)) from None
 

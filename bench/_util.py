@@ -14,7 +14,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 # the persistent compilation cache: $JAX_COMPILATION_CACHE_DIR when set, else .jax_cache at the repo root
 CACHE_DIR = (os.environ.get("JAX_COMPILATION_CACHE_DIR")
@@ -24,6 +23,16 @@ CACHE_DIR = (os.environ.get("JAX_COMPILATION_CACHE_DIR")
 # ----------------------------------------------------------------------------------------------- compilation cache
 def add_cache_argument(parser) -> None:
     parser.add_argument("--cache_dir", default=CACHE_DIR, help="persistent XLA compilation cache ('' to disable)")
+
+
+def add_run_arguments(parser, repeats: bool = True) -> None:
+    """The flags every timing script shares: --repeats, --quick, --out, --md and the compilation cache."""
+    if repeats:
+        parser.add_argument("--repeats", type=int, default=None, help="timed calls, best kept (default 3; quick: 1)")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
+    parser.add_argument("--out", default=None, help="JSON output path")
+    parser.add_argument("--md", default=None, help="Markdown table path")
+    add_cache_argument(parser)
 
 
 def use_compilation_cache(path: str, min_compile_secs: float = 2.0) -> str | None:
@@ -55,14 +64,7 @@ def device_kind() -> str:
 # ----------------------------------------------------------------------------------------------- timing
 def time_fn(fn, *args, warmup: int = 3, reps: int = 20) -> float:
     """Median wall time in ms of ``fn(*args)`` (already jitted), each call synchronised."""
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    samples = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        samples.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(samples))
+    return latency_ms(fn, args, warmup, reps)["median_ms"]
 
 
 def timed_calls(fn, seconds: float, min_calls: int = 2, max_calls: int = 1000) -> list[float]:

@@ -22,7 +22,7 @@ import jax
 from mujoco import mjx
 
 import envs
-from _util import add_cache_argument, device_kind, device_name, use_compilation_cache, write_json, write_text
+from _util import add_run_arguments, device_kind, device_name, use_compilation_cache, write_json, write_text
 
 
 def env_loop(env, decisions: int):
@@ -103,12 +103,8 @@ def main(argv=None) -> int:
     parser.add_argument("--num_envs", type=int, nargs="+", default=None, help="default 256 1024 4096 16384 (quick: 4)")
     parser.add_argument("--decisions", type=int, default=None, help="decision steps per timed call (default 20; "
                         "quick: 2)")
-    parser.add_argument("--repeats", type=int, default=None, help="timed calls, best kept (default 3; quick: 1)")
     parser.add_argument("--loops", default="both", choices=("both", "env", "raw"), help="which loops to time")
-    parser.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
-    parser.add_argument("--out", default=None, help="JSON output path")
-    parser.add_argument("--md", default=None, help="Markdown table path")
-    add_cache_argument(parser)
+    add_run_arguments(parser)
     args = parser.parse_args(argv)
     q = args.quick
     args.num_envs = args.num_envs or ([4] if q else [256, 1024, 4096, 16384])

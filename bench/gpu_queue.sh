@@ -5,7 +5,7 @@
 # Usage, from the repo root on the GPU machine:
 #   bash bench/gpu_queue.sh list       # the parts, their steps and time limits
 #   bash bench/gpu_queue.sh PART       # the paper's tables first: t1_SUITE_sSEED_{efn,resact,r2a,gcttt,eval} |
-#                                      # growth_object_sSEED | abl_object_NAME_sSEED; then tt256 | tt1024 | tt4096 |
+#                                      # growth_object_sSEED | abl_object_NAME_sSEED; then tt256 | tt256_cb | tt1024 | tt4096 |
 #                                      # profile | kernels | warp | dependence | base_sites | sites_check |
 #                                      # sites_train | sites_eval | sites_resact | sites_vol |
 #                                      # bc_SUITE_{train,eval} (EFN on the learned base policy)
@@ -59,7 +59,7 @@ tables_parts() {
 BC_SUITES="goal spatial object long"
 DEMO_SUITES="object long"  # site demonstrations (issue: experience carries the correction at a new site)
 PARTS="$(for s in $DEMO_SUITES; do printf 'demo_%s_train demo_%s_dep demo_%s_resact demo_%s_eval demo_%s_eval2 ' \
-"$s" "$s" "$s" "$s" "$s"; done)demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
+"$s" "$s" "$s" "$s" "$s"; done)demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt256_cb tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
 sites_vol sites_check base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
@@ -159,6 +159,10 @@ steps() {  # the steps of part $1, one 'name:seconds:command' per line; $P is th
     t1_*|growth_*|abl_*) table_steps "$1" ;;
     tt256)  # EFN vs brax SAC vs raw stepping: (239 s + 40 s bank build on a fresh machine) x 1.5
       echo "tt256:420:$TT --num_envs 256 --out \$P/train_throughput_256.json --md \$P/train_throughput_256.md" ;;
+    tt256_cb)  # tt256 with XLA's while/conditional command buffers for both learners (EFN alone: 5.7% faster,
+      # H200, bench/results/README.md); the same limit
+      echo "tt256_cb:420:XLA_FLAGS=--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL $TT --num_envs 256 \
+--out \$P/train_throughput_256_cb.json --md \$P/train_throughput_256_cb.md" ;;
     tt1024)  # raw 44 s + bank 40 s + EFN 158 s + brax SAC ~65 s (its 44 s compile and two short epochs, not yet
       # timed at 1024 envs) + ~10 s start = ~317 s, x 1.5
       echo "tt1024:480:$TT --num_envs 1024 --out \$P/train_throughput_1024.json --md \$P/train_throughput_1024.md" ;;

@@ -9,7 +9,9 @@ under vmap),
 top-k, ``pallas`` the fused score + block-max kernel (GPU; ``pallas_interpret`` under --quick). ``matmul`` is
 the cosine matmul alone; at N=1e6, d=256, Q=256 the kernel is also timed with other tile shapes
 (``pallas_n64``/``pallas_n256``: 64/256 rows per tile, ``pallas_s32``: block maxima over 32 rows,
-``pallas_persist``: one program per SM and query tile that keeps its query tile on chip).
+``pallas_persist``: one program per SM and query tile that keeps its query tile on chip, with the rows per tile
+and stages of the device's tile plan). Every kernel path's tiles (``efn_jax.tiles``: the plan for this device's
+shared memory) are printed, recorded as ``*_plan`` and listed under the table.
 Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
 every key once, or the matmul at peak. Every path's shortlist rows are compared with ``plain`` (and ``vmap``)
 on the device: ``rows_ok`` counts the paths whose rows are identical for every query. For Q < 16 the matmul is
@@ -69,9 +71,32 @@ def synthetic_bank(n_rows: int, dim: int, dtype, rng):
         rollout_uid=jnp.arange(rollouts, dtype=jnp.int32))
 
 
+# the tiles of each kernel path: (block_n, sub, persistent); block_n None = the plan's choice. ``pallas`` (and
+# ``pallas_interpret``) is retrieve's path, fused_shortlist's defaults
+KERNEL_TILES = {"pallas": (128, 16, False), "pallas_interpret": (128, 16, False), "pallas_n64": (64, 16, False),
+                "pallas_n256": (256, 16, False), "pallas_s32": (128, 32, False), "pallas_persist": (None, 16, True)}
+
+
+def kernel_plan(name, queries, dim, dtype, interpret=False):
+    """The tile plan (``efn_jax.tiles``) the kernel path ``name`` runs at this shape on this device, as text."""
+    if kernels is None or name not in KERNEL_TILES:
+        return None
+    from efn_jax import tiles
+
+    block_n, sub, persistent = KERNEL_TILES[name]
+    limit = tiles.device_smem_limit(interpret=interpret)
+    try:
+        return str(tiles.plan_score_block_maxima(queries, dim, jnp.dtype(dtype).itemsize, limit,
+                                                 persistent=persistent, block_n=block_n, sub=sub))
+    except ValueError as e:  # none fits: the measurement fails the same way, and says so
+        return f"none fits: {e}"
+
+
 def kernel_variants(cfg, interpret=False):
-    """The Pallas shortlist with other tile shapes (rows per tile ``block_n``, rows per block maximum ``sub``);
-    each returns the shortlist rows [Q, k]."""
+    """The Pallas shortlist with other tile shapes (rows per tile ``block_n``, rows per block maximum ``sub``,
+    ``KERNEL_TILES``); each returns the shortlist rows [Q, k]. The persistent kernel takes its rows per tile from
+    the device's tile plan: its query tile stays on chip next to the pipelined key tiles, so 128 rows per tile
+    exceed an H100's or H200's shared memory at d=256."""
     def variant(block_n, sub, persistent=None):
         def fn(bank, query, instr):
             ok, prior = rollout_terms(bank, instr, cfg)
@@ -79,8 +104,8 @@ def kernel_variants(cfg, interpret=False):
                                    persistent=persistent, interpret=interpret)[1]
         return jax.jit(fn)
     sms = getattr(jax.devices()[0], "core_count", 132) if not interpret else 3
-    return {"pallas_n64": variant(64, 16), "pallas_n256": variant(256, 16), "pallas_s32": variant(128, 32),
-            "pallas_persist": variant(128, 16, sms)}
+    return {name: variant(block_n, sub, sms if persistent else None)
+            for name, (block_n, sub, persistent) in KERNEL_TILES.items() if name not in ("pallas", "pallas_interpret")}
 
 
 def _attempt(failures, where, row, name, fn, *args):
@@ -122,6 +147,12 @@ def run_case(bank, q, cfg, impls, rng, failures, variants=None):
                 row[f"{impl}_rows_eq_{ref}"] = bool(ok)
                 worst = max(worst, float(np.max(np.abs(out.topk_probs - outs[ref].topk_probs))))
                 same.append(ok)
+    interpret = jax.default_backend() != "gpu"
+    for name in [i for i in impls if i.startswith("pallas")] + list(variants or {}):
+        plan = kernel_plan(name, q, bank.keys.shape[1], bank.keys.dtype, interpret=interpret)
+        if plan:
+            row[f"{name}_plan"] = plan
+            print(f"  {name} tiles: {plan}", flush=True)
     for name, fn in (variants or {}).items():
         rows = _attempt(failures, where, row, name, fn, bank, query, instr)
         if rows is not None and "plain" in outs:
@@ -184,6 +215,9 @@ def main():
     text += "".join(f"\nkernel tile sweep at N={r['N']} d={r['d']} Q={r['queries']}: "
                     + ", ".join(f"{k} {v:.3g}" for k, v in s.items()) for r, s in zip(rows, sweep)
                     if len(s) > 1)
+    text += "".join(f"\ntiles at N={r['N']} d={r['d']} {r['dtype']} Q={r['queries']}: "
+                    + "; ".join(f"{k[:-5]} {v}" for k, v in r.items() if k.endswith("_plan")) for r in rows
+                    if any(k.endswith("_plan") for k in r))
     pads = [r for r in rows if "matmul_pad8_ms" in r]
     text += "".join(f"\nmatmul at N={r['N']} d={r['d']} Q={r['queries']} padded to 8 / 16 query rows: "
                     f"{r['matmul_pad8_ms']:.3g} / {r['matmul_pad16_ms']:.3g} ms (unpadded {r['matmul_ms']:.3g}); "

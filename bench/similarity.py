@@ -9,7 +9,9 @@ default), ``pallas`` (the two GPU kernels of efn_jax.kernels; ``pallas_interpret
 first case the pallas variants ``pallas_c128`` (the iteration kernel on 128 pairs per launch, so that K fits
 the L2 cache), ``pallas_r2w16`` (2 of the 4 row blocks of K kept in registers, 16 warps per pair), both, and
 ``pallas_bf16*`` (the iterations on K rounded to bfloat16, packed two to a register: all 4 blocks on chip with 8
-or 16 warps, or 2 of them with 16). ``--first_only`` runs the first case alone.
+or 16 warps, or 2 of them with 16). ``--first_only`` runs the first case alone. The two kernels' tiles (the
+``efn_jax.tiles`` plan for this device's shared memory; the variants change only warps and resident blocks) are
+printed and recorded per case as ``pallas_plan``.
 Floor = max(reading both inputs once at the measured
 copy bandwidth, the S matmuls at peak TF32). ``max_diff_*`` is the largest |sim - sim_log| over the batch;
 ott-jax (dev extra) is skipped with a note when it is not installed. A method that fails (e.g. a kernel that does
@@ -67,6 +69,18 @@ def methods(quick: bool, first: bool):
     return out
 
 
+def kernel_plans(length: int, channels: int, interpret: bool) -> str | None:
+    """The tiles (``efn_jax.tiles``) the two Sinkhorn kernels run for pairs of ``length`` tokens on this device."""
+    if kernels is None:
+        return None
+    from efn_jax import tiles
+
+    limit = tiles.device_smem_limit(interpret=interpret)
+    padded = max(16, tiles.pow2(length))
+    return (f"{tiles.plan_cosine_kernel(length, length, channels, limit)}; "
+            f"{tiles.plan_sinkhorn_iterations(padded, padded, limit)}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="one tiny case, for a CPU check of the script")
@@ -89,6 +103,9 @@ def main():
         row = dict(pairs=batch, L=length, C=channels, floor_ms=max(read_ms, mm_ms), read_floor_ms=read_ms,
                    matmul_floor_ms=mm_ms)
         print(f"pairs={batch} L={length} C={channels}", flush=True)
+        if (plans := kernel_plans(length, channels, interpret=args.quick)) is not None:
+            row["pallas_plan"] = plans
+            print(f"  pallas tiles: {plans}", flush=True)
         ref = None
         for name, fn in methods(args.quick, i == 0).items():
             def measure(fn=fn, name=name):
@@ -122,6 +139,8 @@ def main():
             + [f"max_diff_{n}" for n in fast] + ["max_diff_ott"])
     text = (f"device: {device_name()}; copy bandwidth {bw:.0f} GB/s; 50 iterations, eps 0.05, float32; "
             f"max_diff_* = max |sim - sim_log|\n" + table(rows, cols))
+    text += "".join(f"\ntiles at pairs={r['pairs']} L={r['L']} C={r['C']}: {r['pallas_plan']}" for r in rows
+                    if "pallas_plan" in r)
     if failures.items:
         text += "\n\nFailed:\n" + "\n".join(f"- {item}" for item in failures.items)
     print(text)  # the JSON already holds every row (written after each case)

@@ -28,7 +28,7 @@ import jax.numpy as jnp  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
 import envs  # noqa: E402
-from _util import add_cache_argument, device_name, table, use_compilation_cache, write_json, write_text  # noqa: E402
+from _util import add_run_arguments, device_name, table, use_compilation_cache, write_json, write_text  # noqa: E402
 
 
 def start_states(suite: str, num_envs: int):
@@ -91,11 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--num_envs", type=int, nargs="+", default=None, help="default 256 1024 4096 (quick: 4)")
     ap.add_argument("--physics_steps", type=int, default=None, help="physics steps per timed call (16 = 1 "
                     "decision; default 160, quick: 16)")
-    ap.add_argument("--repeats", type=int, default=None, help="timed calls, best kept (default 3; quick: 1)")
-    ap.add_argument("--quick", action="store_true", help="tiny sizes, for a CPU check of the script")
-    ap.add_argument("--out", default=None, help="JSON output")
-    ap.add_argument("--md", default=None, help="Markdown table output")
-    add_cache_argument(ap)
+    add_run_arguments(ap)
     args = ap.parse_args(argv)
     q = args.quick
     args.num_envs = args.num_envs or ([4] if q else [256, 1024, 4096])

@@ -7,10 +7,10 @@ same name, and an import of the submodule must not shadow the function.
 from efn_jax import bank, config
 from efn_jax.act import act
 from efn_jax.bank import ExperienceBank
-from efn_jax.config import EFNConfig, get_preset
+from efn_jax.config import EFNConfig, RetrievalConfig, RewardConfig, get_preset
 from efn_jax.keys import mean_max_key, token_cosine_matrix
-from efn_jax.retrieval import Retrieved, RetrievalConfig, retrieve
-from efn_jax.reward import RewardConfig, RewardTerms, shaped_reward
+from efn_jax.retrieval import Retrieved, retrieve
+from efn_jax.reward import RewardTerms, shaped_reward
 from efn_jax.similarity import sinkhorn_plan, sinkhorn_similarity
 
 _LAZY = {

@@ -15,8 +15,8 @@ control loop and apply your frozen ``decode`` to the result. ``tokens [..., L, C
 unbatched instruction is broadcast to the batch. With an empty
 bank or no retrieval candidate the residual is zero (the base action is returned) and ``info.fallback`` is
 True. ``config.method.direct_action`` (ablation) replaces a0 by zeros, so the actor's output is the whole action.
-A baseline's policy (``config.method.learner`` other than "efn") is refused with a ValueError: its actor reads other
-inputs (``resact_act`` runs ResAct, ``state_act`` R2A and GC-TTT's pre-trained residual).
+A baseline's policy (a ``config.method.learner`` whose networks read no retrieved row) is refused with a ValueError:
+its actor reads other inputs (``efn_jax.learners`` runs them).
 """
 from __future__ import annotations
 
@@ -26,12 +26,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from efn_jax import r2a
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
 from efn_jax import residual as residual_lib
-from efn_jax.networks import (Context, base_action, policy_distribution, reads_state, uses_correction,
-                              uses_transition)
+from efn_jax.networks import Context, base_action, policy_distribution, uses_correction, uses_transition
 from efn_jax.retrieval import retrieve
 
 
@@ -82,24 +80,11 @@ def successor_rows(bank, rows, take=None):
 
 def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None,
             take=None, instruction=None, memory=None, site=None) -> Context:
-    """c_t: the current frame and a0 with the retrieved row's tokens and action (EFN; with
-    ``experience_context="transition"`` also its successor's tokens and the ``instruction`` l), or the inputs of a
-    baseline of App. B.4 (``method.learner``; ``rows`` is then unused): ResAct's frame difference F_t - F_{t-1} and
-    previous executed action a_{t-1} (with l where ``reads_state``), GC-TTT's l, R2A's l and the bank rows it
-    retrieves from (``memory``, an ``r2a.Memory``: built from ``bank`` when None), restricted to ``site``."""
+    """EFN's c_t: the current frame and a0 with the retrieved row's tokens and action (with
+    ``experience_context="transition"`` also its successor's tokens and the ``instruction`` l, with "correction"
+    what the retrieved step did beyond the base policy). The previous step, ``memory`` and ``site`` are the
+    baselines' inputs (``efn_jax.learners``), unused here."""
     base = base_action(latent_action, config)
-    learner = config.method.learner
-    if learner != "efn":
-        if reads_state(config):
-            instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
-        else:
-            instruction = None
-        if learner == "resact":
-            return Context(tokens, base, tokens - prev_tokens, prev_action, None, instruction)
-        if learner == "r2a":
-            memory = r2a.memory(bank, config.method.proprio_tokens) if memory is None else memory
-            return Context(tokens, base, None, None, None, instruction, memory, site)
-        return Context(tokens, base, None, None, None, instruction)
     step = bank_rows(bank, rows, take, config.method.retrieved_action)
     if not uses_transition(config):
         return Context(tokens, base, *step)
@@ -112,13 +97,11 @@ def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=No
 
 
 def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
-    learner = config.method.learner
-    if learner != "efn":
-        reads = dict(resact="the token difference and the previous action (a ResAct-style policy; resact_act runs it)",
-                     r2a="its own retrieval context (an R2A-style policy; state_act runs it)",
-                     gcttt="the state and goal (a GC-TTT-style policy; state_act runs it)")[learner]
-        raise ValueError(f"config {config.name!r} trains learner {learner!r}: its actor reads {reads}, not EFN's "
-                         "retrieved experience, so act() cannot run it; act() serves EFN policies")
+    inputs = config.method.inputs
+    if not inputs.retrieval:
+        raise ValueError(f"config {config.name!r} trains learner {config.method.learner!r}: its actor reads "
+                         f"{inputs.reads}, not EFN's retrieved experience, so act() cannot run it; act() serves EFN "
+                         "policies (efn_jax.learners.frozen runs the others)")
     s = config.shapes
     if tokens.shape[-2:] != s.token_shape or latent_action.shape[-2:] != s.action_shape:
         raise ValueError(f"act expects tokens [..., {s.num_tokens}, {s.token_dim}] and latent_action "
@@ -163,23 +146,6 @@ def residual_of(params, ctx: Context, config: EFNConfig, deterministic: bool = T
     if deterministic:
         return residual_lib.deterministic(mean, scale)
     return residual_lib.sample(mean, log_std, rng, scale)[0]
-
-
-def resact_act(params, tokens, latent_action, prev_tokens, prev_action, config: EFNConfig, instruction=None):
-    """One frozen decision of the ResAct-style baseline (App. B.4): a0 + scale*tanh(mu(F_t, a0_t, F_t - F_{t-1},
-    a_{t-1}[, f_prop, e(l)])). Before an episode's first decision pass F_{t-1} = F_t and a_{t-1} = a0_t;
-    ``instruction`` l is read with ``method.state_inputs``."""
-    ctx = context(config, None, tokens, latent_action, None, prev_tokens, prev_action, instruction=instruction)
-    return ctx.base_action + residual_of(params, ctx, config)
-
-
-def state_act(params, tokens, latent_action, instruction, config: EFNConfig, bank=None, memory=None, site=None,
-              deterministic: bool = True, rng=None):
-    """One decision of a residual on App. B.4's state [f_vis, f_prop, e(l)]: GC-TTT's pre-trained policy, or R2A's
-    with its retrieval context over ``bank`` (or its precomputed ``memory``) at ``site``: a0 + scale*tanh(mu), or a
-    squashed sample drawn with ``rng`` when not ``deterministic``."""
-    ctx = context(config, bank, tokens, latent_action, None, instruction=instruction, memory=memory, site=site)
-    return ctx.base_action + residual_of(params, ctx, config, deterministic, rng)
 
 
 _jit_act = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_temperature"))

@@ -1,5 +1,5 @@
-"""Frozen controllers for ``collect.run_episodes``: the base policy, kNN-RAG, EFN and the baselines of App. B.4
-(ResAct, R2A, GC-TTT; paper Sec. 4), and one controller that switches between them on a traced index.
+"""Frozen controllers for ``collect.run_episodes``: the base policy, kNN-RAG and EFN (the baselines of App. B.4 have
+theirs in ``efn_jax.learners``), and one controller that switches between them on a traced index.
 
 A controller maps ``(env_state, base_latent [E, T_a, D_a], memory, rng) -> (executed_latent, memory, EvalInfo)``.
 Every controller here carries the same ``memory`` (ResAct's previous frame and action, GC-TTT's adapted heads;
@@ -17,13 +17,12 @@ import jax
 import jax.numpy as jnp
 
 from efn_jax import gcttt as gcttt_lib
-from efn_jax import r2a
-from efn_jax.act import act, context, resact_act, residual_of, state_act
+from efn_jax.act import act, residual_of
 from efn_jax.bank import ExperienceBank
-from efn_jax.config import EFNConfig
+from efn_jax.config import EFNConfig, RetrievalConfig
 from efn_jax.keys import mean_max_key
-from efn_jax.networks import Context, base_action, reads_state, uses_correction, uses_transition
-from efn_jax.retrieval import RetrievalConfig, Retrieved, retrieve
+from efn_jax.networks import Context, base_action, uses_correction, uses_transition
+from efn_jax.retrieval import Retrieved, retrieve
 
 
 class EvalInfo(NamedTuple):
@@ -49,18 +48,19 @@ class Memory(NamedTuple):
     adapted: Any = None  # {name: {kernel, bias}} of networks.HEAD_LAYERS, each with a leading axis E
 
 
-def initial_memory(config: EFNConfig, num_envs: int, gcttt_params=None) -> Memory:
-    """The carry before the first decision; with ``gcttt_params`` (a GC-TTT actor) room for its adapted heads,
-    filled with its pre-trained head."""
+def initial_memory(config: EFNConfig, num_envs: int, adapted_params=None) -> Memory:
+    """The carry before the first decision; with ``adapted_params`` (an actor whose output head each env adapts:
+    ``Learner.adapted_params``) room for the adapted heads, filled with its pre-trained head."""
     s = config.shapes
     adapted = None
-    if gcttt_params is not None:
-        adapted = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), gcttt_lib.head(gcttt_params))
+    if adapted_params is not None:
+        adapted = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs,) + x.shape), gcttt_lib.head(adapted_params))
     return Memory(jnp.zeros((num_envs,) + s.token_shape, jnp.float32),
                   jnp.zeros((num_envs,) + s.action_shape, jnp.float32), jnp.zeros((), bool), adapted)
 
 
-def _info(executed, found: Retrieved | None = None) -> EvalInfo:
+def eval_info(executed, found: Retrieved | None = None) -> EvalInfo:
+    """The ``EvalInfo`` of a decision that executed ``executed`` (with the row ``found`` where it retrieved one)."""
     e = executed.shape[0]
     if found is None:
         zero_i = jnp.zeros((e,), jnp.int32)
@@ -70,11 +70,12 @@ def _info(executed, found: Retrieved | None = None) -> EvalInfo:
                     found.prob.astype(jnp.float32), found.valid.astype(bool))
 
 
-def _instructions(policy, env_state):
+def instructions(policy, env_state):
+    """e(l) [E, D_l] of each env's task."""
     return jax.vmap(policy.instruction)(env_state.info["task_id"])
 
 
-def _site(env_state):
+def env_site(env_state):
     """Each env's deployment site, which retrieval keeps to (None for an env without sites: every rollout)."""
     return env_state.info.get("site")
 
@@ -83,7 +84,7 @@ def base() -> Callable:
     """The frozen base policy: executes a0_t unchanged."""
 
     def control(env_state, base_latent, memory, rng):
-        return jnp.asarray(base_latent, jnp.float32), memory, _info(base_latent)
+        return jnp.asarray(base_latent, jnp.float32), memory, eval_info(base_latent)
 
     return control
 
@@ -106,9 +107,9 @@ def knn_rag_action(bank: ExperienceBank, tokens, base_latent, instruction, rng, 
 
 def knn_rag(policy, bank: ExperienceBank, config: RetrievalConfig) -> Callable:
     def control(env_state, base_latent, memory, rng):
-        executed, found = knn_rag_action(bank, env_state.obs, base_latent, _instructions(policy, env_state), rng,
-                                         config, _site(env_state))
-        return executed, memory, _info(executed, found)
+        executed, found = knn_rag_action(bank, env_state.obs, base_latent, instructions(policy, env_state), rng,
+                                         config, env_site(env_state))
+        return executed, memory, eval_info(executed, found)
 
     return control
 
@@ -119,9 +120,9 @@ def efn(policy, config: EFNConfig, params, bank: ExperienceBank,
     ``retrieval_temperature``; the squashed-mean residual)."""
 
     def control(env_state, base_latent, memory, rng):
-        executed, info = act(params, bank, env_state.obs, base_latent, _instructions(policy, env_state), rng, config,
-                             deterministic=True, retrieval_temperature=retrieval_temperature, site=_site(env_state))
-        return executed, memory, _info(executed, info)
+        executed, info = act(params, bank, env_state.obs, base_latent, instructions(policy, env_state), rng, config,
+                             deterministic=True, retrieval_temperature=retrieval_temperature, site=env_site(env_state))
+        return executed, memory, eval_info(executed, info)
 
     return control
 
@@ -135,95 +136,13 @@ def efn_current_frame(policy, config: EFNConfig, params) -> Callable:
         tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
         ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
         if uses_transition(config):
-            ctx = ctx._replace(ret_next_tokens=tokens, instruction=_instructions(policy, env_state))
+            ctx = ctx._replace(ret_next_tokens=tokens, instruction=instructions(policy, env_state))
         if uses_correction(config):  # the current step as its own experience: no correction
             ctx = ctx._replace(ret_correction=jnp.zeros_like(base_latent))
         executed = ctx.base_action + residual_of(params, ctx, config)
-        return executed, memory, _info(executed)
+        return executed, memory, eval_info(executed)
 
     return control
-
-
-def resact(config: EFNConfig, params, policy=None) -> Callable:
-    """The ResAct-style residual (``method.learner="resact"``, App. B.4) frozen: its inputs are the frame
-    difference F_t - F_{t-1} and the previous executed action, which start as (F_t, a0_t) as in training (and, with
-    ``method.state_inputs``, f_prop and the instruction, which ``policy`` gives)."""
-    if reads_state(config) and policy is None:
-        raise ValueError("a ResAct policy with state_inputs reads the instruction: pass the base policy")
-
-    def control(env_state, base_latent, memory, rng):
-        tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
-        prev_tokens = jnp.where(memory.started, memory.prev_tokens, tokens)
-        prev_action = jnp.where(memory.started, memory.prev_action, base_latent)
-        instruction = _instructions(policy, env_state) if reads_state(config) else None
-        executed = resact_act(params, tokens, base_latent, prev_tokens, prev_action, config, instruction)
-        return executed, memory._replace(prev_tokens=tokens, prev_action=executed, started=jnp.ones((), bool)), \
-            _info(executed)
-
-    return control
-
-
-def r2a_policy(policy, config: EFNConfig, params, bank: ExperienceBank) -> Callable:
-    """The R2A-style residual (App. B.4) frozen, its retrieval on: u_t over ``bank`` (the rows' frozen features
-    built once per rollout; each env keeps to its site), a0 + scale*tanh(mu(s_t, u_t))."""
-    rows = r2a.memory(bank, config.method.proprio_tokens)
-
-    def control(env_state, base_latent, memory, rng):
-        executed = state_act(params, env_state.obs, jnp.asarray(base_latent, jnp.float32),
-                             _instructions(policy, env_state), config, memory=rows, site=_site(env_state))
-        return executed, memory, _info(executed)
-
-    return control
-
-
-def gc_policy(policy, config: EFNConfig, params, deterministic: bool = True) -> Callable:
-    """GC-TTT's pre-trained goal-conditioned residual, not adapted: a0 + scale*tanh(mu(s_t, g)), or (not
-    ``deterministic``) a residual sampled from pi(. | s_t, g), as during its training."""
-
-    def control(env_state, base_latent, memory, rng):
-        executed = state_act(params, env_state.obs, jnp.asarray(base_latent, jnp.float32),
-                             _instructions(policy, env_state), config, deterministic=deterministic, rng=rng)
-        return executed, memory, _info(executed)
-
-    return control
-
-
-def gcttt(policy, config: EFNConfig, params) -> Callable:
-    """GC-TTT (App. B.4): the goal-conditioned residual with each env's head as ``gcttt_prepare`` adapted it for the
-    episode (``memory.adapted``); a0 + scale*tanh(mu)."""
-
-    def control(env_state, base_latent, memory, rng):
-        base_latent = jnp.asarray(base_latent, jnp.float32)
-        ctx = context(config, None, env_state.obs, base_latent, None, instruction=_instructions(policy, env_state))
-        executed = ctx.base_action + gcttt_lib.residual(config, params, memory.adapted, ctx)
-        return executed, memory, _info(executed)
-
-    return control
-
-
-def gcttt_prepare(policy, config: EFNConfig, params, replay: gcttt_lib.Replay) -> Callable:
-    """GC-TTT's test-time training before the episodes: every env's head adapted from the pre-trained one on the
-    transitions of ``replay`` (D) that its first frame and goal select (``gcttt.adapt_wave``); the pre-trained
-    weights themselves never change, so the next episode starts from them again."""
-
-    def prepare(env_state, memory, rng):
-        heads = gcttt_lib.adapt_wave(config, params, replay, env_state.obs, _instructions(policy, env_state))
-        return memory._replace(adapted=heads)
-
-    return prepare
-
-
-def frozen(policy, config: EFNConfig, params, bank: ExperienceBank) -> Callable:
-    """The frozen controller of a trained policy, by its learner: ``efn``, ``resact``, ``r2a_policy`` or (GC-TTT's
-    pre-trained policy, not adapted) ``gc_policy``."""
-    learner = config.method.learner
-    if learner == "efn":
-        return efn(policy, config, params, bank)
-    if learner == "resact":
-        return resact(config, params, policy)
-    if learner == "r2a":
-        return r2a_policy(policy, config, params, bank)
-    return gc_policy(policy, config, params)
 
 
 def with_relation(controller: Callable, bank: ExperienceBank, relation_token: Callable) -> Callable:

@@ -26,7 +26,9 @@ import numpy as np
 from efn_jax import bank as bank_lib
 from efn_jax import report, runs
 from efn_jax.bank import ExperienceBank
-from efn_jax.evaluation import EvalSettings, Evaluator, retrieval_quality
+from efn_jax.evaluation import EvalSettings, eval_bank
+from efn_jax.evaluator import Evaluator, retrieval_quality
+from efn_jax.metrics import gap_outside_intervals
 
 VARIANTS = ("real", "permuted", "other_task", "other_site", "empty", "current_frame")
 STREAM = 3_000_017  # the variants' waves draw from their own key stream (the same for every variant)
@@ -96,10 +98,6 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int 
     ``settings.wave_envs`` envs (same reset keys) until each task has ``settings.episodes_per_task`` episodes.
     Returns {variant: {summary, per_task}} and whether the real bank beats each other variant by more than both
     95% intervals."""
-    from efn_jax.metrics import gap_outside_intervals
-
-    from efn_jax.evaluation import eval_bank
-
     loaded = runs.load_main(run, needs_retrieval=True)
     spec.check_shapes(loaded.config, f"checkpoint {run['path']!r}")
     bank = eval_bank(spec, loaded, settings)

@@ -1,23 +1,8 @@
-"""Frozen evaluation with live experience growth (paper Sec. 3.4, Sec. 4, App. B.4): the wave loop.
+"""A whole frozen evaluation (``eval.py``): the protocol (``EvalSettings``), the bank each suite starts from, the
+volume curve, the baselines' checkpoints, one suite's rows, figures and results.json, and the suites in parallel
+workers. The compiled rollout and its wave loop are ``efn_jax.evaluator``'s (``Evaluator``).
 
-Every weight is frozen. Episodes run in *waves* of ``num_envs`` batched envs (one episode per env,
-``collect.run_episodes``); after each wave the finished rollouts that succeeded are appended to the bank under the
-per-task volume cap ``vol`` (counted in rollouts) with the bank's retention rule (``efn_jax.growth``), so later
-waves retrieve from a larger bank. Nothing else changes between waves.
-
-``Evaluator`` holds ONE jitted rollout for every method (``controllers.switch`` on a traced method index, so a
-suite compiles its MJX rollout once): ``base`` executes a0_t; ``knn_rag`` copies the nearest bank step's latent
-action; ``efn`` is ``efn_jax.act`` (argmax retrieval or a low-temperature sample, squashed-mean residual); the
-baselines of App. B.4 come from their own checkpoints (``BASELINES``): ``resact`` the frozen ResAct-style residual,
-``r2a`` the frozen R2A-style residual with its retrieval context over the live bank, ``gcttt`` the GC-TTT-style
-residual whose output head every env adapts on its checkpoint's replay D before its episode (the adaptation is part
-of the compiled rollout; the pre-trained weights are what the next wave starts from). ``Evaluator.run`` is the
-host-side wave loop for one method, returning per-episode outcomes and the growth curve (success of each wave vs
-rollouts stored when it started). The retrieval-based methods (``GROWS``: kNN-RAG, R2A, EFN) grow the bank they
-retrieve from; GC-TTT's D stays what pre-training left.
-
-The module never imports ``envs``: ``env`` is any brax-style batched, auto-resetting env whose ``reset`` takes
-one key, and ``policy`` the frozen base policy (``efn_jax.interface.BasePolicy``).
+The module never imports ``envs``: ``make_spec(suite, tasks)`` gives each suite's ``EnvSpec``.
 """
 from __future__ import annotations
 
@@ -27,7 +12,7 @@ import math
 import os
 import sys
 import time
-from typing import Any, Callable, NamedTuple
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -35,264 +20,16 @@ import numpy as np
 
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, demos, gcttt, growth, report, runs
+from efn_jax import demos, growth, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
-from efn_jax.collect import run_episodes
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
-from efn_jax.growth import ADMIT, DEFAULT_SIMILARITY_THRESHOLD, DETECTORS, make_grow, with_vol
+from efn_jax.evaluator import BASELINES, GROWS, METHODS, Baseline, Evaluator, planned_waves, retrieval_quality
+from efn_jax.growth import ADMIT, DEFAULT_SIMILARITY_THRESHOLD, DETECTORS
 from efn_jax.keys import mean_max_key
 from efn_jax.retrieval import retrieve
 from efn_jax.reward import reward_along_rollout
 from efn_jax.sharding import device_name
-
-METHODS = ("base", "knn_rag", "resact", "r2a", "gcttt", "efn")  # the rows of Table 1, in the paper's order
-BASELINES = ("resact", "r2a", "gcttt")  # the learned baselines of App. B.4, each from its own checkpoint
-# controllers.switch index of the controllers every rollout holds; efn_current (EFN with the current frame as its
-# retrieved context) serves efn_jax.dependence. The baselines an Evaluator holds follow, in BASELINES order
-# (``Evaluator.branch``).
-BRANCH = {"base": 0, "knn_rag": 1, "efn": 2, "efn_current": 3}
-GROWS = ("knn_rag", "r2a", "efn")  # the retrieval-based methods, which grow the bank they retrieve from
-RETRIEVES = ("knn_rag", "efn")  # the methods whose every decision reads one retrieved bank row
-
-
-def retrieval_sums(bank: ExperienceBank, episodes) -> dict:
-    """What a wave's decisions retrieved (host floats, to be summed over waves; ``retrieval_quality`` divides):
-    decisions, those that found a row, of those the rows from a rollout of the episode's own task and from a
-    successful rollout, and the sum (and count) of ``EvalInfo.relation`` where the env reports it."""
-    info = episodes.info
-    t = info.row.shape[0]
-    alive = np.arange(t)[:, None] < np.asarray(episodes.steps)[None, :]  # [T, E]
-    found = alive & np.asarray(info.valid)
-    slots = np.asarray(info.row) // bank.slot_len
-    same_task = np.asarray(bank.rollout_task)[slots] == np.asarray(episodes.task_id)[None, :]
-    success = np.asarray(bank.rollout_success)[slots]
-    out = dict(decisions=float(alive.sum()), retrieved=float(found.sum()), same_task=float((found & same_task).sum()),
-               from_success=float((found & success).sum()))
-    if info.relation is not None:
-        rel = np.asarray(info.relation)
-        ok = found & np.isfinite(rel)
-        out.update(relation_sum=float(np.where(ok, rel, 0.0).sum()), relation_count=float(ok.sum()))
-    return out
-
-
-def retrieval_quality(sums: dict | None) -> dict | None:
-    """Shares (%) of the decisions that retrieved a row, and of those retrieved from the episode's own task and
-    from successful rollouts, and the mean relation cosine (``retrieval_sums``)."""
-    if not sums:
-        return None
-    found = max(sums["retrieved"], 1.0)
-    out = dict(retrieved=100.0 * sums["retrieved"] / max(sums["decisions"], 1.0),
-               same_task=100.0 * sums["same_task"] / found, from_success=100.0 * sums["from_success"] / found)
-    if sums.get("relation_count"):
-        out["relation_cos"] = sums["relation_sum"] / sums["relation_count"]
-    return out
-WARMUP_STREAM = 1_000_003  # warm-up waves draw from their own key stream, disjoint from the scored waves'
-
-
-class Baseline(NamedTuple):
-    """A baseline's trained policy: its config, actor variables and (GC-TTT: the replay D's) bank."""
-
-    config: EFNConfig
-    params: Any
-    bank: Any = None
-
-
-def baseline_args(baselines: dict) -> dict:
-    """The baselines' arrays as the compiled rollout takes them: {name: actor variables}, GC-TTT's with its bank."""
-    return {name: dict(params=b.params, bank=b.bank) if name == "gcttt" else b.params for name, b in baselines.items()}
-
-
-def make_rollout(env, policy, config: EFNConfig, num_envs: int, num_steps: int, *,
-                 baselines: dict | None = None, retrieval_temperature: float | None = None,
-                 relation_token: Callable | None = None):
-    """``rollout(bank, efn_params, baseline_args, method, rng) -> Episodes`` (recorded, ``info``: EvalInfo
-    [T, E]), jitted once for every method. ``config``: the EFN checkpoint's (its retrieval settings serve kNN-RAG
-    too); ``baselines``: {name: config} of the baselines it holds (``baseline_args`` gives their arrays). Pass
-    ``bank`` with ``vol=None`` (``with_vol(bank, None)``) so that banks under different caps share the compiled
-    program. ``relation_token`` (the spec's): ``EvalInfo.relation`` compares the retrieved step's relation to the
-    target with the current one (``controllers.with_relation``)."""
-    configs = {name: (baselines or {})[name] for name in BASELINES if name in (baselines or {})}
-
-    def rollout(bank, efn_params, args, method, rng):
-        branches = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
-                    controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
-                    controllers.efn_current_frame(policy, config, efn_params)]
-        prepares = [None] * len(branches)
-        for name, cfg in configs.items():
-            if name == "resact":
-                branches.append(controllers.resact(cfg, args[name], policy))
-                prepares.append(None)
-            elif name == "r2a":
-                branches.append(controllers.r2a_policy(policy, cfg, args[name], bank))
-                prepares.append(None)
-            else:
-                replay = gcttt.replay(args[name]["bank"], cfg.sac.gamma)
-                branches.append(controllers.gcttt(policy, cfg, args[name]["params"]))
-                prepares.append(controllers.gcttt_prepare(policy, cfg, args[name]["params"], replay))
-        adapted = args["gcttt"]["params"] if "gcttt" in configs else None
-        control = controllers.switch(branches, method)
-        if relation_token is not None:
-            control = controllers.with_relation(control, bank, relation_token)
-        return run_episodes(env, policy, control,
-                            controllers.initial_memory(config, num_envs, adapted), num_envs, num_steps, rng,
-                            record=True, prepare=controllers.switch_prepare(prepares, method))
-
-    return jax.jit(rollout)
-
-
-@dataclasses.dataclass
-class MethodRun:
-    """Per-episode outcomes of one method over all its waves, plus the growth curve."""
-
-    success: np.ndarray  # [N] bool
-    steps: np.ndarray  # [N] int
-    finished: np.ndarray  # [N] bool
-    task_id: np.ndarray  # [N] int
-    curve: list  # per wave: {"wave", "warmup", "stored_rollouts", "episodes", "success", "offered", "admitted"}
-    first_wave: Any = None  # the first scored wave's Episodes (device arrays), kept for plots when asked
-    first_bank: Any = None  # the bank that wave retrieved from
-    bank: Any = None  # the bank after the last wave (retrieval-based methods)
-    wall_s: float = 0.0
-    retrieval: dict | None = None  # sums over the scored decisions that retrieved a row (``retrieval_sums``)
-
-    @property
-    def waves(self) -> int:
-        """Scored waves."""
-        return sum(not c.get("warmup", False) for c in self.curve)
-
-
-def wave_key(rng, wave: int, warmup: bool = False):
-    """The key of scored wave ``wave`` (or of warm-up wave ``wave``): the same for every method, so all methods
-    see the same resets (tasks, layouts) and the same base-policy noise in the same wave (common random
-    numbers); warm-up waves use a separate stream, so the scored episodes do not depend on ``warmup_waves``."""
-    if warmup:
-        rng = jax.random.fold_in(rng, WARMUP_STREAM)
-    return jax.random.fold_in(rng, wave)
-
-
-def planned_waves(episodes_per_task: int, num_tasks: int, num_envs: int, min_waves: int = 1) -> int:
-    """Waves expected to give ``episodes_per_task`` episodes per task with tasks drawn uniformly."""
-    return max(int(min_waves), math.ceil(episodes_per_task * num_tasks / num_envs))
-
-
-def _curve_point(wave: int, warmup: bool, stored: int, finished, success, offered, admitted) -> dict:
-    n = int(finished.sum())
-    return dict(wave=wave, warmup=warmup, stored_rollouts=stored, episodes=n,
-                success=100.0 * float(np.sum(success & finished)) / max(n, 1), offered=int(np.sum(offered)),
-                admitted=int(np.sum(admitted)))
-
-
-class Evaluator:
-    """Holds one suite's jitted rollout (every method) and growth functions."""
-
-    def __init__(self, env, policy, config: EFNConfig, efn_params, num_envs: int, num_steps: int, *,
-                 baselines: dict | None = None, resact_config: EFNConfig | None = None, resact_params=None,
-                 retrieval_temperature: float | None = None, relation_token: Callable | None = None):
-        """``config``/``efn_params``: the EFN checkpoint (its retrieval settings serve kNN-RAG too);
-        ``baselines``: {name in BASELINES: ``Baseline``} (``resact_config``/``resact_params``: the ResAct one alone).
-        Every parameter set is an argument of the compiled rollout, not a constant baked into it: assign new ones
-        to ``efn_params`` and ``baselines`` freely."""
-        if (resact_config is None) != (resact_params is None):
-            raise ValueError("pass both resact_config and resact_params, or neither")
-        baselines = dict(baselines or {})
-        if resact_config is not None:
-            baselines["resact"] = Baseline(resact_config, resact_params)
-        unknown = set(baselines) - set(BASELINES)
-        if unknown:
-            raise ValueError(f"unknown baseline(s) {sorted(unknown)}; valid: {', '.join(BASELINES)}")
-        self.env, self.policy, self.config = env, policy, config
-        self.efn_params, self.baselines = efn_params, baselines
-        self.num_envs, self.num_steps = int(num_envs), int(num_steps)
-        held = [b for b in BASELINES if b in baselines]
-        self.branch = dict(BRANCH, **{name: len(BRANCH) + i for i, name in enumerate(held)})
-        self.rollout = make_rollout(env, policy, config, self.num_envs, self.num_steps,
-                                    baselines={name: baselines[name].config for name in held},
-                                    retrieval_temperature=retrieval_temperature, relation_token=relation_token)
-        self._grow: dict = {}
-
-    @property
-    def baseline_args(self) -> dict:
-        """The baselines' arrays as ``rollout`` takes them (``baseline_args``)."""
-        return baseline_args(self.baselines)
-
-    def grow_fn(self, admit: str, detector: str, threshold: float):
-        key = (admit, detector, float(threshold))
-        if key not in self._grow:
-            self._grow[key] = make_grow(self.policy, admit, detector, threshold)
-        return self._grow[key]
-
-    def run(self, method: str, bank: ExperienceBank, rng, *, task_ids, episodes_per_task: int,
-            vol: int | None = None, admit: str = "success",
-            detector: str = "env", threshold: float = DEFAULT_SIMILARITY_THRESHOLD, min_waves: int = 1,
-            max_waves: int | None = None, warmup_waves: int = 0, keep_first_wave: bool = False,
-            on_wave: Callable | None = None, grow: bool | None = None) -> MethodRun:
-        """Waves until every task in ``task_ids`` has ``episodes_per_task`` finished episodes (and at least
-        ``min_waves``). Retrieval-based methods (``GROWS``) grow a copy of ``bank`` under ``vol`` after each
-        wave (unless ``grow`` is False); the others leave it alone. ``warmup_waves`` (growth methods only) first
-        run that many unscored waves that only grow the bank (their own key stream), so the scored waves start from
-        a bank filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
-        if method not in BRANCH and method not in BASELINES:
-            raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH) + BASELINES}")
-        if method not in self.branch:
-            raise ValueError(f"{method} needs an Evaluator built with its checkpoint (baselines={{{method!r}: ...}})")
-        t0 = time.time()
-        task_ids = [int(t) for t in task_ids]
-        planned = planned_waves(episodes_per_task, len(task_ids), self.num_envs, min_waves)
-        max_waves = max_waves or 4 * planned + 8
-        grows = method in GROWS if grow is None else bool(grow)
-        grow_fn = self.grow_fn(admit, detector, threshold) if grows else None
-        live = with_vol(jax.tree.map(jnp.copy, bank), vol) if grows else with_vol(bank, None)
-        index = jnp.int32(self.branch[method])
-        none = np.zeros(self.num_envs, bool)
-
-        quality: dict = {}
-
-        def wave_run(key, scored: bool = False):
-            """One wave on the live bank, then its growth: (episodes, stored before, offered, admitted)."""
-            nonlocal live
-            stored = int(bank_lib.num_rollouts(live))
-            eps = self.rollout(with_vol(live, None), self.efn_params, self.baseline_args, index, key)
-            if scored and method in RETRIEVES:
-                for name, value in retrieval_sums(live, eps).items():
-                    quality[name] = quality.get(name, 0.0) + value
-            offered = admitted = none
-            if grows:  # grow_fn donates the bank it is given
-                live, offered, admitted, _ = grow_fn(live, eps)
-                offered, admitted = np.asarray(offered), np.asarray(admitted)
-            return eps, stored, offered, admitted
-
-        curve = []
-        for w in range(int(warmup_waves) if grows else 0):
-            eps, stored, offered, admitted = wave_run(wave_key(rng, w, warmup=True))
-            curve.append(_curve_point(w, True, stored, np.asarray(eps.finished), np.asarray(eps.success), offered,
-                                      admitted))
-            if on_wave is not None:
-                on_wave(curve[-1])
-        out = dict(success=[], steps=[], finished=[], task_id=[])
-        first = first_bank = None
-        counts = np.zeros(len(task_ids), int)
-        wave = 0
-        while wave < max_waves and (wave < planned or counts.min() < episodes_per_task):
-            if keep_first_wave and wave == 0:  # the bank the first scored wave retrieves from (before growth)
-                first_bank = jax.tree.map(jnp.copy, live) if grows else live
-            eps, stored, offered, admitted = wave_run(wave_key(rng, wave), scored=True)
-            if keep_first_wave and wave == 0:
-                first = eps
-            host = {k: np.asarray(getattr(eps, k)) for k in out}
-            for k in out:
-                out[k].append(host[k])
-            fin = host["finished"]
-            counts += np.array([np.sum(fin & (host["task_id"] == t)) for t in task_ids])
-            curve.append(_curve_point(wave, False, stored, fin, host["success"], offered, admitted))
-            wave += 1
-            if on_wave is not None:
-                on_wave(curve[-1])
-        result = MethodRun(**{k: np.concatenate(v) for k, v in out.items()}, curve=curve, first_wave=first,
-                           first_bank=first_bank, bank=live if grows else None, retrieval=quality or None)
-        result.wall_s = time.time() - t0
-        return result
-
 
 # ----------------------------------------------------------------------------------------------- a whole evaluation
 CHOICES = dict(admit=ADMIT, retention=RETENTIONS, success_detector=DETECTORS)  # the EvalSettings fields with choices
@@ -341,15 +78,15 @@ class EvalSettings:
         object.__setattr__(self, "vol", tuple(sorted(set(self.vol))))
         if not self.vol or self.vol[0] < 1:
             raise UsageError(f"vol must be positive integers, got {self.vol}")
-        for name in ("episodes_per_task", "wave_envs", "min_waves"):
-            if getattr(self, name) <= 0:
-                raise UsageError(f"{name} must be positive, got {getattr(self, name)}")
-        if self.warmup_waves < 0 or self.retrieval_temperature < 0:
-            raise UsageError("warmup_waves and retrieval_temperature must be >= 0")
-        if self.start_rollouts < -1:
-            raise UsageError(f"start_rollouts must be >= 0 (or -1: the whole offline bank), got {self.start_rollouts}")
-        if self.site_demos < -1:
-            raise UsageError(f"site_demos must be >= 0 (or -1: no demonstrations), got {self.site_demos}")
+        for name, ok, want in (  # NaN fails every comparison, so each rule refuses it
+                *((n, lambda v: v > 0, "positive") for n in ("episodes_per_task", "wave_envs", "min_waves")),
+                ("warmup_waves", lambda v: v >= 0, ">= 0"),
+                ("retrieval_temperature", lambda v: 0 <= v < math.inf, "finite and >= 0"),
+                ("similarity_threshold", lambda v: 0 <= v <= 1, "in [0, 1] (a Sinkhorn similarity)"),
+                ("start_rollouts", lambda v: v >= -1, ">= 0 (or -1: the whole offline bank)"),
+                ("site_demos", lambda v: v >= -1, ">= 0 (or -1: no demonstrations)")):
+            if not ok(getattr(self, name)):
+                raise UsageError(f"{name} must be {want}, got {getattr(self, name)}")
         if self.site_demos >= 0 and self.start_rollouts >= 0:
             raise UsageError("site_demos and start_rollouts both set the starting bank; give one")
         object.__setattr__(self, "volume_curve", tuple(sorted(set(int(v) for v in self.volume_curve))))

@@ -17,7 +17,7 @@ A run directory holds config.json (the config and the spec's identity, written f
 (TensorBoard), checkpoints/ (orbax, the whole training state for an exact resume), eval.json (EFN against the
 frozen base policy) and policy/ (the exported policy, ``efn_jax.checkpoint.load_policy``). Every learner of
 ``config.method.learner`` goes through the same pipeline; GC-TTT's exported bank is its replay D (the offline bank
-and rollouts of the pre-trained policy, ``gcttt_replay_bank``).
+and rollouts of the pre-trained policy, ``learners.gcttt.replay_bank``).
 """
 from __future__ import annotations
 
@@ -37,7 +37,7 @@ import numpy as np
 
 from efn_jax import bank as bank_lib
 from efn_jax import bank_io
-from efn_jax import checkpoint, controllers, demos, growth
+from efn_jax import checkpoint, controllers, demos, learners
 from efn_jax import config as config_lib
 from efn_jax import residual as residual_lib
 from efn_jax.collect import append_episodes, run_episodes
@@ -53,7 +53,7 @@ from efn_jax.sharding import choose_bank_placement, device_name, make_mesh, tree
 LOSS_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mean_q", "entropy", "reward_train")
 RESUME_MAY_CHANGE = ("total_steps", "bank_placement", "bank_replicate_fraction")  # length and bank placement
 # seed offsets of the keys of the offline bank, the final evaluation and GC-TTT's replay D
-OFFLINE_STREAM, EVAL_STREAM, REPLAY_STREAM = 10_000, 20_000, 30_000
+OFFLINE_STREAM, EVAL_STREAM = 10_000, 20_000
 
 
 
@@ -270,24 +270,6 @@ def _read_origin(bank_dir: str) -> dict | None:
         raise UsageError(f"{os.path.join(bank_dir, ORIGIN_FILE)!r} cannot be read ({e})") from None
 
 
-def gcttt_replay_bank(config: EFNConfig, spec: EnvSpec, offline, params):
-    """GC-TTT's offline replay D "collected during pre-training" (App. B.4), as a bank: the offline bank's rollouts
-    and ``gcttt.replay_rollouts_per_task`` rollouts per task and site (on average) of the pre-trained policy
-    sampling its residual as SAC's behaviour policy does, every finished one kept (their executed latent actions
-    are the behaviour-cloning targets)."""
-    g = config.gcttt
-    n = g.replay_rollouts_per_task * len(spec.task_ids) * spec.num_sites
-    if n == 0:
-        return offline
-    env, policy = spec.make_env(n), spec.policy
-    run = jax.jit(lambda p, rng: run_episodes(env, policy, controllers.gc_policy(policy, config, p, deterministic=False),
-                                              (), n, spec.horizon, rng))
-    episodes = run(params, jax.random.key(config.train.seed + REPLAY_STREAM))
-    bank = growth.starting_bank(offline, max_vol=g.replay_rollouts_per_task, num_suite_tasks=len(spec.task_ids),
-                                slot_len=spec.horizon, num_sites=spec.num_sites, seed=config.train.seed)
-    return jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, episodes.finished)
-
-
 # ----------------------------------------------------------------------------------------------- evaluation
 def final_evaluation(config: EFNConfig, spec: EnvSpec, bank, params, episodes: int, seed: int) -> dict:
     """The trained policy (frozen, deterministic: EFN, or ResAct for a policy without retrieval) and the frozen
@@ -296,7 +278,7 @@ def final_evaluation(config: EFNConfig, spec: EnvSpec, bank, params, episodes: i
     memory = controllers.initial_memory(config, episodes)
 
     def rollout(params, bank, rng, index):
-        control = controllers.switch([controllers.base(), controllers.frozen(spec.policy, config, params, bank)],
+        control = controllers.switch([controllers.base(), learners.frozen(spec.policy, config, params, bank)],
                                      index)
         return run_episodes(env, spec.policy, control, memory, episodes, spec.horizon, rng, record=False)
 
@@ -533,9 +515,10 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
     else:
         results = dict(skipped="eval_episodes 0")
     wall.update(eval_s=round(time.time() - t_eval, 1))
-    if config.method.learner == "gcttt":  # its exported bank is the replay D its test-time training reads
+    export_bank = learners.of(config).export_bank
+    if export_bank is not None:  # GC-TTT: the replay D its test-time training reads
         t_replay = time.time()
-        bank = gcttt_replay_bank(config, spec, bank, params)
+        bank = export_bank(config, spec, bank, params)
         wall["replay_s"] = round(time.time() - t_replay, 1)
     wall["total_s"] = round(time.time() - t_start, 1)
     results.update(suite=spec.name, env_steps=result.env_steps, bank_dir=bank_dir, command=command,

@@ -4,7 +4,7 @@ adapted, critic-free GC-TTT (Sun et al., 2020) on the frozen base policy, as the
 Pre-training: a goal-conditioned residual policy pi_phi(Delta a | s, g), trained by the same residual SAC loop as
 every learner on the env reward (``method.learner="gcttt"``: the networks read the frame F_t, f_prop and the goal
 g's instruction embedding e(g)). The offline replay D: the transitions (s_t, a_t, r_t, s_{t+1}, g) of a bank's
-rollouts (the offline bank and rollouts of the pre-trained stochastic policy, ``experiment.gcttt_replay_bank``),
+rollouts (the offline bank and rollouts of the pre-trained stochastic policy, ``learners.gcttt.replay_bank``),
 each with its state embedding z_t (the mean-max key, EFN's state embedding), e(g) and the discounted return
 R_traj = sum_t gamma^t r_t of its episode (``replay``).
 

@@ -1,10 +1,11 @@
 """The interfaces a user's env and frozen policy implement to plug into efn_jax.
 
-``BasePolicy`` is the latent interface a frozen base policy exposes to EFN (SPEC "The latent interface"): wrap
-your own frozen policy (a real VLA) by implementing these four pure, jittable functions over one env's state;
-everything in efn_jax (bank, retrieval, act, training, eval) only talks to this interface. ``EnvSpec`` is what
-the pipeline (``efn_jax.experiment``, ``efn_jax.evaluation``) needs from an env family; ``envs.spec`` builds the
-MJX suites' own.
+``Shapes`` are the sizes of the latent interface (SPEC "The latent interface"), which a base policy states as its
+``.shapes`` and every config holds as its ``shapes`` section (``efn_jax.config`` re-exports it). ``BasePolicy`` is
+the latent interface a frozen base policy exposes to EFN: wrap your own frozen policy (a real VLA) by implementing
+these four pure, jittable functions over one env's state; everything in efn_jax (bank, retrieval, act, training,
+eval) only talks to this interface. ``EnvSpec`` is what the pipeline (``efn_jax.experiment``,
+``efn_jax.evaluation``) needs from an env family; ``envs.spec`` builds the MJX suites' own.
 """
 from __future__ import annotations
 
@@ -12,6 +13,31 @@ import dataclasses
 from typing import Any, Callable, Protocol
 
 import jax
+
+from efn_jax.errors import UsageError, check_fields
+
+
+@dataclasses.dataclass(frozen=True)
+class Shapes:
+    """The latent interface of the frozen base policy (SPEC "The latent interface")."""
+
+    num_tokens: int = 16  # L: visual/scene tokens per frame
+    token_dim: int = 64  # C: channels per token (= key size d_k)
+    action_tokens: int = 4  # T_a: latent action tokens per decision
+    action_dim: int = 16  # D_a: channels per latent action token
+    instruction_dim: int = 384  # D_l: instruction embedding (MiniLM-L6 gives 384)
+
+    def __post_init__(self):
+        check_fields("shapes", self, ((name, lambda v: v >= 1, ">= 1") for name in
+                                      ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim")))
+
+    @property
+    def token_shape(self) -> tuple[int, int]:
+        return (self.num_tokens, self.token_dim)
+
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        return (self.action_tokens, self.action_dim)
 
 
 class BasePolicy(Protocol):
@@ -57,8 +83,6 @@ class EnvSpec:
 
     def check_shapes(self, config, what: str) -> None:
         """``config``'s token, action and instruction shapes must be the ones this spec's base policy produces."""
-        from efn_jax.errors import UsageError
-
         s, p = config.shapes, self.policy.shapes
         got = (tuple(s.token_shape), tuple(s.action_shape), s.instruction_dim)
         want = (tuple(p.token_shape), tuple(p.action_shape), p.instruction_dim)

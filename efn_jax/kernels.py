@@ -14,6 +14,12 @@ when asked for in interpret mode (``interpret=True``, the CPU tests).
   Blocks are visited in alternating order so the ones read last are re-read first (cache reuse). The score
   sum_ij u_i K_ij v_j S_ij recovers S = m + eps log K. With ``bf16=True`` the iterations run on K rounded to
   bfloat16, two values packed per 32-bit word, so that a 256 x 256 pair's K stays on chip (opt-in until timed).
+
+Every kernel takes its tiles and pipeline stages from ``efn_jax.tiles`` at trace time: the largest of its
+configurations whose estimated shared memory fits the device's limit per block (an H100's or H200's 232448 bytes,
+an A100's 166912), so that a launch does not fail on a card or at a shape that fixed tiles would not fit. On an
+H100 or H200 (and in interpret mode, which plans for an H100) the persistent retrieval kernel at d=256 runs 64-row
+key tiles, since 128 x 128 tiles ask for 262144 bytes (``tiles.plan_score_block_maxima``).
 """
 from __future__ import annotations
 
@@ -25,11 +31,10 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as plt
 
-from efn_jax import topk
+from efn_jax import tiles, topk
 
 
-def _pow2(n: int) -> int:
-    return 1 << max(int(n) - 1, 0).bit_length()
+_pow2 = tiles.pow2
 
 
 def _whole(x):
@@ -92,35 +97,48 @@ def _score_block_max_persistent_kernel(q_ref, keys_ref, bias_ref, row_ref, out_r
 
 
 def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, sub: int = 16,
-                       block_n: int = 128, persistent: int | None = None, interpret: bool = False):
+                       block_n: int | None = None, persistent: int | None = None, interpret: bool = False,
+                       plan: tiles.TilePlan | None = None, smem_limit: int | None = None):
     """Block maxima [Q, ceil(N / sub)] of s[q, i] = scale * (q_q . k_i) + bias[q, i // slot_len] + row_bias[i].
 
     ``q`` [Q, C] (the bank's dtype), ``keys`` [N, C], ``bias`` [Q, R] float32 (-inf: rollout filtered out),
     ``row_bias`` [N] float32 (-inf: no candidate). The maxima are those of ``topk.block_maxima`` over the
     same scores up to the float32 rounding of the dot products. One program per (query tile, row tile), or
     with ``persistent`` = P (C <= 512) P programs per query tile that keep it on chip and loop over the row
-    tiles (the query tile is then read once per program instead of once per row tile)."""
+    tiles (the query tile is then read once per program instead of once per row tile).
+
+    The tiles come from ``plan`` when given, else from ``tiles.plan_score_block_maxima`` for this shape under
+    ``smem_limit`` bytes of shared memory per block (default: the device's, ``tiles.device_smem_limit``), with
+    ``block_n`` rows per tile when given: the largest that fit, so that the launch does not fail on a card with
+    less shared memory than the tiles were tuned on."""
     nq, d = q.shape
     n = keys.shape[0]
     rollouts = bias.shape[1]
-    block_q = min(128, max(16, _pow2(nq)))
-    block_d = min(64 if keys.dtype.itemsize <= 2 else 32, max(16, _pow2(d)))
+    d_pad = max(16, _pow2(d))  # the persistent kernel's: all channels at once
+    if persistent and d_pad > 512:
+        raise ValueError(f"the persistent kernel keeps a [block_q, C] tile on chip: C={d} > 512")
+    if plan is None:
+        limit = smem_limit or tiles.device_smem_limit(interpret=interpret)
+        plan = tiles.plan_score_block_maxima(nq, d, keys.dtype.itemsize, limit, persistent=bool(persistent),
+                                             block_n=block_n, sub=sub)
+    block_q, block_n, block_d = plan.block_m, plan.block_n, plan.block_k
+    if block_n % sub:
+        raise ValueError(f"block_n={block_n} must be a multiple of sub={sub}")
+    if persistent and block_d != d_pad:
+        raise ValueError(f"the persistent kernel holds all {d_pad} (padded) channels: plan.block_k={block_d}")
     q_pad = -(-nq // block_q) * block_q
-    d_pad = -(-d // block_d) * block_d if not persistent else max(16, _pow2(d))
+    d_pad = d_pad if persistent else -(-d // block_d) * block_d
     qp = jnp.zeros((q_pad, d_pad), keys.dtype).at[:nq, :d].set(q.astype(keys.dtype))
     bias_p = jnp.full((q_pad, rollouts), -jnp.inf, jnp.float32).at[:nq].set(bias).reshape(-1)
-    tiles = -(-n // block_n)
+    row_tiles = -(-n // block_n)
     tile = dict(n=n, slot_len=slot_len, rollouts=rollouts, scale=float(scale), block_q=block_q, block_n=block_n,
                 sub=sub)
     common = dict(in_specs=[pl.BlockSpec((block_q, d_pad), lambda i, j: (i, 0)), _whole(keys), _whole(bias_p),
                             _whole(row_bias)],
-                  compiler_params=plt.CompilerParams(num_warps=8 if block_q >= 128 else 4,
-                                                     num_stages=2 if persistent else 3),
+                  compiler_params=plt.CompilerParams(num_warps=plan.num_warps, num_stages=plan.num_stages),
                   interpret=interpret, name="efn_score_block_max")
     if persistent:
-        if d_pad > 512:
-            raise ValueError(f"the persistent kernel keeps a [block_q, C] tile on chip: C={d} > 512")
-        steps = -(-tiles // persistent)
+        steps = -(-row_tiles // persistent)
         shape = jax.ShapeDtypeStruct((q_pad, persistent * steps * (block_n // sub)), jnp.float32)
         kernel = functools.partial(_score_block_max_persistent_kernel, d=d, programs=persistent, steps=steps,
                                    **tile)
@@ -130,16 +148,11 @@ def score_block_maxima(q, keys, bias, row_bias, *, slot_len: int, scale: float, 
         kernel = functools.partial(_score_block_max_kernel, d=d, block_d=block_d, **tile)
         maxima = pl.pallas_call(
             kernel,
-            grid=(q_pad // block_q, tiles),  # query tiles vary fastest: a key tile is read once from HBM
+            grid=(q_pad // block_q, row_tiles),  # query tiles vary fastest: a key tile is read once from HBM
             out_specs=pl.BlockSpec((block_q, block_n // sub), lambda i, j: (i, j)),
-            out_shape=jax.ShapeDtypeStruct((q_pad, tiles * (block_n // sub)), jnp.float32), **common,
+            out_shape=jax.ShapeDtypeStruct((q_pad, row_tiles * (block_n // sub)), jnp.float32), **common,
         )(qp, keys, bias_p, row_bias)
     return maxima[:nq, : -(-n // sub)]
-
-
-def _pair_blocks(l1p: int, l2p: int, budget: int = 16384) -> int:
-    """Rows per block so that a [rows, L2] float32 block holds ``budget`` values (registers)."""
-    return max(1, min(l1p, budget // l2p))
 
 
 def _cosine_kernel_kernel(x_ref, y_ref, k_ref, m_ref, *, l1, l2, c, eps, block_m, block_c, l2p):
@@ -168,14 +181,19 @@ def _cosine_kernel_kernel(x_ref, y_ref, k_ref, m_ref, *, l1, l2, c, eps, block_m
     m_ref[...] = m
 
 
-def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
+def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False, plan: tiles.TilePlan | None = None,
+                          smem_limit: int | None = None):
     """K [P, L1p, L2p] = exp((S - m) / eps) (0 on the padding to powers of two) and m [P, L1p] for flat pairs
-    x [P, L1, C], y [P, L2, C], S the token cosine matrix (keys.token_cosine_matrix)."""
+    x [P, L1, C], y [P, L2, C], S the token cosine matrix (keys.token_cosine_matrix). The tiles come from ``plan``,
+    else ``tiles.plan_cosine_kernel`` under ``smem_limit`` (default: the device's): at 256 x 256 tokens, blocks of
+    128 x 256 (y re-read twice per pair), where they fit."""
     pairs, l1, c = x.shape
     l2 = y.shape[1]
     l1p, l2p = max(16, _pow2(l1)), max(16, _pow2(l2))
-    block_m = min(l1p, max(16, _pair_blocks(l1p, l2p, 32768)))  # 128 x 256: y re-read twice per pair
-    block_c = min(32, max(16, _pow2(c)))
+    if plan is None:
+        limit = smem_limit or tiles.device_smem_limit(interpret=interpret)
+        plan = tiles.plan_cosine_kernel(l1, l2, c, limit, itemsize=max(4, x.dtype.itemsize))
+    block_m, block_c = plan.block_m, plan.block_k
     kernel = functools.partial(_cosine_kernel_kernel, l1=l1, l2=l2, c=c, eps=float(eps), block_m=block_m,
                                block_c=block_c, l2p=l2p)
     return pl.pallas_call(
@@ -186,7 +204,7 @@ def shifted_cosine_kernel(x, y, eps: float, *, interpret: bool = False):
                    pl.BlockSpec((None, block_m), lambda i, p: (p, i))],
         out_shape=[jax.ShapeDtypeStruct((pairs, l1p, l2p), jnp.float32),
                    jax.ShapeDtypeStruct((pairs, l1p), jnp.float32)],
-        compiler_params=plt.CompilerParams(num_warps=8 if block_m * l2p >= 8192 else 4, num_stages=3),
+        compiler_params=plt.CompilerParams(num_warps=plan.num_warps, num_stages=plan.num_stages),
         interpret=interpret,
         name="efn_sinkhorn_kernel",
     )(x, y)
@@ -288,17 +306,22 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
 
 
 def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
-                        num_warps: int | None = None, resident: int | None = None, bf16: bool = False):
+                        num_warps: int | None = None, resident: int | None = None, bf16: bool = False,
+                        plan: tiles.TilePlan | None = None, smem_limit: int | None = None):
     """(u [P, L1p], v [P, L2p], sum(P * S) [P]) from ``shifted_cosine_kernel``'s K and m. A pair's K is cut in
     row blocks of 16384 values; ``resident`` of them (default: all when there is one, else none) are kept
     on chip across the iterations, ``num_warps`` (default 4 or 8 by block size) per pair. ``bf16`` iterates
-    on K rounded to bfloat16 (``_sinkhorn_iter_kernel``; there ``resident`` defaults to all blocks)."""
+    on K rounded to bfloat16 (``_sinkhorn_iter_kernel``; there ``resident`` defaults to all blocks). The row
+    blocks and warps come from ``plan``, else ``tiles.plan_sinkhorn_iterations`` under ``smem_limit`` (default:
+    the device's)."""
     pairs, l1p, l2p = kernel.shape
-    block_r = _pair_blocks(l1p, l2p)
+    if plan is None:
+        limit = smem_limit or tiles.device_smem_limit(interpret=interpret)
+        plan = tiles.plan_sinkhorn_iterations(l1p, l2p, limit, num_warps=num_warps)
+    block_r, warps = plan.block_m, plan.num_warps
     nb = l1p // block_r
     default = nb if bf16 or nb == 1 else 0
     resident = min(nb, default if resident is None else resident)
-    warps = num_warps or (8 if block_r * l2p >= 8192 else 4)
     body = functools.partial(_sinkhorn_iter_kernel, bf16=bf16, l1=l1, l2=l2,
                              eps=float(eps), n_iter=int(n_iter), block_r=block_r, resident=resident, l1p=l1p, l2p=l2p)
     return pl.pallas_call(
@@ -309,7 +332,7 @@ def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *,
                    pl.BlockSpec((None, 1), lambda p: (p, 0))],
         out_shape=[jax.ShapeDtypeStruct((pairs, l1p), jnp.float32), jax.ShapeDtypeStruct((pairs, l2p), jnp.float32),
                    jax.ShapeDtypeStruct((pairs, 1), jnp.float32)],
-        compiler_params=plt.CompilerParams(num_warps=warps, num_stages=1),
+        compiler_params=plt.CompilerParams(num_warps=warps, num_stages=plan.num_stages),
         interpret=interpret,
         name="efn_sinkhorn_iterations",
     )(kernel, m)

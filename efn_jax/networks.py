@@ -47,8 +47,8 @@ def base_action(latent_action, config: EFNConfig):
 
 
 class Context(NamedTuple):
-    """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3, built by
-    ``efn_jax.act.context``. With ``method.experience_context="step"`` the 4-tuple of App. B.3 (the last two fields
+    """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3, built by the
+    learner's ``context`` (``efn_jax.learners``; EFN's is ``efn_jax.act.context``). With ``method.experience_context="step"`` the 4-tuple of App. B.3 (the last two fields
     None); with ``"transition"`` also the retrieved step's successor F_hat+ and the instruction l, the inputs of
     Sec. 3.3-3.4 ("conditioned on the current context and the sampled experience (F_hat, a_hat, F_hat+)")."""
 
@@ -78,13 +78,12 @@ def uses_correction(config: EFNConfig) -> bool:
 
 def reads_retrieved(config: EFNConfig) -> bool:
     """Whether the context has the (F_hat, a_hat) slots: EFN's retrieved row, ResAct's (F_t - F_{t-1}, a_{t-1})."""
-    return config.method.learner in ("efn", "resact")
+    return config.method.inputs.row_slots
 
 
 def reads_state(config: EFNConfig) -> bool:
     """Whether the networks read App. B.4's state parts e(l) and f_prop: R2A, GC-TTT, ResAct with ``state_inputs``."""
-    m = config.method
-    return m.learner in ("r2a", "gcttt") or (m.learner == "resact" and m.state_inputs)
+    return config.method.inputs.state
 
 
 def reads_instruction(config: EFNConfig) -> bool:
@@ -108,7 +107,7 @@ def _state_features(config: EFNConfig, cur_tokens, instruction, memory, site, dt
     w, idx = config.network.width, config.method.proprio_tokens
     feats = [nn.Dense(w, dtype=dt, name="instruction_proj")(instruction),
              nn.Dense(w, dtype=dt, name="proprio_proj")(r2a.proprio(cur_tokens, idx))]
-    if config.method.learner == "r2a":
+    if config.method.inputs.bank_memory:
         c = config.r2a
         u = r2a.RetrievalContext(c.neighbours, c.key_dim, c.hidden, w, name="retrieval_context")(
             r2a.visual_state(cur_tokens, idx), instruction, memory, site)
@@ -394,7 +393,7 @@ def dummy_context(config: EFNConfig, batch_shape: tuple[int, ...] = ()) -> Conte
                        ret_correction=action if uses_correction(config) else None)
     if not reads_retrieved(config):
         memory = None
-        if config.method.learner == "r2a":
+        if config.method.inputs.bank_memory:
             memory = r2a.dummy_memory(config.shapes, config.method.proprio_tokens, config.r2a.neighbours)
         return Context(tokens, action, None, None, None, instruction, memory)
     return Context(tokens, action, tokens, action, None, instruction if reads_state(config) else None)

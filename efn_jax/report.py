@@ -156,7 +156,7 @@ def caps_never_bound(curve: list) -> bool:
 
 
 def retrieval_markdown(suite: dict) -> list[str]:
-    """What the retrieval-based rows retrieved (lines; ``evaluation.retrieval_quality``), over their scored
+    """What the retrieval-based rows retrieved (lines; ``evaluator.retrieval_quality``), over their scored
     decisions and those of the volume curve."""
     rows = [(v["label"], v["retrieval"]) for v in suite["methods"].values() if v.get("retrieval")]
     rows += [(f"{p['method']} V={p['rollouts']}", p["retrieval"]) for p in suite.get("volume_curve") or []

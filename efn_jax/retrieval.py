@@ -14,81 +14,21 @@ tie within float32 rounding (not exact ties) may be ordered differently. Off a G
 Deployment sites: with ``site`` (one int32 per query) only the rollouts collected at the query's site are
 candidates, and that restriction comes first, before the instruction filter's top-n and the reference length
 L-bar: a bank of many sites answers each query exactly as the bank of that query's site alone would.
+
+The settings, ``RetrievalConfig``, are a config section (``efn_jax.config``), importable from here too.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from efn_jax import topk
-
-if TYPE_CHECKING:  # the bank module imports config, which imports this module
-    from efn_jax.bank import ExperienceBank
-
-
-@dataclasses.dataclass(frozen=True)
-class RetrievalConfig:
-    k: int = 8  # shortlist size N_k
-    temperature: float = 0.05  # softmax temperature tau (the paper uses 0.05 throughout)
-    top_n_rollouts: int = 32  # instruction filter: keep the n rollouts whose embeddings are closest
-    lam: float = 0.9  # score = lam * cos(q, k_i) + (1 - lam) * g(L_rho(i))
-    beta: float = 1.0  # g(L) = exp(-beta * L / ref_length)
-    ref_length: float | None = None  # L-bar; None: the mean length of the candidate rollouts
-    use_instruction_filter: bool = True
-    # The instruction filter: "top_n", the paper's ``top_n_rollouts`` rollouts closest to l*; "exact", every
-    # rollout of the same instruction (cos(l*, l_tau) >= 1 - EXACT_MATCH), whatever the bank's size
-    task_match: str = "top_n"
-    # How training draws the row the actor reads: "sample" from softmax(s-tilde / tau) (Sec. 3.2), or "argmax", the
-    # rule of the frozen evaluation, so that training and deployment read the same row
-    selection: str = "sample"
-    use_efficiency_prior: bool = True
-    impl: str = "two_stage"  # shortlist algorithm, see the module docstring; all return the same rows
-    top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
-
-    def __post_init__(self):
-        import math
-
-        for name in ("k", "temperature", "top_n_rollouts", "lam", "beta"):  # numbers, for the comparisons below
-            value = getattr(self, name)
-            if value is None or isinstance(value, str):
-                raise ValueError(f"retrieval.{name} must be a number, got {value!r}")
-        for name in ("use_instruction_filter", "use_efficiency_prior"):
-            if getattr(self, name) not in (True, False):
-                raise ValueError(f"retrieval.{name} must be true or false, got {getattr(self, name)!r}")
-        for name in ("ref_length", "top_k_block"):
-            if isinstance(getattr(self, name), str):
-                raise ValueError(f"retrieval.{name} must be none or a number > 0, got {getattr(self, name)!r}")
-        positive = dict(k=self.k, temperature=self.temperature, top_n_rollouts=self.top_n_rollouts,
-                        # a traced L-bar (retrieve_sharded's, computed over every shard) is not checked
-                        ref_length=self.ref_length if isinstance(self.ref_length, (int, float)) else 1.0,
-                        top_k_block=1 if self.top_k_block is None else self.top_k_block)
-        bad = {name: v for name, v in positive.items() if not v > 0}
-        if bad:
-            raise ValueError(f"retrieval config needs positive {', '.join(f'{n} (got {v})' for n, v in bad.items())}")
-        if not 0.0 <= self.lam <= 1.0:
-            raise ValueError(f"retrieval lam must be in [0, 1], got {self.lam}")
-        if not math.isfinite(self.temperature):
-            raise ValueError(f"retrieval.temperature must be finite, got {self.temperature}")
-        if not (math.isfinite(self.beta) and self.beta >= 0):
-            raise ValueError(f"retrieval.beta must be finite and >= 0, got {self.beta}")
-        if self.impl not in IMPLS:
-            raise ValueError(f"unknown retrieval impl {self.impl!r}; use one of {IMPLS}")
-        for name, value, valid in (("task_match", self.task_match, TASK_MATCHES),
-                                   ("selection", self.selection, SELECTIONS)):
-            if value not in valid:
-                raise ValueError(f"retrieval {name} must be one of {valid}, got {value!r}")
-
-
-TASK_MATCHES = ("top_n", "exact")
-SELECTIONS = ("sample", "argmax")
-EXACT_MATCH = 1e-4  # 1 - cos of the same instruction is ~1e-7; the suites' closest two instructions: 0.014
-
-
-IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")
+from efn_jax.bank import ExperienceBank
+from efn_jax.config import EXACT_MATCH, RetrievalConfig
 
 
 class Retrieved(NamedTuple):
@@ -181,18 +121,21 @@ def candidate_rollouts(bank: ExperienceBank, instruction, config: RetrievalConfi
     return instruction_filter(bank, instruction, config.top_n_rollouts, site)
 
 
-def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, site=None):
+def candidate_scores(bank: ExperienceBank, query_key, instruction, config: RetrievalConfig, site=None,
+                     ref_length=None):
     """s-tilde_i = lam cos(q, k_i) + (1 - lam) g(L_rho(i)) over all rows, -inf where row i is no candidate
     (empty, no successor, outside the instruction filter or, given ``site``, collected elsewhere), with L-bar
-    over the candidate rollouts (Sec. 3.4). ``[C], [D_l] -> [N]``."""
+    ``ref_length`` when given (an array: one computed over more rollouts than ``bank`` holds), else
+    ``config.ref_length`` or the mean over the candidate rollouts (Sec. 3.4). ``[C], [D_l] -> [N]``."""
     slots = jnp.arange(bank.capacity) // bank.slot_len
     rollout_ok = candidate_rollouts(bank, instruction, config, site)
     candidate = retrievable_rows(bank) & rollout_ok[slots]
     cos = jnp.dot(bank.keys, _unit(query_key).astype(bank.keys.dtype), preferred_element_type=jnp.float32)
     if config.use_efficiency_prior:
         lengths = bank.rollout_length.astype(jnp.float32)
-        ref = reference_length(lengths, rollout_ok) if config.ref_length is None else config.ref_length
-        prior = (1.0 - config.lam) * efficiency_prior(lengths, ref, config.beta)
+        if ref_length is None:
+            ref_length = reference_length(lengths, rollout_ok) if config.ref_length is None else config.ref_length
+        prior = (1.0 - config.lam) * efficiency_prior(lengths, ref_length, config.beta)
         score = _combine(config.lam, cos, jax.lax.optimization_barrier(prior)[slots])
     else:
         score = cos
@@ -271,12 +214,12 @@ def shortlist(bank: ExperienceBank, query_keys, instructions, config: RetrievalC
 
 
 def fused_shortlist(bank: ExperienceBank, query_keys, ok, prior, config: RetrievalConfig, k: int, *, sub: int = 16,
-                    block_n: int = 128, persistent: int | None = None, interpret: bool = False):
+                    block_n: int | None = None, persistent: int | None = None, interpret: bool = False):
     """Top-k candidates (``lax.top_k`` order) with the scores of ``scores_at``: the Pallas kernel's block maxima
     (``kernels.score_block_maxima``), the k best blocks (``topk``), and their ``sub`` rows rescored by XLA. The
     selection is exact for the kernel's scores; those differ from XLA's in the last bit of the dot product, so only
     near-ties (within float32 rounding) can be resolved otherwise than by the XLA paths. Identical keys tie in
-    both."""
+    both. ``block_n`` pins the kernel's rows per tile (None: ``efn_jax.tiles`` plans them for the device)."""
     from efn_jax import kernels
 
     n = bank.capacity
@@ -379,14 +322,15 @@ def _shard_candidates(bank: ExperienceBank, query_key, instruction, site, config
 
     The candidate rollouts (site, then instruction filter) and the reference length L-bar are global (computed
     over the whole per-rollout arrays, as ``candidate_scores`` does); ``candidate_scores`` then scores the
-    local rows only."""
+    local rows only; the global L-bar, a traced value, is passed to it as an argument (the config holds static
+    values only)."""
     rollout_ok = candidate_rollouts(bank, instruction, config, site)
     local_config = dataclasses.replace(config, use_instruction_filter=False)
+    ref = None
     if config.use_efficiency_prior and config.ref_length is None:
         ref = reference_length(bank.rollout_length.astype(jnp.float32), rollout_ok)
-        local_config = dataclasses.replace(local_config, ref_length=ref)  # a traced L-bar
     view = _shard_view(bank, rollout_ok, axis_name)
-    scores = candidate_scores(view, query_key, instruction, local_config)
+    scores = candidate_scores(view, query_key, instruction, local_config, ref_length=ref)
     top_scores, top_rows = jax.lax.top_k(scores, min(config.k, view.capacity))
     offset = jax.lax.axis_index(axis_name) * view.capacity
     return top_scores, (top_rows + offset).astype(jnp.int32), bank.successor[top_rows].astype(jnp.int32)

@@ -1,56 +1,16 @@
 """Dense Sinkhorn-similarity-shaped reward with the anti-idling penalty (paper Eq. 13, App. B.2), the three
-similarities it reads, and the running normaliser that rescales it for SAC."""
+similarities it reads, and the running normaliser that rescales it for SAC. Their settings, ``RewardConfig`` and
+``RewardNormConfig``, are config sections (``efn_jax.config``), importable from here too."""
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from efn_jax.errors import check_fields
+from efn_jax.config import RewardConfig
 from efn_jax.similarity import sinkhorn_similarity
-
-
-@dataclasses.dataclass(frozen=True)
-class RewardConfig:
-    """Weights of Eq. 13; defaults are the paper's (App. B.2)."""
-
-    w_abs: float = 0.1  # a = s_next: how close the next frame is to the retrieved successor
-    w_prog: float = 20.0  # [p]_+ with p = s_next - s_cur: progress along the retrieved experience
-    w_mot: float = 0.3  # m = 1 - s_stay: the scene moved
-    w_lazy: float = 20.0  # the anti-idling penalty s_next * n * s_stay, n = [eps - p]_+
-    eps: float = 5e-3  # progress below which a step counts as idle
-    lam_time: float = 0.01  # a constant cost per step
-    lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
-
-    def __post_init__(self):
-        import math
-
-        check_fields("reward", self, ((name, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
-                                      for name in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res")))
-
-
-@dataclasses.dataclass(frozen=True)
-class RewardNormConfig:
-    """Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
-    0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (every run in
-    bench/results used gain 1) and gain 8 is one ``--set reward_norm.gain=8`` away."""
-
-    enabled: bool = True
-    momentum: float = 0.002
-    gain: float = 1.0
-    clip: float = 4.0
-
-    def __post_init__(self):
-        import math
-
-        if self.enabled not in (True, False):
-            raise ValueError(f"reward_norm.enabled must be true or false, got {self.enabled!r}")
-        check_fields("reward_norm", self, (("momentum", lambda v: 0 < v <= 1, "in (0, 1]"),
-                               ("gain", lambda v: math.isfinite(v) and v > 0, "finite and > 0"),
-                               ("clip", lambda v: v > 0, "> 0")))
 
 
 class Similarities(NamedTuple):

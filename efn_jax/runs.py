@@ -11,6 +11,7 @@ import json
 import os
 from typing import Sequence
 
+from efn_jax import learners
 from efn_jax.checkpoint import CheckpointError, LoadedPolicy, load_policy
 from efn_jax.errors import UsageError
 
@@ -140,15 +141,11 @@ def load_main(run: dict, needs_retrieval: bool) -> LoadedPolicy:
         loaded = load_policy(run["policy"])
     except CheckpointError as e:
         raise UsageError(str(e)) from None
-    learner = loaded.config.method.learner
-    if needs_retrieval and learner != "efn":
-        raise UsageError(f"checkpoint {run['path']!r} is a {STYLES[learner]} policy (trained with "
-                         f"{TRAIN_FLAGS[learner]}); pass it as the {learner} baseline and give an EFN checkpoint")
+    if needs_retrieval and not loaded.config.method.inputs.retrieval:
+        learner = learners.of(loaded.config)
+        raise UsageError(f"checkpoint {run['path']!r} is a {learner.style} policy (trained with "
+                         f"{learner.train_flag}); pass it as the {learner.name} baseline and give an EFN checkpoint")
     return loaded
-
-
-TRAIN_FLAGS = {"resact": "--method resact (or --no_retrieval)", "r2a": "--method r2a", "gcttt": "--method gcttt"}
-STYLES = {"resact": "ResAct-style", "r2a": "R2A-style", "gcttt": "GC-TTT-style"}
 
 
 def load_baseline(template: str, suite: str, name: str, env_version=None, all_suites: str = "all",
@@ -167,10 +164,10 @@ def load_baseline(template: str, suite: str, name: str, env_version=None, all_su
         loaded = load_policy(run["policy"])
     except CheckpointError as e:
         return None, str(e)
-    learner = loaded.config.method.learner
-    if learner != name:
-        return None, (f"{path!r} trained learner {learner!r}: a {name} baseline is trained with train.py "
-                      f"{TRAIN_FLAGS.get(name, '--method ' + name)}")
+    trained, wanted = learners.of(loaded.config), learners.get(name)
+    if trained is not wanted:
+        return None, (f"{path!r} trained learner {trained.name!r}: a {name} baseline is trained with train.py "
+                      f"{wanted.train_flag}")
     return loaded, None
 
 

@@ -2,10 +2,10 @@
 
 Everything here is pure and jittable; the vectorized collection loop that feeds it lives in ``training.py``.
 The context c_t of the paper (Sec. 3.3: enc(F_t, a0_t, F_hat, a_hat, l)) enters the networks as the 4-tuple
-``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by ``act.context``), as in App. B.3, where the
-instruction l acts through retrieval's filter only; ``method.experience_context="transition"`` adds the retrieved
-step's successor F_hat+ and l (Sec. 3.3-3.4). The ResAct-style baseline fills the retrieved slots with
-(F_t - F_{t-1}, a_{t-1}) instead; R2A and GC-TTT read the state [F_t, f_prop, l], R2A with its retrieval context
+``(F_t, a0_t, F_hat, a_hat)`` (``networks.Context``, built by the learner's ``context``, ``efn_jax.learners``), as
+in App. B.3, where the instruction l acts through retrieval's filter only; ``method.experience_context="transition"``
+adds the retrieved step's successor F_hat+ and l (Sec. 3.3-3.4). The ResAct-style baseline fills the retrieved slots
+with (F_t - F_{t-1}, a_{t-1}) instead; R2A and GC-TTT read the state [F_t, f_prop, l], R2A with its retrieval context
 u_t (App. B.4). The same losses and steps train every one of them.
 """
 from __future__ import annotations

@@ -12,7 +12,7 @@ The library does not import ``envs``: ``env`` is any brax-style batched env with
 the frozen tokens [E, L, C] and whose ``info`` holds ``task_id``, ``last_success``, ``last_steps``;
 ``policy`` is the frozen base policy (``efn_jax.interface.BasePolicy``).
 
-The baselines of App. B.4 (``config.method.learner``) run the same loop with their own contexts (``act.context``):
+The baselines of App. B.4 (``config.method.learner``) run the same loop with their own contexts (``efn_jax.learners``):
 ResAct reads the previous frame and action, R2A recomputes its retrieval context u_t over the bank (``r2a.Memory``,
 built once per epoch) for every sampled transition at t and t+1 with the current parameters, GC-TTT pre-trains
 its goal-conditioned residual. They train on the reward ``method.reward_source`` names (``train.py --method``: the
@@ -34,11 +34,11 @@ import jax.numpy as jnp
 from brax.training import replay_buffers
 from flax import struct
 
-from efn_jax import growth, r2a
+from efn_jax import growth, learners, r2a
 from efn_jax import residual as residual_lib
 from efn_jax import reward as reward_lib
 from efn_jax import sac
-from efn_jax.act import context, row_tokens
+from efn_jax.act import row_tokens
 from efn_jax.bank import ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.keys import mean_max_key
@@ -123,22 +123,24 @@ class Trainer:
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
             prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape),
             row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()),
-            task_id=zeros(()), site=zeros(()) if self._r2a else None)
+            task_id=zeros(()), site=zeros(()) if self._reads_bank else None)
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
     @property
-    def _r2a(self) -> bool:
-        return self.config.method.learner == "r2a"
+    def _reads_bank(self) -> bool:
+        """Whether the networks compute their own retrieval context over the bank's rows (R2A): the replay then
+        keeps each transition's site, and the contexts carry ``memory``."""
+        return self.config.method.inputs.bank_memory
 
     def _replay_prev_tokens(self, prev_tokens):
-        """F_{t-1} as the replay stores it: whole for the ResAct-style baseline, the only one that reads it; for the
-        others none of it (the channel axis cut to 0)."""
-        return prev_tokens if self.config.method.learner == "resact" else prev_tokens[..., :0]
+        """F_{t-1} as the replay stores it: whole for a learner that reads it (``inputs.prev_frame``, ResAct); for
+        the others none of it (the channel axis cut to 0)."""
+        return prev_tokens if self.config.method.inputs.prev_frame else prev_tokens[..., :0]
 
     def memory(self, bank) -> r2a.Memory | None:
         """R2A's view of the bank's rows (None for the other learners); the bank is whole (R2A's neighbours are
         searched over every row, which a row-sharded bank does not hold)."""
-        if not self._r2a:
+        if not self._reads_bank:
             return None
         if self.bank_axis is not None:
             raise ValueError("R2A retrieves from a whole bank; train it with a replicated bank")
@@ -238,9 +240,9 @@ class Trainer:
         cfg = self.config
         rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
         memory = self.memory(bank) if memory is None else memory
-        site = _site(ec.env_state) if self._r2a else None
+        site = _site(ec.env_state) if self._reads_bank else None
         with jax.named_scope("actor"):
-            ctx = context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
+            ctx = learners.context(cfg, bank, ec.env_state.obs, ec.base_action, ec.retrieved.row, ec.prev_tokens,
                           ec.prev_action, take=self._take(), instruction=ec.instruction, memory=memory, site=site)
             residual, _ = sac.sample_action(cfg, ts.actor_params, ctx, act_rng)
             if cfg.method.deterministic:
@@ -261,7 +263,7 @@ class Trainer:
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32),
             task_id=ec.env_state.info["task_id"].astype(jnp.float32),
-            site=site.astype(jnp.float32) if self._r2a else None)
+            site=site.astype(jnp.float32) if self._reads_bank else None)
         done = next_state.done.astype(bool)
         record = ec.record
         if record is not None:
@@ -290,13 +292,13 @@ class Trainer:
         instruction = site = None
         if reads_instruction(cfg):
             instruction = jax.vmap(self.policy.instruction)(batch.task_id.astype(jnp.int32))
-        if self._r2a:
+        if self._reads_bank:
             memory = self.memory(bank) if memory is None else memory
             site = batch.site.astype(jnp.int32)
-        ctx = context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
+        ctx = learners.context(cfg, bank, batch.tokens, batch.base_action, batch.row, batch.prev_tokens,
                       batch.prev_action, take=self._take(), instruction=instruction, memory=memory, site=site)
         executed = ctx.base_action + batch.residual
-        next_ctx = context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
+        next_ctx = learners.context(cfg, bank, batch.next_tokens, batch.next_base_action, batch.next_row,
                            batch.tokens, executed, take=self._take(), instruction=instruction, memory=memory,
                            site=site)
         return ctx, next_ctx

@@ -31,7 +31,7 @@ import numpy as np
 from jax.scipy.special import ndtr
 
 from envs import scene, success, tasks
-from efn_jax.config import Shapes
+from efn_jax.interface import Shapes
 from envs.codec import LatentCodec
 
 INSTRUCTIONS_FILE = os.path.join(scene.ASSET_DIR, "instructions.npz")

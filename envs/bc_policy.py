@@ -38,7 +38,7 @@ from flax import serialization
 
 from envs import scene
 from envs.base_policy import SENTENCE_DIM, load_instructions
-from efn_jax.config import Shapes
+from efn_jax.interface import Shapes
 
 WEIGHTS_FILE = os.path.join(scene.ASSET_DIR, "bc_policy.msgpack")
 MANIFEST_FILE = os.path.join(scene.ASSET_DIR, "bc_policy.json")

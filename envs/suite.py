@@ -11,6 +11,8 @@ from __future__ import annotations
 import functools
 
 from efn_jax.interface import EnvSpec
+from envs import catalog, sites as sites_lib, tasks as tasks_lib
+from envs.base_policy import DEMONSTRATOR, BasePolicy
 
 
 def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str = "scripted", **overrides) -> EnvSpec:
@@ -19,9 +21,7 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str =
     ``horizon=30`` for short test episodes) and into the spec's identity. The identity names a non-scripted base
     (so offline banks and runs of the two bases never mix) and is unchanged for the scripted one. Unknown names and
     a missing warp-lang raise ValueError / ImportError naming the valid choices."""
-    import envs
-
-    task_names = envs.list_tasks(suite)
+    task_names = catalog.list_tasks(suite)
     if tasks:
         name = f"{suite}/{tasks}"
         if name not in task_names:
@@ -31,18 +31,18 @@ def spec(suite: str, tasks: str | None = None, physics: str = "jax", base: str =
     name = f"{suite}/{tasks}" if tasks else suite
     if "sites" in overrides:  # (first, count) as a list, as identities read back from JSON have it; None: no sites,
         sites = overrides.pop("sites")  # the identity of a spec without the option
-        overrides = dict(overrides, **({} if sites is None else {"sites": list(envs.sites.site_range(sites))}))
-    if base not in envs.BASES:
-        raise ValueError(f"unknown base policy {base!r}; valid: {', '.join(envs.BASES)}")
-    env = envs.make(name, impl=physics, base=base, **overrides)  # raises on a bad backend or override
+        overrides = dict(overrides, **({} if sites is None else {"sites": list(sites_lib.site_range(sites))}))
+    if base not in catalog.BASES:
+        raise ValueError(f"unknown base policy {base!r}; valid: {', '.join(catalog.BASES)}")
+    env = catalog.make(name, impl=physics, base=base, **overrides)  # raises on a bad backend or override
     policy = env.base_policy
-    full = [envs.tasks.full_name(t) for t in envs.tasks.TASKS]
+    full = [tasks_lib.full_name(t) for t in tasks_lib.TASKS]
     return EnvSpec(
         name=suite, make_env=functools.partial(_batched, name, physics, base, overrides), policy=policy,
-        horizon=overrides.get("horizon") or max(envs.tasks.TASKS[full.index(n)].horizon for n in task_names),
-        num_task_ids=len(envs.tasks.TASKS), task_ids=tuple(full.index(n) for n in task_names),
+        horizon=overrides.get("horizon") or max(tasks_lib.TASKS[full.index(n)].horizon for n in task_names),
+        num_task_ids=len(tasks_lib.TASKS), task_ids=tuple(full.index(n) for n in task_names),
         task_names=tuple(task_names),
-        identity=dict(env_version=envs.ENV_VERSION, suite=suite, tasks=tasks, physics=physics,
+        identity=dict(env_version=catalog.ENV_VERSION, suite=suite, tasks=tasks, physics=physics,
                       **({} if base == "scripted" else {"base": base}),
                       **({"overrides": dict(sorted(overrides.items()))} if overrides else {})),
         splits_into_groups=physics == "jax",  # Warp keeps every env's contacts in shared arrays
@@ -62,13 +62,9 @@ def _demonstrator(env, base: str, overrides: dict):
     on the BC base, whose latent space no scripted controller can write into."""
     if base != "scripted":
         return None
-    from envs.base_policy import DEMONSTRATOR, BasePolicy
-
     policy_kw = {k: overrides[k] for k in ("action_dim", "instruction_dim") if k in overrides}
     return BasePolicy(env, config=DEMONSTRATOR, **policy_kw).latent_action
 
 
 def _batched(name: str, physics: str, base: str, overrides: dict, num_envs: int):
-    import envs
-
-    return envs.make_batched(name, num_envs, impl=physics, base=base, **overrides)
+    return catalog.make_batched(name, num_envs, impl=physics, base=base, **overrides)

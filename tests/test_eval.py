@@ -26,11 +26,12 @@ import pytest
 import envs
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, evaluation, gcttt, growth, networks, report, runs
+from efn_jax import controllers, evaluation, evaluator, gcttt, growth, networks, report, runs
 from efn_jax.act import act
 from efn_jax.checkpoint import export_policy, load_policy
 from efn_jax.errors import UsageError
 from efn_jax.keys import mean_max_key
+from efn_jax.learners import gcttt as gcttt_learner
 from efn_jax.metrics import summarize, wilson_interval
 from efn_jax.retrieval import candidate_scores
 from efn_jax.similarity import sinkhorn_similarity
@@ -70,10 +71,10 @@ def setup(tmp_path_factory):
                                   s.instruction_dim, E + max(VOLS) * len(TASK_IDS), num_tasks=len(envs.tasks.TASKS))
     empty = bank_lib.create(E * horizon, s.token_shape, s.action_shape, s.instruction_dim, E,
                             num_tasks=len(envs.tasks.TASKS))
-    baselines = {name: evaluation.Baseline(c, actors[name], empty if name == "gcttt" else None)
+    baselines = {name: evaluator.Baseline(c, actors[name], empty if name == "gcttt" else None)
                  for name, c in BASELINE_CFGS.items()}
-    ev = evaluation.Evaluator(env, policy, CFG, efn_params, E, horizon, baselines=baselines)
-    wave = ev.rollout(placeholder, efn_params, ev.baseline_args, jnp.int32(evaluation.BRANCH["base"]),
+    ev = evaluator.Evaluator(env, policy, CFG, efn_params, E, horizon, baselines=baselines)
+    wave = ev.rollout(placeholder, efn_params, ev.baseline_args, jnp.int32(evaluator.BRANCH["base"]),
                       jax.random.key(42))
     offline, _, _, _ = ev.grow_fn("all", "env", 0.9)(jax.tree.map(jnp.copy, empty), wave)  # (it donates its bank)
     assert int(bank_lib.num_rollouts(offline)) == E
@@ -87,7 +88,7 @@ def setup(tmp_path_factory):
     ev.efn_params = main.params
     for name in BASELINE_CFGS:
         loaded = load_policy(str(base_dir / f"{name}-spatial" / "policy"))
-        ev.baselines[name] = evaluation.Baseline(loaded.config, loaded.params, loaded.bank)
+        ev.baselines[name] = evaluator.Baseline(loaded.config, loaded.params, loaded.bank)
     rng = jax.random.key(7)
     knn = ev.run("knn_rag", start, rng, task_ids=TASK_IDS, episodes_per_task=1, vol=max(VOLS), keep_first_wave=True,
                  max_waves=1)
@@ -127,7 +128,7 @@ def test_gcttt_adapts_each_env_before_its_episode(setup):
     ev, policy = setup["evaluator"], setup["policy"]
     gc = ev.baselines["gcttt"]
     before = jax.tree.map(np.array, gc.params)
-    prepare = controllers.gcttt_prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
+    prepare = gcttt_learner.prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
     wave = setup["wave"]  # the first frames of a real wave, as the rollout's prepare sees them after its reset
     adapt = jax.jit(lambda obs, task_id, memory: prepare(SimpleNamespace(obs=obs, info=dict(task_id=task_id)), memory,
                                                          jax.random.key(0)))
@@ -357,7 +358,7 @@ def test_wilson_interval_and_success_conditioned_steps_by_hand():
 
 
 def test_per_task_summary_and_table_cells():
-    run = evaluation.MethodRun(success=np.array([True, False, True, True]), steps=np.array([10, 50, 30, 20]),
+    run = evaluator.MethodRun(success=np.array([True, False, True, True]), steps=np.array([10, 50, 30, 20]),
                                finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]), curve=[])
     s = report.summarize_run(run, [0, 1], ["a", "b"])
     assert s["per_task"]["a"]["success"] == 50.0 and s["per_task"]["a"]["steps"] == 10.0
@@ -381,7 +382,7 @@ def test_per_task_summary_and_table_cells():
     assert rows[1] == ["+ResAct", "skipped", "—", "—", "—", "—", "—"]
     assert rows[2][0] == "+EFN (Vol=300)" and rows[2][3:5] == ["—", "—"] and rows[2][5:] == ["75.0*", "20.0*"]
     # every suite scored, one without a success: the success average is whole, the steps average is marked
-    none = report.summarize_run(evaluation.MethodRun(success=np.zeros(4, bool), steps=np.array([50, 50, 50, 50]),
+    none = report.summarize_run(evaluator.MethodRun(success=np.zeros(4, bool), steps=np.array([50, 50, 50, 50]),
                                                      finished=np.ones(4, bool), task_id=np.array([0, 0, 1, 1]),
                                                      curve=[]), [0, 1], ["a", "b"])
     suites["object"]["methods"]["knn_rag"] = dict(label="+kNN-RAG", **none)

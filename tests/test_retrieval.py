@@ -10,7 +10,7 @@ import pytest
 from scipy import stats
 
 from efn_jax import RetrievalConfig, bank as bank_lib, mean_max_key, retrieve, topk
-from efn_jax.retrieval import IMPLS
+from efn_jax.config import IMPLS
 
 L, C, TA, DA, DL = 4, 16, 2, 3, 8
 SLOT, ROLLOUTS = 10, 12

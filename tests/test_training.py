@@ -445,8 +445,8 @@ def test_resact_inputs_restart_with_every_episode(params):
     in; where the step ended an episode, the new episode's first frame and base action, so its first context has a
     zero frame difference and a_{t-1} = a0 (App. B.4) exactly as the first episode's. The frozen controller starts
     the same way."""
-    from efn_jax import controllers
-    from efn_jax.act import context, resact_act
+    from efn_jax import controllers, learners
+    from efn_jax.learners import resact as resact_learner
     from efn_jax.training import previous_step
 
     resact = CFG.replace(method=dict(learner="resact", reward_source="env"))  # the same actor, other inputs
@@ -455,13 +455,13 @@ def test_resact_inputs_restart_with_every_episode(params):
                                               (CFG.shapes.token_shape, CFG.shapes.action_shape) * 2)
     done = jnp.asarray([True, False])
     prev_tokens, prev_action = previous_step(done, frame, executed, next_frame, next_base)
-    ctx = context(resact, None, next_frame, next_base, None, prev_tokens, prev_action)
+    ctx = learners.context(resact, None, next_frame, next_base, None, prev_tokens, prev_action)
     np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[0]), 0.0)  # a new episode: no difference yet
     np.testing.assert_array_equal(np.asarray(ctx.ret_action[0]), np.asarray(next_base[0]))
     np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[1]), np.asarray(next_frame[1] - frame[1]))
     np.testing.assert_array_equal(np.asarray(ctx.ret_action[1]), np.asarray(executed[1]))
-    control = controllers.resact(resact, params)
+    control = learners.frozen(None, resact, params, None)
     first, memory, _ = control(SimpleNamespace(obs=next_frame), next_base, controllers.initial_memory(resact, 2), None)
-    np.testing.assert_allclose(np.asarray(first), np.asarray(resact_act(params, next_frame, next_base, next_frame,
-                                                                         next_base, resact)), atol=1e-6)
+    want = resact_learner.act(params, next_frame, next_base, next_frame, next_base, resact)
+    np.testing.assert_allclose(np.asarray(first), np.asarray(want), atol=1e-6)
     assert bool(memory.started) and np.array_equal(np.asarray(memory.prev_action), np.asarray(first))

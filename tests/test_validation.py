@@ -1,7 +1,8 @@
 """Validation before any work (issue 42): every config value with a range is refused in one line that names its
-field; train.py prints that line and exits 2 before it touches a device or an env; the offline bank's size is
-computed before it is allocated and a bank that cannot fit is refused in one line. No env is built and nothing is
-compiled beyond a tiny jit: every test here takes milliseconds."""
+field; train.py and eval.py print that line and exit 2 before they touch a device, an env or a checkpoint (flags
+that mirror a config field take its type and choices); the offline bank's size is computed before it is allocated
+and a bank that cannot fit is refused in one line. No env is built and nothing is compiled beyond a tiny jit: every
+test here takes milliseconds."""
 import dataclasses
 import math
 import re
@@ -97,9 +98,31 @@ def test_override_refuses_a_bad_value_naming_it():
         config_lib.override(config_lib.default(), ["train.num_envs=none"])
 
 
-def test_a_traced_reference_length_is_not_checked():
-    """retrieve_sharded replaces ref_length by a traced L-bar inside jit: the config must still construct."""
-    assert jax.jit(lambda x: dataclasses.replace(RetrievalConfig(), ref_length=x).k)(3.0) == RetrievalConfig().k
+def test_a_config_holds_static_values_only():
+    """A traced value (retrieve_sharded's global L-bar) is an argument of the function that reads it, never a field
+    of a frozen config: one is refused, in one line naming the field."""
+    def build(x):
+        with pytest.raises(ValueError, match="retrieval.ref_length must be none or a number > 0") as info:
+            dataclasses.replace(RetrievalConfig(), ref_length=x)
+        assert "\n" not in str(info.value)
+        return x
+
+    jax.jit(build)(3.0)
+    assert hash(config_lib.default()) == hash(config_lib.default())  # hashable: a static argument of jax.jit
+
+
+LEARNER_INPUTS = {  # learner: (retrieval, row_slots, state, prev_frame, bank_memory), what the networks read
+    "efn": (True, True, False, False, False), "resact": (False, True, False, True, False),
+    "r2a": (False, False, True, False, True), "gcttt": (False, False, True, False, False)}
+
+
+@pytest.mark.parametrize("learner", config_lib.LEARNERS)
+def test_each_learner_declares_its_inputs(learner):
+    method = config_lib.with_learner(config_lib.default(), learner).method
+    inputs = config_lib.MethodConfig(learner=learner).inputs
+    got = (inputs.retrieval, inputs.row_slots, inputs.state, inputs.prev_frame, inputs.bank_memory)
+    assert got == LEARNER_INPUTS[learner] and inputs.reads and method.use_retrieval == inputs.retrieval
+    assert method.inputs.state == (learner != "efn")  # train.py's ResAct reads l and f_prop (state_inputs)
 
 
 @pytest.mark.parametrize("argv, said", [
@@ -110,6 +133,9 @@ def test_a_traced_reference_length_is_not_checked():
     (["--set", "retrieval.temperature=0"], "positive temperature"),
     (["--preset", "nope"], "unknown preset 'nope'"),
     (["--num_envs", "0"], "--num_envs must be positive, got 0"),  # argparse's own error, one line too
+    (["--num_envs", "many"], "argument --num_envs: invalid int value: 'many'"),
+    (["--admission", "best"], "argument --admission: invalid choice: 'best'"),  # the config's choices
+    (["--bank_placement", "everywhere"], "argument --bank_placement: invalid choice: 'everywhere'"),
     (["--bogus"], "unrecognized arguments: --bogus")])
 def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
     cli = load_script("train_cli", "train.py")
@@ -122,6 +148,45 @@ def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
     lines = captured.err.splitlines()
     assert len(lines) == 1 and lines[0].startswith("train.py: error: ") and said in lines[0], captured.err
     assert captured.out == "" and not (tmp_path / "run").exists()  # refused before anything was set up
+
+
+def test_train_flags_that_mirror_a_config_field_set_it():
+    cli = load_script("train_cli", "train.py")
+    given = dict(num_envs="16", total_steps="160", steps_per_epoch="5", seed="3", log_every="2", checkpoint_every="4",
+                 eval_episodes="0", bank_placement="sharded", reward="env", admission="success")
+    args = cli.parse_args([*(x for flag, value in given.items() for x in (f"--{flag}", value)), "--groups", "2"])
+    paths = {flag: path for items in cli.CONFIG_FLAGS.values() for flag, path, _, _ in items}
+    assert set(paths) == set(given) | {"groups"}
+    cfg = cli.build_config(args, groups=2)
+    want = config_lib.override(config_lib.default(), [f"{paths[f]}={v}" for f, v in given.items()] + ["train.groups=2"])
+    assert cfg == want
+    unset = cli.build_config(cli.parse_args(["--preset", "smoke"]))  # unset flags leave the preset's values
+    assert unset == config_lib.smoke()
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["--jobs", "0"], "--jobs must be positive, got 0"),
+    (["--retrieval_temperature", "nan"], "retrieval_temperature must be finite and >= 0, got nan"),
+    (["--retrieval_temperature", "inf"], "retrieval_temperature must be finite and >= 0, got inf"),
+    (["--similarity_threshold", "5"], "similarity_threshold must be in [0, 1]"),
+    (["--similarity_threshold", "-0.5"], "similarity_threshold must be in [0, 1]"),
+    (["--episodes_per_task", "-5"], "episodes_per_task must be positive, got -5"),
+    (["--site_count", "0", "--sites", "train"], "--site_count must be positive, got 0"),
+    (["--warmup_waves", "-1"], "warmup_waves must be >= 0, got -1"),
+    (["--wave_envs", "many"], "argument --wave_envs: invalid int value: 'many'"),
+    (["--admit", "some"], "argument --admit: invalid choice: 'some'")])
+def test_eval_cli_refuses_bad_flags_in_one_line_naming_the_field(argv, said, tmp_path, capsys):
+    """Refused before any env is imported or checkpoint read (the checkpoint named here does not exist)."""
+    cli = load_script("eval_cli", "eval.py")
+    try:
+        code = cli.main(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "out"), *argv])
+    except SystemExit as e:  # argparse exits itself
+        code = e.code
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("eval.py: error: ") and said in lines[0], captured.err
+    assert captured.out == "" and not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("capacity, max_rollouts, token_shape, action_shape, instruction_dim, token_dtype, tasks", [

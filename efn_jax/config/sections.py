@@ -1,42 +1,18 @@
-"""Frozen configuration dataclasses and the named presets ``smoke``, ``default``, ``fast``, ``paper`` and ``sites``.
+"""The config sections: one frozen dataclass per part of the method, and ``EFNConfig``, which holds them all.
 
-Every knob of the method lives here (or in the module that owns the equation: ``RewardConfig`` in
-``reward.py``, ``RetrievalConfig`` in ``retrieval.py``). Configs are frozen and hashable, so they can be
-passed as static arguments to ``jax.jit``. ``to_dict``/``from_dict`` give the JSON form written into
-checkpoints and exported policies.
+Every field is a static Python value, so a config is hashable and can be a static argument of ``jax.jit`` (a
+value computed under a trace goes to the function that reads it as an argument instead). Each section refuses an
+out-of-range value in one line naming its field (``errors.check_fields``). The retrieval and reward sections live
+here rather than beside their equations so that the config imports no JAX code and no module that reads it.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
+import numbers
 
 from efn_jax.errors import check_fields
-from efn_jax.retrieval import RetrievalConfig
-from efn_jax.reward import RewardConfig, RewardNormConfig
-
-
-@dataclasses.dataclass(frozen=True)
-class Shapes:
-    """The latent interface of the frozen base policy (SPEC "The latent interface")."""
-
-    num_tokens: int = 16  # L: visual/scene tokens per frame
-    token_dim: int = 64  # C: channels per token (= key size d_k)
-    action_tokens: int = 4  # T_a: latent action tokens per decision
-    action_dim: int = 16  # D_a: channels per latent action token
-    instruction_dim: int = 384  # D_l: instruction embedding (MiniLM-L6 gives 384)
-
-    def __post_init__(self):
-        check_fields("shapes", self, ((name, lambda v: v >= 1, ">= 1") for name in
-                                      ("num_tokens", "token_dim", "action_tokens", "action_dim", "instruction_dim")))
-
-    @property
-    def token_shape(self) -> tuple[int, int]:
-        return (self.num_tokens, self.token_dim)
-
-    @property
-    def action_shape(self) -> tuple[int, int]:
-        return (self.action_tokens, self.action_dim)
+from efn_jax.interface import Shapes  # the base policy's latent interface, a section of every config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +105,107 @@ class SACConfig:
             raise ValueError(f"sac.flat_optimizer must be true or false, got {self.flat_optimizer!r}")
 
 
+
+TASK_MATCHES = ("top_n", "exact")
+SELECTIONS = ("sample", "argmax")
+EXACT_MATCH = 1e-4  # 1 - cos of the same instruction is ~1e-7; the suites' closest two instructions: 0.014
+IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")  # shortlist algorithms (efn_jax.retrieval)
+
+
+def _number_or_none(value) -> bool:
+    """A static number (not a bool, a string or a traced array) or None."""
+    return value is None or (isinstance(value, numbers.Real) and not isinstance(value, bool))
+
+
+@dataclasses.dataclass(frozen=True)
+class RetrievalConfig:
+    """Retrieval (Sec. 3.2, 3.4): the instruction filter, the efficiency prior, the top-k shortlist and the
+    softmax over it; ``impl`` picks the shortlist algorithm (``efn_jax.retrieval``), all return the same rows."""
+
+    k: int = 8  # shortlist size N_k
+    temperature: float = 0.05  # softmax temperature tau (the paper uses 0.05 throughout)
+    top_n_rollouts: int = 32  # instruction filter: keep the n rollouts whose embeddings are closest
+    lam: float = 0.9  # score = lam * cos(q, k_i) + (1 - lam) * g(L_rho(i))
+    beta: float = 1.0  # g(L) = exp(-beta * L / ref_length)
+    ref_length: float | None = None  # L-bar; None: the mean length of the candidate rollouts
+    use_instruction_filter: bool = True
+    # The instruction filter: "top_n", the paper's ``top_n_rollouts`` rollouts closest to l*; "exact", every
+    # rollout of the same instruction (cos(l*, l_tau) >= 1 - EXACT_MATCH), whatever the bank's size
+    task_match: str = "top_n"
+    # How training draws the row the actor reads: "sample" from softmax(s-tilde / tau) (Sec. 3.2), or "argmax", the
+    # rule of the frozen evaluation, so that training and deployment read the same row
+    selection: str = "sample"
+    use_efficiency_prior: bool = True
+    impl: str = "two_stage"  # shortlist algorithm, see efn_jax.retrieval's docstring; all return the same rows
+    top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
+
+    def __post_init__(self):
+        for name in ("k", "temperature", "top_n_rollouts", "lam", "beta"):  # numbers, for the comparisons below
+            value = getattr(self, name)
+            if value is None or isinstance(value, str):
+                raise ValueError(f"retrieval.{name} must be a number, got {value!r}")
+        for name in ("use_instruction_filter", "use_efficiency_prior"):
+            if getattr(self, name) not in (True, False):
+                raise ValueError(f"retrieval.{name} must be true or false, got {getattr(self, name)!r}")
+        for name in ("ref_length", "top_k_block"):
+            if not _number_or_none(getattr(self, name)):
+                raise ValueError(f"retrieval.{name} must be none or a number > 0, got {getattr(self, name)!r}")
+        positive = dict(k=self.k, temperature=self.temperature, top_n_rollouts=self.top_n_rollouts,
+                        ref_length=1.0 if self.ref_length is None else self.ref_length,
+                        top_k_block=1 if self.top_k_block is None else self.top_k_block)
+        bad = {name: v for name, v in positive.items() if not v > 0}
+        if bad:
+            raise ValueError(f"retrieval config needs positive {', '.join(f'{n} (got {v})' for n, v in bad.items())}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"retrieval lam must be in [0, 1], got {self.lam}")
+        if not math.isfinite(self.temperature):
+            raise ValueError(f"retrieval.temperature must be finite, got {self.temperature}")
+        if not (math.isfinite(self.beta) and self.beta >= 0):
+            raise ValueError(f"retrieval.beta must be finite and >= 0, got {self.beta}")
+        if self.impl not in IMPLS:
+            raise ValueError(f"unknown retrieval impl {self.impl!r}; use one of {IMPLS}")
+        for name, value, valid in (("task_match", self.task_match, TASK_MATCHES),
+                                   ("selection", self.selection, SELECTIONS)):
+            if value not in valid:
+                raise ValueError(f"retrieval {name} must be one of {valid}, got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardConfig:
+    """Weights of Eq. 13 (``efn_jax.reward``); defaults are the paper's (App. B.2)."""
+
+    w_abs: float = 0.1  # a = s_next: how close the next frame is to the retrieved successor
+    w_prog: float = 20.0  # [p]_+ with p = s_next - s_cur: progress along the retrieved experience
+    w_mot: float = 0.3  # m = 1 - s_stay: the scene moved
+    w_lazy: float = 20.0  # the anti-idling penalty s_next * n * s_stay, n = [eps - p]_+
+    eps: float = 5e-3  # progress below which a step counts as idle
+    lam_time: float = 0.01  # a constant cost per step
+    lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
+
+    def __post_init__(self):
+        check_fields("reward", self, ((name, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
+                                      for name in ("w_abs", "w_prog", "w_mot", "w_lazy", "eps", "lam_time", "lam_res")))
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardNormConfig:
+    """Running reward normaliser: clip(gain * (r - mean) / std, +-clip). The authors' beta code names momentum
+    0.002, gain 8 and clip 4; how its gain enters is not documented, so the default gain is 1 (every run in
+    bench/results used gain 1) and gain 8 is one ``--set reward_norm.gain=8`` away."""
+
+    enabled: bool = True
+    momentum: float = 0.002
+    gain: float = 1.0
+    clip: float = 4.0
+
+    def __post_init__(self):
+        if self.enabled not in (True, False):
+            raise ValueError(f"reward_norm.enabled must be true or false, got {self.enabled!r}")
+        check_fields("reward_norm", self, (("momentum", lambda v: 0 < v <= 1, "in (0, 1]"),
+                                           ("gain", lambda v: math.isfinite(v) and v > 0, "finite and > 0"),
+                                           ("clip", lambda v: v > 0, "> 0")))
+
+
 REWARD_SOURCES = ("dense", "env")
 EXPERIENCE_CONTEXTS = ("step", "transition", "correction")
 RETRIEVED_ACTIONS = ("base", "executed")
@@ -140,13 +217,40 @@ PROPRIO_TOKENS = (0, 13)
 
 
 @dataclasses.dataclass(frozen=True)
+class LearnerInputs:
+    """What a learner's actor and critics read besides the current frame F_t and the base action a0_t. The networks
+    and the training loop size and fill their inputs from these traits; the learner's module (``efn_jax.learners``)
+    builds the context itself. Here, below the networks, so that they need not import the learners."""
+
+    retrieval: bool  # a bank row that EFN's retrieval returned (F_hat, a_hat and, per experience_context, more)
+    row_slots: bool  # the (F_hat, a_hat) token and action slots, filled by the retrieved row or ResAct's inputs
+    state: bool  # App. B.4's state parts: the instruction embedding e(l) and the proprioception f_prop
+    prev_frame: bool  # the previous frame F_{t-1} and executed action a_{t-1}, carried from step to step
+    bank_memory: bool  # the bank's rows as memory, for a retrieval context learned inside the networks (R2A's u_t)
+    reads: str  # the inputs in words, for messages that refuse the policy where other inputs are needed
+
+
+LEARNER_INPUTS = {
+    "efn": LearnerInputs(retrieval=True, row_slots=True, state=False, prev_frame=False, bank_memory=False,
+                         reads="EFN's retrieved experience"),
+    "resact": LearnerInputs(retrieval=False, row_slots=True, state=False, prev_frame=True, bank_memory=False,
+                            reads="the token difference and the previous action (a ResAct-style policy)"),
+    "r2a": LearnerInputs(retrieval=False, row_slots=False, state=True, prev_frame=False, bank_memory=True,
+                         reads="its own retrieval context over the bank (an R2A-style policy)"),
+    "gcttt": LearnerInputs(retrieval=False, row_slots=False, state=True, prev_frame=False, bank_memory=False,
+                           reads="the state and goal (a GC-TTT-style policy)"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
 class MethodConfig:
     """What is trained: EFN, one of its ablations (the paper's ablation table) or a baseline of App. B.4.
 
     ``learner``: "efn"; "resact", the residual on (F_t, F_t - F_{t-1}, a_{t-1}) without retrieval; "r2a", the
     residual whose actor and critic read a learned retrieval context u_t (``efn_jax.r2a``); "gcttt", a goal-conditioned
-    residual adapted by behaviour cloning before each evaluation episode (``efn_jax.gcttt``). ``use_retrieval`` (a
-    property) is True for EFN alone: the learners whose networks read a row that ``retrieval.retrieve`` returned."""
+    residual adapted by behaviour cloning before each evaluation episode (``efn_jax.gcttt``). ``inputs`` (a
+    property) says what its networks read (``LEARNER_INPUTS``); ``use_retrieval`` is True for EFN alone: the learner
+    whose networks read a row that ``retrieval.retrieve`` returned."""
 
     learner: str = "efn"
     # "dense": Eq. 13 (normalised by ``reward_norm``); "env": the env's sparse success (w/o dense, the baselines)
@@ -193,9 +297,16 @@ class MethodConfig:
                                ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0")))
 
     @property
+    def inputs(self) -> LearnerInputs:
+        """What the learner's networks read (``LEARNER_INPUTS``): ResAct reads the state too with
+        ``state_inputs``."""
+        inputs = LEARNER_INPUTS[self.learner]
+        return dataclasses.replace(inputs, state=True) if self.state_inputs else inputs
+
+    @property
     def use_retrieval(self) -> bool:
         """Whether the networks read a row that EFN's retrieval returned (``learner == "efn"``)."""
-        return self.learner == "efn"
+        return self.inputs.retrieval
 
 
 @dataclasses.dataclass(frozen=True)
@@ -253,6 +364,7 @@ class GCTTTConfig:
 
 ADMISSIONS = ("success", "success_near", "all")
 BANK_SOURCES = ("base", "demos")
+BANK_PLACEMENTS = ("auto", "replicated", "sharded")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -321,8 +433,8 @@ class TrainConfig:
                 raise ValueError(f"train.{name} must be a number, got {value!r}")
         if self.groups < 1 or self.num_envs % self.groups:
             raise ValueError(f"groups ({self.groups}) must be >= 1 and divide num_envs ({self.num_envs})")
-        if self.bank_placement not in ("auto", "replicated", "sharded"):
-            raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use auto, replicated or sharded")
+        if self.bank_placement not in BANK_PLACEMENTS:
+            raise ValueError(f"unknown bank_placement {self.bank_placement!r}; use {', '.join(BANK_PLACEMENTS)}")
         section = "train"
         check_fields(section, self, (
                 ("num_envs", lambda v: v >= 1, ">= 1"), ("total_steps", lambda v: v >= 1, ">= 1"),
@@ -334,6 +446,8 @@ class TrainConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EFNConfig:
+    """Every section of one run's config; ``name`` is the preset it started from (``efn_jax.config.presets``)."""
+
     name: str = "default"
     shapes: Shapes = Shapes()
     network: NetworkConfig = NetworkConfig()
@@ -358,252 +472,9 @@ class EFNConfig:
         return dataclasses.replace(self, **updates)
 
 
-_SECTIONS = {
-    "shapes": Shapes,
-    "network": NetworkConfig,
-    "retrieval": RetrievalConfig,
-    "reward": RewardConfig,
-    "reward_norm": RewardNormConfig,
-    "sac": SACConfig,
-    "method": MethodConfig,
-    "bank": BankConfig,
-    "train": TrainConfig,
-    "r2a": R2AConfig,
-    "gcttt": GCTTTConfig,
-}
+# The fields that take one of a fixed set of values, by "section.field" (a CLI offers them as a flag's choices)
+CHOICES = {"retrieval.task_match": TASK_MATCHES, "retrieval.selection": SELECTIONS, "retrieval.impl": IMPLS,
+           "method.learner": LEARNERS, "method.reward_source": REWARD_SOURCES,
+           "method.experience_context": EXPERIENCE_CONTEXTS, "method.retrieved_action": RETRIEVED_ACTIONS,
+           "bank.admission": ADMISSIONS, "bank.source": BANK_SOURCES, "train.bank_placement": BANK_PLACEMENTS}
 
-
-def _parse_field(text: str, current: Any, name: str):
-    if text.lower() == "none":
-        return None
-    kind = type(current)
-    if kind is tuple:  # a comma list of integers
-        try:
-            return tuple(int(x) for x in text.split(",") if x.strip())
-        except ValueError:
-            raise ValueError(f"{name} takes a comma list of integers, got {text!r}") from None
-    if kind is bool:
-        if text.lower() not in ("true", "false", "1", "0"):
-            raise ValueError(f"{name} takes true or false, got {text!r}")
-        return text.lower() in ("true", "1")
-    if kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            raise ValueError(f"{name} takes a {kind.__name__}, got {text!r}") from None
-    if current is None:  # an optional number that is unset by default
-        try:
-            return float(text)
-        except ValueError:
-            return text
-    return text
-
-
-def override(config: EFNConfig, assignments) -> EFNConfig:
-    """``override(cfg, ["sac.batch_size=128", "network.residual_scale=0.2"])``: set fields by dotted name,
-    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them. A residual
-    scale given in latent units turns off its derivation from ``residual_control`` (unless that is set too)."""
-    sections: dict[str, dict] = {}
-    names = [item.partition("=")[0].strip() for item in assignments]
-    if "network.residual_scale" in names and "network.residual_control" not in names:
-        sections["network"] = {"residual_control": None}
-    for item in assignments:
-        name, sep, text = item.partition("=")
-        section, dot, field = name.strip().partition(".")
-        if not sep or not dot:
-            raise ValueError(f"expected section.field=value, got {item!r}")
-        if section not in _SECTIONS:
-            raise ValueError(f"unknown config section {section!r}; valid: {', '.join(_SECTIONS)}")
-        fields = {f.name for f in dataclasses.fields(_SECTIONS[section])}
-        if field not in fields:
-            raise ValueError(f"unknown field {field!r} of section {section!r}; valid: {', '.join(sorted(fields))}")
-        current = getattr(getattr(config, section), field)
-        sections.setdefault(section, {})[field] = _parse_field(text.strip(), current, name)
-    return config.replace(**sections)
-
-
-def to_dict(config: EFNConfig) -> dict[str, Any]:
-    return dataclasses.asdict(config)
-
-
-def from_dict(data: dict[str, Any]) -> EFNConfig:
-    """Inverse of ``to_dict``; unknown keys raise so that a config from another version is not half-read."""
-    kwargs: dict[str, Any] = {"name": data.get("name", "default")}
-    for key, cls in _SECTIONS.items():
-        section = dict(data.get(key, {}))
-        if key == "method" and "use_retrieval" in section:  # configs written before ``learner`` existed
-            if not section.pop("use_retrieval"):
-                section.setdefault("learner", "resact")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(section) - known
-        if unknown:
-            raise ValueError(f"config section {key!r} has unknown fields {sorted(unknown)}")
-        kwargs[key] = cls(**section)
-    unknown_sections = set(data) - set(_SECTIONS) - {"name"}
-    if unknown_sections:
-        raise ValueError(f"config has unknown sections {sorted(unknown_sections)}")
-    return EFNConfig(**kwargs)
-
-
-def smoke() -> EFNConfig:
-    """Tiny shapes and budgets for CPU tests."""
-    return EFNConfig(
-        name="smoke",
-        # a mean head near zero rather than at it, so that the CPU tests' residual equations see a residual
-        network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32, mean_init_scale=1e-3),
-        retrieval=RetrievalConfig(k=4, top_n_rollouts=8),
-        sac=SACConfig(batch_size=32, updates_per_step=1, replay_capacity=4_096),
-        bank=BankConfig(rollouts_per_task=2),
-        train=TrainConfig(num_envs=8, total_steps=8 * 2 * 5, steps_per_epoch=5, eval_episodes=16,
-                          checkpoint_every=1),
-        r2a=R2AConfig(neighbours=4, key_dim=16, hidden=32),
-        gcttt=GCTTTConfig(top_m=32, steps=2, replay_rollouts_per_task=2),
-    )
-
-
-# The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
-# exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
-# target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
-# policy's more sensitive head gets the same start as the scripted one (efn_jax.residual).
-RESIDUAL_CONTROL = 0.125
-EXPLORATION_STD = 0.38
-
-
-def _bounded(network: NetworkConfig = NetworkConfig(), control: float = RESIDUAL_CONTROL,
-             std: float = EXPLORATION_STD) -> NetworkConfig:
-    """``network`` with its residual bounded in control units and its initial exploration std ``std``."""
-    return dataclasses.replace(network, residual_control=control, init_log_std=math.log(std))
-
-
-def default() -> EFNConfig:
-    """Small shapes for the shipped MJX suites: 256 envs train fast on one GPU. The residual is bounded in control
-    units and explores with a fixed fraction of its range (``RESIDUAL_CONTROL``, ``EXPLORATION_STD``)."""
-    return EFNConfig(name="default", network=_bounded(), sac=SACConfig(target_std=EXPLORATION_STD))
-
-
-def paper() -> EFNConfig:
-    """The paper's shapes (tokens 256x4096, latent action 4x4096, width 1024, 2 encoder layers) and its SAC
-    schedule (batch 32, one update per env step)."""
-    return EFNConfig(
-        name="paper",
-        shapes=Shapes(num_tokens=256, token_dim=4096, action_tokens=4, action_dim=4096, instruction_dim=4096),
-        network=NetworkConfig(width=1024, num_heads=8, encoder_layers=2, head_hidden=1024, dropout=0.1,
-                              dtype="bfloat16"),
-        sac=SACConfig(batch_size=32, updates_per_step=1),
-        train=TrainConfig(num_envs=1),
-    )
-
-
-def fast() -> EFNConfig:
-    """``default`` with the SAC settings that learn in a few minutes of wall time at ~1024 envs on one GPU
-    (bench/results/learning/README.md): 32 gradient steps of batch 512 per actor step, a success bonus of 5
-    (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for actor
-    and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
-    gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
-    five changes matters has not been measured."""
-    return EFNConfig(name="fast", network=_bounded(),
-                     sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
-                                   init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
-                     method=MethodConfig(success_bonus=5.0))
-
-
-FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
-
-
-SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
-SITE_EXPLORATION_STD = 0.05
-# The actor's Adam step and its critic-only start at sites: with a range 8x the fixed scene's, fast's actor step
-# (1e-3) drove the zero-initialised mean head to saturation within 600 updates (residual norm 7.3 in the first
-# epoch, the frozen policy at 0% on the held-out sites; bench/results/README.md "Site demonstrations")
-SITE_ACTOR_LR = 3e-5
-SITE_ACTOR_WARMUP = 2048
-SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
-
-
-def sites() -> EFNConfig:
-    """``fast`` for deployment sites (envs' ``sites`` option), where only a site's experience tells the residual
-    what the current frame cannot (README "Deployment sites"). The training bank holds the spec's site
-    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``; ``bank.grow`` adds the
-    actor's own successes); retrieval keeps to the episode's site and exact task and takes the best row in training
-    as at evaluation; the networks read the retrieved transition (F_hat, a_hat, F_hat+) and l, a_hat as executed
-    there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
-    bench/results/README.md "Site demonstrations"). The residual may move the control by a
-    whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
-    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
-    that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
-    after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
-    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs."""
-    config = fast()
-    network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
-    return dataclasses.replace(
-        config, name="sites", bank=BankConfig(source="demos"), reward=RewardConfig(),
-        network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX),
-        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
-                                actor_warmup=SITE_ACTOR_WARMUP),
-        retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
-        method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
-                                   reward_source="env"))
-
-
-# ----------------------------------------------------------------------------------------------- learners, ablations
-# The settings ``train.py --method`` applies on top of a preset: each baseline of App. B.4 on the env reward alone
-# (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
-LEARNER_SETTINGS = {
-    "efn": {},
-    "resact": dict(method=dict(learner="resact", state_inputs=True, reward_source="env")),
-    "r2a": dict(method=dict(learner="r2a", reward_source="env")),
-    "gcttt": dict(method=dict(learner="gcttt", reward_source="env")),
-}
-
-DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
-
-# The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
-# ``fast`` preset's own addition. w/o SAC: the paper replaces SAC by "a value-style critic without the
-# entropy-regularized actor update"; here the actor stays and is deterministic (DDPG-style: it ascends min Q, with no
-# entropy term and no temperature, exploring with Gaussian noise of 0.1 x the residual range): a critic-only
-# controller would need the critic at deployment, and the exported policy holds the actor alone. w/o anti-idle drops
-# the anti-idling penalty (w_lazy); the motion term m_t, which Eq. 13 keeps "to avoid degenerate idling", stays.
-# Direct action: the actor's output is the whole latent action, within +-DIRECT_ACTION_SCALE so that it can express
-# every control (App. C.3: "the same lightweight MLP head").
-ABLATIONS = {
-    "no_sac": dict(method=dict(deterministic=True)),
-    "no_dense": dict(method=dict(reward_source="env")),
-    "no_instruction": dict(retrieval=dict(use_instruction_filter=False)),
-    "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
-    "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
-    "direct_action": dict(method=dict(direct_action=True),
-                          network=dict(residual_scale=DIRECT_ACTION_SCALE, residual_control=None)),
-    "no_success_bonus": dict(method=dict(success_bonus=0.0)),
-}
-
-
-def demo_levels(most: int) -> tuple[int, ...]:
-    """The demonstrations per task the training sites hold for ``train.py --site_demos N``: 0, the powers of two
-    below N, and N (16: 0, 1, 2, 4, 8, 16)."""
-    if most < 0:
-        raise ValueError(f"site demonstrations must be >= 0, got {most}")
-    return tuple(sorted({0, most} | {2 ** k for k in range(most.bit_length()) if 2 ** k < most}))
-
-
-def with_learner(config: EFNConfig, learner: str) -> EFNConfig:
-    """``config`` trained as ``learner`` (``LEARNER_SETTINGS``)."""
-    if learner not in LEARNER_SETTINGS:
-        raise ValueError(f"unknown learner {learner!r}; choose one of {', '.join(LEARNER_SETTINGS)}")
-    return config.replace(**LEARNER_SETTINGS[learner])
-
-
-def ablate(config: EFNConfig, name: str) -> EFNConfig:
-    """``config`` with the part ``name`` of ``ABLATIONS`` removed (fields of other sections kept)."""
-    if name not in ABLATIONS:
-        raise ValueError(f"unknown ablation {name!r}; choose one of {', '.join(ABLATIONS)}")
-    return config.replace(**ABLATIONS[name])
-
-
-PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites}
-
-
-def get_preset(name: str) -> EFNConfig:
-    try:
-        return PRESETS[name]()
-    except KeyError:
-        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None

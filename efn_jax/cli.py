@@ -1,0 +1,51 @@
+"""What ``train.py`` and ``eval.py`` share: an argparse parser that refuses a bad flag in one line, a help formatter,
+and flags derived from the fields of a frozen dataclass (a config section, ``evaluation.EvalSettings``), so that a
+flag's type, default and choices come from the library and cannot drift from it."""
+from __future__ import annotations
+
+import argparse
+from typing import Iterable, Mapping, Sequence
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse, but a bad flag is refused in one line (``<prog>: error: ...``, status 2) instead of the usage
+    text followed by the error: ``--help`` shows the usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """argparse's help with each flag's default, except a None one: the help of a flag that is unset by default
+    says what it then leaves (``field_flag``'s ``unset``)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+def _boolean(text: str) -> bool:
+    if text.lower() not in ("true", "false", "1", "0"):
+        raise argparse.ArgumentTypeError(f"takes true or false, got {text!r}")
+    return text.lower() in ("true", "1")
+
+
+def field_flag(parser, defaults, field: str, what: str, *, flag: str | None = None,
+               choices: Sequence | None = None, unset: str | None = None) -> None:
+    """Adds ``--<flag>`` (``--<field>`` by default) to ``parser`` (or an argument group) for the field ``field`` of
+    the frozen dataclass instance ``defaults``, typed as its value there (a bool takes true or false). Its default
+    is that value; with ``unset`` it is None, which leaves the field to whatever else sets it (``unset`` says what,
+    in the help: "the preset's")."""
+    value = getattr(defaults, field)
+    if value is None:
+        raise TypeError(f"{type(defaults).__name__}.{field} defaults to None: its flag's type cannot be derived")
+    kind = _boolean if isinstance(value, bool) else type(value)
+    default, shown = (None, unset) if unset is not None else (value, "%(default)s")
+    parser.add_argument(f"--{flag or field}", type=kind, default=default, choices=choices,
+                        help=f"{what} (default: {shown})")
+
+
+def field_flags(parser, defaults, fields: Iterable[tuple[str, str]], choices: Mapping[str, Sequence] | None = None,
+                unset: str | None = None) -> None:
+    """``field_flag`` for each ``(field, what it is)`` of ``fields``, with the choices ``choices`` names for it."""
+    for field, what in fields:
+        field_flag(parser, defaults, field, what, choices=(choices or {}).get(field), unset=unset)

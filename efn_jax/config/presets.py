@@ -1,0 +1,175 @@
+"""The named presets ``smoke``, ``default``, ``fast``, ``paper`` and ``sites``, and the settings applied on top of
+one: a learner (``with_learner``, ``LEARNER_SETTINGS``), a removed part (``ablate``, ``ABLATIONS``) and the site
+demonstrations' bank sizes (``demo_levels``)."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from efn_jax.config.sections import (BankConfig, EFNConfig, GCTTTConfig, MethodConfig, NetworkConfig, R2AConfig,
+                                     RetrievalConfig, RewardConfig, SACConfig, Shapes, TrainConfig)
+
+
+def smoke() -> EFNConfig:
+    """Tiny shapes and budgets for CPU tests."""
+    return EFNConfig(
+        name="smoke",
+        # a mean head near zero rather than at it, so that the CPU tests' residual equations see a residual
+        network=NetworkConfig(width=32, num_heads=2, encoder_layers=1, head_hidden=32, mean_init_scale=1e-3),
+        retrieval=RetrievalConfig(k=4, top_n_rollouts=8),
+        sac=SACConfig(batch_size=32, updates_per_step=1, replay_capacity=4_096),
+        bank=BankConfig(rollouts_per_task=2),
+        train=TrainConfig(num_envs=8, total_steps=8 * 2 * 5, steps_per_epoch=5, eval_episodes=16,
+                          checkpoint_every=1),
+        r2a=R2AConfig(neighbours=4, key_dim=16, hidden=32),
+        gcttt=GCTTTConfig(top_m=32, steps=2, replay_rollouts_per_task=2),
+    )
+
+
+# The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
+# exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
+# target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
+# policy's more sensitive head gets the same start as the scripted one (efn_jax.residual).
+RESIDUAL_CONTROL = 0.125
+EXPLORATION_STD = 0.38
+
+
+def _bounded(network: NetworkConfig = NetworkConfig(), control: float = RESIDUAL_CONTROL,
+             std: float = EXPLORATION_STD) -> NetworkConfig:
+    """``network`` with its residual bounded in control units and its initial exploration std ``std``."""
+    return dataclasses.replace(network, residual_control=control, init_log_std=math.log(std))
+
+
+def default() -> EFNConfig:
+    """Small shapes for the shipped MJX suites: 256 envs train fast on one GPU. The residual is bounded in control
+    units and explores with a fixed fraction of its range (``RESIDUAL_CONTROL``, ``EXPLORATION_STD``)."""
+    return EFNConfig(name="default", network=_bounded(), sac=SACConfig(target_std=EXPLORATION_STD))
+
+
+def paper() -> EFNConfig:
+    """The paper's shapes (tokens 256x4096, latent action 4x4096, width 1024, 2 encoder layers) and its SAC
+    schedule (batch 32, one update per env step)."""
+    return EFNConfig(
+        name="paper",
+        shapes=Shapes(num_tokens=256, token_dim=4096, action_tokens=4, action_dim=4096, instruction_dim=4096),
+        network=NetworkConfig(width=1024, num_heads=8, encoder_layers=2, head_hidden=1024, dropout=0.1,
+                              dtype="bfloat16"),
+        sac=SACConfig(batch_size=32, updates_per_step=1),
+        train=TrainConfig(num_envs=1),
+    )
+
+
+def fast() -> EFNConfig:
+    """``default`` with the SAC settings that learn in a few minutes of wall time at ~1024 envs on one GPU
+    (bench/results/learning/README.md): 32 gradient steps of batch 512 per actor step, a success bonus of 5
+    (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for actor
+    and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
+    gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
+    five changes matters has not been measured."""
+    return EFNConfig(name="fast", network=_bounded(),
+                     sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
+                                   init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
+                     method=MethodConfig(success_bonus=5.0))
+
+
+FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
+
+
+SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
+SITE_EXPLORATION_STD = 0.05
+# The actor's Adam step and its critic-only start at sites: with a range 8x the fixed scene's, fast's actor step
+# (1e-3) drove the zero-initialised mean head to saturation within 600 updates (residual norm 7.3 in the first
+# epoch, the frozen policy at 0% on the held-out sites; bench/results/README.md "Site demonstrations")
+SITE_ACTOR_LR = 3e-5
+SITE_ACTOR_WARMUP = 2048
+SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
+
+
+def sites() -> EFNConfig:
+    """``fast`` for deployment sites (envs' ``sites`` option), where only a site's experience tells the residual
+    what the current frame cannot (README "Deployment sites"). The training bank holds the spec's site
+    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``; ``bank.grow`` adds the
+    actor's own successes); retrieval keeps to the episode's site and exact task and takes the best row in training
+    as at evaluation; the networks read the retrieved transition (F_hat, a_hat, F_hat+) and l, a_hat as executed
+    there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
+    bench/results/README.md "Site demonstrations"). The residual may move the control by a
+    whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
+    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
+    that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
+    after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
+    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs."""
+    config = fast()
+    network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
+    return dataclasses.replace(
+        config, name="sites", bank=BankConfig(source="demos"), reward=RewardConfig(),
+        network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX),
+        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
+                                actor_warmup=SITE_ACTOR_WARMUP),
+        retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
+        method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
+                                   reward_source="env"))
+
+
+# ----------------------------------------------------------------------------------------------- learners, ablations
+# The settings ``train.py --method`` applies on top of a preset: each baseline of App. B.4 on the env reward alone
+# (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
+LEARNER_SETTINGS = {
+    "efn": {},
+    "resact": dict(method=dict(learner="resact", state_inputs=True, reward_source="env")),
+    "r2a": dict(method=dict(learner="r2a", reward_source="env")),
+    "gcttt": dict(method=dict(learner="gcttt", reward_source="env")),
+}
+
+DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
+
+# The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
+# ``fast`` preset's own addition. w/o SAC: the paper replaces SAC by "a value-style critic without the
+# entropy-regularized actor update"; here the actor stays and is deterministic (DDPG-style: it ascends min Q, with no
+# entropy term and no temperature, exploring with Gaussian noise of 0.1 x the residual range): a critic-only
+# controller would need the critic at deployment, and the exported policy holds the actor alone. w/o anti-idle drops
+# the anti-idling penalty (w_lazy); the motion term m_t, which Eq. 13 keeps "to avoid degenerate idling", stays.
+# Direct action: the actor's output is the whole latent action, within +-DIRECT_ACTION_SCALE so that it can express
+# every control (App. C.3: "the same lightweight MLP head").
+ABLATIONS = {
+    "no_sac": dict(method=dict(deterministic=True)),
+    "no_dense": dict(method=dict(reward_source="env")),
+    "no_instruction": dict(retrieval=dict(use_instruction_filter=False)),
+    "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
+    "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
+    "direct_action": dict(method=dict(direct_action=True),
+                          network=dict(residual_scale=DIRECT_ACTION_SCALE, residual_control=None)),
+    "no_success_bonus": dict(method=dict(success_bonus=0.0)),
+}
+
+
+def demo_levels(most: int) -> tuple[int, ...]:
+    """The demonstrations per task the training sites hold for ``train.py --site_demos N``: 0, the powers of two
+    below N, and N (16: 0, 1, 2, 4, 8, 16)."""
+    if most < 0:
+        raise ValueError(f"site demonstrations must be >= 0, got {most}")
+    return tuple(sorted({0, most} | {2 ** k for k in range(most.bit_length()) if 2 ** k < most}))
+
+
+def with_learner(config: EFNConfig, learner: str) -> EFNConfig:
+    """``config`` trained as ``learner`` (``LEARNER_SETTINGS``)."""
+    settings = LEARNER_SETTINGS.get(learner)
+    if settings is None:
+        raise ValueError(f"unknown learner {learner!r}; choose one of {', '.join(LEARNER_SETTINGS)}")
+    return config.replace(**settings)
+
+
+def ablate(config: EFNConfig, name: str) -> EFNConfig:
+    """``config`` with the part ``name`` of ``ABLATIONS`` removed (fields of other sections kept)."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown ablation {name!r}; choose one of {', '.join(ABLATIONS)}")
+    return config.replace(**ABLATIONS[name])
+
+
+PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites}
+
+
+def get_preset(name: str) -> EFNConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
