@@ -189,14 +189,10 @@ def run(args, argv) -> int:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse_args(argv)
-    try:
-        settings_from(args)  # every setting checked before the envs are imported or a checkpoint is read
-        return run(args, argv)
-    except UsageError as e:
-        print(f"eval.py: error: {e}", file=sys.stderr)
-        return 2
+    from efn_jax import cli
+
+    # every setting is checked before the envs are imported or a checkpoint is read
+    return cli.main("eval.py", parse_args, settings_from, run, argv)
 
 
 if __name__ == "__main__":

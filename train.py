@@ -222,18 +222,11 @@ def run(args, argv) -> int:
 
 
 def main(argv=None) -> int:
-    from efn_jax.errors import UsageError
+    from efn_jax import cli
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse_args(argv)
-    try:
-        if args.print_config:
-            return print_config(args)
-        build_config(args, args.groups)  # every flag and --set value checked before any device or env is set up
-        return run(args, argv)
-    except UsageError as e:
-        print(f"train.py: error: {e}", file=sys.stderr)
-        return 2
+    # every flag and --set value is checked before any device or env is set up
+    return cli.main("train.py", parse_args, lambda args: build_config(args, args.groups),
+                    lambda args, argv: print_config(args) if args.print_config else run(args, argv), argv)
 
 
 if __name__ == "__main__":

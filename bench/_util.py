@@ -5,6 +5,7 @@ Scripts in ``bench/`` import it as ``_util`` (``python bench/X.py`` puts ``bench
 """
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -33,6 +34,28 @@ def add_run_arguments(parser, repeats: bool = True) -> None:
     parser.add_argument("--out", default=None, help="JSON output path")
     parser.add_argument("--md", default=None, help="Markdown table path")
     add_cache_argument(parser)
+
+
+def site_probe_parser(description: str, episodes: int, quick: str) -> argparse.ArgumentParser:
+    """The flags the held-out-site probes share: --suite, --episodes (of the base policy), --demos (per task and
+    site), --sites (the first N held-out sites), --seed, --out and --quick (``quick``: what it shrinks)."""
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--suite", default="object")
+    p.add_argument("--episodes", type=int, default=episodes, help="base-policy episodes")
+    p.add_argument("--demos", type=int, default=4, help="demonstrations per task and site")
+    p.add_argument("--sites", type=int, default=4, help="the first N held-out sites")
+    p.add_argument("--seed", type=int, default=3)
+    p.add_argument("--out", default=None)
+    p.add_argument("--quick", action="store_true", help=quick)
+    return p
+
+
+def held_out_sites(args) -> tuple[tuple[int, int], dict]:
+    """The probe's sites (the first ``args.sites`` held-out ones) and the env options (30-decision episodes under
+    --quick), for ``envs.spec(suite, sites=sites, **options)``."""
+    import envs
+
+    return (envs.HELD_OUT_SITES[0], args.sites), ({"horizon": 30} if args.quick else {})
 
 
 def use_compilation_cache(path: str, min_compile_secs: float = 2.0) -> str | None:

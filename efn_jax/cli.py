@@ -4,7 +4,10 @@ flag's type, default and choices come from the library and cannot drift from it.
 from __future__ import annotations
 
 import argparse
-from typing import Iterable, Mapping, Sequence
+import sys
+from typing import Callable, Iterable, Mapping, Sequence
+
+from efn_jax.errors import UsageError
 
 
 class Parser(argparse.ArgumentParser):
@@ -49,3 +52,16 @@ def field_flags(parser, defaults, fields: Iterable[tuple[str, str]], choices: Ma
     """``field_flag`` for each ``(field, what it is)`` of ``fields``, with the choices ``choices`` names for it."""
     for field, what in fields:
         field_flag(parser, defaults, field, what, choices=(choices or {}).get(field), unset=unset)
+
+
+def main(prog: str, parse_args: Callable, check: Callable, run: Callable, argv=None) -> int:
+    """A CLI's whole life: parse ``argv`` (the process's by default), ``check(args)`` every value before any work,
+    then ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    try:
+        check(args)
+        return run(args, argv)
+    except UsageError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2

@@ -1,4 +1,4 @@
-"""Retrieval keys by mean-max fusion (paper Eq. 1-2) and the token cosine matrix (App. B.2)."""
+"""Retrieval keys by mean-max fusion (paper Eq. 1-2), the entity-order key, and the token cosine matrix (App. B.2)."""
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -15,6 +15,14 @@ def mean_max_key(features, eps: float = 1e-6):
     mean = _normalize(jnp.mean(tokens, axis=-2), eps)
     peak = _normalize(jnp.max(tokens, axis=-2), eps)
     return _normalize(0.5 * mean + 0.5 * peak, eps)
+
+
+def entity_key(features, eps: float = 1e-6):
+    """The tokens in entity order as one unit key: each token l2-normalised over channels, all concatenated and
+    normalised again. Unlike the mean-max key, which pools over tokens, it keeps which entity is where (a comparison
+    key for ``bench/probes``). ``[..., L, C] -> [..., L * C]`` float32, unit norm."""
+    tokens = _normalize(jnp.asarray(features, jnp.float32), eps)
+    return _normalize(tokens.reshape(tokens.shape[:-2] + (-1,)), eps)
 
 
 def token_cosine_matrix(x, y, eps: float = 1e-6):

@@ -16,6 +16,11 @@ def ref_mean_max_key(f, eps=1e-6):
     return ref_normalize(0.5 * m + 0.5 * x, eps)
 
 
+def ref_entity_key(f, eps=1e-6):
+    t = ref_normalize(np.asarray(f, np.float64), eps)
+    return ref_normalize(t.reshape(t.shape[:-2] + (-1,)), eps)
+
+
 def ref_logsumexp(a, axis):
     m = a.max(axis=axis, keepdims=True)
     return (m + np.log(np.exp(a - m).sum(axis=axis, keepdims=True))).squeeze(axis)

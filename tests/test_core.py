@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from efn_jax import RewardConfig, mean_max_key, shaped_reward, sinkhorn_plan, sinkhorn_similarity, token_cosine_matrix
+from efn_jax.keys import entity_key
 
-
-from references import ref_mean_max_key, ref_normalize, ref_reward, ref_sinkhorn
+from references import ref_entity_key, ref_mean_max_key, ref_normalize, ref_reward, ref_sinkhorn
 
 
 @pytest.fixture
@@ -33,6 +33,16 @@ def test_mean_max_key_is_unit_norm_and_token_order_invariant(rng):
     np.testing.assert_allclose(np.linalg.norm(k, axis=-1), 1.0, atol=1e-5)
     perm = rng.permutation(16)
     np.testing.assert_allclose(np.asarray(mean_max_key(f[:, perm])), k, atol=1e-6)
+
+
+def test_entity_key_matches_float64_reference_and_keeps_token_order(rng):
+    f = rng.normal(size=(3, 6, 8)).astype(np.float32) * rng.uniform(0.1, 10, size=(3, 6, 1))
+    k = np.asarray(entity_key(f))
+    assert k.shape == (3, 48)
+    np.testing.assert_allclose(k, ref_entity_key(f), atol=2e-6)
+    np.testing.assert_allclose(np.linalg.norm(k, axis=-1), 1.0, atol=1e-5)
+    swapped = np.asarray(entity_key(f[:, [1, 0, 2, 3, 4, 5]]))  # the same entities in other places: another key
+    assert np.all(np.sum(k * swapped, axis=-1) < 1 - 1e-3)
 
 
 def test_mean_max_key_under_jit_and_vmap(rng):

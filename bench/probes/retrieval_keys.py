@@ -12,7 +12,6 @@ entity-order key restricted to the gripper, the objects' relation to it and the 
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -22,23 +21,18 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
-from _util import device_name, write_json  # noqa: E402
+from _util import device_name, held_out_sites, site_probe_parser, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
-from efn_jax import demos  # noqa: E402
 from efn_jax.collect import run_episodes  # noqa: E402
-from efn_jax.keys import mean_max_key  # noqa: E402
+from efn_jax.keys import entity_key, mean_max_key  # noqa: E402
 
 RELATION_TOKENS = [0, 9, 10, 11, 12, 13]
 
 
-def _unit(x):
-    return x / (np.linalg.norm(x, axis=-1, keepdims=True) + 1e-6)
-
-
 KEYS = {"mean_max": lambda t: np.asarray(mean_max_key(jnp.asarray(t))),
-        "entity": lambda t: _unit(_unit(t).reshape(len(t), -1)),
-        "entity_relations": lambda t: _unit(_unit(t[:, RELATION_TOKENS]).reshape(len(t), -1))}
+        "entity": lambda t: np.asarray(entity_key(jnp.asarray(t))),
+        "entity_relations": lambda t: np.asarray(entity_key(jnp.asarray(t[:, RELATION_TOKENS])))}
 
 
 def relation(state):
@@ -57,21 +51,14 @@ def steps_of(episodes):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--suite", default="object")
-    p.add_argument("--demos", type=int, default=4, help="demonstrations per task and site")
-    p.add_argument("--episodes", type=int, default=128, help="base-policy query episodes")
-    p.add_argument("--sites", type=int, default=4)
+    p = site_probe_parser(__doc__.split("\n")[0], 128, "one site, 8 episodes, short episodes: a check")
     p.add_argument("--queries", type=int, default=3000, help="query steps sampled")
-    p.add_argument("--seed", type=int, default=3)
-    p.add_argument("--out", default=None)
-    p.add_argument("--quick", action="store_true", help="one site, 8 episodes, short episodes: a check")
     args = p.parse_args(argv)
     if args.quick:
         args.demos, args.episodes, args.sites, args.queries = 1, 8, 1, 100
     t0 = time.time()
-    sites = (envs.HELD_OUT_SITES[0], args.sites)
-    spec = envs.spec(args.suite, sites=sites, **({"horizon": 30} if args.quick else {}))
+    sites, options = held_out_sites(args)
+    spec = envs.spec(args.suite, sites=sites, **options)
     n = len(spec.task_ids) * args.sites * max(2 * args.demos, 8)
 
     def recorder(latent_of, num):

@@ -13,32 +13,21 @@ At the held-out sites, on the same reset keys:
 """
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
-from _util import device_name, write_json  # noqa: E402
+from _util import device_name, held_out_sites, site_probe_parser, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs.base_policy import DEMONSTRATOR, BasePolicy, ControllerConfig  # noqa: E402
 from efn_jax import demos  # noqa: E402
 from efn_jax.collect import run_episodes  # noqa: E402
-from efn_jax.keys import mean_max_key  # noqa: E402
+from efn_jax.keys import entity_key, mean_max_key  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
-
-
-def _unit(x):
-    return x / (jnp.linalg.norm(x, axis=-1, keepdims=True) + 1e-6)
-
-
-def entity_key(tokens):
-    """The base policy's tokens in entity order as one unit key: every token l2-normalised, concatenated."""
-    return _unit(_unit(tokens).reshape(tokens.shape[:-2] + (-1,)))
 
 
 KEYS = {"mean_max": mean_max_key, "entity": entity_key}
@@ -66,23 +55,16 @@ def knn_controller(bank, key_fn, k: int, copy: bool):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--suite", default="object")
-    p.add_argument("--episodes", type=int, default=256)
+    p = site_probe_parser(__doc__.split("\n")[0], 256, "8 episodes at one site, one scale, short episodes: a check")
     p.add_argument("--scales", default="0.5,1,2,4")
-    p.add_argument("--demos", type=int, default=4, help="demonstrations per task and site in the kNN bank")
-    p.add_argument("--k", type=int, default=4)
-    p.add_argument("--sites", type=int, default=4, help="the first N held-out sites")
-    p.add_argument("--seed", type=int, default=3)
-    p.add_argument("--out", default=None)
-    p.add_argument("--quick", action="store_true", help="8 episodes at one site, one scale, short episodes: a check")
+    p.add_argument("--k", type=int, default=4, help="nearest stored steps the kNN controllers average")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.scales, args.demos, args.sites = 8, "4", 1, 1
-    sites = (envs.HELD_OUT_SITES[0], args.sites)
-    spec = envs.spec(args.suite, sites=sites, **({"horizon": 30} if args.quick else {}))
+    sites, options = held_out_sites(args)
+    spec = envs.spec(args.suite, sites=sites, **options)
     n, rows, t0 = args.episodes, {}, time.time()
-    env, inner = spec.make_env(n), envs.make(args.suite, sites=sites, **({"horizon": 30} if args.quick else {}))
+    env, inner = spec.make_env(n), envs.make(args.suite, sites=sites, **options)
     run = lambda control: jax.jit(lambda r: run_episodes(env, spec.policy, control, None, n, spec.horizon, r,
                                                          record=False))(jax.random.key(args.seed))
     score = lambda eps: summarize(eps.success, eps.steps, eps.finished)
