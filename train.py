@@ -101,6 +101,8 @@ def parse_args(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field, e.g. --set sac.batch_size=128 (repeatable)")
     p.add_argument("--print_config", action="store_true", help="print the resolved config as JSON and exit")
+    p.add_argument("--command_buffers", action="store_true", help="GPU: run the epoch's while loops as XLA command "
+                   "buffers (EFN's actor step 5.7%% shorter at 256 envs on an H200; adds to XLA_FLAGS)")
     s = p.add_argument_group("scaling out (README.md, 'Scaling out')")
     s.add_argument("--devices", default="auto", help="devices to train on: auto = all (every process's under "
                    "--distributed), or a count (the first N local devices)")
@@ -182,6 +184,10 @@ def print_config(args) -> int:
 def run(args, argv) -> int:
     # compiled programs are cached across runs (a second run of the same config skips most compilation)
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/efn-jax/xla"))
+    if args.command_buffers:  # read when the first device is set up, which comes below
+        from efn_jax.cli import with_command_buffers
+
+        os.environ["XLA_FLAGS"] = with_command_buffers(os.environ.get("XLA_FLAGS"))
     import jax
 
     import envs

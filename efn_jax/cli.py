@@ -54,6 +54,20 @@ def field_flags(parser, defaults, fields: Iterable[tuple[str, str]], choices: Ma
         field_flag(parser, defaults, field, what, choices=(choices or {}).get(field), unset=unset)
 
 
+# XLA on GPU records whole while loops and conditionals (a training epoch's lax.scan) as command buffers, so the
+# runtime launches each iteration's kernels as one graph: EFN's actor step 50.1 -> 47.4 ms at 256 envs (NVIDIA H200,
+# bench/results/README.md). Opt-in: measured on one card and one run.
+COMMAND_BUFFER_FLAG = "--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
+
+
+def with_command_buffers(xla_flags: str | None) -> str:
+    """``XLA_FLAGS`` with while/conditional command buffers on (unchanged where they already name command buffers)."""
+    flags = (xla_flags or "").strip()
+    if "--xla_gpu_enable_command_buffer" in flags:
+        return flags
+    return f"{flags} {COMMAND_BUFFER_FLAG}".strip()
+
+
 def main(prog: str, parse_args: Callable, check: Callable, run: Callable, argv=None) -> int:
     """A CLI's whole life: parse ``argv`` (the process's by default), ``check(args)`` every value before any work,
     then ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2."""

@@ -257,3 +257,13 @@ def test_a_demonstration_bank_that_cannot_fit_is_refused():
 def test_available_memory_is_known_on_this_device():
     available, where = experiment.available_memory()
     assert available is None or available > 0, (available, where)
+
+
+def test_command_buffers_join_xla_flags_once():
+    from efn_jax.cli import COMMAND_BUFFER_FLAG, with_command_buffers
+
+    assert with_command_buffers(None) == COMMAND_BUFFER_FLAG
+    assert with_command_buffers("--xla_dump_to=/tmp/x") == f"--xla_dump_to=/tmp/x {COMMAND_BUFFER_FLAG}"
+    assert with_command_buffers(with_command_buffers("")) == COMMAND_BUFFER_FLAG  # never twice
+    mine = "--xla_gpu_enable_command_buffer=FUSION"
+    assert with_command_buffers(mine) == mine  # the user's own choice of command buffers stands
