@@ -28,8 +28,11 @@ test: venv
 	@$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder; rc=$$?; \
 	  if [ $$rc -eq 5 ]; then echo "pytest collected no tests: failing" >&2; exit 1; fi; exit $$rc
 
+# The long suite compiles at LLVM -O1 (tests/conftest.py keeps a level that is set): at -O0 XLA's CPU backend turns a
+# ResAct gradient step of the smoke trainings into NaN parameters (the same program is finite at -O1 and by default).
 test-all: venv
-	$(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder -m "slow or not slow"
+	XLA_FLAGS="--xla_backend_optimization_level=1 $$XLA_FLAGS" \
+	  $(VENV)/bin/python -m pytest -q -n $(JOBS) --dist loadfile --no-loadscope-reorder -m "slow or not slow"
 
 clean:
 	rm -rf $(VENV) .jax_cache

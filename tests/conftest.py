@@ -5,7 +5,10 @@ them from disk), and two XLA CPU settings that trade run time for compile time. 
 0.4 s; XLA's older loop emitters (``--xla_cpu_use_fusion_emitters=false``) compile the base policy's 25-decision
 rollout in 14 s instead of 20 s and take the whole suite from 337 s to 291 s. Subprocesses (train.py, eval.py)
 inherit these settings. One consequence for the tests: a function compiled into two programs (the env's tokens in
-its step, and the same encoder jitted alone) agrees to float32 rounding, not bit for bit.
+its step, and the same encoder jitted alone) agrees to float32 rounding, not bit for bit. A level set in XLA_FLAGS
+is kept: ``make test-all`` sets -O1, since at -O0 the backend turns a gradient step of the multi-epoch smoke trainings
+into NaN parameters (the ResAct run of test_baselines, the sites pipeline's; the same step is finite at -O1 and by
+default, and at -O0 where the state it starts from is not also an output).
 
 `make test` runs the files in two worker processes (pytest-xdist, whole files per worker); the files with the
 longest compiles are collected first so that they start first."""

@@ -232,13 +232,16 @@ def test_volume_curve_at_no_experience_is_the_base_policy(setup):
     ev, rng = setup["evaluator"], setup["rng"]
     settings = evaluation.EvalSettings(methods=("base", "efn"), vol=VOLS, episodes_per_task=1, volume_curve=(0, 1))
     spec = setup["spec"]
-    points = evaluation._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
-    assert [(p["method"], p["rollouts"]) for p in points] == [("efn", 0), ("efn", 1)]
+    curve = evaluation._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
+    # the base policy's row at every V (it reads no bank), next to EFN's
+    assert [(p["method"], p["rollouts"]) for p in curve] == [("base", 0), ("efn", 0), ("base", 1), ("efn", 1)]
+    points = [p for p in curve if p["method"] == "efn"]
     offline = setup["main"].bank
     tasks = set(np.asarray(offline.rollout_task)[bank_lib.stored_rollouts(offline)[0]])
     assert points[0]["stored"] == 0 and points[1]["stored"] == len(tasks)  # one of each task (one site)
     base = ev.run("base", setup["start"], rng, task_ids=TASK_IDS, episodes_per_task=1)
     assert points[0]["summary"] == report.summarize_run(base, TASK_IDS, spec.task_names)["summary"]
+    assert curve[0]["summary"] == curve[2]["summary"] == points[0]["summary"]
 
 
 def test_all_rollouts_mode_admits_everything(setup):

@@ -47,8 +47,9 @@ def test_sites_train_then_evaluate_at_held_out_sites(trained, tmp_path, monkeypa
     fresh = bank_io.load(next(str(p.parent) for p in (tmp_path / "runs" / "banks").glob("*/meta.json")))
     fresh_sites = set(np.asarray(fresh.rollout_site)[np.asarray(fresh.rollout_valid)].tolist())
     assert fresh_sites and fresh_sites <= set(range(HELD_OUT[0], sum(HELD_OUT)))  # never a training site
-    assert [(p["method"], p["rollouts"]) for p in out["volume_curve"]] == [("efn", 0), ("efn", 1)]
-    assert out["volume_curve"][0]["stored"] == 0
+    curve = out["volume_curve"]  # the base policy's row at every V beside EFN's
+    assert [(p["method"], p["rollouts"]) for p in curve] == [("base", 0), ("efn", 0), ("base", 1), ("efn", 1)]
+    assert curve[1]["stored"] == 0
     assert out["offline_bank"]["rollouts"] <= len(fresh_sites)  # at most one per task and site to start with
     efn = out["methods"]["efn_vol4"]
     assert efn["final_bank"]["rollouts"] >= out["offline_bank"]["rollouts"]
