@@ -78,6 +78,11 @@ def successor_rows(bank, rows, take=None):
     return jnp.maximum((take or _take)(bank.successor, jnp.asarray(rows, jnp.int32)), 0)
 
 
+def broadcast_instruction(instruction, tokens):
+    """The instruction l [..., D_l] broadcast to the frames' batch dims (``tokens [..., L, C]``)."""
+    return jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
+
+
 def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None,
             take=None, instruction=None, memory=None, site=None) -> Context:
     """EFN's c_t: the current frame and a0 with the retrieved row's tokens and action (with
@@ -88,7 +93,7 @@ def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=No
     step = bank_rows(bank, rows, take, config.method.retrieved_action)
     if not uses_transition(config):
         return Context(tokens, base, *step)
-    instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
+    instruction = broadcast_instruction(instruction, tokens)
     correction = None
     if uses_correction(config):
         correction = row_actions(bank, rows, "executed", take) - row_actions(bank, rows, "base", take)
@@ -123,7 +128,7 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
     """
     tokens, latent_action = jnp.asarray(tokens, jnp.float32), jnp.asarray(latent_action, jnp.float32)
     _check_inputs(tokens, latent_action, config)
-    instruction = jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
+    instruction = broadcast_instruction(instruction, tokens)
     retrieval_rng, noise_rng = jax.random.split(rng)
     rcfg = config.retrieval
     if retrieval_temperature:

@@ -71,8 +71,8 @@ def smem_for_kind(kind: str, compute_capability: str | None = None) -> int:
 def device_smem_limit(device=None, *, interpret: bool = False) -> int:
     """Shared memory per block (bytes) a kernel may use on ``device`` (default: the first), read at trace time.
 
-    A GPU's figure comes from a device attribute where the runtime exposes one, else from its kind or compute
-    capability (``smem_for_kind``). Off a GPU, and in interpret mode (where nothing runs on chip), it is
+    A GPU's figure comes from its kind or compute capability (``smem_for_kind``): jax exposes no shared-memory
+    attribute. Off a GPU, and in interpret mode (where nothing runs on chip), it is
     ``DEFAULT_SMEM``, the H100's: interpret-mode tests then trace the tiles an H100 or H200 runs."""
     if interpret:
         return DEFAULT_SMEM
@@ -81,10 +81,6 @@ def device_smem_limit(device=None, *, interpret: bool = False) -> int:
     device = device or jax.devices()[0]
     if device.platform != "gpu":
         return DEFAULT_SMEM
-    for attr in ("shared_memory_per_block_optin", "max_shared_memory_per_block_optin"):
-        value = getattr(device, attr, None)
-        if isinstance(value, int) and value > 0:
-            return value
     return smem_for_kind(getattr(device, "device_kind", ""), getattr(device, "compute_capability", None))
 
 

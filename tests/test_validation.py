@@ -125,6 +125,20 @@ def test_each_learner_declares_its_inputs(learner):
     assert method.inputs.state == (learner != "efn")  # train.py's ResAct reads l and f_prop (state_inputs)
 
 
+def _refused(main, argv, prog: str, capsys) -> str:
+    """The one line ``main(argv)`` refuses ``argv`` with (status 2, nothing on stdout)."""
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse exits itself
+        code = e.code
+    captured = capsys.readouterr()
+    assert code == 2, captured
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), captured.err
+    assert captured.out == "", captured.out
+    return lines[0]
+
+
 @pytest.mark.parametrize("argv, said", [
     (["--set", "network.residual_scale=-1"], "network.residual_scale must be finite and > 0, got -1.0"),
     (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1], got 1.5"),
@@ -139,15 +153,8 @@ def test_each_learner_declares_its_inputs(learner):
     (["--bogus"], "unrecognized arguments: --bogus")])
 def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
     cli = load_script("train_cli", "train.py")
-    try:
-        code = cli.main([*argv, "--run_dir", str(tmp_path / "run")])
-    except SystemExit as e:  # argparse exits itself
-        code = e.code
-    captured = capsys.readouterr()
-    assert code == 2, captured
-    lines = captured.err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("train.py: error: ") and said in lines[0], captured.err
-    assert captured.out == "" and not (tmp_path / "run").exists()  # refused before anything was set up
+    assert said in _refused(cli.main, [*argv, "--run_dir", str(tmp_path / "run")], "train.py", capsys)
+    assert not (tmp_path / "run").exists()  # refused before anything was set up
 
 
 def test_train_flags_that_mirror_a_config_field_set_it():
@@ -178,15 +185,9 @@ def test_train_flags_that_mirror_a_config_field_set_it():
 def test_eval_cli_refuses_bad_flags_in_one_line_naming_the_field(argv, said, tmp_path, capsys):
     """Refused before any env is imported or checkpoint read (the checkpoint named here does not exist)."""
     cli = load_script("eval_cli", "eval.py")
-    try:
-        code = cli.main(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "out"), *argv])
-    except SystemExit as e:  # argparse exits itself
-        code = e.code
-    captured = capsys.readouterr()
-    assert code == 2, captured
-    lines = captured.err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("eval.py: error: ") and said in lines[0], captured.err
-    assert captured.out == "" and not (tmp_path / "out").exists()
+    argv = ["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "out"), *argv]
+    assert said in _refused(cli.main, argv, "eval.py", capsys)
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize("capacity, max_rollouts, token_shape, action_shape, instruction_dim, token_dtype, tasks", [

@@ -33,7 +33,3 @@ def frozen(policy, config, params, bank):
     """The frozen controller of a policy trained by ``config``'s learner."""
     return of(config).frozen(policy, config, params, bank)
 
-
-def is_main(config) -> bool:
-    """Whether ``config`` trains the learner that reads EFN's retrieved experience (``act`` serves it)."""
-    return config.method.learner == MAIN

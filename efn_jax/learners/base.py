@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-import jax.numpy as jnp
+from efn_jax.act import broadcast_instruction
 
 
 def _params(baseline) -> Any:
@@ -27,7 +27,6 @@ def _params(baseline) -> Any:
 @dataclasses.dataclass(frozen=True)
 class Learner:
     name: str  # config.method.learner
-    label: str  # its row in the tables
     style: str  # how a reader names its policy ("ResAct-style")
     train_flag: str  # the train.py flags that train it
     # (config, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None, take=None, instruction=None,
@@ -51,4 +50,4 @@ def state_instruction(config, tokens, instruction):
     """e(l) broadcast to the frames' batch dims where the networks read App. B.4's state parts, else None."""
     if not config.method.inputs.state:
         return None
-    return jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
+    return broadcast_instruction(instruction, tokens)

@@ -12,4 +12,4 @@ def frozen(policy, config, params, bank):
     return controllers.efn(policy, config, params, bank)
 
 
-LEARNER = Learner(name="efn", label="+EFN", style="EFN", train_flag="(the default)", context=context, frozen=frozen)
+LEARNER = Learner(name="efn", style="EFN", train_flag="(the default)", context=context, frozen=frozen)

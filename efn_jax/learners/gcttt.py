@@ -84,7 +84,7 @@ def replay_bank(config, spec, offline, params):
     return jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, episodes.finished)
 
 
-LEARNER = Learner(name="gcttt", label="+GC-TTT", style="GC-TTT-style", train_flag="--method gcttt", context=context,
+LEARNER = Learner(name="gcttt", style="GC-TTT-style", train_flag="--method gcttt", context=context,
                   frozen=lambda policy, config, params, bank: pretrained(policy, config, params),
                   branch=branch, export_args=lambda baseline: dict(params=baseline.params, bank=baseline.bank),
                   adapted_params=lambda args: args["params"], export_bank=replay_bank)

@@ -35,5 +35,5 @@ def frozen(policy, config, params, bank):
     return control
 
 
-LEARNER = Learner(name="r2a", label="+R2A", style="R2A-style", train_flag="--method r2a", context=context,
+LEARNER = Learner(name="r2a", style="R2A-style", train_flag="--method r2a", context=context,
                   frozen=frozen)

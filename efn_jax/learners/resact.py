@@ -43,5 +43,5 @@ def controller(config, params, policy=None):
     return control
 
 
-LEARNER = Learner(name="resact", label="+ResAct", style="ResAct-style", train_flag="--method resact (or --no_retrieval)",
+LEARNER = Learner(name="resact", style="ResAct-style", train_flag="--method resact (or --no_retrieval)",
                   context=context, frozen=lambda policy, config, params, bank: controller(config, params, policy))
