@@ -23,6 +23,8 @@ import math
 import os
 import shutil
 import tempfile
+import zipfile
+import zlib
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -31,6 +33,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import traverse_util
 
+from efn_jax import atomic
 from efn_jax import bank as banklib
 from efn_jax import bank_io
 from efn_jax import config as cfglib
@@ -41,6 +44,11 @@ from efn_jax.networks import abstract_params
 POLICY_FORMAT = "efn_jax.policy"
 POLICY_FORMAT_VERSION = 1
 CONFIG_FILE, PARAMS_FILE, BANK_DIR = "config.json", "actor_params.npz", "bank"
+
+
+# how to recover a damaged export: the run's last checkpoint holds everything it was exported from
+REEXPORT = ("export it again from the run's last checkpoint: train.py --resume --run_dir <the run> with the run's "
+            "flags (its config.json 'command')")
 
 
 class CheckpointError(UsageError):
@@ -118,18 +126,56 @@ def _manager(directory, keep: int | None = None, create: bool = True) -> ocp.Che
                                  item_handlers=ocp.StandardCheckpointHandler())
 
 
-def save_checkpoint(directory, step: int, state, *, keep: int = 3) -> None:
+def save_checkpoint(directory, step: int, state, *, keep: int = 3, replace: bool = False) -> None:
     """Write ``state`` (any pytree of arrays, typed keys allowed) as step ``step``; keeps the newest ``keep``.
 
-    Blocks until the checkpoint is committed (orbax writes atomically: a crash leaves no partial step).
-    Saving a step that already exists raises ``CheckpointError``.
+    Blocks until the checkpoint is committed (orbax writes atomically: a crash leaves no partial step), then
+    records its leaves' checksums (``CHECKSUMS_FILE``), which ``restore_checkpoint`` verifies. Saving a step that
+    already exists raises ``CheckpointError``, unless ``replace`` (the step is deleted first: a run that saved part
+    of an epoch under that epoch's step saves the whole epoch there).
     """
+    storage = _keys_to_data(state)
     with _manager(directory, keep=keep) as manager:
+        if replace and int(step) in manager.all_steps():
+            manager.delete(int(step))
         try:
-            manager.save(int(step), args=ocp.args.StandardSave(_keys_to_data(state)), force=True)
+            manager.save(int(step), args=ocp.args.StandardSave(storage), force=True)
         except ocp.checkpoint_manager.StepAlreadyExistsError as e:
             raise CheckpointError(f"step {int(step)} already exists in {os.fspath(directory)!r}") from e
         manager.wait_until_finished()
+        kept = set(manager.all_steps())
+    sums = {k: v for k, v in _read_checksums(directory).items() if int(k) in kept}
+    sums[str(int(step))] = tree_checksums(storage)
+    atomic.write_json(os.path.join(os.fspath(directory), CHECKSUMS_FILE), {CHECKSUM_KIND: sums}, indent=None)
+
+
+CHECKSUMS_FILE = "checksums.json"  # beside the steps: {CHECKSUM_KIND: {step: {leaf: checksum}}}
+CHECKSUM_KIND = "crc32"  # what the record holds; a record of another kind checks nothing
+
+
+def tree_checksums(tree) -> dict[str, int]:
+    """{leaf path: CRC-32 of its bytes} of a pytree of arrays (``_leaf_specs``' names), read on the host (orbax
+    copies every leaf there to write it anyway). Empty where this process does not hold whole arrays (several
+    processes: each holds its shards), and nothing is then checked."""
+    if jax.process_count() > 1:
+        return {}
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    host = jax.device_get([x for _, x in flat])
+    return {"/".join(_path_name(e) for e in path): zlib.crc32(np.ascontiguousarray(x).view(np.uint8).reshape(-1))
+            for (path, _), x in zip(flat, host)}
+
+
+def _read_checksums(directory) -> dict:
+    path = os.path.join(os.fspath(directory), CHECKSUMS_FILE)
+    try:
+        with open(path) as f:
+            record = json.load(f)
+        sums = record.get(CHECKSUM_KIND) if isinstance(record, dict) else None
+        return sums if isinstance(sums, dict) else {}
+    except FileNotFoundError:
+        return {}
+    except (OSError, UnicodeDecodeError, ValueError):
+        return {}  # a damaged record checks nothing; the steps themselves are intact or fail to read
 
 
 def latest_step(directory) -> int | None:
@@ -153,7 +199,9 @@ def restore_checkpoint(directory, target_state, step: int | None = None):
     (a concrete state, e.g. a fresh ``init_training_state``, or its ``jax.eval_shape``).
 
     The checkpoint's tree is compared with the target's leaf by leaf before anything is read; a missing,
-    unexpected or differently shaped leaf raises ``CheckpointError`` naming it.
+    unexpected or differently shaped leaf raises ``CheckpointError`` naming it. A step whose files cannot be read,
+    or whose leaves differ from the checksums recorded when it was saved, raises ``CheckpointError`` naming it and
+    how to recover (the step before it).
     """
     steps = all_steps(directory)
     if not steps:
@@ -163,9 +211,31 @@ def restore_checkpoint(directory, target_state, step: int | None = None):
         raise CheckpointError(f"no checkpoint for step {step} in {os.fspath(directory)!r} (have {steps})")
     abstract = _abstract_storage(target_state)
     with _manager(directory, create=False) as manager:
-        _check_compatible(_leaf_specs(manager.item_metadata(step).tree), _leaf_specs(abstract), step)
-        restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        try:
+            saved = _leaf_specs(manager.item_metadata(step).tree)
+        except Exception as e:  # noqa: BLE001 - orbax, tensorstore and JSON errors of damaged files
+            raise _damaged(directory, step, steps, e) from None
+        _check_compatible(saved, _leaf_specs(abstract), step)
+        try:
+            restored = manager.restore(step, args=ocp.args.StandardRestore(abstract))
+        except Exception as e:  # noqa: BLE001
+            raise _damaged(directory, step, steps, e) from None
+    want = _read_checksums(directory).get(str(step))
+    if want:
+        got = tree_checksums(restored)
+        bad = sorted(k for k in want if k in got and got[k] != want[k])
+        if bad:
+            raise _damaged(directory, step, steps, f"{len(bad)} arrays differ from their checksums, e.g. {bad[0]}")
     return _data_to_keys(restored, target_state)
+
+
+def _damaged(directory, step: int, steps: list[int], why) -> CheckpointError:
+    earlier = [s for s in steps if s < step]
+    path = os.path.join(os.fspath(directory), str(step))
+    why = why if isinstance(why, str) else (str(why).strip().splitlines() or [type(why).__name__])[0][:300]
+    recover = (f"remove {path!r} to resume from step {earlier[-1]}" if earlier else
+               "no earlier step is kept: start the run over")
+    return CheckpointError(f"checkpoint step {step} in {os.fspath(directory)!r} is damaged ({why}); {recover}")
 
 
 def _path_name(entry) -> str:
@@ -290,8 +360,9 @@ def _read_params(path: str, manifest: dict) -> dict[str, np.ndarray]:
     try:
         with np.load(file, allow_pickle=False) as data:
             flat = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise CheckpointError(f"{PARAMS_FILE} in {path!r} cannot be read ({e})") from e
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
+        why = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CheckpointError(f"{file!r} is damaged ({why}); {REEXPORT}") from None
     return {k: v.view(jnp.dtype(dtypes[k])) if k in dtypes and v.dtype.name != dtypes[k] else v
             for k, v in flat.items()}
 
@@ -328,7 +399,7 @@ def _read_bank(path: str, manifest: dict):
     try:
         return bank_io.load(directory)
     except bank_io.BankFormatError as e:
-        raise CheckpointError(f"the bank in {path!r} cannot be loaded: {e}") from e
+        raise CheckpointError(f"the bank in {path!r} cannot be loaded: {e}; {REEXPORT}") from None
 
 
 def load_policy(path) -> LoadedPolicy:

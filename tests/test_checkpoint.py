@@ -214,6 +214,20 @@ def _drop_param(path):
     np.savez(file, **kept)
 
 
+def _truncate_params(path):
+    file = os.path.join(path, PARAMS_FILE)
+    with open(file, "r+b") as f:
+        f.truncate(os.path.getsize(file) // 2)
+
+
+def _flip_params_byte(path):
+    """One byte of a stored array flipped: the zip's CRC-32 of that member no longer matches."""
+    file = os.path.join(path, PARAMS_FILE)
+    data = bytearray(open(file, "rb").read())
+    data[200] ^= 0xFF
+    open(file, "wb").write(bytes(data))
+
+
 def _set(section, field, value):
     return lambda m: m["config"][section].__setitem__(field, value)
 
@@ -227,6 +241,9 @@ DAMAGE = {
     "unknown config field": (lambda p: _edit_manifest(p, _set("network", "bogus", 1)), "config cannot be read"),
     "missing params": (lambda p: os.remove(os.path.join(p, PARAMS_FILE)), "actor_params.npz is missing"),
     "params missing a leaf": (_drop_param, r"missing \['params/mean/kernel'\]"),
+    "truncated params": (_truncate_params, r"actor_params\.npz' is damaged \(File is not a zip file\); export it "
+                         r"again from the run's last checkpoint: train\.py --resume"),
+    "flipped params byte": (_flip_params_byte, r"actor_params\.npz' is damaged \(Bad CRC-32"),
     "params vs config shapes": (lambda p: _edit_manifest(p, _set("network", "width", 64)), "actor parameter"),
     "missing bank": (lambda p: shutil.rmtree(os.path.join(p, "bank")), "bank directory bank/ is missing"),
     "corrupt bank": (lambda p: os.remove(os.path.join(p, "bank", "steps.jsonl")), "bank .* cannot be loaded"),
@@ -241,5 +258,50 @@ def test_load_rejects_bad_policy_directories(case, exported, tmp_path):
     path = str(tmp_path / "policy")
     shutil.copytree(exported, path)
     damage(path)
-    with pytest.raises(CheckpointError, match=message):
+    with pytest.raises(CheckpointError, match=message) as info:
         load_policy(path)
+    assert "\n" not in str(info.value)
+
+
+def _damage_step(directory, step, what):
+    """Damages checkpoint ``step`` the way a disk or an interrupted copy does."""
+    root = os.path.join(directory, str(step), "default")
+    data = [os.path.join(d, f) for d, _, files in os.walk(os.path.join(root, "ocdbt.process_0", "d")) for f in files]
+    if what == "truncated data":
+        for f in data:
+            open(f, "r+b").truncate(4)
+    elif what == "flipped byte":  # orbax reads it without complaint: the recorded checksums catch it
+        for f in data:
+            b = bytearray(open(f, "rb").read())
+            b[len(b) // 2] ^= 0x10
+            open(f, "wb").write(bytes(b))
+    elif what == "truncated metadata":
+        open(os.path.join(root, "_METADATA"), "r+b").truncate(10)
+    else:
+        shutil.rmtree(root)
+
+
+@pytest.mark.parametrize("what", ["truncated data", "flipped byte", "truncated metadata", "missing item"])
+def test_a_damaged_checkpoint_is_refused_in_one_line_naming_the_step_to_resume_from(tmp_path, what):
+    state = lambda seed: {"x": jnp.arange(4096.0) * seed, "key": jax.random.key(seed)}  # arrays stored in d/
+    save_checkpoint(tmp_path, 1, state(1))
+    save_checkpoint(tmp_path, 2, state(2))
+    _damage_step(str(tmp_path), 2, what)
+    with pytest.raises(CheckpointError, match=r"checkpoint step 2 in .* is damaged \(.*\); remove .*2' to resume "
+                                              "from step 1$") as info:
+        restore_checkpoint(tmp_path, state(5))
+    assert "\n" not in str(info.value)
+    _assert_bitwise_equal(restore_checkpoint(tmp_path, state(5), step=1), state(1))
+
+
+def test_replace_overwrites_a_step_and_checksums_follow_the_kept_steps(tmp_path):
+    save_checkpoint(tmp_path, 1, _init_state(0))
+    later = _run(_init_state(0), 1)
+    save_checkpoint(tmp_path, 1, later, replace=True)  # a partial epoch's step, saved again when the epoch ends
+    _assert_bitwise_equal(restore_checkpoint(tmp_path, _init_state(5)), later)
+    for step in (2, 3, 4):
+        save_checkpoint(tmp_path, step, later, keep=2)
+    sums = json.loads((tmp_path / "checksums.json").read_text())["crc32"]
+    assert sorted(sums) == ["3", "4"] == [str(s) for s in all_steps(tmp_path)]
+    (tmp_path / "checksums.json").write_text("{torn")  # an unreadable record checks nothing and blocks nothing
+    _assert_bitwise_equal(restore_checkpoint(tmp_path, _init_state(5)), later)
