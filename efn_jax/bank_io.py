@@ -13,6 +13,7 @@ import json
 import os
 import shutil
 import tempfile
+import zlib
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,8 @@ class BankFormatError(ValueError):
 #   rollouts.jsonl   one line per stored rollout: {"uid", "slot", "task", "site", "success", "length",
 #                    "inserted", "instruction_row"}
 #   instructions.npy [num_rollouts, D_l]
+#   meta.json's "crc32" holds every other file's CRC-32, checked on load (banks saved before it was added load
+#   without the check).
 #
 # Steps are written grouped by rollout in insertion order. Derived fields (valid, successor, rollout_valid)
 # are rebuilt on load; empty rows and slots get the canonical empty values, so save -> load is exact.
@@ -167,24 +170,69 @@ def _write_files(bank: ExperienceBank, out: str) -> None:
     _write_jsonl(os.path.join(out, STEPS_FILE), (
         {"rollout_id": int(step_uid[i]), "step_idx": int(step_idx[i]), "task": int(step_task[i]),
          "file": FEATURE_FILE, "row": i} for i in range(len(rows))))
+    meta = _meta(bank, len(rows), len(slots))
+    meta["crc32"] = {file: _crc32(os.path.join(out, file)) for file in meta["files"].values()}
     with open(os.path.join(out, META_FILE), "w") as f:
-        json.dump(_meta(bank, len(rows), len(slots)), f, indent=1)
+        json.dump(meta, f, indent=1)
         f.write("\n")
 
 
-def save(bank: ExperienceBank, directory) -> None:
+def _crc32(path: str) -> int:
+    """The CRC-32 of a file's bytes, read in chunks."""
+    crc = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(_CHUNK_BYTES):
+            crc = zlib.crc32(chunk, crc)
+    return crc
+
+
+def _check_crc32(directory: str, meta: dict) -> None:
+    """Every file's bytes against the CRC-32 ``save`` recorded (banks saved before it recorded them pass)."""
+    sums = meta.get("crc32")
+    if sums is None:
+        return
+    if not isinstance(sums, dict):
+        _fail(META_FILE, "field 'crc32' must map file names to checksums")
+    for file, want in sums.items():
+        path = os.path.join(directory, str(file))
+        if os.path.isfile(path) and _crc32(path) != want:
+            _fail(str(file), "its bytes differ from the CRC-32 meta.json recorded (the file is damaged)")
+
+
+def save(bank: ExperienceBank, directory, extra: dict | None = None) -> None:
     """Write the bank to ``directory`` in the paper's layout (App. B.1), atomically: everything is written to
-    a temporary sibling directory, then renamed into place (an interrupted save leaves the old bank)."""
+    a temporary sibling directory, then renamed into place (an interrupted save leaves the old bank). ``extra``:
+    {file name: JSON object} written beside the bank's files, in the same rename (e.g. its origin)."""
     directory = os.path.abspath(os.fspath(directory))
     parent = os.path.dirname(directory)
     os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=f".{os.path.basename(directory)}.tmp-", dir=parent)
+    tmp = tempfile.mkdtemp(prefix=_temporary_prefix(directory), dir=parent)
     try:
         _write_files(bank, tmp)
+        for name, obj in (extra or {}).items():
+            if name in ROW_FILES.values() or name in (META_FILE, STEPS_FILE, ROLLOUTS_FILE, INSTRUCTIONS_FILE):
+                raise ValueError(f"save: extra file {name!r} would replace a file of the bank")
+            with open(os.path.join(tmp, name), "w") as f:
+                json.dump(obj, f, indent=1, sort_keys=True)
         _replace_dir(tmp, directory)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _temporary_prefix(directory: str) -> str:
+    return f".{os.path.basename(directory)}.tmp-"
+
+
+def remove_temporaries(directory) -> None:
+    """Removes the temporary copies ``save`` writes beside ``directory`` (what a save ended by a signal or a crash
+    leaves); the bank itself is untouched."""
+    directory = os.path.abspath(os.fspath(directory))
+    parent, prefix = os.path.dirname(directory), _temporary_prefix(directory)
+    if os.path.isdir(parent):
+        for name in os.listdir(parent):
+            if name.startswith(prefix):
+                shutil.rmtree(os.path.join(parent, name), ignore_errors=True)
 
 
 # --- load: validation helpers ------------------------------------------------------------------------------
@@ -416,6 +464,7 @@ def load(directory) -> ExperienceBank:
     instructions = _read_array(directory, INSTRUCTIONS_FILE, (n_roll, meta["instruction_dim"]), d["instructions"])
     rollouts = _read_rollouts(directory, meta)
     steps = _read_steps(directory, meta, rollouts)
+    _check_crc32(directory, meta)  # after the checks that name what is wrong; this one catches the rest
     return _assemble(meta, arrays, instructions, rollouts, steps)
 
 

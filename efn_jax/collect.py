@@ -41,10 +41,27 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
     ``envs.make_batched`` envs do) and keeps each env's first episode. ``prepare(env_state, memory, rng) -> memory``
     runs once on the first frames, before the first decision (a controller's per-episode set-up)."""
     reset_rng, rng = jax.random.split(rng)
+    carry = start_episodes(env, memory, num_envs, reset_rng, prepare)
+    carry, out = step_episodes(env, policy, controller, num_envs, carry, jax.random.split(rng, num_steps), record)
+    return finish_episodes(carry, out, num_steps, record)
+
+
+def start_episodes(env, memory, num_envs: int, reset_rng, prepare: Callable | None = None) -> tuple:
+    """The carry of ``step_episodes`` at the first frames: (env state, memory, finished, success, steps, progress,
+    the first frames' task ids and sites)."""
     env_state = env.reset(reset_rng)
     task_id = env_state.info["task_id"]
     if prepare is not None:  # its own key: the episodes' keys are those of a run without it
         memory = prepare(env_state, memory, jax.random.fold_in(reset_rng, 1))
+    site = env_state.info.get("site", jnp.zeros_like(task_id)).astype(jnp.int32)
+    zeros = lambda dtype: jnp.zeros(num_envs, dtype)
+    return env_state, memory, zeros(bool), zeros(bool), zeros(jnp.int32), zeros(jnp.float32), task_id, site
+
+
+def step_episodes(env, policy, controller: Callable, num_envs: int, carry: tuple, keys, record: bool = True):
+    """One decision per key of ``keys`` on the carry of ``start_episodes``: (carry, (frames [T, E, ...] or None,
+    controller info [T, E, ...])). A run may take its steps in several calls (``run_episodes_chunked``)."""
+    *state, task_id, site = carry
 
     def step(carry, step_rng):
         env_state, memory, finished, success, steps, progress = carry
@@ -60,17 +77,42 @@ def run_episodes(env, policy, controller: Callable, memory, num_envs: int, num_s
         frame = (env_state.obs, base, executed) if record else None
         return (next_state, memory, finished | done, success, steps, progress), (frame, info)
 
-    zeros = lambda dtype: jnp.zeros(num_envs, dtype)
-    init = (env_state, memory, zeros(bool), zeros(bool), zeros(jnp.int32), zeros(jnp.float32))
-    (_, _, finished, success, steps, progress), (frames, info) = jax.lax.scan(
-        step, init, jax.random.split(rng, num_steps))
+    state, out = jax.lax.scan(step, tuple(state), keys)
+    return (*state, task_id, site), out
+
+
+def finish_episodes(carry: tuple, out, num_steps: int, record: bool = True) -> Episodes:
+    """The ``Episodes`` of a run of ``num_steps`` decisions: its last carry and its steps' outputs (time first)."""
+    _, _, finished, success, steps, progress, task_id, site = carry
+    frames, info = out
     steps = jnp.where(finished, steps, num_steps)
     tokens = base_actions = executed = None
     if record:
         tokens, base_actions, executed = (jnp.swapaxes(x, 0, 1) for x in frames)
-    site = env_state.info.get("site", jnp.zeros_like(task_id))
     return Episodes(tokens, base_actions, success & finished, steps, finished, task_id, info, progress, executed,
-                    site.astype(jnp.int32))
+                    site)
+
+
+def run_episodes_chunked(env, policy, controller: Callable, memory, num_envs: int, num_steps: int, rng, chunk: int,
+                         on_chunk: Callable[[int], None] | None = None) -> Episodes:
+    """``run_episodes`` (recorded) from the host in compiled chunks of ``chunk`` decisions (a divisor of
+    ``num_steps`` compiles one program), calling ``on_chunk(decisions)`` after each: the same episodes from the
+    same keys (to the float rounding of other programs), with progress. Each call is jitted here."""
+    reset_rng, rng = jax.random.split(rng)
+    keys = jax.random.split(rng, num_steps)
+    carry = jax.jit(lambda r: start_episodes(env, memory, num_envs, r))(reset_rng)
+    steps = jax.jit(lambda c, k: step_episodes(env, policy, controller, num_envs, c, k), donate_argnums=0)
+    outs = []
+    for i in range(0, num_steps, chunk):
+        carry, out = steps(carry, keys[i:i + chunk])
+        outs.append(out)
+        if on_chunk is not None:
+            jax.block_until_ready(out)
+            on_chunk(min(chunk, num_steps - i))
+    joined = jax.jit(lambda outs: jax.tree.map(lambda *x: jnp.concatenate(x, axis=0), *outs))
+    out = joined(outs)
+    del outs
+    return jax.jit(finish_episodes, static_argnums=(2, 3))(carry, out, num_steps, True)
 
 
 def append_episodes_info(bank: ExperienceBank, episodes: Episodes, instructions, success=None, admit=None):

@@ -56,9 +56,10 @@ def wave_size(need: dict) -> int:
     return min(4096, max(64, 2 * sum(need.values()) + 8 * len(need)))
 
 
-def bank(spec, need: dict, seed: int, *, room: int = 0, wave_envs: int | None = None, log=None):
+def bank(spec, need: dict, seed: int, *, room: int = 0, wave_envs: int | None = None, log=None, bar=None):
     """A bank of ``need[(task, site)]`` successful demonstrations per group, with free slots for ``room`` more
-    rollouts (growth). Raises UsageError when the spec has no demonstrator, or when the groups cannot be filled
+    rollouts (growth). ``log`` gets a line per wave; ``bar`` (a tqdm bar over the demonstrations) is advanced by
+    those each wave stores. Raises UsageError when the spec has no demonstrator, or when the groups cannot be filled
     in ``MAX_WAVES`` waves (a demonstrator that fails there)."""
     if spec.demonstrator is None:
         raise UsageError(f"{spec.name!r} has no site demonstrator (the scripted base policy's suites have one; a "
@@ -87,6 +88,9 @@ def bank(spec, need: dict, seed: int, *, room: int = 0, wave_envs: int | None = 
                 admit[e] = True
         out = append(out, episodes, policy, jnp.asarray(admit))
         left = sum(missing.values())
+        if bar is not None:
+            bar.update(int(admit.sum()))
+            bar.set_postfix(wave=wave + 1, succeeded=f"{100 * ok.mean():.0f}%")
         if log is not None:
             log(f"demonstrations: wave {wave + 1}, {total - left}/{total} stored "
                 f"({100 * ok.mean():.0f}% of the wave succeeded)")

@@ -519,6 +519,15 @@ def _npy(file, make):
     return file, lambda d: np.save(d / file, make(np.load(d / file)))
 
 
+def _flip(file, back=5):
+    """One byte of the file's data flipped (``back`` bytes from its end): every structural check still passes."""
+    def corrupt(d):
+        data = bytearray((d / file).read_bytes())
+        data[-back] ^= 0x40
+        (d / file).write_bytes(bytes(data))
+    return file, corrupt
+
+
 def _meta_field(blamed="meta.json", **changes):
     def corrupt(d):
         meta = json.loads((d / "meta.json").read_text())
@@ -553,6 +562,8 @@ CORRUPTIONS = {
     "wrong_format": _meta_field(format="something-else"),
     "meta_capacity": _meta_field(capacity=CAP + 1),
     "meta_counts": _meta_field("keys.npy", num_rows=3),  # the first file that disagrees with meta.json is named
+    "flipped_token_byte": _flip("tokens.npy"),  # found by the CRC-32 meta.json records
+    "flipped_instruction_byte": _flip("instructions.npy"),
 }
 
 

@@ -170,9 +170,9 @@ def test_a_run_on_one_base_refuses_the_other(tmp_path, capsys):
 def test_specs_and_banks_are_keyed_by_the_base():
     scripted, bc = envs.spec("spatial"), envs.spec("spatial", base="bc")
     assert "base" not in scripted.identity and bc.identity["base"] == "bc"
-    from efn_jax import experiment
+    from efn_jax import offline
 
-    assert experiment.bank_fingerprint(CFG, scripted) != experiment.bank_fingerprint(CFG, bc)
+    assert offline.bank_fingerprint(CFG, scripted) != offline.bank_fingerprint(CFG, bc)
     with pytest.raises(ValueError, match="unknown base policy 'vla'; valid: scripted, bc"):
         envs.spec("spatial", base="vla")
     with pytest.raises(ValueError, match="the BC base policy has token_dim=64"):
