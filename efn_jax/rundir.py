@@ -10,7 +10,8 @@ over), so that a run stopped at any moment leaves files that agree with each oth
 metrics.jsonl holds one row per finished epoch, oldest first; a run interrupted mid-epoch adds a last row marked
 ``"partial"`` for the part it trained (the checkpoint it saved holds the same state). A resumed run keeps the rows
 up to the checkpoint it resumes from (``rows_to_resume``): rows logged after it are trained again, and a partial
-row is merged into its epoch's row when that epoch ends (``efn_jax.train_loop``).
+row is merged into its epoch's row when that epoch ends (``efn_jax.train_loop``). A bank that grows in training
+is saved beside the checkpoints, stamped with the one it belongs to (``save_grown_bank``, ``grown_bank``).
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import json
 import os
 import tempfile
 
-from efn_jax import checkpoint
+from efn_jax import bank_io, checkpoint
 from efn_jax.atomic import write_text
 from efn_jax.errors import UsageError
 from efn_jax.runs import read_run_config
@@ -211,3 +212,39 @@ def _fields(c: dict, section: str) -> dict:
 def _get(c: dict, dotted: str):
     section, _, key = dotted.partition(".")
     return _fields(c, section).get(key)
+
+
+# ----------------------------------------------------------------------------------------------- the grown bank
+GROWN_BANK = "grown_bank"  # the training bank grown with the policy's successes (bank.grow), saved with checkpoints
+GROWN_STAMP = "checkpoint.json"  # in it: {"step": the checkpoint it was saved with}
+
+
+def save_grown_bank(bank, run_dir: str, step: int) -> None:
+    """The grown bank, stamped with the checkpoint ``step`` it belongs to (saved after that checkpoint: a run killed
+    between the two resumes from the checkpoint the saved bank belongs to)."""
+    bank_io.save(bank, os.path.join(run_dir, GROWN_BANK), extra={GROWN_STAMP: dict(step=int(step))})
+
+
+def grown_bank(run_dir: str, latest: int, steps) -> tuple[int, object | None]:
+    """(the checkpoint step a run with a growing bank resumes from, its grown bank or None): the step the saved bank
+    is stamped with (the latest, unless a run was killed between a checkpoint and its bank), or the latest for a
+    bank saved without a stamp; None where no bank was saved (the offline bank then serves). Refuses, in one line,
+    a bank whose checkpoint is no longer kept, or that cannot be read."""
+    directory = os.path.join(run_dir, GROWN_BANK)
+    if not os.path.exists(os.path.join(directory, bank_io.META_FILE)):
+        return latest, None
+    stamp_file = os.path.join(directory, GROWN_STAMP)
+    try:
+        with open(stamp_file) as f:
+            stamp = int(json.load(f)["step"])
+    except FileNotFoundError:
+        stamp = latest
+    except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"resume: {stamp_file!r} cannot be read ({e}); restore it or start the run over") from None
+    if stamp not in steps:
+        raise UsageError(f"resume: the grown bank in {directory!r} belongs to checkpoint {stamp}, which is not kept "
+                         f"(kept: {list(steps)}); start the run over")
+    try:
+        return stamp, bank_io.load(directory)
+    except bank_io.BankFormatError as e:
+        raise UsageError(f"resume: the grown bank in {directory!r} cannot be used: {e}") from None

@@ -128,3 +128,28 @@ def test_atomic_writes_replace_whole_files(tmp_path):
     with pytest.raises(TypeError):
         atomic.write_json(path, dict(a=object()))  # fails before the rename: the old file stands
     assert json.loads(open(path).read()) == dict(a=2) and os.listdir(tmp_path) == ["config.json"]
+
+
+def test_a_grown_bank_resumes_with_the_checkpoint_it_was_saved_with(tmp_path, append_info):
+    from efn_jax import bank as bank_lib
+
+    s = CFG.shapes
+    bank = bank_lib.create(32, s.token_shape, s.action_shape, s.instruction_dim, 4)
+    bank = append_info(bank, jnp.ones((3,) + s.token_shape), jnp.ones((3,) + s.action_shape),
+                       jnp.ones(s.instruction_dim), True, 0)[0]
+    run = str(tmp_path)
+    assert rundir.grown_bank(run, 3, [1, 2, 3]) == (3, None)  # none saved: the offline bank serves
+    rundir.save_grown_bank(bank, run, 2)  # killed after checkpoint 3, before its bank: resume from 2
+    step, loaded = rundir.grown_bank(run, 3, [1, 2, 3])
+    assert step == 2 and int(bank_lib.num_rollouts(loaded)) == 1
+    with pytest.raises(UsageError, match="belongs to checkpoint 2, which is not kept"):
+        rundir.grown_bank(run, 5, [4, 5])
+    os.remove(tmp_path / "grown_bank" / "checkpoint.json")  # saved before stamps: the latest checkpoint's
+    assert rundir.grown_bank(run, 3, [1, 2, 3])[0] == 3
+    (tmp_path / "grown_bank" / "checkpoint.json").write_text("{torn")
+    with pytest.raises(UsageError, match="checkpoint.json' cannot be read"):
+        rundir.grown_bank(run, 3, [1, 2, 3])
+    rundir.save_grown_bank(bank, run, 3)
+    (tmp_path / "grown_bank" / "steps.jsonl").write_text("")
+    with pytest.raises(UsageError, match="grown bank .* cannot be used: steps.jsonl"):
+        rundir.grown_bank(run, 3, [1, 2, 3])
