@@ -10,12 +10,15 @@
     python train.py --num_envs 8192                      # data-parallel over all local GPUs (--devices auto)
     python train.py --distributed ...                    # several hosts (README.md, "Scaling out")
 
-Writes under the run directory: config.json, metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, full
-training state for exact resume), eval.json (EFN vs the frozen base policy) and policy/ (the exported policy
-that eval.py loads).
+Writes under the run directory: config.json, bank/ (the offline bank, unless --bank_dir), metrics.jsonl, tb/
+(TensorBoard), checkpoints/ (orbax, full training state for exact resume), eval.json (EFN vs the frozen base
+policy) and policy/ (the exported policy that eval.py loads). A directory that already holds a run is refused
+unless --resume continues it. Ctrl-C stops at the next chunk boundary of the epoch (--chunk_steps), saves a
+checkpoint and exits with status 130; a second Ctrl-C exits at once, keeping the last checkpoint.
 """
 from __future__ import annotations
 
+import math
 import os
 import shlex
 import sys
@@ -76,6 +79,7 @@ def flag_updates(args, groups: int | None = None) -> dict:
 
 def parse_args(argv=None):
     from efn_jax import cli
+    from efn_jax.chunks import CPU_CHUNK_ENV_STEPS
     from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
 
     p = cli.Parser(prog="train.py", description=__doc__.split("\n")[0],
@@ -94,10 +98,16 @@ def parse_args(argv=None):
                    "episode at one of the training deployment sites (envs.sites: a per-site camera shift the frame "
                    "cannot reveal; use --preset sites)")
     p.add_argument("--run_dir", default=None, help="default: runs/<suite>-<preset>-s<seed>")
-    p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if present)")
+    p.add_argument("--bank_dir", default=None, help="offline bank directory (built if missing, reused if present; "
+                   "default: <run_dir>/bank)")
     p.add_argument("--resume", action="store_true", help="continue from the latest checkpoint in --run_dir")
     p.add_argument("--max_minutes", type=float, default=None,
                    help="stop training after this wall time (then checkpoint, evaluate and export as usual)")
+    p.add_argument("--chunk_steps", type=int, default=None, help="actor steps per compiled chunk of an epoch: Ctrl-C "
+                   "stops at a chunk boundary and the progress bar moves per chunk (default: the whole epoch on a "
+                   f"GPU; on a CPU a divisor of the epoch of at most {CPU_CHUNK_ENV_STEPS} env steps)")
+    p.add_argument("--horizon", type=int, default=None, help="cut every episode at this many decisions (default: "
+                   "the suite's; shorter episodes make quick checks)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="override any config field, e.g. --set sac.batch_size=128 (repeatable)")
     p.add_argument("--print_config", action="store_true", help="print the resolved config as JSON and exit")
@@ -131,16 +141,29 @@ def parse_args(argv=None):
                    "demonstrations instead of base rollouts: 0 to N per task, varied over the sites (0, 1, 2, 4, ..., "
                    "N; the sites preset: 16)")
     args = p.parse_args(argv)
+    check_ranges(p, args)
+    return args
+
+
+POSITIVE = ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups", "chunk_steps",
+            "horizon", "num_processes")
+
+
+def check_ranges(p, args) -> None:
+    """Every numeric flag in its range, refused with ``p.error`` (one line, status 2)."""
     if args.site_demos is not None and args.site_demos < 0:
         p.error(f"--site_demos must be >= 0, got {args.site_demos}")
-    for name in ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups"):
+    if args.max_minutes is not None and not 0 < args.max_minutes < math.inf:
+        p.error(f"--max_minutes must be a positive finite number of minutes, got {args.max_minutes}")
+    for name in POSITIVE:
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
     if args.eval_episodes is not None and args.eval_episodes < 0:
         p.error(f"--eval_episodes must be >= 0 (0 skips the final evaluation), got {args.eval_episodes}")
+    if args.process_id is not None and args.process_id < 0:
+        p.error(f"--process_id must be >= 0, got {args.process_id}")
     if args.devices != "auto" and not (args.devices.isdigit() and int(args.devices) > 0):
         p.error(f"--devices must be auto or a positive count, got {args.devices!r}")
-    return args
 
 
 ABLATION_FLAGS = {"no_sac": "no_sac", "no_instruction_filter": "no_instruction", "no_efficiency_prior": "no_efficiency",
@@ -182,17 +205,21 @@ def print_config(args) -> int:
 
 
 def run(args, argv) -> int:
-    # compiled programs are cached across runs (a second run of the same config skips most compilation)
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/efn-jax/xla"))
     if args.command_buffers:  # read when the first device is set up, which comes below
         from efn_jax.cli import with_command_buffers
 
         os.environ["XLA_FLAGS"] = with_command_buffers(os.environ.get("XLA_FLAGS"))
     import jax
 
+    # compiled programs are cached across runs (a second run of the same config skips most compilation); JAX is
+    # imported by now (the flags' parser), so its setting, read from the environment at import, is set directly
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/efn-jax/xla"))
+
     import envs
     from efn_jax import experiment
     from efn_jax.errors import UsageError
+    from efn_jax.interrupts import Interrupts
     from efn_jax.sharding import device_name, resolve_devices
 
     if args.distributed:
@@ -204,8 +231,10 @@ def run(args, argv) -> int:
     num_devices, groups = resolve_devices(args.devices, args.groups, args.distributed)
     cfg = build_config(args, groups)
     try:
-        sites = dict(sites=envs.sites.TRAIN_SITES) if args.sites == "train" else {}
-        spec = envs.spec(args.suite, args.tasks, args.physics, base=args.base, **sites)
+        options = dict(sites=envs.sites.TRAIN_SITES) if args.sites == "train" else {}
+        if args.horizon is not None:
+            options["horizon"] = args.horizon
+        spec = envs.spec(args.suite, args.tasks, args.physics, base=args.base, **options)
     except (ValueError, ImportError) as e:
         raise UsageError(str(e)) from None
     run_dir = args.run_dir or os.path.join("runs", f"{args.suite}-{cfg.name}-s{args.seed}")
@@ -213,7 +242,8 @@ def run(args, argv) -> int:
     if jax.devices()[0].platform == "cpu" and cfg.name != "smoke":
         print("note: running on CPU; the default budget expects a GPU (use --preset smoke for a quick CPU run)")
     result = experiment.train(cfg, spec, run_dir, bank_dir=args.bank_dir, resume=args.resume,
-                              max_minutes=args.max_minutes, num_devices=num_devices,
+                              max_minutes=args.max_minutes, num_devices=num_devices, chunk_steps=args.chunk_steps,
+                              interrupts=Interrupts(exit_at_once=True),
                               command="python train.py " + " ".join(shlex.quote(a) for a in argv))
     if result.message:
         print(f"\ntrain.py: {result.message}", file=sys.stderr)

@@ -8,6 +8,7 @@ import sys
 from typing import Callable, Iterable, Mapping, Sequence
 
 from efn_jax.errors import UsageError
+from efn_jax.interrupts import EXIT_STATUS
 
 
 class Parser(argparse.ArgumentParser):
@@ -70,12 +71,17 @@ def with_command_buffers(xla_flags: str | None) -> str:
 
 def main(prog: str, parse_args: Callable, check: Callable, run: Callable, argv=None) -> int:
     """A CLI's whole life: parse ``argv`` (the process's by default), ``check(args)`` every value before any work,
-    then ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2."""
+    then ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2; a
+    Ctrl-C that reaches it (before a run installs its own handling, ``efn_jax.interrupts``) is one line and status
+    130."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse_args(argv)
     try:
+        args = parse_args(argv)
         check(args)
         return run(args, argv)
     except UsageError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"\n{prog}: interrupted", file=sys.stderr)
+        return EXIT_STATUS

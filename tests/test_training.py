@@ -22,7 +22,7 @@ import pytest
 
 import envs
 from scripts import load_script
-from efn_jax import bank as bank_lib, config as config_lib, controllers, experiment
+from efn_jax import bank as bank_lib, config as config_lib, controllers, experiment, offline, rundir
 from efn_jax.act import context
 from efn_jax.collect import run_episodes
 from efn_jax.errors import UsageError
@@ -308,7 +308,7 @@ def test_bad_input_gives_one_line_errors(setup, tmp_path, capsys):
     with pytest.raises(ValueError, match="unknown MJX backend 'mujoco'"):
         envs.spec(SUITE, physics="mujoco")
     with pytest.raises(UsageError, match="not writable"):
-        experiment.check_writable("/proc/forbidden")
+        rundir.check_writable("/proc/forbidden")
     with pytest.raises(UsageError, match="nothing to resume"):
         experiment.train(CFG, spec, str(tmp_path / "y"), resume=True)
     old_run = tmp_path / "old"  # a run saved on other envs (config.json with an older env_version)
@@ -372,9 +372,9 @@ def test_a_bank_without_candidates_is_refused(setup):
                                    jnp.ones(s.instruction_dim), True, 0)  # one step: no successor
     for bank in (empty, lone):
         with pytest.raises(UsageError, match="holds no step with a successor"):
-            experiment.require_candidates(CFG, bank, "b")
-    experiment.require_candidates(CFG, setup["bank"], "b")
-    experiment.require_candidates(CFG.replace(method=dict(learner="resact")), empty, "b")  # ResAct reads no row
+            offline.require_candidates(CFG, bank, "b")
+    offline.require_candidates(CFG, setup["bank"], "b")
+    offline.require_candidates(CFG.replace(method=dict(learner="resact")), empty, "b")  # ResAct reads no row
 
 
 def test_a_bank_of_another_origin_is_refused(setup):
@@ -465,3 +465,106 @@ def test_resact_inputs_restart_with_every_episode(params):
     want = resact_learner.act(params, next_frame, next_base, next_frame, next_base, resact)
     np.testing.assert_allclose(np.asarray(first), np.asarray(want), atol=1e-6)
     assert bool(memory.started) and np.array_equal(np.asarray(memory.prev_action), np.asarray(first))
+
+
+# ----------------------------------------------------------------------------------------------- stops and resumes
+def test_the_training_state_is_sized_before_it_is_allocated(setup):
+    from efn_jax import memory
+    from efn_jax.sharding import tree_nbytes
+
+    need = memory.training_bytes(CFG, setup["spec"])
+    assert need["replay"] == tree_nbytes(setup["before"].replay)
+    assert need["replay"] + need["envs"] == tree_nbytes(setup["before"])
+
+
+def interrupt_after_first_chunk(logged):
+    """A log that sends this process SIGINT once the first chunk ran (the run's own handler takes it)."""
+    def log(line):
+        logged.append(line)
+        if "compiled and ran the first chunk" in line:
+            os.kill(os.getpid(), signal.SIGINT)
+    return log
+
+
+def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_one(setup, tmp_path):
+    """experiment.train stopped by SIGINT after the first chunk of an epoch of three saves its partial epoch; the
+    resumed run trains exactly what was left: its parameters equal six compiled chunks from the same start bit for
+    bit, and its metrics.jsonl holds each epoch once. The finished run then refuses a fresh start and keeps every
+    file; a bank that cannot be used is refused before anything is written."""
+    from efn_jax import checkpoint, load_policy
+
+    cfg = CFG.replace(train=dict(steps_per_epoch=15, total_steps=2 * 15 * E, eval_episodes=0))
+    run = lambda d, **kw: experiment.train(cfg, setup["spec"], str(d), bank_dir=setup["bank_dir"], chunk_steps=5,
+                                           **kw)
+    logged = []
+    stopped = run(tmp_path / "run", log=interrupt_after_first_chunk(logged))
+    assert stopped.status == "interrupted" and "in epoch 1" in stopped.message, stopped
+    rows = read_metrics(tmp_path / "run")
+    assert len(rows) == 1 and rows[0]["partial"]["steps"] in (5, 10)
+    assert checkpoint.latest_step(str(tmp_path / "run" / "checkpoints")) == 1
+    resumed_log = []
+    resumed = run(tmp_path / "run", resume=True, log=resumed_log.append)
+    assert resumed.status == "done" and any("steps into epoch 1" in line for line in resumed_log), resumed_log
+    carry = setup["init"](jax.random.key(cfg.train.seed), setup["bank"])  # what train starts from
+    for _ in range(6):
+        carry, _ = setup["epoch"](carry, setup["bank"])  # the fixture's compiled 5-step epoch: one chunk
+    for x, y in zip(jax.tree.leaves(load_policy(resumed.policy_dir).params),
+                    jax.tree.leaves(carry.train.actor_params)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    got = read_metrics(tmp_path / "run")
+    assert [(r["epoch"], r["env_steps"], "partial" in r) for r in got] == [(1, 15 * E, False), (2, 30 * E, False)]
+    assert got[1]["grad_steps"] == float(carry.train.grad_steps)
+    files = {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    with pytest.raises(UsageError, match="holds a finished run"):
+        experiment.train(cfg.replace(sac=dict(batch_size=64)), setup["spec"], str(tmp_path / "run"),
+                         bank_dir=setup["bank_dir"])
+    assert {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()} == files
+    with pytest.raises(UsageError, match="collected with other seed"):
+        experiment.train(cfg.replace(train=dict(seed=5)), setup["spec"], str(tmp_path / "new"),
+                         bank_dir=setup["bank_dir"])
+    assert not (tmp_path / "new").exists()
+
+
+def train_py_on_the_fixture(setup, run_dir, *extra, **popen):
+    """train.py on the fixture's episodes and bank (--horizon), whose programs the persistent cache holds: epochs
+    of 20 chunks of 5 actor steps (the fixture's compiled epoch)."""
+    args = [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", "--suite", SUITE, "--horizon",
+            str(HORIZON), "--bank_dir", setup["bank_dir"], "--run_dir", str(run_dir), "--steps_per_epoch", "100",
+            "--chunk_steps", "5", "--total_steps", str(2 * 100 * E), "--eval_episodes", "0", *extra]
+    return subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen)
+
+
+def sigint_after_first_chunk(proc, second_after: float | None = None) -> tuple[int, str, float]:
+    """Waits for the first compiled chunk, sends SIGINT (and a second ``second_after`` seconds later): (status,
+    stderr, seconds from the first signal to the exit)."""
+    for line in proc.stdout:
+        if "compiled and ran the first chunk" in line:
+            break
+    time.sleep(0.5)
+    t0 = time.time()
+    proc.send_signal(signal.SIGINT)
+    if second_after is not None:
+        time.sleep(second_after)
+        proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err, time.time() - t0
+
+
+@pytest.mark.slow  # three train.py processes (~15 s each on a 2-core CPU, their programs cached)
+def test_train_py_stops_on_sigint_mid_epoch_within_seconds_and_resumes_without_duplicates(setup, tmp_path):
+    from efn_jax import checkpoint
+
+    run = tmp_path / "run"
+    code, err, took = sigint_after_first_chunk(train_py_on_the_fixture(setup, run))
+    assert code == 130 and took < 15 and "Traceback" not in err, err[-3000:]
+    assert "interrupted in epoch 1; checkpoint saved" in err
+    rows = read_metrics(run)
+    assert len(rows) == 1 and rows[0]["partial"] and checkpoint.latest_step(str(run / "checkpoints")) == 1
+    resumed = train_py_on_the_fixture(setup, run, "--resume")
+    out, err = resumed.communicate(timeout=600)
+    assert resumed.returncode == 0, err[-3000:]
+    assert [(r["epoch"], r["env_steps"]) for r in read_metrics(run)] == [(1, 100 * E), (2, 200 * E)]
+    assert "steps into epoch 1" in out and "exported policy" in out
+    # a second SIGINT exits at once, keeping the last checkpoint (or none, if it came during the first save)
+    code, err, took = sigint_after_first_chunk(train_py_on_the_fixture(setup, tmp_path / "twice"), 0.2)
+    assert code == 130 and took < 5 and "Traceback" not in err, err[-3000:]

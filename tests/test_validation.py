@@ -14,7 +14,7 @@ import pytest
 
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import experiment
+from efn_jax import memory
 from efn_jax.errors import UsageError
 from efn_jax.retrieval import RetrievalConfig
 from scripts import load_script
@@ -150,7 +150,15 @@ def _refused(main, argv, prog: str, capsys) -> str:
     (["--num_envs", "many"], "argument --num_envs: invalid int value: 'many'"),
     (["--admission", "best"], "argument --admission: invalid choice: 'best'"),  # the config's choices
     (["--bank_placement", "everywhere"], "argument --bank_placement: invalid choice: 'everywhere'"),
-    (["--bogus"], "unrecognized arguments: --bogus")])
+    (["--bogus"], "unrecognized arguments: --bogus"),
+    (["--max_minutes", "-1"], "--max_minutes must be a positive finite number of minutes, got -1.0"),
+    (["--max_minutes", "nan"], "--max_minutes must be a positive finite number of minutes, got nan"),
+    (["--max_minutes", "inf"], "--max_minutes must be a positive finite number of minutes, got inf"),
+    (["--max_minutes", "0"], "--max_minutes must be a positive finite number of minutes, got 0.0"),
+    (["--chunk_steps", "0"], "--chunk_steps must be positive, got 0"),
+    (["--horizon", "-3"], "--horizon must be positive, got -3"),
+    (["--num_processes", "0"], "--num_processes must be positive, got 0"),
+    (["--process_id", "-1"], "--process_id must be >= 0, got -1")])
 def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
     cli = load_script("train_cli", "train.py")
     assert said in _refused(cli.main, [*argv, "--run_dir", str(tmp_path / "run")], "train.py", capsys)
@@ -203,7 +211,7 @@ def test_estimate_bytes_is_exactly_what_create_allocates(capacity, max_rollouts,
 
 
 def fake_spec(tasks=3, sites=2, horizon=10):
-    """What ``experiment.offline_bank_bytes`` reads of an EnvSpec (no env is built)."""
+    """What ``memory.offline_bank_bytes`` reads of an EnvSpec (no env is built)."""
     return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
                                  horizon=horizon)
 
@@ -214,7 +222,7 @@ def test_offline_bank_estimate_is_the_bank_collect_offline_bank_creates():
     s = cfg.shapes
     bank = bank_lib.create(n * spec.horizon, s.token_shape, s.action_shape, s.instruction_dim, n,
                            num_tasks=spec.num_task_ids)
-    need = experiment.offline_bank_bytes(cfg, spec)
+    need = memory.offline_bank_bytes(cfg, spec)
     assert need["bank"] == sum(x.nbytes for x in jax.tree.leaves(bank)) and need["rows"] == n * spec.horizon
     per_step = 4 * (s.num_tokens * s.token_dim + 2 * s.action_tokens * s.action_dim)  # [n, T, L, C] frames, a0, a
     assert need["recorded"] == n * spec.horizon * per_step
@@ -223,10 +231,10 @@ def test_offline_bank_estimate_is_the_bank_collect_offline_bank_creates():
 
 def test_a_bank_that_cannot_fit_is_refused_in_one_line_with_its_size():
     cfg, spec = config_lib.smoke(), fake_spec()
-    need = experiment.offline_bank_bytes(cfg, spec)
-    experiment.check_bank_fits(cfg, spec, available=need["peak"])  # fits exactly
+    need = memory.offline_bank_bytes(cfg, spec)
+    memory.check_bank_fits(cfg, spec, available=need["peak"])  # fits exactly
     with pytest.raises(UsageError) as info:
-        experiment.check_bank_fits(cfg, spec, available=1000)
+        memory.check_bank_fits(cfg, spec, available=1000)
     message = str(info.value)
     assert "\n" not in message and f"{need['bank'] / 1e6:.1f} MB bank" in message and "0.0 MB of memory" in message
     assert "fewer than 1 rollout per task" in message
@@ -236,27 +244,27 @@ def test_the_issue_case_is_refused_with_a_count_that_fits():
     """train.py --sites train --suite all --num_envs 3 on a 24 GB machine: 64 rollouts per task x 16 tasks x 64
     sites of 110 steps, whose 29.5 GB of recorded frames used to fail to allocate after minutes of work."""
     cfg, spec = config_lib.default().replace(train=dict(num_envs=3)), fake_spec(tasks=16, sites=64, horizon=110)
-    need = experiment.offline_bank_bytes(cfg, spec)
+    need = memory.offline_bank_bytes(cfg, spec)
     assert need["rows"] == 7_208_960 and need["rows"] * 16 * 64 * 4 == 29_527_900_160  # the tokens: 29.5 GB
     with pytest.raises(UsageError, match=r"35\.3 GB bank \(7,208,960 rows\) and need 103\.7 GB at once.* 24\.0 GB"
                                          r" of memory is available; shrink it with --set bank\.rollouts_per_task="
                                          r"(\d+) \(now 64\)") as info:
-        experiment.check_bank_fits(cfg, spec, available=24 * 10**9)
+        memory.check_bank_fits(cfg, spec, available=24 * 10**9)
     fits = int(re.search(r"rollouts_per_task=(\d+)", str(info.value)).group(1))
     assert fits >= 1
-    experiment.check_bank_fits(cfg.replace(bank=dict(rollouts_per_task=fits)), spec, available=24 * 10**9)
+    memory.check_bank_fits(cfg.replace(bank=dict(rollouts_per_task=fits)), spec, available=24 * 10**9)
 
 
 def test_a_demonstration_bank_that_cannot_fit_is_refused():
     cfg, spec = config_lib.sites(), fake_spec(tasks=4, sites=12, horizon=20)
-    need = experiment.offline_bank_bytes(cfg, spec)
+    need = memory.offline_bank_bytes(cfg, spec)
     assert need["rollouts"] == 4 * 2 * sum(config_lib.sites().bank.demo_levels)  # 12 sites: each level twice
     with pytest.raises(UsageError, match=r"site demonstrations .*--site_demos"):
-        experiment.check_bank_fits(cfg, spec, available=need["peak"] - 1)
+        memory.check_bank_fits(cfg, spec, available=need["peak"] - 1)
 
 
 def test_available_memory_is_known_on_this_device():
-    available, where = experiment.available_memory()
+    available, where = memory.available_memory()
     assert available is None or available > 0, (available, where)
 
 
