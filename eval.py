@@ -166,7 +166,7 @@ def run(args, argv) -> int:
     plan = runs.plan_suites(args.checkpoint, _csv(args.suites) if args.suites else None, envs.list_suites(),
                             env_version=envs.READS_VERSIONS, all_suites=envs.ALL)
     for _, run_ in plan:
-        if why := runs.check_base(run_, args.base):
+        if why := runs.check_base(run_, args.base) or runs.check_sites(run_, args.sites):
             raise UsageError(why)
     out_dir = args.out or runs.default_out(args.checkpoint)
     try:
@@ -188,11 +188,19 @@ def run(args, argv) -> int:
     return 0
 
 
+def run_interruptible(args, argv) -> int:
+    """``run`` where Ctrl-C ends the evaluation at once with status 130 (nothing of it is kept)."""
+    from efn_jax.interrupts import Interrupts
+
+    with Interrupts(exit_at_once=True):
+        return run(args, argv)
+
+
 def main(argv=None) -> int:
     from efn_jax import cli
 
     # every setting is checked before the envs are imported or a checkpoint is read
-    return cli.main("eval.py", parse_args, settings_from, run, argv)
+    return cli.main("eval.py", parse_args, settings_from, run_interruptible, argv)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import numpy as np
 
 from efn_jax import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import demos, growth, report, runs
+from efn_jax import demos, growth, memory, offline, report, runs
 from efn_jax.bank import RETENTIONS, ExperienceBank
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
@@ -111,7 +111,7 @@ def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
     with the policy ``main`` (a ``LoadedPolicy``); with ``settings.site_demos`` the spec's site demonstrations,
     as many per task and site as the start and the volume curve need, from the evaluation seed; or, with
     ``settings.fresh_bank``, the base policy's rollouts on ``spec`` collected as training collects its own
-    (``experiment.offline_bank``: the policy's bank settings, a base-rollout source) from the evaluation seed,
+    (``offline.offline_bank``: the policy's bank settings, a base-rollout source) from the evaluation seed,
     cached under runs/banks."""
     log = lambda msg: print(msg, file=sys.stderr)
     if settings.site_demos >= 0:
@@ -119,10 +119,17 @@ def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
         return demos.bank(spec, demos.per_site(spec, most), settings.seed + FRESH_BANK_STREAM, log=log)
     if not settings.fresh_bank:
         return main.bank
-    from efn_jax import experiment
-
     config = main.config.replace(train=dict(seed=settings.seed + FRESH_BANK_STREAM), bank=dict(source="base"))
-    return experiment.offline_bank(config, spec, log=log)[0]
+    return offline.offline_bank(config, spec, log=log)[0]
+
+
+def offline_rollouts(spec, main, settings: EvalSettings) -> int:
+    """How many rollouts ``eval_bank`` gives (by arithmetic: a bank still to be collected is not built)."""
+    if settings.site_demos >= 0:
+        return max((settings.site_demos,) + settings.volume_curve) * len(spec.task_ids) * spec.num_sites
+    if settings.fresh_bank:
+        return main.config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+    return int(bank_lib.num_rollouts(main.bank))
 
 
 def start_per_task(settings: EvalSettings) -> int | None:
@@ -190,6 +197,8 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
     methods, vols = list(settings.methods), list(settings.vol)
     main = runs.load_main(run, "efn" in methods)
     spec.check_shapes(main.config, f"checkpoint {run['path']!r}")
+    memory.check_eval_fits(main.config, spec, wave_envs=settings.wave_envs, max_vol=max(vols),
+                           offline_rollouts=offline_rollouts(spec, main, settings))
     templates = dict(baseline_templates or {})
     if resact_template:
         templates.setdefault("resact", resact_template)

@@ -56,8 +56,9 @@ DEFAULT_BASE = "scripted"  # the base policy of a run whose spec identity names 
 
 
 def read_run(path: str, env_version=None) -> dict:
-    """``{"path", "policy": dir, "suite": str|None, "tasks": str|None}`` for a run directory (or an exported policy
-    directory inside one). Raises UsageError when there is no exported policy, or when the run recorded an env
+    """``{"path", "policy": dir, "suite": str|None, "tasks": str|None, "base", "sites"}`` for a run directory (or an
+    exported policy directory inside one); "sites" is the run's [first, count], None (one fixed scene) or "unknown"
+    (no run config.json beside the policy). Raises UsageError when there is no exported policy, or when the run recorded an env
     version other than ``env_version`` (None: not checked)."""
     if not os.path.exists(path):
         raise UsageError(f"no checkpoint at {path!r} (expected a train.py run directory with config.json and policy/)")
@@ -68,13 +69,32 @@ def read_run(path: str, env_version=None) -> dict:
     else:
         raise UsageError(f"{path!r} holds no exported policy (no policy/config.json: the training run did not finish?)")
     suite = tasks = None
-    base = DEFAULT_BASE
+    base, sites = DEFAULT_BASE, "unknown"
     if os.path.isfile(os.path.join(run_dir, "config.json")):
         saved = read_run_config(run_dir)
         suite, tasks, base = saved.get("suite"), saved.get("tasks"), saved.get("base", DEFAULT_BASE)
+        sites = trained_sites(saved)
         if env_version is not None:
             check_env_version(saved, env_version, repr(path))
-    return dict(path=path, policy=policy, suite=suite, tasks=tasks, base=base)
+    return dict(path=path, policy=policy, suite=suite, tasks=tasks, base=base, sites=sites)
+
+
+def trained_sites(saved: dict) -> list | None:
+    """The deployment sites a run trained at, [first, count] (its spec identity's ``overrides``), or None: one
+    fixed scene."""
+    overrides = saved.get("overrides")
+    sites = overrides.get("sites") if isinstance(overrides, dict) else None
+    return list(sites) if isinstance(sites, (list, tuple)) else None
+
+
+def check_sites(run: dict, sites: str, what: str = "checkpoint") -> str | None:
+    """None when ``run`` may be evaluated at ``sites`` (eval.py's --sites: none, train, heldout, ...), else why not:
+    a run trained at one fixed scene knows no site shift (its policy and bank hold none), so no site evaluation
+    measures what it learned. A run whose sites are unknown passes."""
+    if sites == "none" or run.get("sites"):
+        return None
+    return (f"{what} {run['path']!r} was trained without deployment sites, so --sites {sites} does not match it: "
+            "evaluate it with --sites none, or train one with train.py --sites train")
 
 
 def check_base(run: dict, base: str | None, what: str = "checkpoint") -> str | None:
