@@ -590,3 +590,13 @@ def test_corruption_raises_bank_format_error(tmp_path, saved_dir, case):
 def test_load_missing_directory(tmp_path):
     with pytest.raises(BIO.BankFormatError, match=r"meta\.json"):
         BIO.load(tmp_path / "nope")
+
+
+def test_a_bank_saved_before_checksums_were_recorded_loads(tmp_path, saved_dir, filled_bank):
+    d = tmp_path / "bank"
+    shutil.copytree(saved_dir, d)
+    meta = json.loads((d / "meta.json").read_text())
+    assert set(meta.pop("crc32")) == set(meta["files"].values())  # every other file is covered
+    (d / "meta.json").write_text(json.dumps(meta))
+    loaded = BIO.load(d)
+    assert int(loaded.num_inserted) == int(filled_bank.num_inserted)

@@ -139,7 +139,7 @@ def downgrade_to_v1(d):
                                               for x in lines))
     meta = json.loads((d / "meta.json").read_text())
     meta["version"] = 1
-    del meta["dtypes"]["executed"], meta["files"]["executed"]
+    del meta["dtypes"]["executed"], meta["files"]["executed"], meta["crc32"]  # version 1 recorded no CRC-32
     (d / "meta.json").write_text(json.dumps(meta))
 
 

@@ -223,13 +223,6 @@ def check_run_dir(run, cfg, result, logged):
     return ev
 
 
-def test_train_writes_its_run_directory_and_exports(setup, tmp_path):
-    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it."""
-    cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=0)
-    ev = check_run_dir(tmp_path / "run", cfg, result, logged)
-    assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and "base" not in ev and result.eval == ev
-
-
 @pytest.mark.slow  # the final evaluation's rollout (EFN and the base policy in one program) compiles in ~30 s
 def test_train_evaluates_efn_against_the_base_policy(setup, tmp_path):
     cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=4)
@@ -488,14 +481,15 @@ def interrupt_after_first_chunk(logged):
 
 def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_one(setup, tmp_path):
     """experiment.train stopped by SIGINT after the first chunk of an epoch of three saves its partial epoch; the
-    resumed run trains exactly what was left: its parameters equal six compiled chunks from the same start bit for
-    bit, and its metrics.jsonl holds each epoch once. The finished run then refuses a fresh start and keeps every
-    file; a bank that cannot be used is refused before anything is written."""
+    resumed run trains exactly what was left and writes the run directory (with the final evaluation skipped, as
+    the default suite runs it): its parameters equal six compiled chunks from the same start bit for bit, and its
+    metrics.jsonl holds each epoch once. The finished run then refuses a fresh start and keeps every file; a bank
+    that cannot be used is refused before anything is written."""
     from efn_jax import checkpoint, load_policy
 
     cfg = CFG.replace(train=dict(steps_per_epoch=15, total_steps=2 * 15 * E, eval_episodes=0))
     run = lambda d, **kw: experiment.train(cfg, setup["spec"], str(d), bank_dir=setup["bank_dir"], chunk_steps=5,
-                                           **kw)
+                                           command="python x", **kw)
     logged = []
     stopped = run(tmp_path / "run", log=interrupt_after_first_chunk(logged))
     assert stopped.status == "interrupted" and "in epoch 1" in stopped.message, stopped
@@ -504,7 +498,9 @@ def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_o
     assert checkpoint.latest_step(str(tmp_path / "run" / "checkpoints")) == 1
     resumed_log = []
     resumed = run(tmp_path / "run", resume=True, log=resumed_log.append)
-    assert resumed.status == "done" and any("steps into epoch 1" in line for line in resumed_log), resumed_log
+    assert any("steps into epoch 1" in line for line in resumed_log), resumed_log
+    ev = check_run_dir(tmp_path / "run", cfg, resumed, resumed_log)  # the run directory of an uninterrupted run
+    assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and resumed.eval == ev
     carry = setup["init"](jax.random.key(cfg.train.seed), setup["bank"])  # what train starts from
     for _ in range(6):
         carry, _ = setup["epoch"](carry, setup["bank"])  # the fixture's compiled 5-step epoch: one chunk
