@@ -145,6 +145,7 @@ def parse_args(argv=None):
     return args
 
 
+MAX_SEED = 2**31  # seeds and their stream offsets (efn_jax.offline, ...) stay below 2**32
 POSITIVE = ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups", "chunk_steps",
             "horizon", "num_processes")
 
@@ -160,6 +161,8 @@ def check_ranges(p, args) -> None:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
     if args.eval_episodes is not None and args.eval_episodes < 0:
         p.error(f"--eval_episodes must be >= 0 (0 skips the final evaluation), got {args.eval_episodes}")
+    if args.seed is not None and not 0 <= args.seed < MAX_SEED:  # JAX keeps a seed's low 32 bits: no two alike
+        p.error(f"--seed must be in [0, {MAX_SEED}), got {args.seed}")
     if args.process_id is not None and args.process_id < 0:
         p.error(f"--process_id must be >= 0, got {args.process_id}")
     if args.devices != "auto" and not (args.devices.isdigit() and int(args.devices) > 0):

@@ -81,6 +81,7 @@ class EvalSettings:
         for name, ok, want in (  # NaN fails every comparison, so each rule refuses it
                 *((n, lambda v: v > 0, "positive") for n in ("episodes_per_task", "wave_envs", "min_waves")),
                 ("warmup_waves", lambda v: v >= 0, ">= 0"),
+                ("seed", lambda v: 0 <= v < 2**31, "in [0, 2147483648) (JAX keeps a seed's low 32 bits)"),
                 ("retrieval_temperature", lambda v: 0 <= v < math.inf, "finite and >= 0"),
                 ("similarity_threshold", lambda v: 0 <= v <= 1, "in [0, 1] (a Sinkhorn similarity)"),
                 ("start_rollouts", lambda v: v >= -1, ">= 0 (or -1: the whole offline bank)"),

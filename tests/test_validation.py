@@ -158,7 +158,9 @@ def _refused(main, argv, prog: str, capsys) -> str:
     (["--chunk_steps", "0"], "--chunk_steps must be positive, got 0"),
     (["--horizon", "-3"], "--horizon must be positive, got -3"),
     (["--num_processes", "0"], "--num_processes must be positive, got 0"),
-    (["--process_id", "-1"], "--process_id must be >= 0, got -1")])
+    (["--process_id", "-1"], "--process_id must be >= 0, got -1"),
+    (["--seed", "-1"], "--seed must be in [0, 2147483648), got -1"),
+    (["--seed", "4294967301"], "--seed must be in [0, 2147483648), got 4294967301")])
 def test_train_cli_refuses_bad_flags_in_one_line(argv, said, tmp_path, capsys):
     cli = load_script("train_cli", "train.py")
     assert said in _refused(cli.main, [*argv, "--run_dir", str(tmp_path / "run")], "train.py", capsys)
@@ -188,6 +190,7 @@ def test_train_flags_that_mirror_a_config_field_set_it():
     (["--episodes_per_task", "-5"], "episodes_per_task must be positive, got -5"),
     (["--site_count", "0", "--sites", "train"], "--site_count must be positive, got 0"),
     (["--warmup_waves", "-1"], "warmup_waves must be >= 0, got -1"),
+    (["--seed", "4294967296"], "seed must be in [0, 2147483648)"),
     (["--wave_envs", "many"], "argument --wave_envs: invalid int value: 'many'"),
     (["--admit", "some"], "argument --admit: invalid choice: 'some'")])
 def test_eval_cli_refuses_bad_flags_in_one_line_naming_the_field(argv, said, tmp_path, capsys):
