@@ -207,6 +207,18 @@ def print_config(args) -> int:
     return 0
 
 
+COMPILATION_CACHE = "~/.cache/efn-jax/xla"
+
+
+def enable_compilation_cache(jax) -> str:
+    """Compiled programs are cached across runs (a second run of the same config skips most compilation), in
+    ``COMPILATION_CACHE`` unless JAX_COMPILATION_CACHE_DIR names another. JAX reads that variable when it is imported,
+    which the flags' parser has done: the setting is made directly. Returns the directory."""
+    if not jax.config.jax_compilation_cache_dir:
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(COMPILATION_CACHE))
+    return jax.config.jax_compilation_cache_dir
+
+
 def run(args, argv) -> int:
     if args.command_buffers:  # read when the first device is set up, which comes below
         from efn_jax.cli import with_command_buffers
@@ -214,10 +226,7 @@ def run(args, argv) -> int:
         os.environ["XLA_FLAGS"] = with_command_buffers(os.environ.get("XLA_FLAGS"))
     import jax
 
-    # compiled programs are cached across runs (a second run of the same config skips most compilation); JAX is
-    # imported by now (the flags' parser), so its setting, read from the environment at import, is set directly
-    if not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", os.path.expanduser("~/.cache/efn-jax/xla"))
+    enable_compilation_cache(jax)
 
     import envs
     from efn_jax import experiment

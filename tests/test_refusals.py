@@ -4,6 +4,7 @@ and site options a checkpoint was not trained for. The runs are written by hand 
 writes (an exported smoke policy and its config.json); nothing trains."""
 import json
 import os
+import shutil
 import time
 
 import jax
@@ -84,8 +85,6 @@ def test_train_into_a_foreign_directory_is_refused(tmp_path, capsys):
 @pytest.mark.parametrize("damage, said", [
     ("truncate", "File is not a zip file"), ("flip", "Bad CRC-32")])
 def test_eval_of_a_damaged_policy_names_the_file_and_how_to_recover(finished_run, tmp_path, damage, said, capsys):
-    import shutil
-
     run = tmp_path / "run"
     shutil.copytree(finished_run, run)
     params_file = run / "policy" / "actor_params.npz"
@@ -108,3 +107,27 @@ def test_eval_at_sites_of_a_run_trained_without_them_is_refused_before_work(fini
                                     str(tmp_path / "out")], "eval.py", capsys)
     assert f"trained without deployment sites, so --sites {sites} does not match it" in line and took < 30
     assert not (tmp_path / "out").exists()
+
+
+def test_train_py_enables_the_compilation_cache_jax_was_imported_without():
+    """JAX reads JAX_COMPILATION_CACHE_DIR at import, before train.py could set it: the cache is set directly."""
+    cli = load_script("train_cli", "train.py")
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert cli.enable_compilation_cache(jax) == os.path.expanduser(cli.COMPILATION_CACHE)
+        jax.config.update("jax_compilation_cache_dir", "/elsewhere")
+        assert cli.enable_compilation_cache(jax) == "/elsewhere"  # the user's own stands
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_a_bank_whose_origin_cannot_be_read_is_refused(finished_run, tmp_path, capsys):
+    bank = tmp_path / "bank"
+    shutil.copytree(finished_run / "policy" / "bank", bank)
+    (bank / "origin.json").write_text("{torn")
+    cli = load_script("train_cli", "train.py")
+    line, _ = refused(cli.main, ["--preset", "smoke", "--run_dir", str(tmp_path / "run"), "--bank_dir", str(bank)],
+                      "train.py", capsys)
+    assert "origin.json' cannot be read" in line and "remove the bank directory" in line
+    assert not (tmp_path / "run").exists()

@@ -120,6 +120,15 @@ def test_a_torn_last_row_is_dropped_and_a_damaged_row_refused(tmp_path):
         rundir.read_metrics(str(path))
 
 
+def test_atomic_writes_get_the_mode_a_plain_open_gives(tmp_path):
+    mask = os.umask(0o022)
+    try:
+        atomic.write_json(str(tmp_path / "config.json"), {})
+        assert os.stat(tmp_path / "config.json").st_mode & 0o777 == 0o644
+    finally:
+        os.umask(mask)
+
+
 def test_atomic_writes_replace_whole_files(tmp_path):
     path = str(tmp_path / "config.json")
     atomic.write_json(path, dict(a=1))

@@ -564,3 +564,19 @@ def test_train_py_stops_on_sigint_mid_epoch_within_seconds_and_resumes_without_d
     # a second SIGINT exits at once, keeping the last checkpoint (or none, if it came during the first save)
     code, err, took = sigint_after_first_chunk(train_py_on_the_fixture(setup, tmp_path / "twice"), 0.2)
     assert code == 130 and took < 5 and "Traceback" not in err, err[-3000:]
+
+
+@pytest.mark.slow  # a train.py process (its collection's programs cached by the fixture's)
+def test_sigint_while_train_py_collects_its_bank_leaves_no_bank(setup, tmp_path):
+    args = [sys.executable, os.path.join(ROOT, "train.py"), "--preset", "smoke", "--suite", SUITE, "--horizon",
+            str(HORIZON), "--run_dir", str(tmp_path / "run")]
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if line.startswith("bank: collecting"):
+            break
+    time.sleep(0.2)  # inside the collection (its first steps run in a few tenths of a second even when cached)
+    t0 = time.time()
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and time.time() - t0 < 5 and "Traceback" not in err, err[-3000:]
+    assert sorted(os.listdir(tmp_path / "run")) == ["config.json"]  # no bank, no half-written copy of one
