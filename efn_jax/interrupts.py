@@ -123,9 +123,9 @@ class Interrupts:
         self._end()
 
     def _end(self) -> None:
-        self._ending = self.requested = True
+        self._ending = True  # not ``requested``: the main thread must not act on a stop this thread carries out
         if not self.exit_at_once:
-            self._raise = True
+            self.requested = self._raise = True
             _thread.interrupt_main()  # the main thread's handler raises KeyboardInterrupt
             return
         for fn in list(self._cleanups):

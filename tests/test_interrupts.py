@@ -11,15 +11,18 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = textwrap.dedent("""
-    import os, sys, time
+    import importlib.util, os, sys, time
     import jax, jax.numpy as jnp
-    from efn_jax.interrupts import Interrupts
 
-    mode, scratch = sys.argv[1], sys.argv[2]
+    mode, scratch, module = sys.argv[1], sys.argv[2], sys.argv[3]
+    spec = importlib.util.spec_from_file_location("interrupts", module)  # alone: the package's imports cost seconds
+    interrupts = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(interrupts)
+    Interrupts = interrupts.Interrupts
     chunk = jax.jit(lambda x: jax.lax.fori_loop(0, 3_000_000, lambda i, x: x * 1.0000001 + 1e-9, x))
     chunk(jnp.ones(())).block_until_ready()
     w = jnp.eye(1024) * 0.5
-    long = jax.jit(lambda x: jax.lax.fori_loop(0, 2_000, lambda i, x: jnp.tanh(x @ w), x))  # about a minute
+    long = jax.jit(lambda x: jax.lax.fori_loop(0, 2_000, lambda i, x: jnp.tanh(x @ w), x))  # outlasts the test
     os.makedirs(scratch)
     try:
         with Interrupts(exit_at_once=mode != "soft") as stop:
@@ -44,12 +47,13 @@ def start(tmp_path, mode):
     script = tmp_path / "loop.py"
     script.write_text(SCRIPT)
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen([sys.executable, str(script), mode, str(tmp_path / "scratch")], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, str(script), mode, str(tmp_path / "scratch"),
+                             os.path.join(ROOT, "efn_jax", "interrupts.py")], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stdout.readline().strip() == "ready", proc.communicate()[1][-2000:]
     if mode == "blocked":
         assert proc.stdout.readline().strip() == "in xla"
-    time.sleep(1.0)  # a few chunks in (the "blocked" mode: inside the long computation)
+    time.sleep(0.3)  # a few chunks in (the "blocked" mode: inside the long computation)
     return proc
 
 

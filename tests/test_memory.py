@@ -33,7 +33,7 @@ def test_a_replay_entry_is_the_transition_the_trainer_stores(spec):
 
 
 def test_the_issue_case_is_refused_in_seconds_with_sizes_that_fit(spec):
-    """train.py --num_envs 10000000 --set sac.replay_capacity=20000000 used to fail to allocate 266 GB after
+    """train.py --num_envs 10000000 --set sac.replay_capacity=20000000 used to fail to allocate its state after
     minutes of work."""
     cfg = CFG.replace(train=dict(num_envs=10_000_000), sac=dict(replay_capacity=20_000_000))
     available = 23 * 10**9

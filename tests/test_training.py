@@ -546,7 +546,7 @@ def sigint_after_first_chunk(proc, second_after: float | None = None) -> tuple[i
     return proc.returncode, err, time.time() - t0
 
 
-@pytest.mark.slow  # three train.py processes (~15 s each on a 2-core CPU, their programs cached)
+@pytest.mark.slow  # three train.py processes (their programs cached by the fixture's)
 def test_train_py_stops_on_sigint_mid_epoch_within_seconds_and_resumes_without_duplicates(setup, tmp_path):
     from efn_jax import checkpoint
 
