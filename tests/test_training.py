@@ -223,6 +223,25 @@ def check_run_dir(run, cfg, result, logged):
     return ev
 
 
+def test_train_writes_its_run_directory_and_exports(setup, tmp_path):
+    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it. The finished run then
+    refuses a fresh start and keeps every file; a bank that cannot be used is refused before anything is
+    written."""
+    cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=0)
+    ev = check_run_dir(tmp_path / "run", cfg, result, logged)
+    assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and "base" not in ev and result.eval == ev
+    assert any(line.startswith("run: ") for line in logged[:2])  # where it writes, first
+    files = {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()}
+    with pytest.raises(UsageError, match="holds a finished run"):
+        experiment.train(cfg.replace(sac=dict(batch_size=64)), setup["spec"], str(tmp_path / "run"),
+                         bank_dir=setup["bank_dir"])
+    assert {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()} == files
+    with pytest.raises(UsageError, match="collected with other seed"):
+        experiment.train(cfg.replace(train=dict(seed=5)), setup["spec"], str(tmp_path / "new"),
+                         bank_dir=setup["bank_dir"])
+    assert not (tmp_path / "new").exists()
+
+
 @pytest.mark.slow  # the final evaluation's rollout (EFN and the base policy in one program) compiles in ~30 s
 def test_train_evaluates_efn_against_the_base_policy(setup, tmp_path):
     cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=4)
@@ -479,12 +498,12 @@ def interrupt_after_first_chunk(logged):
     return log
 
 
+@pytest.mark.slow  # two in-process trainings (each traces its epoch again)
 def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_one(setup, tmp_path):
     """experiment.train stopped by SIGINT after the first chunk of an epoch of three saves its partial epoch; the
-    resumed run trains exactly what was left and writes the run directory (with the final evaluation skipped, as
-    the default suite runs it): its parameters equal six compiled chunks from the same start bit for bit, and its
-    metrics.jsonl holds each epoch once. The finished run then refuses a fresh start and keeps every file; a bank
-    that cannot be used is refused before anything is written."""
+    resumed run trains exactly what was left and writes the run directory an uninterrupted run writes: its
+    parameters equal six compiled chunks from the same start bit for bit, and its metrics.jsonl holds each epoch
+    once."""
     from efn_jax import checkpoint, load_policy
 
     cfg = CFG.replace(train=dict(steps_per_epoch=15, total_steps=2 * 15 * E, eval_episodes=0))
@@ -510,15 +529,6 @@ def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_o
     got = read_metrics(tmp_path / "run")
     assert [(r["epoch"], r["env_steps"], "partial" in r) for r in got] == [(1, 15 * E, False), (2, 30 * E, False)]
     assert got[1]["grad_steps"] == float(carry.train.grad_steps)
-    files = {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()}
-    with pytest.raises(UsageError, match="holds a finished run"):
-        experiment.train(cfg.replace(sac=dict(batch_size=64)), setup["spec"], str(tmp_path / "run"),
-                         bank_dir=setup["bank_dir"])
-    assert {p: p.read_bytes() for p in (tmp_path / "run").rglob("*") if p.is_file()} == files
-    with pytest.raises(UsageError, match="collected with other seed"):
-        experiment.train(cfg.replace(train=dict(seed=5)), setup["spec"], str(tmp_path / "new"),
-                         bank_dir=setup["bank_dir"])
-    assert not (tmp_path / "new").exists()
 
 
 def train_py_on_the_fixture(setup, run_dir, *extra, **popen):
