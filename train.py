@@ -48,7 +48,8 @@ CONFIG_FLAGS = {
                  "number of devices", "the number of devices; a multiple of it"),
                 ("bank_placement", "train.bank_placement", "experience bank on every device, or split by rows "
                  "(auto: by its size)", PRESET)),
-    "method": (("reward", "method.reward_source", "env = sparse success (w/o dense)", "the preset's and --method's"),
+    "method": (("reward", "method.reward_source", "env = sparse success (w/o dense; no success bonus)",
+                "the preset's and --method's"),
                ("admission", "bank.admission", "which base rollouts the offline bank keeps", PRESET)),
 }
 
@@ -74,6 +75,8 @@ def flag_updates(args, groups: int | None = None) -> dict:
         if value is not None:
             section, field = path.split(".")
             updates.setdefault(section, {})[field] = value
+    if updates.get("method", {}).get("reward_source") == "env":  # a success bonus applies to Eq. 13 only
+        updates["method"]["success_bonus"] = 0.0
     return updates
 
 
@@ -190,7 +193,7 @@ def build_config(args, groups: int | None = None):
                              f"{args.method}")
         cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(bank=bank), args.method)
         if args.no_retrieval:
-            cfg = cfg.replace(method=dict(learner="resact", reward_source="env"))
+            cfg = cfg.replace(method=dict(learner="resact", **config_lib.ENV_REWARD))
         for name in ablations:
             cfg = config_lib.ablate(cfg, name)
         return config_lib.override(cfg.replace(**flag_updates(args, groups)), args.set)

@@ -71,6 +71,19 @@ def use_compilation_cache(path: str, min_compile_secs: float = 2.0) -> str | Non
 
 
 # ----------------------------------------------------------------------------------------------- device
+def git_commit() -> str:
+    """The repository's commit (short hash, "+changes" when the tree differs from it), or "unknown"."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        run = lambda *a: subprocess.run(["git", *a], cwd=root, capture_output=True, text=True, check=True).stdout
+        dirty = run("status", "--porcelain", "--untracked-files=no").strip()
+        return run("rev-parse", "--short", "HEAD").strip() + ("+changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def device_name() -> str:
     """The first device as ``efn_jax.sharding.device_name`` names it ('gpu NVIDIA H200', 'cpu'), with the jax
     version."""

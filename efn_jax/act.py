@@ -7,6 +7,7 @@ c_t that every actor and critic call reads.
     (mu, log sigma) = Actor(F_t, a0_t, F_hat, a_hat)          (App. B.3; with F_hat+ and l for
                                                                 method.experience_context="transition")
     Delta a = scale tanh(mu)  (deterministic)  or  scale tanh(u), u ~ N(mu, sigma^2)   (Sec. 3.3)
+              (with method.copy_path: w c_hat + (1 - w) of that, efn_jax.residual.Copy)
     a_t = a0_t + Delta a
 
 No Python side effects and no host callbacks: call it inside your own ``jax.jit`` / ``vmap`` / ``lax.scan``
@@ -83,22 +84,48 @@ def broadcast_instruction(instruction, tokens):
     return jnp.broadcast_to(instruction, tokens.shape[:-2] + jnp.shape(instruction)[-1:])
 
 
+def retrieval_distance(bank, tokens, rows, take=None):
+    """d = 1 - cos(q_t, k_row) [...]: how far the frames' mean-max keys (Eq. 1-2) are from the keys of the bank rows
+    ``rows`` (the copy path's distance)."""
+    keys = (take or _take)(bank.keys, jnp.asarray(rows, jnp.int32)).astype(jnp.float32)
+    return 1.0 - jnp.sum(mean_max_key(tokens) * keys, axis=-1)
+
+
+def retrieved_correction(bank, rows, take=None):
+    """c_hat = a_hat - a0_hat [..., T_a, D_a]: what the retrieved step executed beyond the base policy there."""
+    return row_actions(bank, rows, "executed", take) - row_actions(bank, rows, "base", take)
+
+
+def copy_inputs(config: EFNConfig, bank, tokens, rows, take=None):
+    """(c_hat, w) of the copy path (``efn_jax.residual.Copy``; ``method.copy_path``), or (c_hat, None) where only
+    the "correction" context reads c_hat, or (None, None)."""
+    method = config.method
+    if not (method.copy_path or uses_correction(config)):
+        return None, None
+    correction = retrieved_correction(bank, rows, take)
+    if not method.copy_path:
+        return correction, None
+    if method.copy_d95 is None:
+        raise ValueError("method.copy_path needs method.copy_d95, the bank's 95th-percentile retrieval distance "
+                         "(training measures it: efn_jax.retrieval.distance_percentile)")
+    distance = retrieval_distance(bank, tokens, rows, take)
+    return correction, residual_lib.copy_weight(distance, method.copy_d95, method.copy_lambda)
+
+
 def context(config: EFNConfig, bank, tokens, latent_action, rows, prev_tokens=None, prev_action=None,
             take=None, instruction=None, memory=None, site=None) -> Context:
     """EFN's c_t: the current frame and a0 with the retrieved row's tokens and action (with
     ``experience_context="transition"`` also its successor's tokens and the ``instruction`` l, with "correction"
-    what the retrieved step did beyond the base policy). The previous step, ``memory`` and ``site`` are the
-    baselines' inputs (``efn_jax.learners``), unused here."""
+    what the retrieved step did beyond the base policy), and the copy path's inputs (``copy_inputs``). The previous
+    step, ``memory`` and ``site`` are the baselines' inputs (``efn_jax.learners``), unused here."""
     base = base_action(latent_action, config)
     step = bank_rows(bank, rows, take, config.method.retrieved_action)
+    correction, weight = copy_inputs(config, bank, tokens, rows, take)
     if not uses_transition(config):
-        return Context(tokens, base, *step)
+        return Context(tokens, base, *step, ret_correction=correction, copy_weight=weight)
     instruction = broadcast_instruction(instruction, tokens)
-    correction = None
-    if uses_correction(config):
-        correction = row_actions(bank, rows, "executed", take) - row_actions(bank, rows, "base", take)
     return Context(tokens, base, *step, row_tokens(bank, successor_rows(bank, rows, take), take), instruction,
-                   ret_correction=correction)
+                   ret_correction=correction, copy_weight=weight)
 
 
 def _check_inputs(tokens, latent_action, config: EFNConfig) -> None:
@@ -145,12 +172,12 @@ def act(params, bank, tokens, latent_action, instruction, rng, config: EFNConfig
 
 def residual_of(params, ctx: Context, config: EFNConfig, deterministic: bool = True, rng=None):
     """Delta a [..., T_a, D_a] for the context ``ctx``: scale*tanh(mu) (``deterministic``), or a squashed sample
-    drawn with ``rng`` (Sec. 3.3)."""
+    drawn with ``rng`` (Sec. 3.3); with the copy path, mixed with the retrieved correction."""
     mean, log_std = policy_distribution(config, actor_variables(params), ctx)
-    scale = residual_lib.scale(config)
+    scale, copy = residual_lib.scale(config), residual_lib.copy_of(config, ctx)
     if deterministic:
-        return residual_lib.deterministic(mean, scale)
-    return residual_lib.sample(mean, log_std, rng, scale)[0]
+        return residual_lib.deterministic(mean, scale, copy)
+    return residual_lib.sample(mean, log_std, rng, scale, copy)[0]
 
 
 _jit_act = jax.jit(act, static_argnames=("config", "deterministic", "retrieval_temperature"))

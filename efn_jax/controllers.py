@@ -127,18 +127,27 @@ def efn(policy, config: EFNConfig, params, bank: ExperienceBank,
     return control
 
 
+def current_frame_context(config: EFNConfig, tokens, base_latent, instruction) -> Context:
+    """The actor's context with the current frame and base action as its retrieved experience (F-hat = F_t,
+    a-hat = a0_t, and F-hat+ = F_t for the "transition" context; no correction, nothing to copy)."""
+    base_latent = jnp.asarray(base_latent, jnp.float32)
+    ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
+    if uses_transition(config):
+        ctx = ctx._replace(ret_next_tokens=tokens, instruction=instruction)
+    if uses_correction(config) or config.method.copy_path:
+        ctx = ctx._replace(ret_correction=jnp.zeros_like(base_latent))
+    if config.method.copy_path:
+        ctx = ctx._replace(copy_weight=jnp.zeros(base_latent.shape[:-2], jnp.float32))
+    return ctx
+
+
 def efn_current_frame(policy, config: EFNConfig, params) -> Callable:
-    """EFN frozen, with its retrieved context replaced by the current frame and base action (F-hat = F_t,
-    a-hat = a0_t, and F-hat+ = F_t for the "transition" context): what the actor does without experience (a row of
-    ``efn_jax.dependence``'s table)."""
+    """EFN frozen, with its retrieved context replaced by the current frame (``current_frame_context``): what the
+    actor does without experience (a row of ``efn_jax.dependence``'s table)."""
 
     def control(env_state, base_latent, memory, rng):
-        tokens, base_latent = env_state.obs, jnp.asarray(base_latent, jnp.float32)
-        ctx = Context(tokens, base_action(base_latent, config), tokens, base_latent)
-        if uses_transition(config):
-            ctx = ctx._replace(ret_next_tokens=tokens, instruction=instructions(policy, env_state))
-        if uses_correction(config):  # the current step as its own experience: no correction
-            ctx = ctx._replace(ret_correction=jnp.zeros_like(base_latent))
+        instruction = instructions(policy, env_state) if uses_transition(config) else None
+        ctx = current_frame_context(config, env_state.obs, base_latent, instruction)
         executed = ctx.base_action + residual_of(params, ctx, config)
         return executed, memory, eval_info(executed)
 

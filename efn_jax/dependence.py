@@ -34,11 +34,21 @@ VARIANTS = ("real", "permuted", "other_task", "other_site", "empty", "current_fr
 STREAM = 3_000_017  # the variants' waves draw from their own key stream (the same for every variant)
 
 
+def row_tasks(bank: ExperienceBank) -> np.ndarray:
+    """[N] the task of each row's rollout (host)."""
+    return np.repeat(np.asarray(bank.rollout_task), bank.slot_len)
+
+
+def permutation(bank: ExperienceBank, rng) -> tuple[np.ndarray, np.ndarray]:
+    """(stored rows, the row each takes its content from): one random permutation of the stored rows."""
+    rows = np.flatnonzero(np.asarray(bank.valid))
+    return rows, rows[np.asarray(jax.random.permutation(rng, len(rows)))]
+
+
 def permuted(bank: ExperienceBank, rng) -> ExperienceBank:
     """The stored rows' tokens and latent actions (base and executed) shuffled among the stored rows (one random
     permutation), their keys left in place, so retrieval's choice is unchanged and its content is another step's."""
-    rows = np.flatnonzero(np.asarray(bank.valid))
-    source = rows[np.asarray(jax.random.permutation(rng, len(rows)))]
+    rows, source = permutation(bank, rng)
     move = lambda x: x.at[rows].set(x[source])
     return bank.replace(tokens=move(bank.tokens), actions=move(bank.actions), executed=move(bank.executed))
 
@@ -82,14 +92,19 @@ def emptied(bank: ExperienceBank) -> ExperienceBank:
 
 
 def variant_banks(bank: ExperienceBank, spec, rng) -> dict:
-    """{variant: (Evaluator method, bank)} for every variant of ``VARIANTS`` (other_task only for a suite of several
-    tasks, other_site only for a bank of several sites)."""
-    variants = dict(real=("efn", bank), permuted=("efn", permuted(bank, rng)))
+    """{variant: (Evaluator method, bank, the true task of each row's content)} for every variant of ``VARIANTS``
+    (other_task only for a suite of several tasks, other_site only for a bank of several sites). The true tasks are
+    the real bank's, so the retrieval report says what each variant really handed the actor."""
+    truth = row_tasks(bank)
+    rows, source = permutation(bank, rng)
+    shuffled = truth.copy()
+    shuffled[rows] = truth[source]
+    variants = dict(real=("efn", bank, truth), permuted=("efn", permuted(bank, rng), shuffled))
     if len(spec.task_ids) > 1:
-        variants["other_task"] = ("efn", other_task(bank, spec.task_ids, spec.policy.instruction))
+        variants["other_task"] = ("efn", other_task(bank, spec.task_ids, spec.policy.instruction), truth)
     if len(stored_sites(bank)) > 1:
-        variants["other_site"] = ("efn", other_site(bank))
-    variants.update(empty=("efn", emptied(bank)), current_frame=("efn_current", bank))
+        variants["other_site"] = ("efn", other_site(bank), truth)
+    variants.update(empty=("efn", emptied(bank), truth), current_frame=("efn_current", bank, truth))
     return variants
 
 
@@ -106,9 +121,9 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, *, suite_index: int 
                           settings.wave_envs, spec.horizon, relation_token=spec.relation_token)
     task_ids = list(spec.task_ids)
     rows = {}
-    for name, (method, variant) in variant_banks(bank, spec, jax.random.fold_in(rng, 1)).items():
+    for name, (method, variant, truth) in variant_banks(bank, spec, jax.random.fold_in(rng, 1)).items():
         result = evaluator.run(method, variant, rng, task_ids=task_ids, episodes_per_task=settings.episodes_per_task,
-                               min_waves=settings.min_waves, grow=False)
+                               min_waves=settings.min_waves, grow=False, row_task=truth)
         rows[name] = dict(waves=result.waves, retrieval=retrieval_quality(result.retrieval),
                           **report.summarize_run(result, task_ids, spec.task_names))
     real = rows["real"]["summary"]
@@ -159,8 +174,8 @@ def markdown(results: dict) -> str:
             cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]" if m else "-")
         label = "empty (residual off)" if name == "empty" else name
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "What each variant retrieved (% of the decisions that found a row: from the episode's own task, from a "
-              "successful rollout; relation: cos of the target-to-gripper token in the current and the retrieved "
+    lines += ["", "What each variant retrieved (% of the decisions that found a row: whose content is from the episode's "
+              "own task, from a successful rollout; relation: cos of the target-to-gripper token in the current and the retrieved "
               "frame, 1 = the same relation):", "", "| Variant | suite | same task | from success | relation |",
               "|:---|:---|---:|---:|---:|"]
     for suite, s in suites.items():

@@ -48,16 +48,19 @@ GROWS = ("knn_rag", "r2a", "efn")  # the retrieval-based methods, which grow the
 RETRIEVES = ("knn_rag", "efn")  # the methods whose every decision reads one retrieved bank row
 
 
-def retrieval_sums(bank: ExperienceBank, episodes) -> dict:
+def retrieval_sums(bank: ExperienceBank, episodes, row_task=None) -> dict:
     """What a wave's decisions retrieved (host floats, to be summed over waves; ``retrieval_quality`` divides):
     decisions, those that found a row, of those the rows from a rollout of the episode's own task and from a
-    successful rollout, and the sum (and count) of ``EvalInfo.relation`` where the env reports it."""
+    successful rollout, and the sum (and count) of ``EvalInfo.relation`` where the env reports it. ``row_task`` [N]:
+    the task each row's content truly comes from (default: its rollout's label, which a relabelled bank changes)."""
     info = episodes.info
     t = info.row.shape[0]
     alive = np.arange(t)[:, None] < np.asarray(episodes.steps)[None, :]  # [T, E]
     found = alive & np.asarray(info.valid)
     slots = np.asarray(info.row) // bank.slot_len
-    same_task = np.asarray(bank.rollout_task)[slots] == np.asarray(episodes.task_id)[None, :]
+    if row_task is None:
+        row_task = np.repeat(np.asarray(bank.rollout_task), bank.slot_len)
+    same_task = np.asarray(row_task)[np.asarray(info.row)] == np.asarray(episodes.task_id)[None, :]
     success = np.asarray(bank.rollout_success)[slots]
     out = dict(decisions=float(alive.sum()), retrieved=float(found.sum()), same_task=float((found & same_task).sum()),
                from_success=float((found & success).sum()))
@@ -214,12 +217,13 @@ class Evaluator:
             vol: int | None = None, admit: str = "success",
             detector: str = "env", threshold: float = DEFAULT_SIMILARITY_THRESHOLD, min_waves: int = 1,
             max_waves: int | None = None, warmup_waves: int = 0, keep_first_wave: bool = False,
-            on_wave: Callable | None = None, grow: bool | None = None) -> MethodRun:
+            on_wave: Callable | None = None, grow: bool | None = None, row_task=None) -> MethodRun:
         """Waves until every task in ``task_ids`` has ``episodes_per_task`` finished episodes (and at least
         ``min_waves``). Retrieval-based methods (``GROWS``) grow a copy of ``bank`` under ``vol`` after each
         wave (unless ``grow`` is False); the others leave it alone. ``warmup_waves`` (growth methods only) first
         run that many unscored waves that only grow the bank (their own key stream), so the scored waves start from
-        a bank filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included)."""
+        a bank filled towards ``vol``. ``on_wave(curve_point)`` is called after each wave (warm-up ones included).
+        ``row_task``: the true task of each row's content, for the retrieval report (``retrieval_sums``)."""
         if method not in BRANCH and method not in BASELINES:
             raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH) + BASELINES}")
         if method not in self.branch:
@@ -242,7 +246,7 @@ class Evaluator:
             stored = int(bank_lib.num_rollouts(live))
             eps = self.rollout(with_vol(live, None), self.efn_params, self.baseline_args, index, key)
             if scored and method in RETRIEVES:
-                for name, value in retrieval_sums(live, eps).items():
+                for name, value in retrieval_sums(live, eps, row_task if not grows else None).items():
                     quality[name] = quality.get(name, 0.0) + value
             offered = admitted = none
             if grows:  # grow_fn donates the bank it is given

@@ -50,6 +50,8 @@ from efn_jax.interrupts import Interrupts
 from efn_jax.metrics import gap_outside_intervals, summarize
 from efn_jax.offline import offline_bank
 from efn_jax.parallel import ParallelTrainer
+from efn_jax.retrieval import distance_percentile
+from efn_jax.training import teacher_for
 from efn_jax.sharding import choose_bank_placement, device_name, make_mesh, tree_nbytes
 
 EVAL_STREAM = 20_000  # seed offset of the final evaluation's keys
@@ -105,6 +107,31 @@ def derive_residual(config: EFNConfig, spec: EnvSpec, bank, log: Callable = prin
 DERIVE_ROWS = 1024
 
 
+def derive_copy_distance(config: EFNConfig, bank, log: Callable = print) -> EFNConfig:
+    """``config`` with the copy path's d95 measured on the training bank (``retrieval.distance_percentile``), logged;
+    unchanged without the copy path or where the run's config already holds it."""
+    if not config.method.copy_path or config.method.copy_d95 is not None:
+        return config
+    d95 = distance_percentile(bank, seed=config.train.seed)
+    if d95 is None:
+        raise UsageError("method.copy_path needs a training bank with two rollouts of one task to measure its "
+                         "retrieval distances; set method.copy_d95 or method.copy_path=false")
+    log(f"copy path: d95 = {d95:.4g} (the bank's 95th-percentile distance to another rollout's nearest step)")
+    return config.replace(method=dict(copy_d95=d95))
+
+
+def inapplicable_settings(config: EFNConfig) -> list[str]:
+    """The config's settings this run does not read, to report at start (a setting that cannot apply at all is
+    refused by the config itself)."""
+    notes = []
+    if config.method.reward_source == "env":
+        notes.append("reward.w_* and reward_norm (the critic learns from the env's success"
+                     + (", less reward.lam_res ||Delta a / scale||^2)" if config.reward.lam_res else ")"))
+    if config.sac.target_std is not None:
+        notes.append(f"sac.entropy_kappa (sac.target_std {config.sac.target_std:g} sets the entropy target)")
+    return notes
+
+
 def check_groups(config: EFNConfig, spec: EnvSpec) -> None:
     """The data-parallel groups the spec and the config allow, and the shapes the spec's base policy gives."""
     t = config.train
@@ -123,7 +150,9 @@ def make_trainer(config: EFNConfig, spec: EnvSpec, bank, num_devices: int = 1):
     try:
         placement = choose_bank_placement(bank, mesh, t.bank_placement, t.bank_replicate_fraction)
         trainer = ParallelTrainer(config, spec.make_env(t.num_envs // t.groups), spec.policy, mesh,
-                                  bank_sharded=placement == "sharded", horizon=spec.horizon)
+                                  bank_sharded=placement == "sharded", horizon=spec.horizon,
+                                  teacher=teacher_for(config, spec))
+        trainer.trainer  # the per-group Trainer refuses what it cannot train (a teacher the spec lacks)
     except ValueError as e:
         raise UsageError(str(e)) from None
     return trainer, trainer.place_bank(bank), placement
@@ -200,7 +229,9 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
         if bank is None:
             bank, bank_dir = offline_bank(config, spec, bank_dir, write=main, log=log, interrupts=stop)
         wall = dict(bank_s=round(time.time() - t_start, 1))
-        config = derive_residual(config, spec, bank, log)
+        config = derive_copy_distance(derive_residual(config, spec, bank, log), bank, log)
+        for note in inapplicable_settings(config):
+            log(f"not used by this run: {note}")
         loop = _make_loop(config, spec, bank, run_dir, resume, num_devices, chunk_steps, stop, max_minutes, main,
                           log)
         if main:  # the config as trained, with its derived residual scale (a resumed run's new length, command)

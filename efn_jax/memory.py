@@ -132,15 +132,16 @@ def training_bytes(config: EFNConfig, spec, num_devices: int = 1) -> dict:
     states); ``bank``, the offline bank; ``total``. Also ``per_transition``, the bytes of one replay entry, and
     ``per_env``, the bytes ``envs`` takes per env."""
     from efn_jax.parallel import group_config
-    from efn_jax.training import Trainer
+    from efn_jax.training import Trainer, teacher_for
 
     t = config.train
     try:
         one = group_config(config) if t.groups > 1 else config
-    except ValueError as e:
+        n = one.train.num_envs
+        trainer = Trainer(one, spec.make_env(n), spec.policy, n, horizon=spec.horizon,
+                          teacher=teacher_for(one, spec))
+    except ValueError as e:  # sizes that do not split, a teacher the spec lacks
         raise UsageError(str(e)) from None
-    n = one.train.num_envs
-    trainer = Trainer(one, spec.make_env(n), spec.policy, n, horizon=spec.horizon)
     need, s = offline_bank_bytes(config, spec), config.shapes
     bank = jax.eval_shape(lambda: bank_lib.create(need["rows"], s.token_shape, s.action_shape, s.instruction_dim,
                                                   need["slots"], num_tasks=spec.num_task_ids))

@@ -29,6 +29,11 @@ def summarize(success, steps, finished=None) -> dict:
                 steps=float(steps[success].mean()) if k else float("nan"))
 
 
+def intervals_disjoint(a: dict, b: dict) -> bool:
+    """True when a's 95% interval lies wholly above b's (a's lower bound above b's upper bound)."""
+    return a["ci_low"] > b["ci_high"]
+
+
 def gap_outside_intervals(a: dict, b: dict) -> bool:
     """True when a's success exceeds b's by more than either 95% half-width (the issues' bar)."""
     gap = a["success"] - b["success"]

@@ -31,6 +31,7 @@ from typing import Any, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from efn_jax import r2a
 from efn_jax.config import EFNConfig
@@ -61,7 +62,8 @@ class Context(NamedTuple):
     memory: r2a.Memory | None = None  # R2A: the bank's rows (no batch dims: every query reads the same bank)
     site: jax.Array | None = None  # R2A: the deployment site [...] int32 retrieval keeps to (None: every row)
     ret_correction: jax.Array | None = None  # a_hat - a0_hat [..., T_a, D_a]: what the retrieved step did beyond
-    # the base policy there ("correction")
+    # the base policy there (the "correction" context's input, and the copy path's correction)
+    copy_weight: jax.Array | None = None  # [...] the copy path's weight exp(-lambda d / d95) (``method.copy_path``)
 
 
 def uses_transition(config: EFNConfig) -> bool:
@@ -244,7 +246,8 @@ class Actor(nn.Module):
     ([..., T_a, width], float32), which ``actor_head`` maps to (mean, log_std).
 
     ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
-    Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is clipped to [log_std_min, log_std_max].
+    Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is kept within (log_std_min, log_std_max) by
+    ``bounded_log_std``.
     Dropout is active only with ``train=True`` (pass ``rngs={'dropout': key}``).
     """
 
@@ -305,10 +308,29 @@ def _head_layers(config: EFNConfig):
     return [("head_0", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
             ("head_1", functools.partial(nn.Dense, net.head_hidden, dtype=dt)),
             ("mean", out(net.mean_init_scale)),
-            ("log_std", out(LOG_STD_INIT_SCALE, bias_init=nn.initializers.constant(net.init_log_std)))]
+            ("log_std", out(LOG_STD_INIT_SCALE, bias_init=nn.initializers.constant(
+                log_std_bias(net.init_log_std, net.log_std_min, net.log_std_max))))]
 
 
 LOG_STD_INIT_SCALE = 1e-3  # the log-std head starts near its bias (the initial exploration), not at it
+
+
+def bounded_log_std(raw, low: float, high: float):
+    """The log-std head's output kept within (low, high) by a smooth bound that passes a gradient everywhere:
+    low + softplus(raw - low) - softplus(raw - high), about ``raw`` inside the range. A hard clip would pass none
+    once the head reaches a bound, where the temperature's pull for more entropy had left it, and it would stay."""
+    return low + jax.nn.softplus(raw - low) - jax.nn.softplus(raw - high)
+
+
+def log_std_bias(target: float, low: float, high: float) -> float:
+    """The raw value whose ``bounded_log_std`` is ``target`` (clamped into the open range), by bisection."""
+    bound = lambda x: low + np.logaddexp(0.0, x - low) - np.logaddexp(0.0, x - high)
+    target = min(max(target, low + 1e-3), high - 1e-3)
+    lo, hi = low - 50.0, high + 50.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if bound(mid) < target else (lo, mid)
+    return float(0.5 * (lo + hi))
 
 
 def _apply_head(config: EFNConfig, layers, x):
@@ -317,7 +339,7 @@ def _apply_head(config: EFNConfig, layers, x):
     for layer in layers[:2]:
         x = nn.gelu(layer(x))
     x = x.astype(jnp.float32)
-    return layers[2](x), jnp.clip(layers[3](x), net.log_std_min, net.log_std_max)
+    return layers[2](x), bounded_log_std(layers[3](x), net.log_std_min, net.log_std_max)
 
 
 def actor_head(config: EFNConfig, head_params: dict, features):
@@ -357,7 +379,10 @@ class Critic(nn.Module):
         feats += _state_features(self.config, cur_tokens, instruction, memory, site, dt)
         x = nn.LayerNorm(dtype=jnp.float32, name="norm")(jnp.concatenate(feats, axis=-1).astype(jnp.float32))
         for i in range(2):
-            x = nn.gelu(nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x))
+            x = nn.Dense(net.head_hidden, dtype=dt, name=f"mlp_{i}")(x)
+            if net.critic_layer_norm:  # bounds the features the value head reads, so Q cannot run away with them
+                x = nn.LayerNorm(dtype=jnp.float32, name=f"mlp_norm_{i}")(x.astype(jnp.float32))
+            x = nn.gelu(x)
         return nn.Dense(1, dtype=jnp.float32, name="q")(x.astype(jnp.float32))[..., 0]
 
 

@@ -64,6 +64,7 @@ class ParallelTrainer:
     mesh: Mesh
     bank_sharded: bool = False
     horizon: int | None = None  # the env's longest episode (``Trainer.horizon``, for a bank that grows in training)
+    teacher: Any = None  # ``Trainer.teacher``
 
     def __post_init__(self):
         devices = self.mesh.devices.size
@@ -90,10 +91,11 @@ class ParallelTrainer:
     def trainer(self) -> Trainer:
         """The per-group trainer (with one group: the plain ``Trainer`` of all envs)."""
         if self.groups == 1:
-            return Trainer(self.config, self.env, self.policy, self.num_envs, horizon=self.horizon)
+            return Trainer(self.config, self.env, self.policy, self.num_envs, horizon=self.horizon,
+                           teacher=self.teacher)
         axes = AXES if self.local_groups > 1 else (DATA,)
         return Trainer(group_config(self.config), self.env, self.policy, self.num_envs // self.groups,
-                       axis_name=axes, bank_axis=DATA if self.bank_sharded else None)
+                       axis_name=axes, bank_axis=DATA if self.bank_sharded else None, teacher=self.teacher)
 
     # ------------------------------------------------------------------ placement
     def _bank_specs(self, bank):

@@ -1,9 +1,20 @@
 """The residual Delta a and its squash (Sec. 3.3): the one place that decides how the actor's Gaussian becomes the
 latent correction a0 + Delta a, how large it may be, and what it does to the executed control.
 
-    u ~ N(mean, exp(log_std)^2),  Delta a = scale * tanh(u)         (sampled, SAC's behaviour policy)
-    Delta a = scale * tanh(mean)                                     (deterministic, evaluation)
-    log pi(Delta a) = sum [log N(u; mean, std) - log |d(scale tanh u)/du|]
+    u ~ N(mean, exp(log_std)^2),  y = tanh(u) in (-1, 1)^d            (the squashed unit residual)
+    Delta a = scale * y                                                  (sampled: SAC's behaviour policy)
+    Delta a = scale * tanh(mean)                                         (deterministic: evaluation)
+    log pi(y) = sum [log N(u; mean, std) - log(1 - tanh^2 u)]            (in the unit range)
+
+The log-probability, hence SAC's entropy and its target, is that of the unit residual y, never of Delta a: the
+range ``scale`` is a constant of the policy, and folding log(scale) into log pi would shift the entropy by
+dim * log(scale) nats, which the soft value then pays out every step: a living bonus that a successful, terminal
+episode forfeits.
+
+The copy path (``Copy``): where the actor reads a retrieved correction c-hat = a-hat - a0-hat, it enters the output
+by a distance-weighted mix, Delta a = w c-hat + (1 - w) scale y with w = exp(-lambda d / d95) (REGENT's
+interpolation), so the retrieved correction is the default and the network learns what is left. The mix is affine
+in y with coefficients the policy does not control, so log pi(y) above stays the policy's log-probability.
 
 ``scale`` is ``network.residual_scale``, in latent units. A latent unit means different things to different
 decoders (the scripted codec maps one latent unit to 1/4 control unit, a learned head can be several times more
@@ -15,12 +26,21 @@ moves the decoded control by about ``residual_control`` whatever the base policy
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 _LOG2 = math.log(2.0)
+
+
+class Copy(NamedTuple):
+    """The copy path's inputs for one decision (leading batch dims allowed): the retrieved correction and its
+    weight."""
+
+    weight: jax.Array  # [...] w = exp(-lambda d / d95) in [0, 1]
+    correction: jax.Array  # [..., T_a, D_a] c-hat = a-hat (executed) - a0-hat of the retrieved row, latent units
 
 
 def scale(config) -> float:
@@ -33,51 +53,85 @@ def _gaussian_log_prob(u, mean, log_std):
     return -0.5 * jnp.square(z) - log_std - 0.5 * math.log(2.0 * math.pi)
 
 
-def _log_tanh_jacobian(u, scale_):
-    """log |d(scale tanh u)/du| = log scale + log(1 - tanh^2 u), computed stably as
-    log(1 - tanh^2 u) = 2 (log 2 - u - softplus(-2u))."""
-    return jnp.log(scale_) + 2.0 * (_LOG2 - u - jax.nn.softplus(-2.0 * u))
+def _log_tanh_jacobian(u):
+    """log |d tanh(u) / du| = log(1 - tanh^2 u), computed stably as 2 (log 2 - u - softplus(-2u))."""
+    return 2.0 * (_LOG2 - u - jax.nn.softplus(-2.0 * u))
 
 
-def _squashed_log_prob(u, mean, log_std, scale_):
-    """log pi(Delta a) = sum_{T_a, D_a} [log N(u; mean, std) - log|J|] for Delta a = scale * tanh(u)."""
-    per_dim = _gaussian_log_prob(u, mean, log_std) - _log_tanh_jacobian(u, scale_)
+def _unit_log_prob(u, mean, log_std):
+    """log pi(y) = sum_{T_a, D_a} [log N(u; mean, std) - log(1 - tanh^2 u)] for the unit residual y = tanh(u)."""
+    per_dim = _gaussian_log_prob(u, mean, log_std) - _log_tanh_jacobian(u)
     return jnp.sum(per_dim, axis=(-2, -1))
 
 
-def sample(mean, log_std, rng, scale_):
-    """Reparameterised sample Delta a = scale * tanh(mean + std * eps) and its log-probability.
+def copy_weight(distance, d95: float, lam: float):
+    """w = exp(-lam * d / d95): how much of the retrieved correction the copy path takes at retrieval distance
+    ``d`` (1 - cos of the query's and the row's keys), ``d95`` the bank's 95th-percentile distance."""
+    return jnp.exp(-lam * jnp.maximum(jnp.asarray(distance, jnp.float32), 0.0) / d95)
+
+
+def copy_of(config, ctx) -> Copy | None:
+    """The copy path's ``Copy`` of a context (``networks.Context``), None where ``method.copy_path`` is off."""
+    if not config.method.copy_path:
+        return None
+    return Copy(ctx.copy_weight, ctx.ret_correction)
+
+
+def mix(unit, scale_, copy: Copy | None = None):
+    """Delta a from the unit residual ``unit`` (y or tanh(mean)): scale * y, or with the copy path
+    w clip(c-hat) + (1 - w) scale y; always within [-scale, scale]."""
+    scale_ = jnp.asarray(scale_, jnp.float32)
+    own = jnp.clip(scale_ * unit, -scale_, scale_)
+    if copy is None:
+        return own
+    w = jnp.asarray(copy.weight, jnp.float32)[..., None, None]
+    copied = jnp.clip(jnp.asarray(copy.correction, jnp.float32), -scale_, scale_)
+    return w * copied + (1.0 - w) * own
+
+
+def sample(mean, log_std, rng, scale_, copy: Copy | None = None):
+    """Reparameterised sample Delta a = mix(tanh(mean + std * eps)) and the log-probability of its unit residual.
 
     ``mean``/``log_std [..., T_a, D_a]`` -> ``(residual [..., T_a, D_a], log_prob [...])`` float32; ``scale`` a
     scalar or an array broadcasting against ``mean`` (the residual range)."""
     mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
-    scale_ = jnp.asarray(scale_, jnp.float32)
     u = mean + jnp.exp(log_std) * jax.random.normal(rng, mean.shape, jnp.float32)
-    residual = jnp.clip(scale_ * jnp.tanh(u), -scale_, scale_)
-    return residual, _squashed_log_prob(u, mean, log_std, scale_)
+    return mix(jnp.tanh(u), scale_, copy), _unit_log_prob(u, mean, log_std)
 
 
-def log_prob(mean, log_std, residual, scale_, eps: float = 1e-6):
-    """log pi(residual) under the squashed Gaussian; the residual is clipped to (1 - eps) * scale before atanh."""
+def unit_of(residual, scale_, copy: Copy | None = None, eps: float = 1e-6):
+    """The unit residual y that ``mix`` maps to ``residual`` (the inverse of the mix where w < 1), clipped to
+    (-1 + eps, 1 - eps)."""
+    scale_ = jnp.asarray(scale_, jnp.float32)
+    residual = residual.astype(jnp.float32)
+    if copy is not None:
+        w = jnp.asarray(copy.weight, jnp.float32)[..., None, None]
+        copied = jnp.clip(jnp.asarray(copy.correction, jnp.float32), -scale_, scale_)
+        residual = (residual - w * copied) / jnp.maximum(1.0 - w, eps)
+    return jnp.clip(residual / scale_, -1.0 + eps, 1.0 - eps)
+
+
+def log_prob(mean, log_std, residual, scale_, copy: Copy | None = None, eps: float = 1e-6):
+    """log pi of the unit residual that produced ``residual`` (``unit_of``) under the squashed Gaussian."""
     mean, log_std = mean.astype(jnp.float32), log_std.astype(jnp.float32)
-    scale_ = jnp.asarray(scale_, jnp.float32)
-    u = jnp.arctanh(jnp.clip(residual.astype(jnp.float32) / scale_, -1.0 + eps, 1.0 - eps))
-    return _squashed_log_prob(u, mean, log_std, scale_)
+    u = jnp.arctanh(unit_of(residual, scale_, copy, eps))
+    return _unit_log_prob(u, mean, log_std)
 
 
-def deterministic(mean, scale_):
-    """The evaluation residual scale * tanh(mean) (the squashed mean), clipped to [-scale, scale]."""
-    scale_ = jnp.asarray(scale_, jnp.float32)
-    return jnp.clip(scale_ * jnp.tanh(mean.astype(jnp.float32)), -scale_, scale_)
+def deterministic(mean, scale_, copy: Copy | None = None):
+    """The evaluation residual mix(tanh(mean)) (the squashed mean), within [-scale, scale]."""
+    return mix(jnp.tanh(mean.astype(jnp.float32)), scale_, copy)
 
 
-def squash(config, distribution, rng):
-    """(Delta a, log pi) from the actor's ``(mean, log_std)`` under ``config``: a reparameterised sample, or for the
-    w/o-SAC ablation (``method.deterministic``) the squashed mean with log pi = 0."""
+def squash(config, distribution, rng, ctx=None):
+    """(Delta a, log pi) from the actor's ``(mean, log_std)`` at context ``ctx`` under ``config``: a
+    reparameterised sample, or for the w/o-SAC ablation (``method.deterministic``) the squashed mean with log pi = 0.
+    ``ctx`` carries the copy path's inputs (``copy_of``; None: no copy path)."""
     mean, log_std = distribution
+    copy = None if ctx is None else copy_of(config, ctx)
     if config.method.deterministic:
-        return deterministic(mean, scale(config)), jnp.zeros(mean.shape[:-2], jnp.float32)
-    return sample(mean, log_std, rng, scale(config))
+        return deterministic(mean, scale(config), copy), jnp.zeros(mean.shape[:-2], jnp.float32)
+    return sample(mean, log_std, rng, scale(config), copy)
 
 
 # ----------------------------------------------------------------------------- the range in control units

@@ -374,3 +374,28 @@ def retrieve_sharded(bank: ExperienceBank, query_key, instruction, rng, config: 
     one = functools.partial(_choose, config=config, deterministic=deterministic)
     out = jax.vmap(one)(top_scores, take(rows), take(successors), jax.random.split(rng, q))
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), out)
+
+
+def distance_percentile(bank: ExperienceBank, percentile: float = 95.0, max_rows: int = 4096, seed: int = 0):
+    """The bank's ``percentile``-th retrieval distance (host float, the copy path's d95): over up to ``max_rows``
+    retrievable rows drawn at random, the distance 1 - cos from each row's key to the nearest retrievable row of
+    another rollout of the same task, the neighbour a query of that task would find. None where no row has such a
+    neighbour (fewer than two rollouts of every task)."""
+    import numpy as np
+
+    rows = np.flatnonzero(np.asarray(retrievable_rows(bank)))
+    slot = rows // bank.slot_len
+    task = np.asarray(bank.rollout_task)[slot]
+    keys = np.asarray(bank.keys, np.float32)[rows]
+    queries = np.random.default_rng(seed).permutation(len(rows))[:max_rows]
+    nearest = []
+    for t in np.unique(task[queries]):
+        mine, q = np.flatnonzero(task == t), queries[task[queries] == t]
+        for block in np.array_split(q, max(1, len(q) // 256)):
+            cos = keys[block] @ keys[mine].T
+            cos[slot[block][:, None] == slot[mine][None, :]] = -np.inf  # another rollout's rows only
+            best = cos.max(axis=1)
+            nearest.extend((1.0 - best[np.isfinite(best)]).tolist())
+    if not nearest:
+        return None
+    return float(max(np.percentile(np.asarray(nearest), percentile), 1e-6))

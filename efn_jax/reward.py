@@ -47,7 +47,8 @@ def shaped_reward(s_next, s_cur, s_stay, config: RewardConfig = RewardConfig(), 
     """Eq. 13: r = w_abs a + w_prog [p]_+ + w_mot m - w_lazy (s_next n s_stay) - lam_time, clipped to [-1, 1].
 
     With a = s_next, p = s_next - s_cur, m = 1 - s_stay, n = [eps - p]_+. ``residual`` (shape
-    ``[..., T_a, D_a]``), when given, adds the optional -lam_res ||residual||^2 term of Sec. 3.3.
+    ``[..., T_a, D_a]``, the residual in its unit range Delta a / scale), when given, adds the optional
+    -lam_res ||residual||^2 term of Sec. 3.3.
     Returns ``(reward, RewardTerms)``; all inputs broadcast against each other.
     """
     s_next, s_cur, s_stay = (jnp.asarray(s, jnp.float32) for s in (s_next, s_cur, s_stay))

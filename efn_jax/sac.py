@@ -42,6 +42,9 @@ class Transition(NamedTuple):
     success: jax.Array  # the env's sparse success flag, kept even when it is not the reward
     task_id: jax.Array  # the episode's task (float, exact below 2^24): l for the "transition" context
     site: jax.Array | None = None  # the episode's deployment site (float; R2A only, whose u_t keeps to it)
+    valid: jax.Array | None = None  # 1 where the residual acted on a retrieved row at t (1 without retrieval)
+    next_valid: jax.Array | None = None  # the same at t+1: where it is 0 the deployed policy executes a0 there
+    teacher: jax.Array | None = None  # the teacher's correction at t, latent units [T_a, D_a] (sac.teacher_weight)
 
 
 @struct.dataclass
@@ -68,13 +71,14 @@ def optimizers(config: EFNConfig):
 
 
 def target_entropy(config: EFNConfig) -> float:
-    """H_target = -kappa * dim(Delta a) (App. B.2); with ``sac.target_std`` the entropy of a Gaussian of that
-    pre-tanh std times the residual's range per dimension, dim * (log(target_std * scale) + log(2 pi e) / 2),
-    so that the exploration settles at a fixed fraction of the range."""
+    """H_target of the unit residual y = tanh(u) (``efn_jax.residual``, where log pi lives): -kappa * dim(Delta a)
+    (App. B.2), or with ``sac.target_std`` the entropy of a Gaussian of that pre-tanh std, dim * (log(target_std) +
+    log(2 pi e) / 2), so that the exploration settles at that fraction of the range. Neither depends on the
+    residual's scale."""
     dim = config.shapes.action_tokens * config.shapes.action_dim
     if config.sac.target_std is None:
         return -config.sac.entropy_kappa * dim
-    return dim * (math.log(config.sac.target_std * residual_lib.scale(config)) + 0.5 * math.log(2 * math.pi * math.e))
+    return dim * (math.log(config.sac.target_std) + 0.5 * math.log(2 * math.pi * math.e))
 
 
 def init_training_state(config: EFNConfig, rng) -> TrainingState:
@@ -110,13 +114,14 @@ def episode_ends(config: EFNConfig, reward, keep, success):
 def sample_action(config: EFNConfig, actor_params, ctx: Context, rng, train: bool = False):
     """(Delta a, log pi). The w/o-SAC ablation uses the squashed mean with log pi = 0."""
     drop_rng, _ = jax.random.split(rng)
-    return squash(config, policy_distribution(config, actor_params, ctx, drop_rng, train), rng)
+    return squash(config, policy_distribution(config, actor_params, ctx, drop_rng, train), rng, ctx)
 
 
-def squash(config: EFNConfig, distribution, rng):
-    """``sample_action`` from the actor's output ``(mean, log_std)``; ``rng`` is the key ``sample_action`` takes."""
+def squash(config: EFNConfig, distribution, rng, ctx: Context | None = None):
+    """``sample_action`` from the actor's output ``(mean, log_std)`` at ``ctx`` (its copy path's inputs, where the
+    config has one); ``rng`` is the key ``sample_action`` takes."""
     _, noise_rng = jax.random.split(rng)
-    return residual_lib.squash(config, distribution, noise_rng)
+    return residual_lib.squash(config, distribution, noise_rng, ctx)
 
 
 def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
@@ -126,18 +131,31 @@ def q_values(config: EFNConfig, critic_params, ctx: Context, residual):
                                     ctx.ret_correction)
 
 
+def masked_mean(x, weight=None):
+    """The mean of ``x`` over the entries where ``weight`` is 1 (all of them for None)."""
+    if weight is None:
+        return jnp.mean(x)
+    return jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)
+
+
 # ----------------------------------------------------------------------------- losses (Sec. 3.3)
 def critic_target(config: EFNConfig, state: TrainingState, next_ctx: Context, reward, discount, rng,
-                  next_distribution=None):
-    """y_t = r_t + gamma * discount * (min_i Q_target_i(c_{t+1}, a0_{t+1} + Delta a') - alpha log pi(Delta a')).
+                  next_distribution=None, next_valid=None):
+    """y_t = r_t + gamma * discount * (min_i Q_target_i(c_{t+1}, a0_{t+1} + Delta a') - alpha log pi(Delta a')),
+    the entropy term only with ``sac.backup_entropy``. Where ``next_valid`` is 0 (no retrieved row at t+1) the next
+    action is a0_{t+1} with no entropy, what the deployed policy does there.
 
     ``next_distribution``: the actor's ``(mean, log_std)`` at ``next_ctx`` when the caller already has it."""
     if next_distribution is None:
         next_distribution = policy_distribution(config, state.actor_params, next_ctx)
-    next_residual, next_log_prob = squash(config, next_distribution, rng)
+    next_residual, next_log_prob = squash(config, next_distribution, rng, next_ctx)
+    if next_valid is not None:
+        acts = next_valid.astype(bool)
+        next_residual = jnp.where(acts[..., None, None], next_residual, 0.0)
+        next_log_prob = jnp.where(acts, next_log_prob, 0.0)
     next_q = jnp.min(q_values(config, state.target_critic_params, next_ctx, next_residual), axis=0)
-    alpha = 0.0 if config.method.deterministic else jnp.exp(state.log_alpha)
-    soft_value = next_q - alpha * next_log_prob
+    entropic = config.sac.backup_entropy and not config.method.deterministic
+    soft_value = next_q - jnp.exp(state.log_alpha) * next_log_prob if entropic else next_q
     return jax.lax.stop_gradient(reward + config.sac.gamma * discount * soft_value)
 
 
@@ -145,28 +163,46 @@ def critic_loss(critic_params, config: EFNConfig, ctx: Context, residual, target
     """L_critic = sum_i E[(Q_i(c_t, a0_t + Delta a_t) - y_t)^2], truncated transitions masked out."""
     q = q_values(config, critic_params, ctx, residual)
     per_sample = jnp.sum(jnp.square(q - target[None]), axis=0)
-    loss = jnp.sum(mask * per_sample) / jnp.maximum(jnp.sum(mask), 1.0)
-    return loss, jnp.mean(q)
+    return masked_mean(per_sample, mask), jnp.mean(q)
 
 
-def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng):
-    """L_actor = E[alpha log pi(Delta a | c) - min_i Q_i(c, a0 + Delta a)], Delta a reparameterised."""
+def teacher_loss(config: EFNConfig, distribution, ctx: Context, teacher):
+    """Per sample: the mean squared distance, in units of the residual's range, of the deterministic residual (the
+    squashed mean, with the copy path where it is on) from the teacher's correction clipped to the range."""
+    scale = residual_lib.scale(config)
+    own = residual_lib.deterministic(distribution[0], scale, residual_lib.copy_of(config, ctx))
+    target = jnp.clip(teacher.astype(jnp.float32), -scale, scale)
+    return jnp.mean(jnp.square((own - target) / scale), axis=(-2, -1))
+
+
+def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng, weight=None,
+               teacher=None):
+    """L_actor = E[alpha log pi(Delta a | c) - min_i Q_i(c, a0 + Delta a)], Delta a reparameterised, plus
+    ``sac.teacher_weight`` times ``teacher_loss``; the means over the samples where ``weight`` is 1."""
     drop_rng, _ = jax.random.split(rng)
     distribution = policy_distribution(config, actor_params, ctx, drop_rng, train=True)
-    return actor_loss_of_distribution(distribution, config, critic_params, log_alpha, ctx, rng)
+    return actor_loss_of_distribution(distribution, config, critic_params, log_alpha, ctx, rng, weight, teacher)
 
 
-def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng):
-    """``actor_loss`` as a function of the actor's output ``(mean, log_std)`` at ``ctx``."""
-    residual, log_prob = squash(config, distribution, rng)
+def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng,
+                               weight=None, teacher=None):
+    """``actor_loss`` as a function of the actor's output ``(mean, log_std)`` at ``ctx``; returns
+    ``(loss, (log pi, teacher loss))``."""
+    residual, log_prob = squash(config, distribution, rng, ctx)
     min_q = jnp.min(q_values(config, critic_params, ctx, residual), axis=0)
     alpha = 0.0 if config.method.deterministic else jnp.exp(log_alpha)
-    return jnp.mean(alpha * log_prob - min_q), log_prob
+    loss = masked_mean(alpha * log_prob - min_q, weight)
+    distill = jnp.zeros(())
+    if teacher is not None and config.sac.teacher_weight > 0:
+        distill = masked_mean(teacher_loss(config, distribution, ctx, teacher), weight)
+        loss = loss + config.sac.teacher_weight * distill
+    return loss, (log_prob, distill)
 
 
-def alpha_loss(log_alpha, log_prob, entropy_target: float):
-    """L_alpha = -log alpha * (log pi + H_target) (App. B.2)."""
-    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + entropy_target))
+def alpha_loss(log_alpha, log_prob, entropy_target: float, weight=None):
+    """L_alpha = -log alpha * (log pi + H_target) (App. B.2), over the samples where ``weight`` is 1: the
+    temperature is learned as log alpha, so it stays positive and moves by relative steps."""
+    return -masked_mean(log_alpha * jax.lax.stop_gradient(log_prob + entropy_target), weight)
 
 
 def polyak(target, online, tau: float):
@@ -197,6 +233,16 @@ def shared_policy_forward(config: EFNConfig, actor_params, ctx: Context, next_ct
     return distribution, jax.lax.stop_gradient(next_distribution), pullback
 
 
+def policy_logs(config: EFNConfig, distribution, weight) -> dict:
+    """The actor's output on a batch, over the samples where ``weight`` is 1: how far its squashed mean sits in the
+    residual's range (mean |tanh(mean)|, 1 = saturated) and its mean log-std (empty without ``distribution``)."""
+    if distribution is None:
+        return {}
+    mean, log_std = distribution
+    per = lambda x: jnp.mean(x, axis=(-2, -1))
+    return dict(mean_abs=masked_mean(per(jnp.abs(jnp.tanh(mean))), weight), log_std=masked_mean(per(log_std), weight))
+
+
 def _group_mean(x, axis_name):
     """Mean over the data-parallel groups named by ``axis_name`` (identity for None)."""
     return x if axis_name is None else jax.lax.pmean(x, axis_name)
@@ -218,7 +264,8 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
             distribution, next_distribution, actor_pullback = shared_policy_forward(
                 config, state.actor_params, ctx, next_ctx)
     with jax.named_scope("critic_target"):
-        target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng, next_distribution)
+        target = critic_target(config, state, next_ctx, batch.reward, batch.discount, target_rng, next_distribution,
+                               batch.next_valid)
     with jax.named_scope("critic_update"):
         (c_loss, mean_q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, config, ctx, batch.residual, target, batch.mask)
@@ -229,12 +276,13 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
 
     with jax.named_scope("actor_update"):
         if shared:
-            (a_loss, log_prob), g = jax.value_and_grad(actor_loss_of_distribution, has_aux=True)(
-                distribution, config, critic_params, state.log_alpha, ctx, actor_rng)
+            (a_loss, (log_prob, distill)), g = jax.value_and_grad(actor_loss_of_distribution, has_aux=True)(
+                distribution, config, critic_params, state.log_alpha, ctx, actor_rng, batch.valid, batch.teacher)
             a_grads = actor_pullback(g)
         else:
-            (a_loss, log_prob), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-                state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng)
+            (a_loss, (log_prob, distill)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
+                state.actor_params, config, critic_params, state.log_alpha, ctx, actor_rng, batch.valid,
+                batch.teacher)
         a_grads = mean(a_grads)
         with jax.named_scope("optimizer"):
             a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
@@ -243,7 +291,8 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
     if config.method.deterministic:
         al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
     else:
-        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config))
+        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config),
+                                                          batch.valid)
         al_grad = mean(al_grad)
         al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, al_update)
@@ -261,5 +310,6 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
         actor_opt_state=actor_opt_state, critic_opt_state=critic_opt_state, alpha_opt_state=alpha_opt_state,
         log_alpha=log_alpha, rng=rng, grad_steps=state.grad_steps + 1)
     metrics = dict(critic_loss=c_loss, actor_loss=a_loss, alpha_loss=al_loss, alpha=jnp.exp(log_alpha),
-                   entropy=-jnp.mean(log_prob), mean_q=mean_q, target_q=jnp.mean(target))
+                   entropy=-masked_mean(log_prob, batch.valid), mean_q=mean_q, target_q=jnp.mean(target),
+                   teacher_loss=distill, **policy_logs(config, distribution if shared else None, batch.valid))
     return new_state, jax.tree.map(mean, metrics)

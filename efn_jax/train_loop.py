@@ -181,11 +181,12 @@ def _finish_epoch(loop: Loop, part: chunks.Part, epoch: int) -> dict:
         loop.writer.add_scalar(k, v, int(row["env_steps"]))
     if loop.bar is not None:
         loop.bar.set_postfix(sps=f"{row['sps']:.0f}", success=f"{row['success_rate']:.2f}",
-                             r=f"{row['reward_raw']:.3f}", q=f"{row['mean_q']:.2f}")
-    if loop.main and epoch % t.log_every == 0:
+                             r=f"{row['reward_train']:.3f}", q=f"{row['mean_q']:.2f}")
+    if loop.main and epoch % t.log_every == 0:  # "reward": what the critic learns from (reward_train)
         _write(loop, f"epoch {epoch}/{loop.epochs} steps {int(row['env_steps'])} sps {row['sps']:.0f} "
-                     f"success {row['success_rate']:.3f} reward {row['reward_raw']:.4f} alpha {row['alpha']:.3g} "
-                     f"critic {row['critic_loss']:.3g} residual {row['residual_norm']:.3f}"
+                     f"success {row['success_rate']:.3f} reward {row['reward_train']:.4f} q {row['mean_q']:.3g} "
+                     f"alpha {row['alpha']:.3g} critic {row['critic_loss']:.3g} residual {row['residual_norm']:.3f}"
+                     + (f" teacher {row['teacher_loss']:.3g}" if loop.config.sac.teacher_weight > 0 else "")
                      + (f" bank {int(row['bank_rollouts'])} (+{int(row['bank_admitted'])})"
                         if loop.grow_fn else ""))
     return row

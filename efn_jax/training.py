@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -70,6 +70,12 @@ def retrieval_logs(bank, retrieved: Retrieved, task_id) -> dict:
     return dict(retrieval_same_task=jnp.sum(ok * same) / n, retrieval_prob=jnp.sum(ok * retrieved.prob) / n)
 
 
+def teacher_for(config: EFNConfig, spec):
+    """The teacher a ``Trainer`` of ``config`` distils: the spec's demonstrator where ``sac.teacher_weight`` > 0
+    (None where the weight is 0, or where the spec has none: the Trainer then refuses the weight)."""
+    return spec.demonstrator if config.sac.teacher_weight > 0 else None
+
+
 @struct.dataclass
 class EnvCarry:
     env_state: Any  # batched brax State
@@ -108,11 +114,21 @@ class Trainer:
     axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.parallel)
     bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
     horizon: int | None = None  # the env's longest episode: how much of each episode the growth record keeps
+    # ``teacher(env_state, rng) -> latent action [T_a, D_a]``: what a controller that knows more than the base policy
+    # would do at the actor's own states (the spec's demonstrator); read only by ``sac.teacher_weight``'s loss
+    teacher: Callable | None = None
 
     def __post_init__(self):
         if self.config.bank.grow and (self.horizon is None or self.axis_name is not None):
             raise ValueError("a bank that grows in training (bank.grow) needs one data-parallel group and the "
                              "env's horizon")
+        if self.config.sac.teacher_weight > 0 and self.teacher is None:
+            raise ValueError(f"sac.teacher_weight ({self.config.sac.teacher_weight:g}) distils a teacher, and this "
+                             "env family has none (its spec's demonstrator): set sac.teacher_weight=0")
+
+    @property
+    def _teaches(self) -> bool:
+        return self.config.sac.teacher_weight > 0
 
     @property
     def replay_buffer(self):
@@ -123,7 +139,8 @@ class Trainer:
             next_base_action=zeros(s.action_shape), residual=zeros(s.action_shape),
             prev_tokens=self._replay_prev_tokens(zeros(s.token_shape)), prev_action=zeros(s.action_shape),
             row=zeros(()), next_row=zeros(()), reward=zeros(()), discount=zeros(()), mask=zeros(()), success=zeros(()),
-            task_id=zeros(()), site=zeros(()) if self._reads_bank else None)
+            task_id=zeros(()), valid=zeros(()), next_valid=zeros(()), site=zeros(()) if self._reads_bank else None,
+            teacher=zeros(s.action_shape) if self._teaches else None)
         return RingReplay(self.config.sac.replay_capacity, dummy, self.config.sac.batch_size)
 
     @property
@@ -206,21 +223,23 @@ class Trainer:
         sims = reward_lib.step_similarities(ec.env_state.obs, next_state.obs,
                                             row_tokens(bank, ec.retrieved.row, self._take()),
                                             row_tokens(bank, ec.retrieved.successor, self._take()))
-        dense, terms = reward_lib.shaped_reward(sims.s_next, sims.s_cur, sims.s_stay, cfg.reward, residual=residual)
+        unit = residual / residual_lib.scale(cfg)
+        dense, terms = reward_lib.shaped_reward(sims.s_next, sims.s_cur, sims.s_stay, cfg.reward, residual=unit)
         keep = ~done & ec.retrieved.valid if cfg.method.use_retrieval else ~done  # EFN learns from valid rows only
         norm = ts.reward_norm
-        if cfg.method.reward_source == "env":
-            reward = next_state.reward.astype(jnp.float32)
+        if cfg.method.reward_source == "env":  # the env's success, and Eq. 13's optional residual penalty
+            reward = next_state.reward.astype(jnp.float32) + terms.residual
         else:
             reward = dense
             if cfg.reward_norm.enabled:
                 norm = self._update_reward_norm(norm, dense, keep)
                 reward = reward_lib.normalize(norm, dense, cfg.reward_norm.clip, cfg.reward_norm.gain)
         reward, discount, mask = sac.episode_ends(cfg, reward, keep, success)
-        logs = dict(reward_raw=dense, reward_train=reward, **sims._asdict(),
-                    **{f"r_{k}": v for k, v in terms._asdict().items()})
         weights = keep.astype(jnp.float32)
-        logs = {k: jnp.sum(v * weights) / jnp.maximum(jnp.sum(weights), 1.0) for k, v in logs.items()}
+        mean = lambda v, w: jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
+        logs = {k: mean(v, weights) for k, v in dict(reward_raw=dense, **sims._asdict(),
+                                                      **{f"r_{k}": v for k, v in terms._asdict().items()}).items()}
+        logs["reward_train"] = mean(reward, mask)  # what the critic learns from, successes included
         return reward, discount, mask, success, norm, logs
 
     def _update_reward_norm(self, norm: reward_lib.RunningNorm, dense, keep) -> reward_lib.RunningNorm:
@@ -238,7 +257,7 @@ class Trainer:
     def _actor_step(self, bank, ts: sac.TrainingState, ec: EnvCarry, memory=None):
         """One step of every env; ``memory``: ``self.memory(bank)`` (built here when None)."""
         cfg = self.config
-        rng, act_rng, noise_rng, obs_rng = jax.random.split(ts.rng, 4)
+        rng, act_rng, noise_rng, obs_rng, apply_rng, teacher_rng = jax.random.split(ts.rng, 6)
         memory = self.memory(bank) if memory is None else memory
         site = _site(ec.env_state) if self._reads_bank else None
         with jax.named_scope("actor"):
@@ -249,7 +268,14 @@ class Trainer:
                 scale = residual_lib.scale(cfg)
                 noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
                 residual = jnp.clip(residual + noise, -scale, scale)
+            applied = self._applied(ts, ec, apply_rng)
+            residual = jnp.where(applied[:, None, None], residual, 0.0)
             executed = ctx.base_action + residual
+        teacher = None
+        if self._teaches:
+            with jax.named_scope("teacher"):
+                keys = jax.random.split(teacher_rng, self.num_envs)
+                teacher = jax.vmap(self.teacher)(ec.env_state, keys).astype(jnp.float32) - ctx.base_action
         with jax.named_scope("env_step"):
             next_state = self.env.step(ec.env_state, jax.vmap(self.policy.decode)(executed))
         next_base, next_instruction, next_retrieved = self._observe(bank, next_state, obs_rng,
@@ -263,7 +289,8 @@ class Trainer:
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32),
             task_id=ec.env_state.info["task_id"].astype(jnp.float32),
-            site=site.astype(jnp.float32) if self._reads_bank else None)
+            valid=self._acts(ec.retrieved).astype(jnp.float32), next_valid=self._acts(next_retrieved).astype(jnp.float32),
+            site=site.astype(jnp.float32) if self._reads_bank else None, teacher=teacher)
         done = next_state.done.astype(bool)
         record = ec.record
         if record is not None:
@@ -277,10 +304,28 @@ class Trainer:
             episodes=episodes.astype(jnp.float32), successes=jnp.sum(success).astype(jnp.float32),
             episode_steps=jnp.sum(jnp.where(done, next_state.info["last_steps"], 0)).astype(jnp.float32),
             residual_norm=jnp.mean(jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1)))),
+            residual_applied=jnp.mean(applied.astype(jnp.float32)),
             retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)),
             **retrieval_logs(bank, ec.retrieved, ec.env_state.info["task_id"]))
         ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self._sum(self.num_envs))
         return ts, next_ec, transition, logs
+
+    def _acts(self, retrieved: Retrieved):
+        """[E] bool: where the actor's residual acts, as the deployed policy's does: every env for a learner without
+        retrieval, else the envs whose retrieval found a row (``efn_jax.act`` executes a0 elsewhere)."""
+        if not self.config.method.use_retrieval:
+            return jnp.ones_like(retrieved.valid, bool)
+        return retrieved.valid.astype(bool)
+
+    def _applied(self, ts: sac.TrainingState, ec: EnvCarry, rng):
+        """[E] bool: the envs whose decision executes the residual this step: where it acts (``_acts``), and with
+        ``sac.progressive_steps`` each with probability min(1, env steps / progressive_steps)."""
+        acts = self._acts(ec.retrieved)
+        steps = self.config.sac.progressive_steps
+        if not steps:
+            return acts
+        chance = jnp.minimum(1.0, ts.env_steps.astype(jnp.float32) / steps)
+        return acts & (jax.random.uniform(rng, acts.shape) < chance)
 
     # ------------------------------------------------------------------ learner-side pieces
     def _batch_contexts(self, bank, batch: sac.Transition, memory=None):

@@ -700,6 +700,24 @@ def test_dependence_variants_break_what_retrieval_returns(setup):
     assert int(bank_lib.num_rows(empty)) == 0 and empty.capacity == bank.capacity
 
 
+def test_retrieval_report_counts_the_true_task_of_what_was_retrieved():
+    """``retrieval_sums``' "same task" compares the episode's task with the task the retrieved row's content comes
+    from (``row_task``): a relabelled bank (the dependence table's other_task) cannot pass for the episode's own."""
+    from types import SimpleNamespace
+
+    from efn_jax.evaluator import retrieval_quality, retrieval_sums
+
+    bank = SimpleNamespace(slot_len=2, rollout_task=np.array([5, 6, 5]), rollout_success=np.array([True, True, False]))
+    info = SimpleNamespace(row=np.array([[0, 2], [4, 3]]), valid=np.array([[True, True], [True, False]]),
+                           relation=None)
+    episodes = SimpleNamespace(info=info, steps=np.array([2, 2]), task_id=np.array([5, 6]))
+    labelled = retrieval_quality(retrieval_sums(bank, episodes))
+    assert labelled["retrieved"] == 75.0 and labelled["same_task"] == 100.0
+    assert labelled["from_success"] == pytest.approx(200 / 3)
+    truth = np.array([6, 6, 5, 5, 6, 6])  # what the rows really hold: each rollout relabelled from another task
+    assert retrieval_quality(retrieval_sums(bank, episodes, truth))["same_task"] == 0.0
+
+
 def test_current_frame_context_is_the_frame_and_its_base_action(setup):
     """The dependence table's current_frame row: the actor's retrieved slots hold F_t and a0_t."""
     from types import SimpleNamespace
@@ -734,6 +752,8 @@ def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_p
     for v in suite["variants"].values():
         assert v["summary"]["episodes"] == E and v["waves"] == 1
     assert set(suite["real_beats"]) == set(present) - {"real"}
+    quality = {name: v["retrieval"]["same_task"] for name, v in suite["variants"].items() if v.get("retrieval")}
+    assert quality["other_task"] < quality["real"]  # measured against the episode's true task, not the relabelled one
     md = (tmp_path / "dependence.md").read_text()
     assert "| permuted |" in md and "| current_frame |" in md and "| other_site |" not in md
     assert json.loads((tmp_path / "dependence.json").read_text())["suites"][SUITE]["reads_retrieval"] in (True, False)

@@ -57,13 +57,15 @@ def test_mean_head_starts_near_zero_and_depends_on_inputs(cfg, params, actor_fn)
     assert not np.allclose(other, mean)  # the retrieved experience conditions the output
 
 
-def test_log_std_is_clipped(cfg, params, actor_fn):
+def test_log_std_stays_within_its_bounds(cfg, params, actor_fn):
     net = cfg.network
     big = jax.tree_util.tree_map_with_path(
-        lambda path, x: x * 1e7 if "log_std" in jax.tree_util.keystr(path) else x, params["actor"])
+        lambda path, x: x * 1e7 if "log_std" in jax.tree_util.keystr(path) and "kernel" in jax.tree_util.keystr(path)
+        else x, params["actor"])
     _, log_std = actor_fn(big, *_inputs(cfg))
     assert float(log_std.min()) >= net.log_std_min and float(log_std.max()) <= net.log_std_max
-    assert float(log_std.min()) == net.log_std_min and float(log_std.max()) == net.log_std_max
+    np.testing.assert_allclose([float(log_std.min()), float(log_std.max())], [net.log_std_min, net.log_std_max],
+                               atol=1e-3)  # reached, smoothly (efn_jax.networks.bounded_log_std)
 
 
 def test_dropout_only_in_train_mode(params, actor_fn):
@@ -110,13 +112,13 @@ def test_bfloat16_compute_keeps_float32_params_and_outputs(params):
 # ----------------------------------------------------------------------------------- squashed Gaussian
 
 def _reference_log_prob(mean, log_std, residual, scale):
-    """float64 NumPy: log N(u; mean, std) - log(scale (1 - tanh(u)^2)), u = atanh(residual / scale)."""
+    """float64 NumPy: log N(u; mean, std) - log(1 - tanh(u)^2), u = atanh(residual / scale): the density of the
+    unit residual y = residual / scale, whatever the range."""
     mean, log_std, residual = (np.asarray(x, np.float64) for x in (mean, log_std, residual))
     u = np.arctanh(residual / scale)
     std = np.exp(log_std)
     gauss = -0.5 * ((u - mean) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
-    jac = np.log(scale) + np.log1p(-np.tanh(u) ** 2)
-    return np.sum(gauss - jac, axis=(-2, -1))
+    return np.sum(gauss - np.log1p(-np.tanh(u) ** 2), axis=(-2, -1))
 
 
 @pytest.mark.parametrize("scale", [0.5, 1.0, 2.5])
@@ -131,16 +133,55 @@ def test_log_prob_matches_float64_reference(scale):
     np.testing.assert_allclose(log_prob, ref, rtol=2e-4, atol=2e-2)
     again = residual_lib.log_prob(mean, log_std, residual, scale)
     np.testing.assert_allclose(again, ref, rtol=2e-4, atol=2e-2)
+    unit_sample = residual_lib.sample(mean, log_std, k3, 1.0)[1]  # the same draw at range 1: the same log pi
+    np.testing.assert_allclose(log_prob, unit_sample, rtol=1e-6)
 
 
-def test_squashed_density_integrates_to_one():
+def test_squashed_density_integrates_to_one_over_the_unit_range():
     scale = 0.7
-    grid = np.linspace(-scale, scale, 200_001)[1:-1]
-    residual = jnp.asarray(grid, jnp.float32).reshape(-1, 1, 1)
+    unit = np.linspace(-1.0, 1.0, 200_001)[1:-1]
+    residual = jnp.asarray(scale * unit, jnp.float32).reshape(-1, 1, 1)
     mean, log_std = jnp.full_like(residual, 0.4), jnp.full_like(residual, -0.5)
     density = np.exp(np.asarray(residual_lib.log_prob(mean, log_std, residual, scale), np.float64))
-    integral = np.sum(0.5 * (density[1:] + density[:-1]) * np.diff(grid))  # trapezoid rule (numpy 1.x and 2.x)
+    integral = np.sum(0.5 * (density[1:] + density[:-1]) * np.diff(unit))  # trapezoid rule (numpy 1.x and 2.x)
     assert abs(integral - 1.0) < 1e-3
+
+
+def test_copy_path_mixes_the_retrieved_correction_by_its_weight():
+    """Delta a = w clip(c_hat) + (1 - w) scale tanh(mean) (float64 reference); w = exp(-lam d / d95); the mix
+    inverts (``unit_of``) wherever w < 1, so log pi is the unit residual's."""
+    rng = np.random.default_rng(3)
+    scale, lam, d95 = 0.8, 10.0, 0.2
+    mean = rng.normal(size=(5, 4, 16)).astype(np.float32)
+    correction = rng.uniform(-1.5, 1.5, size=(5, 4, 16)).astype(np.float32)
+    distance = np.array([0.0, 0.01, 0.05, 0.2, 1.0], np.float32)
+    w = np.exp(-lam * distance.astype(np.float64) / d95)
+    copy = residual_lib.Copy(residual_lib.copy_weight(distance, d95, lam), correction)
+    np.testing.assert_allclose(np.asarray(copy.weight), w, rtol=1e-6)
+    got = np.asarray(residual_lib.deterministic(jnp.asarray(mean), scale, copy), np.float64)
+    ref = w[:, None, None] * np.clip(correction, -scale, scale) + (1 - w[:, None, None]) * scale * np.tanh(mean)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-6)
+    assert np.all(np.abs(got) <= scale + 1e-6)
+    log_std = np.full_like(mean, -1.0)
+    residual, log_prob = residual_lib.sample(jnp.asarray(mean), jnp.asarray(log_std), jax.random.key(1), scale, copy)
+    again = residual_lib.log_prob(jnp.asarray(mean), jnp.asarray(log_std), residual, scale, copy)
+    np.testing.assert_allclose(np.asarray(again)[1:], np.asarray(log_prob)[1:], rtol=1e-3)  # w(d=0) = 1: no inverse
+
+
+def test_log_std_bound_keeps_its_gradient_at_and_beyond_the_bounds():
+    """``bounded_log_std`` stays inside (low, high), is about the identity inside, and passes a gradient of the
+    right sign everywhere (a hard clip passes none beyond a bound); the head's bias starts it at init_log_std."""
+    low, high = -20.0, -1.4
+    raw = jnp.array([-40.0, -20.0, -5.0, -3.0, -1.4, 0.0, 10.0])
+    out = np.asarray(nets.bounded_log_std(raw, low, high))
+    assert np.all(out >= low) and np.all(out <= high)
+    np.testing.assert_allclose(out[3], -3.0, atol=0.2)
+    grads = np.asarray(jax.vmap(jax.grad(lambda x: nets.bounded_log_std(x, low, high)))(raw))
+    assert np.all(grads > 0)
+    assert grads[-1] > 1e-6 and grads[4] > 0.4  # beyond and at the upper bound
+    for target in (np.log(0.05), np.log(0.38), -10.0):
+        b = nets.log_std_bias(float(target), low, 2.0)
+        assert float(nets.bounded_log_std(jnp.float32(b), low, 2.0)) == pytest.approx(target, abs=1e-5)
 
 
 def test_residual_range_and_deterministic_mode():

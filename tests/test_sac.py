@@ -72,7 +72,8 @@ def test_actor_loss_is_alpha_logp_minus_min_q(rng, state, sample_and_q):
     ctx = random_ctx(rng)
     key = jax.random.key(5)
     loss_fn = jax.jit(sac.actor_loss, static_argnums=1)
-    loss, logp = loss_fn(state.actor_params, CFG, state.critic_params, state.log_alpha, ctx, key)
+    loss, (logp, distill) = loss_fn(state.actor_params, CFG, state.critic_params, state.log_alpha, ctx, key)
+    assert float(distill) == 0.0  # no teacher
     _, logp_ref, q = sample_and_q(state.actor_params, state.critic_params, ctx, key, True)
     q = np.asarray(q, np.float64)
     alpha = np.exp(float(state.log_alpha))
@@ -122,6 +123,64 @@ def test_alpha_moves_toward_target_entropy(entropy_above_target):
     new = float(optax.apply_updates(log_alpha, update))
     # too much entropy -> lower the temperature; too little -> raise it
     assert (new < 0.0) if entropy_above_target else (new > 0.0)
+
+
+def test_critic_target_without_entropy_and_with_a0_where_nothing_is_retrieved(rng, state, sample_and_q):
+    """``sac.backup_entropy=False``: y = r + gamma d min Q'(c', a0' + Delta a'), no -alpha log pi; and where
+    ``next_valid`` is 0 the next action is a0' itself, as the deployed policy's there."""
+    cfg = CFG.replace(sac=dict(backup_entropy=False))
+    next_ctx = random_ctx(rng)
+    reward = rng.normal(size=B).astype(np.float32)
+    discount = np.ones(B, np.float32)
+    next_valid = np.array([1, 0, 1, 0, 1, 1], np.float32)
+    key = jax.random.key(11)
+    target_fn = jax.jit(sac.critic_target, static_argnums=0)
+    y = np.asarray(target_fn(cfg, state, next_ctx, reward, discount, key, None, next_valid), np.float64)
+    res, _, q_sampled = sample_and_q(state.actor_params, state.target_critic_params, next_ctx, key, False)
+    q_a0 = np.asarray(sac.q_values(CFG, state.target_critic_params, next_ctx, jnp.zeros_like(res)), np.float64)
+    q = np.where(next_valid[None] > 0, np.asarray(q_sampled, np.float64), q_a0)
+    np.testing.assert_allclose(y, reward + CFG.sac.gamma * q.min(0), rtol=1e-5, atol=1e-5)
+
+
+def test_actor_loss_masks_samples_without_a_row_and_adds_the_teacher(rng, state, sample_and_q):
+    """The actor's loss over the samples where a row was retrieved (``weight``), plus teacher_weight times the
+    mean squared distance of the squashed mean from the clipped teacher correction in units of the range (float64
+    reference)."""
+    cfg = CFG.replace(sac=dict(teacher_weight=2.0))
+    ctx = random_ctx(rng)
+    key = jax.random.key(13)
+    weight = np.array([1, 1, 0, 1, 0, 1], np.float32)
+    scale = CFG.network.residual_scale
+    teacher = rng.uniform(-2 * scale, 2 * scale, size=(B, *CFG.shapes.action_shape)).astype(np.float32)
+    loss_fn = jax.jit(sac.actor_loss, static_argnums=1)
+    loss, (logp, distill) = loss_fn(state.actor_params, cfg, state.critic_params, state.log_alpha, ctx, key,
+                                    weight, teacher)
+    _, logp_ref, q = sample_and_q(state.actor_params, state.critic_params, ctx, key, True)
+    mean, _ = policy_distribution(CFG, state.actor_params, ctx, key, train=True)
+    own = scale * np.tanh(np.asarray(mean, np.float64))
+    per_sample = np.mean(((own - np.clip(teacher, -scale, scale)) / scale) ** 2, axis=(-2, -1))
+    sac_term = np.float64(np.exp(float(state.log_alpha))) * np.asarray(logp_ref, np.float64) \
+        - np.asarray(q, np.float64).min(0)
+    ref_distill = (weight * per_sample).sum() / weight.sum()
+    np.testing.assert_allclose(float(distill), ref_distill, rtol=1e-5)
+    np.testing.assert_allclose(float(loss), (weight * sac_term).sum() / weight.sum() + 2.0 * ref_distill,
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_target_entropy_does_not_depend_on_the_residual_range():
+    """log pi lives in the squashed unit range, so the entropy target is the same whatever the residual's scale:
+    the target_std form is the entropy of that Gaussian per dimension."""
+    dim = CFG.shapes.action_tokens * CFG.shapes.action_dim
+    for scale in (0.1, 1.0, 4.0):
+        cfg = CFG.replace(network=dict(residual_scale=scale), sac=dict(target_std=0.05))
+        assert sac.target_entropy(cfg) == pytest.approx(dim * (np.log(0.05) + 0.5 * np.log(2 * np.pi * np.e)))
+
+
+def test_a_success_bonus_under_the_env_reward_is_refused():
+    with pytest.raises(ValueError, match="success_bonus.*dense reward only"):
+        CFG.replace(method=dict(reward_source="env", success_bonus=5.0))
+    assert config_lib.with_learner(config_lib.fast(), "resact").method.success_bonus == 0  # switched off with it
+    assert config_lib.ablate(config_lib.fast(), "no_dense").method.success_bonus == 0
 
 
 def test_target_entropy_is_minus_kappa_times_dim():
@@ -185,7 +244,7 @@ def random_batch(rng):
         residual=jnp.asarray(rng.uniform(-0.4, 0.4, size=(B, *CFG.shapes.action_shape)).astype(np.float32)),
         prev_tokens=ctx.tokens, prev_action=ctx.base_action, row=jnp.zeros(B), next_row=jnp.zeros(B),
         reward=jnp.asarray(rng.normal(size=B).astype(np.float32)), discount=jnp.ones(B), mask=jnp.ones(B),
-        success=jnp.zeros(B), task_id=jnp.zeros(B))
+        success=jnp.zeros(B), task_id=jnp.zeros(B), valid=jnp.ones(B), next_valid=jnp.ones(B))
     return ctx, next_ctx, batch
 
 

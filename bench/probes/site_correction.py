@@ -5,6 +5,9 @@ At the held-out sites, on the same reset keys:
   shift and has no perception errors), and the base controller that only knows the shift;
 * ``ceiling S``: the base policy plus the privileged correction (demonstrator latent - a0) clipped to +-S per latent
   entry, for each S of ``--scales``: the most a residual of range S could add at these sites;
+* ``part F of S`` / ``noise N at S``: that correction at the largest S scaled by each F of ``--fractions`` (a residual
+  that learned a share of it), and with Gaussian noise of std N x S per latent entry added (``--noise``: a sampled
+  residual's exploration);
 * ``knn_correction`` / ``knn_copy``: non-parametric use of a bank of the demonstrator's episodes at the same sites,
   the nearest ``--k`` steps of the same task and site by mean-max or entity-order key: a0 plus their mean
   correction (executed - a0), or their mean executed action copied.
@@ -58,6 +61,8 @@ def main(argv=None) -> int:
     p = site_probe_parser(__doc__.split("\n")[0], 256, "8 episodes at one site, one scale, short episodes: a check")
     p.add_argument("--scales", default="0.5,1,2,4")
     p.add_argument("--k", type=int, default=4, help="nearest stored steps the kNN controllers average")
+    p.add_argument("--fractions", default="", help="shares of the largest scale's correction, e.g. 0.25,0.5,0.75")
+    p.add_argument("--noise", default="", help="noise std per latent entry, in units of the largest scale")
     args = p.parse_args(argv)
     if args.quick:
         args.episodes, args.scales, args.demos, args.sites = 8, "4", 1, 1
@@ -78,6 +83,18 @@ def main(argv=None) -> int:
             d = jax.vmap(latent_of["demonstrator"])(s, jax.random.split(r, n))
             return b + jnp.clip(d - b, -scale, scale), m, None
         rows[f"ceiling {scale:g}"] = score(run(clipped))
+    top = max(float(x) for x in args.scales.split(","))
+    for fraction in (float(x) for x in args.fractions.split(",") if x):
+        def part(s, b, m, r, fraction=fraction):
+            d = jax.vmap(latent_of["demonstrator"])(s, jax.random.split(r, n))
+            return b + fraction * jnp.clip(d - b, -top, top), m, None
+        rows[f"part {fraction:g} of {top:g}"] = score(run(part))
+    for noise in (float(x) for x in args.noise.split(",") if x):
+        def noisy(s, b, m, r, noise=noise):
+            d = jax.vmap(latent_of["demonstrator"])(s, jax.random.split(r, n))
+            eps = noise * top * jax.random.normal(jax.random.fold_in(r, 1), b.shape)
+            return b + jnp.clip(d - b + eps, -top, top), m, None
+        rows[f"noise {noise:g} at {top:g}"] = score(run(noisy))
     bank = demos.bank(spec, demos.per_site(spec, args.demos), seed=args.seed + 8)
     for key_name, key_fn in KEYS.items():
         for copy in (False, True):

@@ -7,10 +7,10 @@ of one (a learner, an ablation). Configs are frozen and hashable, so they can be
 ``jax.jit``. The package imports none of the modules that read it: any of them may import it.
 """
 from efn_jax.config.parsing import SECTIONS, from_dict, override, to_dict
-from efn_jax.config.presets import (ABLATIONS, DIRECT_ACTION_SCALE, EXPLORATION_STD, FAST_ACTOR_WARMUP,
+from efn_jax.config.presets import (ABLATIONS, DIRECT_ACTION_SCALE, ENV_REWARD, EXPLORATION_STD, FAST_ACTOR_WARMUP,
                                     LEARNER_SETTINGS, PRESETS, RESIDUAL_CONTROL, SITE_ACTOR_LR, SITE_ACTOR_WARMUP,
                                     SITE_EXPLORATION_STD, SITE_LOG_STD_MAX, SITE_RESIDUAL_CONTROL, ablate, default,
-                                    demo_levels, fast, get_preset, paper, sites, smoke, with_learner)
+                                    demo_levels, fast, get_preset, paper, sites, sites_cpu, smoke, with_learner)
 from efn_jax.config.sections import (ADMISSIONS, BANK_PLACEMENTS, BANK_SOURCES, CHOICES, EXACT_MATCH,
                                      EXPERIENCE_CONTEXTS, IMPLS, LEARNER_INPUTS, LEARNERS, PROPRIO_TOKENS,
                                      RETRIEVED_ACTIONS, REWARD_SOURCES, SELECTIONS, TASK_MATCHES, BankConfig,
@@ -28,8 +28,8 @@ __all__ = [
     # text forms
     "SECTIONS", "override", "to_dict", "from_dict",
     # presets
-    "smoke", "default", "paper", "fast", "sites", "PRESETS", "get_preset", "LEARNER_SETTINGS", "ABLATIONS",
-    "with_learner", "ablate", "demo_levels", "RESIDUAL_CONTROL", "EXPLORATION_STD", "FAST_ACTOR_WARMUP",
+    "smoke", "default", "paper", "fast", "sites", "sites_cpu", "PRESETS", "get_preset", "LEARNER_SETTINGS", "ABLATIONS",
+    "with_learner", "ablate", "demo_levels", "ENV_REWARD", "RESIDUAL_CONTROL", "EXPLORATION_STD", "FAST_ACTOR_WARMUP",
     "SITE_RESIDUAL_CONTROL", "SITE_EXPLORATION_STD", "SITE_ACTOR_LR", "SITE_ACTOR_WARMUP", "SITE_LOG_STD_MAX",
     "DIRECT_ACTION_SCALE",
 ]

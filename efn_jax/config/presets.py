@@ -1,4 +1,4 @@
-"""The named presets ``smoke``, ``default``, ``fast``, ``paper`` and ``sites``, and the settings applied on top of
+"""The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied on top of
 one: a learner (``with_learner``, ``LEARNER_SETTINGS``), a removed part (``ablate``, ``ABLATIONS``) and the site
 demonstrations' bank sizes (``demo_levels``)."""
 from __future__ import annotations
@@ -75,6 +75,9 @@ def fast() -> EFNConfig:
 FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
 
 
+ENV_REWARD = dict(reward_source="env", success_bonus=0.0)  # the env's success alone (a bonus applies to Eq. 13 only)
+
+
 SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
 SITE_EXPLORATION_STD = 0.05
 # The actor's Adam step and its critic-only start at sites: with a range 8x the fixed scene's, fast's actor step
@@ -102,12 +105,26 @@ def sites() -> EFNConfig:
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
         config, name="sites", bank=BankConfig(source="demos"), reward=RewardConfig(),
-        network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX),
+        network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX, critic_layer_norm=True),
         sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
-                                actor_warmup=SITE_ACTOR_WARMUP),
+                                actor_warmup=SITE_ACTOR_WARMUP, backup_entropy=False),
         retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
-                                   reward_source="env"))
+                                   **ENV_REWARD))
+
+
+def sites_cpu() -> EFNConfig:
+    """``sites`` at a size a 2-core CPU trains in minutes, for checking a change to the site learner on the real MJX
+    path before it goes to a GPU (``bench/site_learning.py``, ``tests/test_site_learner.py``): width 32, one encoder
+    layer, 32 envs, batch 64 with 16 updates per actor step, 512 critic-only steps, epochs of one 50-step horizon,
+    and a training bank of 0 to 2 demonstrations per task and site."""
+    config = sites()
+    return dataclasses.replace(
+        config, name="sites_cpu", bank=dataclasses.replace(config.bank, demo_levels=demo_levels(2)),
+        network=dataclasses.replace(config.network, width=32, encoder_layers=1),
+        sac=dataclasses.replace(config.sac, batch_size=64, updates_per_step=16, actor_warmup=512),
+        train=dataclasses.replace(config.train, num_envs=32, steps_per_epoch=50, total_steps=32 * 50 * 8,
+                                  eval_episodes=0, checkpoint_every=1000))
 
 
 # ----------------------------------------------------------------------------------------------- learners, ablations
@@ -115,9 +132,9 @@ def sites() -> EFNConfig:
 # (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
 LEARNER_SETTINGS = {
     "efn": {},
-    "resact": dict(method=dict(learner="resact", state_inputs=True, reward_source="env")),
-    "r2a": dict(method=dict(learner="r2a", reward_source="env")),
-    "gcttt": dict(method=dict(learner="gcttt", reward_source="env")),
+    "resact": dict(method=dict(learner="resact", state_inputs=True, **ENV_REWARD)),
+    "r2a": dict(method=dict(learner="r2a", **ENV_REWARD)),
+    "gcttt": dict(method=dict(learner="gcttt", **ENV_REWARD)),
 }
 
 DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
@@ -132,7 +149,7 @@ DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^
 # every control (App. C.3: "the same lightweight MLP head").
 ABLATIONS = {
     "no_sac": dict(method=dict(deterministic=True)),
-    "no_dense": dict(method=dict(reward_source="env")),
+    "no_dense": dict(method=dict(ENV_REWARD)),
     "no_instruction": dict(retrieval=dict(use_instruction_filter=False)),
     "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
     "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
@@ -165,7 +182,7 @@ def ablate(config: EFNConfig, name: str) -> EFNConfig:
     return config.replace(**ABLATIONS[name])
 
 
-PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites}
+PRESETS = {"smoke": smoke, "default": default, "paper": paper, "fast": fast, "sites": sites, "sites_cpu": sites_cpu}
 
 
 def get_preset(name: str) -> EFNConfig:

@@ -35,6 +35,7 @@ class NetworkConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     mean_init_scale: float = 0.0  # the mean head starts at zero: at init the deterministic EFN executes a0 exactly
+    critic_layer_norm: bool = False  # a LayerNorm after each hidden layer of the critics' MLP
     init_log_std: float = 0.0  # bias of the log-std head at init (pre-tanh std = exp(init_log_std))
     dtype: str = "float32"  # compute dtype; params stay float32
 
@@ -51,6 +52,8 @@ class NetworkConfig:
                 ("mean_init_scale", lambda v: finite(v) and v >= 0, "finite and >= 0"),
                 ("init_log_std", finite, "finite"),
                 ("dtype", lambda v: v in dtypes, f"one of {', '.join(dtypes)}")))
+        if self.critic_layer_norm not in (True, False):
+            raise ValueError(f"network.critic_layer_norm must be true or false, got {self.critic_layer_norm!r}")
         if self.width % self.num_heads:
             raise ValueError(f"network.width ({self.width}) must be a multiple of network.num_heads "
                              f"({self.num_heads})")
@@ -79,11 +82,23 @@ class SACConfig:
     # Gradient steps in which only the critics learn (the actor and alpha stay as initialised): the critic first
     # learns the value of the base policy's actions before the actor moves away from them.
     actor_warmup: int = 0
-    # The entropy target as the pre-tanh std it asks for, relative to the residual's range: H_target = dim *
-    # (log(target_std * residual_scale) + log(2 pi e) / 2), so the exploration noise settles at that fraction of the
-    # range whatever the base policy. None: the paper's -entropy_kappa * dim (absolute: the same noise in latent
-    # units for every decoder).
+    # The entropy target as the pre-tanh std it asks for: H_target = dim * (log(target_std) + log(2 pi e) / 2), the
+    # entropy of that Gaussian, in the squashed unit range where log pi lives (efn_jax.residual), so the exploration
+    # noise settles at that fraction of the residual's range whatever the base policy. None: the paper's
+    # -entropy_kappa * dim.
     target_std: float | None = None
+    # Whether the critic's target carries the entropy term, y = r + gamma (min Q' - alpha log pi') (the paper's
+    # soft value), or the task's value alone, y = r + gamma min Q' (the entropy then shapes only the actor's loss:
+    # it cannot pay the critic for staying in an episode rather than ending it successfully)
+    backup_entropy: bool = True
+    # Weight of the teacher's distillation term beside SAC's actor loss: the mean squared distance, in the unit
+    # range, of the deterministic residual from the teacher's correction (the spec's demonstrator's latent action
+    # minus a0 at the actor's own states, DAgger-style). Training only: the exported policy never sees a teacher.
+    teacher_weight: float = 0.0
+    # The residual is applied to each env's decision with a probability that rises linearly from 0 to 1 over these
+    # env decision steps (summed over envs); where it is not applied the env executes a0 and the replay stores a zero
+    # residual (progressive exploration). 0: always applied.
+    progressive_steps: int = 0
     # Adam over the actor's (and the critics') parameters concatenated into one vector (optax.flatten) instead of
     # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
     # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
@@ -100,9 +115,12 @@ class SACConfig:
                 ("batch_size", lambda v: v >= 1, ">= 1"), ("updates_per_step", lambda v: v >= 1, ">= 1"),
                 ("replay_capacity", lambda v: v >= self.batch_size, f"at least sac.batch_size ({self.batch_size})"),
                 ("actor_warmup", lambda v: v >= 0, ">= 0"),
-                ("target_std", lambda v: v is None or positive(v), "none or finite and > 0")))
-        if self.flat_optimizer not in (True, False):
-            raise ValueError(f"sac.flat_optimizer must be true or false, got {self.flat_optimizer!r}")
+                ("target_std", lambda v: v is None or positive(v), "none or finite and > 0"),
+                ("teacher_weight", lambda v: finite(v) and v >= 0, "finite and >= 0"),
+                ("progressive_steps", lambda v: v >= 0, ">= 0")))
+        for name in ("flat_optimizer", "backup_entropy"):
+            if getattr(self, name) not in (True, False):
+                raise ValueError(f"sac.{name} must be true or false, got {getattr(self, name)!r}")
 
 
 
@@ -180,7 +198,9 @@ class RewardConfig:
     w_lazy: float = 20.0  # the anti-idling penalty s_next * n * s_stay, n = [eps - p]_+
     eps: float = 5e-3  # progress below which a step counts as idle
     lam_time: float = 0.01  # a constant cost per step
-    lam_res: float = 0.0  # optional ||residual||^2 penalty (Sec. 3.3); disabled in the paper's final runs
+    # optional lam_res ||Delta a / residual_scale||^2 penalty (Sec. 3.3, the residual in its unit range); it enters
+    # the training reward whatever method.reward_source says. Disabled in the paper's final runs.
+    lam_res: float = 0.0
 
     def __post_init__(self):
         check_fields("reward", self, ((name, lambda v: math.isfinite(v) and v >= 0, "finite and >= 0")
@@ -268,6 +288,13 @@ class MethodConfig:
     # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
     # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
     retrieved_action: str = "base"
+    # The copy path (efn_jax.residual.Copy, EFN only): the retrieved correction a_hat - a0_hat enters the residual
+    # with weight w = exp(-copy_lambda d / copy_d95), d = 1 - cos(query key, row key), Delta a = w c_hat +
+    # (1 - w) scale y. copy_d95: the bank's 95th-percentile retrieval distance, measured on the training bank when
+    # training starts (None until then: the run's config records it).
+    copy_path: bool = False
+    copy_lambda: float = 10.0
+    copy_d95: float | None = None
     # ResAct: the networks also read the instruction embedding e(l) and the proprioception f_prop (App. B.4's
     # s_t^ResAct = [f_vis, d_t, a_{t-1}, f_prop, e(l)]); False: the frame-only inputs of the RESULTS.md runs. R2A and
     # GC-TTT read both always (their state s_t = [f_vis, f_prop, e(l)]).
@@ -292,9 +319,20 @@ class MethodConfig:
         if self.state_inputs and self.learner == "efn":
             raise ValueError("state_inputs is a ResAct switch (R2A and GC-TTT always read l and f_prop; EFN reads l "
                              "through retrieval, or with experience_context='transition')")
+        if self.copy_path not in (True, False):
+            raise ValueError(f"method.copy_path must be true or false, got {self.copy_path!r}")
+        if self.copy_path and not self.use_retrieval:
+            raise ValueError(f"method.copy_path copies EFN's retrieved correction; learner {self.learner!r} "
+                             "retrieves no row")
         section = "method"
         check_fields(section, self, (("success_bonus", math.isfinite, "finite"),
-                               ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0")))
+                               ("proprio_tokens", lambda v: all(i >= 0 for i in v), "token indices >= 0"),
+                               ("copy_lambda", lambda v: math.isfinite(v) and v >= 0, "finite and >= 0"),
+                               ("copy_d95", lambda v: v is None or (math.isfinite(v) and v > 0),
+                                "none or finite and > 0")))
+        if self.success_bonus and self.reward_source == "env":
+            raise ValueError(f"method.success_bonus ({self.success_bonus:g}) applies to the dense reward only; the "
+                             "env reward already pays 1 for a success: set method.success_bonus=0")
 
     @property
     def inputs(self) -> LearnerInputs:

@@ -1,0 +1,167 @@
+"""The site learner on the real MJX path at a size a CPU runs in minutes: train at the training sites, then read the
+frozen policy's dependence on its bank at held-out sites.
+
+    python bench/site_learning.py --label sac_fixes --out bench/results/site_learning/sac_fixes_cpu.json
+    python bench/site_learning.py --label teacher --set sac.teacher_weight=1 --out ...
+
+Training: the ``sites_cpu`` preset (``sites`` at CPU sizes) on one task of object (``--task``) at the 64 training
+sites for ``--epochs`` epochs, a bank of 0 to ``--site_demos`` demonstrations per task and site, any ``--set`` on
+top. Written per epoch: training success, residual norm, |tanh(mean)| (the squashed mean's share of the range),
+log std, Q, critic loss, alpha, the teacher's loss. The base policy's success at the training sites on its own
+episodes (the reference the learner must hold) and, for the trained policy frozen, at held-out sites with
+``--eval_demos`` demonstrations per task and site: the dependence table (``efn_jax.dependence``: real, permuted,
+other site, current frame, empty = residual off), each row on the same episodes, evaluation seed ``--seed``
+(>= 1000, fixed before the run).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+
+import jax
+import numpy as np
+
+import envs
+from envs import rollout
+from _util import device_name, git_commit
+from efn_jax import config as config_lib
+from efn_jax import dependence, experiment, runs
+from efn_jax.evaluation import EvalSettings
+from efn_jax.metrics import intervals_disjoint, summarize
+
+EPOCH_FIELDS = ("epoch", "env_steps", "grad_steps", "episodes", "success_rate", "residual_norm", "residual_applied",
+                "mean_abs", "log_std", "mean_q", "critic_loss", "alpha", "entropy", "teacher_loss", "reward_train",
+                "retrieval_valid", "sps")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--label", required=True, help="the row's name")
+    p.add_argument("--out", required=True, help="JSON file to write (a .md beside it)")
+    p.add_argument("--suite", default="object")
+    p.add_argument("--task", default="red_cube_to_tray")
+    p.add_argument("--site_demos", type=int, default=2, help="training sites hold 0 to N demonstrations per task")
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--train_seed", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    p.add_argument("--seed", type=int, default=1000, help="evaluation seed (>= 1000 for reported numbers)")
+    p.add_argument("--eval_demos", type=int, default=8, help="demonstrations per task and held-out site")
+    p.add_argument("--episodes", type=int, default=256, help="evaluation episodes per row")
+    p.add_argument("--base_episodes", type=int, default=512, help="base-policy episodes at the training sites")
+    p.add_argument("--wave_envs", type=int, default=256)
+    p.add_argument("--skip_dependence", action="store_true")
+    p.add_argument("--work_dir", default="/tmp/site_learning", help="run directory and banks")
+    return p.parse_args(argv)
+
+
+def reduced_config(args) -> config_lib.EFNConfig:
+    """The ``sites_cpu`` preset with this run's demonstrations, epochs, seed and ``--set`` values."""
+    config = config_lib.get_preset("sites_cpu").replace(
+        bank=dict(demo_levels=config_lib.demo_levels(args.site_demos)))
+    config = config_lib.override(config, [f"train.seed={args.train_seed}"] + args.set)
+    t = config.train
+    return config.replace(train=dict(total_steps=t.num_envs * t.steps_per_epoch * args.epochs))
+
+
+def base_at_training_sites(args) -> dict:
+    """The base policy's success at the training sites, its first episode in each of ``--base_episodes`` envs
+    (kept in ``--work_dir``: every row of one task, episode count and seed shares it)."""
+    path = os.path.join(args.work_dir, f"base-{args.suite}-{args.task}-n{args.base_episodes}-s{args.seed}.json")
+    if os.path.exists(path):
+        with open(path) as f:
+            return json.load(f)
+    env = envs.make(f"{args.suite}/{args.task}", sites=envs.TRAIN_SITES)
+    out = rollout.base_outcomes(env, args.base_episodes, args.wave_envs, args.seed)
+    ok = np.asarray(out["success"], bool)
+    result = summarize(ok, np.asarray(out["steps"]), np.ones(len(ok), bool))
+    os.makedirs(args.work_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(result, f)
+    return result
+
+
+def pooled_training_success(epochs: list, last: int) -> dict:
+    """Training success pooled over the last ``last`` epochs (their episodes summed), with its Wilson interval."""
+    rows = epochs[-last:]
+    episodes = int(sum(r["episodes"] for r in rows))
+    successes = int(round(sum(r["success_rate"] * r["episodes"] for r in rows)))
+    ok = np.zeros(episodes, bool)
+    ok[:successes] = True
+    return dict(summarize(ok, np.ones(episodes), np.ones(episodes, bool)), epochs=len(rows))
+
+
+def markdown(result: dict) -> str:
+    lines = [f"# Site learner on CPU: {result['label']}", "", f"`{result['command']}`", "",
+             f"{result['device']}, commit {result['commit']}, {result['date']}; config overrides: "
+             f"{', '.join(result['overrides']) or 'none'}", "",
+             "| epoch | episodes | success | residual norm | applied | mean |tanh| | log std | Q | critic loss | "
+             "alpha | teacher |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in result["epochs"]:
+        cell = lambda k, f="{:.3g}": f.format(r[k]) if k in r else "-"
+        lines.append(f"| {r['epoch']} | {int(r['episodes'])} | {r['success_rate']:.3f} | {cell('residual_norm')} | "
+                     f"{cell('residual_applied', '{:.2f}')} | {cell('mean_abs')} | {cell('log_std')} | "
+                     f"{cell('mean_q')} | {cell('critic_loss')} | {cell('alpha')} | {cell('teacher_loss')} |")
+    b, t = result["base_training_sites"], result["training_success"]
+    lines += ["", f"Base at the training sites: {b['success']:.1f} [{b['ci_low']:.1f}, {b['ci_high']:.1f}] "
+              f"({b['episodes']} episodes); training success over the last {t['epochs']} epochs: {t['success']:.1f} "
+              f"[{t['ci_low']:.1f}, {t['ci_high']:.1f}] ({t['episodes']} episodes)."]
+    dep = result.get("dependence")
+    if dep:
+        lines += ["", f"Frozen at the held-out sites {dep['sites']}, {dep['eval_demos']} demonstrations per task and "
+                  f"site, evaluation seed {dep['seed']}:", "", "| variant | success % [95% CI] | episodes |",
+                  "|:---|---:|---:|"]
+        for name, v in dep["variants"].items():
+            s = v["summary"]
+            lines.append(f"| {name} | {s['success']:.1f} [{s['ci_low']:.1f}, {s['ci_high']:.1f}] | {s['episodes']} |")
+        lines += ["", "real's 95% interval wholly above: "
+                  + (", ".join(k for k, v in dep["real_disjoint"].items() if v) or "none")]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    t0 = time.time()
+    config = reduced_config(args)
+    spec = envs.spec(args.suite, args.task, sites=envs.TRAIN_SITES)
+    run_dir = os.path.join(args.work_dir, args.label)
+    shutil.rmtree(run_dir, ignore_errors=True)  # a scratch run: each invocation trains its row afresh
+    levels = "-".join(str(v) for v in config.bank.demo_levels)
+    bank_dir = os.path.join(args.work_dir, f"bank-{args.suite}-{args.task}-levels{levels}-s{args.train_seed}")
+    train = experiment.train(config, spec, run_dir, bank_dir=bank_dir, command="bench/site_learning.py")
+    if train.status != "done":
+        raise SystemExit(f"training stopped: {train.status} {train.message}")
+    with open(os.path.join(run_dir, "metrics.jsonl")) as f:
+        epochs = [{k: m[k] for k in EPOCH_FIELDS if k in m} for m in map(json.loads, f)]
+    result = dict(label=args.label, command="python bench/site_learning.py " + " ".join(argv or sys.argv[1:]),
+                  device=device_name(), commit=git_commit(), date=time.strftime("%Y-%m-%d"),
+                  overrides=list(args.set), epochs=epochs,
+                  training_success=pooled_training_success(epochs, max(1, len(epochs) // 2)),
+                  base_training_sites=base_at_training_sites(args))
+    if not args.skip_dependence:
+        held = envs.spec(args.suite, args.task, sites=envs.HELD_OUT_SITES)
+        settings = EvalSettings(methods=("efn",), episodes_per_task=args.episodes, wave_envs=args.wave_envs,
+                                seed=args.seed, site_demos=args.eval_demos, plots=False)
+        table = dependence.evaluate_suite(held, runs.read_run(run_dir), settings)
+        result["dependence"] = dict(sites=list(envs.HELD_OUT_SITES), eval_demos=args.eval_demos, seed=args.seed,
+                                    variants={k: dict(summary=v["summary"], retrieval=v.get("retrieval"))
+                                              for k, v in table["variants"].items()},
+                                    real_beats=table["real_beats"],
+                                    real_disjoint={k: intervals_disjoint(table["variants"]["real"]["summary"],
+                                                                         v["summary"])
+                                                   for k, v in table["variants"].items() if k != "real"})
+    result["wall_s"] = round(time.time() - t0, 1)
+    os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(result, f, indent=1)
+    with open(os.path.splitext(args.out)[0] + ".md", "w") as f:
+        f.write(markdown(result))
+    print(markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
