@@ -55,7 +55,14 @@ def parse_args(argv=None):
     p.add_argument("--wave_envs", type=int, default=256)
     p.add_argument("--skip_dependence", action="store_true")
     p.add_argument("--work_dir", default="/tmp/site_learning", help="run directory and banks")
-    return p.parse_args(argv)
+    p.add_argument("--quick", action="store_true", help="one short epoch of 4 envs and 4-episode rows: a check")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.epochs, args.site_demos, args.eval_demos = 1, 1, 1
+        args.episodes, args.base_episodes, args.wave_envs = 4, 4, 4
+        args.set = ["train.num_envs=4", "train.steps_per_epoch=10", "sac.batch_size=16", "sac.updates_per_step=1",
+                    "sac.actor_warmup=8", "sac.replay_capacity=256", *args.set]
+    return args
 
 
 def reduced_config(args) -> config_lib.EFNConfig:

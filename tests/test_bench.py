@@ -38,6 +38,9 @@ QUICK = {
     "bench/probes/reward_alignment.py": (["--out", "{tmp}/alignment.json"], ["alignment.json"]),
     "bench/probes/sinkhorn_bf16_precision.py": (["--out", "{tmp}/bf16.md"], ["bf16.md"]),
     "bench/probes/site_correction.py": (["--out", "{tmp}/site.json"], ["site.json"]),
+    "bench/probes/site_bc.py": (["--out", "{tmp}/site_bc.json"], ["site_bc.json"]),
+    "bench/site_learning.py": (["--label", "quick", "--out", "{tmp}/sl.json", "--work_dir", "{tmp}/work"],
+                               ["sl.json", "sl.md"]),
     "bench/probes/retrieval_keys.py": (["--out", "{tmp}/keys.json"], ["keys.json"]),
     "bench/probes/step_profile.py": (["--out", "{tmp}/profile.json", "--md", "{tmp}/profile.md"],
                                      ["profile.json", "profile.md"]),
@@ -48,7 +51,7 @@ SLOW_SCRIPTS = {
     "bench/scaling.py", "bench/warp_step.py", "bench/base_success.py", "bench/probes/critic_action_view.py",
     "bench/probes/optimizer_layout.py", "bench/probes/residual_bc.py", "bench/probes/residual_ceiling.py",
     "bench/probes/reward_alignment.py", "bench/probes/step_profile.py", "bench/probes/site_correction.py",
-    "bench/probes/retrieval_keys.py",
+    "bench/probes/retrieval_keys.py", "bench/probes/site_bc.py", "bench/site_learning.py",
 }
 NOT_BENCHMARKS = {"bench/_util.py", "bench/brax_compat.py", "bench/tables.py"}  # helpers (tables: results_md's)
 

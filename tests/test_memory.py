@@ -22,7 +22,7 @@ def spec():
 def test_a_replay_entry_is_the_transition_the_trainer_stores(spec):
     s = CFG.shapes
     frames, actions = s.num_tokens * s.token_dim, s.action_tokens * s.action_dim
-    scalars = 7  # row, next_row, reward, discount, mask, success, task_id
+    scalars = 9  # row, next_row, reward, discount, mask, success, task_id, valid, next_valid
     efn = memory.training_bytes(CFG, spec)
     assert efn["per_transition"] == 4 * (2 * frames + 4 * actions + scalars)
     assert efn["replay"] == CFG.sac.replay_capacity * efn["per_transition"] + 2 * 4  # and its two counters
@@ -30,6 +30,8 @@ def test_a_replay_entry_is_the_transition_the_trainer_stores(spec):
     assert resact["per_transition"] == efn["per_transition"] + 4 * frames
     r2a = memory.training_bytes(config_lib.with_learner(CFG, "r2a"), spec)  # and the site
     assert r2a["per_transition"] == efn["per_transition"] + 4
+    taught = memory.training_bytes(CFG.replace(sac=dict(teacher_weight=1.0)), spec)  # the teacher's correction
+    assert taught["per_transition"] == efn["per_transition"] + 4 * actions
 
 
 def test_the_issue_case_is_refused_in_seconds_with_sizes_that_fit(spec):
@@ -42,7 +44,7 @@ def test_the_issue_case_is_refused_in_seconds_with_sizes_that_fit(spec):
         memory.check_training_fits(cfg, spec, available=available)
     message = str(info.value)
     assert time.time() - t0 < 10 and "\n" not in message
-    assert "20,000,000 transitions x 9,244 bytes = 184.9 GB" in message and "23.0 GB of memory" in message
+    assert "20,000,000 transitions x 9,252 bytes = 185.0 GB" in message and "23.0 GB of memory" in message
     fit = re.search(r"--num_envs (\d+) and --set sac.replay_capacity=(\d+)$", message)
     smaller = CFG.replace(train=dict(num_envs=int(fit.group(1))), sac=dict(replay_capacity=int(fit.group(2))))
     memory.check_training_fits(smaller, spec, available=available)

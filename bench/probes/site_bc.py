@@ -152,7 +152,11 @@ def main(argv=None) -> int:
     p.add_argument("--wave_envs", type=int, default=256)
     p.add_argument("--seed", type=int, default=1000, help="evaluation seed; the data seed is 0")
     p.add_argument("--out", default=None)
+    p.add_argument("--quick", action="store_true", help="a few episodes and fit steps, one DAgger round: a check")
     args = p.parse_args(argv)
+    if args.quick:
+        args.demos, args.eval_demos, args.record_episodes, args.episodes = 1, 1, 4, 4
+        args.steps, args.batch, args.dagger, args.wave_envs = 5, 16, 1, 4
     started = time.time()
     config = config_lib.override(config_lib.get_preset(args.preset), args.set)
     spec = envs.spec(args.suite, args.task, sites=envs.TRAIN_SITES)
