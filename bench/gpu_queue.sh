@@ -58,8 +58,8 @@ tables_parts() {
 }
 BC_SUITES="goal spatial object long"
 DEMO_SUITES="object long"  # site demonstrations (issue: experience carries the correction at a new site)
-PARTS="$(for s in $DEMO_SUITES; do printf 'demo_%s_train demo_%s_dep demo_%s_resact demo_%s_eval demo_%s_eval2 ' \
-"$s" "$s" "$s" "$s" "$s"; done)demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt256_cb tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
+PARTS="$(for s in $DEMO_SUITES; do printf 'demo_%s_train demo_%s_dep demo_%s_dep2 demo_%s_resact demo_%s_eval demo_%s_eval2 ' \
+"$s" "$s" "$s" "$s" "$s" "$s"; done)demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt256_cb tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
 sites_vol sites_check base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
@@ -222,10 +222,10 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # 256-env waves (estimates: 60 + 47 + 100 + 10 s, then 45 + 60 + 8 x 5 s; x 1.2, what is left of the budget)
       echo "check_train:260:python3 train.py --preset sites --suite object --sites train --num_envs 256 --max_minutes 1.7 --eval_episodes 0 --run_dir /tmp/runs/sites-check --bank_dir /tmp/banks/sites-object-256 && cp /tmp/runs/sites-check/*.json* \$P/"
       echo "check_eval:150:python3 eval.py --checkpoint /tmp/runs/sites-check --sites heldout --methods base,efn --vol 8 --start_rollouts 2 --volume_curve 0,2,8 --episodes_per_task 32 --wave_envs 256 --seed 1000 --no_plots --out \$P/sites_check_heldout" ;;
-    demo_*_train)  # EFN (--preset sites: a training bank of site demonstrations, 0-16 per task by site; exact-task
-      # retrieval, argmax in training; the env's success as reward) at the 64 training sites. Measured on object
-      # (H200, 2026-12-23): 287 s (demonstrations 55 s, 11 epochs in the 3 minutes); long not yet timed: its
-      # 110-decision episodes, ~400 s estimated. Limits x 1.5
+    demo_*_train)  # EFN (--preset sites: a training bank of 2-8 site demonstrations per task by site, the teacher
+      # beside SAC; exact-task retrieval, argmax in training; the env's success as reward) at the 64 training sites.
+      # Measured on object (H200, 2026-12-24, the preset before the teacher): 309 s (demonstrations 53 s, 11 epochs
+      # in the 3 minutes); long not yet timed: its 110-decision episodes, ~400 s estimated. Limits x 1.5
       local suite=${1#demo_}; suite=${suite%_train}; member "$suite" "$DEMO_SUITES" || return 1
       echo "train:$([ "$suite" = long ] && echo 570 || echo 450):python3 train.py --preset sites --suite $suite --sites train --num_envs 1024 --max_minutes 3 --eval_episodes 0 --run_dir /tmp/runs/demo-$suite --bank_dir /tmp/banks/demo-$suite && cp /tmp/runs/demo-$suite/*.json* \$P/" ;;
     demo_object_dense)  # the sites preset on Eq. 13 without its motion term (the preset learns from the env's
@@ -240,19 +240,24 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # (the same gradient steps per env step, the same residual range; its demonstration bank is reused): ~EFN's
       local suite=${1#demo_}; suite=${suite%_resact}; member "$suite" "$DEMO_SUITES" || return 1
       echo "resact:$([ "$suite" = long ] && echo 540 || echo 420):STEPS=\$(tail -1 /tmp/runs/demo-$suite/metrics.jsonl | python3 -c 'import json, sys; print(int(json.load(sys.stdin)[\"env_steps\"]))') && python3 train.py --preset sites --suite $suite --sites train --no_retrieval --num_envs 1024 --total_steps \$STEPS --eval_episodes 0 --run_dir /tmp/runs/demo-resact-$suite --bank_dir /tmp/banks/demo-$suite && cp /tmp/runs/demo-resact-$suite/*.json* \$P/" ;;
-    demo_*_dep)  # after demo_SUITE_train, same machine: the dependence table at the 16 held-out sites from 8
-      # demonstrations per task and site, 6 variants x 1 wave of 512 envs. Measured on object (H200): 98-149 s;
-      # long estimated ~220 s. Limits x 1.5
-      local suite=${1#demo_}; suite=${suite%_dep}; member "$suite" "$DEMO_SUITES" || return 1
-      echo "dependence:$([ "$suite" = long ] && echo 330 || echo 225):python3 eval.py --checkpoint /tmp/runs/demo-$suite --sites heldout --dependence --site_demos 8 --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence" ;;
-    demo_*_eval|demo_*_eval2)  # after demo_SUITE_train (and _resact), same machine: at the held-out sites (eval:
-      # HELD_OUT_SITES, eval2: HELD_OUT_SITES_2) base, kNN-RAG, ResAct and EFN from 2 demonstrations per task and
+    demo_*_dep|demo_*_dep2)  # after demo_SUITE_train, same machine: the dependence table at the 16 held-out sites
+      # (dep: HELD_OUT_SITES, seed 1000; dep2: HELD_OUT_SITES_2, seed 2000) from 8 demonstrations per task and site,
+      # 6 variants x 1 wave of 512 envs. Measured on object (H200): 98-149 s; long estimated ~220 s. dep first
+      # measures the base policy at the training sites on seed 1000 (the success training must hold; ~65 s
+      # estimated). Limits x 1.5
+      local rest=${1#demo_} suite range; suite=${rest%_dep*}; member "$suite" "$DEMO_SUITES" || return 1
+      range=$([ "${rest##*_}" = dep2 ] && echo heldout2 || echo heldout)
+      [ "$range" = heldout ] && echo "base_train_sites:100:python3 bench/base_success.py --sites train --suites $suite --episodes 1024 --seed 1000 --out \$P/base_train_sites.json --md \$P/base_train_sites.md"
+      echo "dependence_$range:$([ "$suite" = long ] && echo 330 || echo 225):python3 eval.py --checkpoint /tmp/runs/demo-$suite --sites $range --dependence --site_demos 8 --episodes_per_task 128 --wave_envs 512 --seed $([ "$range" = heldout2 ] && echo 2000 || echo 1000) --out \$P/dependence_$range" ;;
+    demo_*_eval|demo_*_eval2)  # after demo_SUITE_train (and _resact, whose row it adds where that run exists), same
+      # machine: at the held-out sites (eval: HELD_OUT_SITES, eval2: HELD_OUT_SITES_2) base, kNN-RAG, ResAct and EFN
+      # from 2 demonstrations per task and
       # site grown live over 8 waves, then the demonstration curve V = 0..16 without growth. Demonstrations ~40 s,
       # compile ~70 s, 3 x 8 + 13 waves of 512 envs ~8 s each (long ~18 s) + start ~10 s = ~420 s (long: its curve cut
       # to 0,1,4,16, ~560 s, the most a part may take), x 1.3
       local rest=${1#demo_} suite range; suite=${rest%_eval*}; member "$suite" "$DEMO_SUITES" || return 1
       range=$([ "${rest##*_}" = eval2 ] && echo heldout2 || echo heldout)
-      echo "eval_$range:$([ "$suite" = long ] && echo 570 || echo 560):python3 eval.py --checkpoint /tmp/runs/demo-$suite --sites $range --methods base,knn_rag,resact,efn --baseline_checkpoints resact=/tmp/runs/demo-resact-$suite --site_demos 2 --vol 1000 --volume_curve $([ "$suite" = long ] && echo 0,1,4,16 || echo 0,1,2,4,8,16) --episodes_per_task 128 --wave_envs 512 --min_waves 8 --seed $([ "$range" = heldout2 ] && echo 2000 || echo 1000) --out \$P/$range" ;;
+      echo "eval_$range:$([ "$suite" = long ] && echo 570 || echo 560):R=/tmp/runs/demo-resact-$suite; if [ -f \$R/policy/config.json ]; then M=base,knn_rag,resact,efn; B=\"--baseline_checkpoints resact=\$R\"; else M=base,knn_rag,efn; B=; fi; python3 eval.py --checkpoint /tmp/runs/demo-$suite --sites $range --methods \$M \$B --site_demos 2 --vol 1000 --volume_curve $([ "$suite" = long ] && echo 0,1,4,16 || echo 0,1,2,4,8,16) --episodes_per_task 128 --wave_envs 512 --min_waves 8 --seed $([ "$range" = heldout2 ] && echo 2000 || echo 1000) --out \$P/$range" ;;
     base_sites)  # the base policy's success at the training and held-out sites, 1,024 episodes per suite (not yet
       # timed as a script: the MJX rollout compile ~40 s and ~25 s per suite, ~140 s, x 1.5 each)
       echo "base_train_sites:240:python3 bench/base_success.py --sites train --out \$P/base_success_train_sites.json --md \$P/base_success_train_sites.md"

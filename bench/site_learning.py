@@ -1,12 +1,12 @@
 """The site learner on the real MJX path at a size a CPU runs in minutes: train at the training sites, then read the
 frozen policy's dependence on its bank at held-out sites.
 
-    python bench/site_learning.py --label sac_fixes --out bench/results/site_learning/sac_fixes_cpu.json
-    python bench/site_learning.py --label teacher --set sac.teacher_weight=1 --out ...
+    python bench/site_learning.py --label teacher --out bench/results/site_learning/teacher_cpu.json
+    python bench/site_learning.py --label no_teacher --set sac.teacher_weight=0 --out ...
 
 Training: the ``sites_cpu`` preset (``sites`` at CPU sizes) on one task of object (``--task``) at the 64 training
-sites for ``--epochs`` epochs, a bank of 0 to ``--site_demos`` demonstrations per task and site, any ``--set`` on
-top. Written per epoch: training success, residual norm, |tanh(mean)| (the squashed mean's share of the range),
+sites for ``--epochs`` epochs (the preset's training bank of site demonstrations, or 0 to ``--site_demos`` per
+task and site), any ``--set`` on top. Written per epoch: training success, residual norm, |tanh(mean)| (the squashed mean's share of the range),
 log std, Q, critic loss, alpha, the teacher's loss. The base policy's success at the training sites on its own
 episodes (the reference the learner must hold) and, for the trained policy frozen, at held-out sites with
 ``--eval_demos`` demonstrations per task and site: the dependence table (``efn_jax.dependence``: real, permuted,
@@ -31,7 +31,7 @@ from _util import device_name, git_commit
 from efn_jax import config as config_lib
 from efn_jax import dependence, experiment, runs
 from efn_jax.evaluation import EvalSettings
-from efn_jax.metrics import intervals_disjoint, summarize
+from efn_jax.metrics import intervals_disjoint, pooled_success, summarize
 
 EPOCH_FIELDS = ("epoch", "env_steps", "grad_steps", "episodes", "success_rate", "residual_norm", "residual_applied",
                 "mean_abs", "log_std", "mean_q", "critic_loss", "alpha", "entropy", "teacher_loss", "reward_train",
@@ -44,8 +44,9 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True, help="JSON file to write (a .md beside it)")
     p.add_argument("--suite", default="object")
     p.add_argument("--task", default="red_cube_to_tray")
-    p.add_argument("--site_demos", type=int, default=2, help="training sites hold 0 to N demonstrations per task")
-    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--site_demos", type=int, default=None,
+                   help="training sites hold 0 to N demonstrations per task (default: the preset's levels)")
+    p.add_argument("--epochs", type=int, default=10)
     p.add_argument("--train_seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     p.add_argument("--seed", type=int, default=1000, help="evaluation seed (>= 1000 for reported numbers)")
@@ -55,6 +56,8 @@ def parse_args(argv=None):
     p.add_argument("--wave_envs", type=int, default=256)
     p.add_argument("--skip_dependence", action="store_true")
     p.add_argument("--work_dir", default="/tmp/site_learning", help="run directory and banks")
+    p.add_argument("--from_run", default=None, help="tabulate this finished run (any commit's train.py) instead of "
+                   "training one; with --skip_dependence when its checkpoint predates this commit")
     p.add_argument("--quick", action="store_true", help="one short epoch of 4 envs and 4-episode rows: a check")
     args = p.parse_args(argv)
     if args.quick:
@@ -67,8 +70,9 @@ def parse_args(argv=None):
 
 def reduced_config(args) -> config_lib.EFNConfig:
     """The ``sites_cpu`` preset with this run's demonstrations, epochs, seed and ``--set`` values."""
-    config = config_lib.get_preset("sites_cpu").replace(
-        bank=dict(demo_levels=config_lib.demo_levels(args.site_demos)))
+    config = config_lib.get_preset("sites_cpu")
+    if args.site_demos is not None:
+        config = config.replace(bank=dict(demo_levels=config_lib.demo_levels(args.site_demos)))
     config = config_lib.override(config, [f"train.seed={args.train_seed}"] + args.set)
     t = config.train
     return config.replace(train=dict(total_steps=t.num_envs * t.steps_per_epoch * args.epochs))
@@ -91,20 +95,23 @@ def base_at_training_sites(args) -> dict:
     return result
 
 
-def pooled_training_success(epochs: list, last: int) -> dict:
-    """Training success pooled over the last ``last`` epochs (their episodes summed), with its Wilson interval."""
-    rows = epochs[-last:]
-    episodes = int(sum(r["episodes"] for r in rows))
-    successes = int(round(sum(r["success_rate"] * r["episodes"] for r in rows)))
-    ok = np.zeros(episodes, bool)
-    ok[:successes] = True
-    return dict(summarize(ok, np.ones(episodes), np.ones(episodes, bool)), epochs=len(rows))
+def holds_the_base(epochs: list, base: dict, margin: float = 5.0, mean_fraction: float = 0.5) -> dict:
+    """The criterion of ``tests/test_site_learner.py``: the second half's training success, its 95% upper bound,
+    no more than ``margin`` points below the base's at the training sites, and |tanh(mean)| never past
+    ``mean_fraction`` (a run that does not log it is judged on success alone)."""
+    late = pooled_success(epochs, len(epochs) - len(epochs) // 2)
+    means = [r["mean_abs"] for r in epochs if "mean_abs" in r]
+    success_ok = late["ci_high"] >= base["success"] - margin
+    mean_ok = max(means) <= mean_fraction if means else None
+    return dict(second_half=late, success_ok=bool(success_ok), mean_ok=mean_ok,
+                passed=bool(success_ok and mean_ok is not False))
 
 
 def markdown(result: dict) -> str:
     lines = [f"# Site learner on CPU: {result['label']}", "", f"`{result['command']}`", "",
              f"{result['device']}, commit {result['commit']}, {result['date']}; config overrides: "
-             f"{', '.join(result['overrides']) or 'none'}", "",
+             f"{', '.join(result['overrides']) or 'none'}"
+             + (f"; tabulated from the run {result['from_run']}" if result.get("from_run") else ""), "",
              "| epoch | episodes | success | residual norm | applied | mean |tanh| | log std | Q | critic loss | "
              "alpha | teacher |", "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in result["epochs"]:
@@ -116,6 +123,10 @@ def markdown(result: dict) -> str:
     lines += ["", f"Base at the training sites: {b['success']:.1f} [{b['ci_low']:.1f}, {b['ci_high']:.1f}] "
               f"({b['episodes']} episodes); training success over the last {t['epochs']} epochs: {t['success']:.1f} "
               f"[{t['ci_low']:.1f}, {t['ci_high']:.1f}] ({t['episodes']} episodes)."]
+    c = result["criterion"]
+    lines += ["", f"tests/test_site_learner.py's criterion: {'passes' if c['passed'] else 'fails'} (second half "
+              f"{c['second_half']['success']:.1f}, upper bound {c['second_half']['ci_high']:.1f}, against the base "
+              f"less 5 points {b['success'] - 5:.1f}; mean within half the range: {c['mean_ok']})"]
     dep = result.get("dependence")
     if dep:
         lines += ["", f"Frozen at the held-out sites {dep['sites']}, {dep['eval_demos']} demonstrations per task and "
@@ -129,25 +140,32 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    t0 = time.time()
-    config = reduced_config(args)
-    spec = envs.spec(args.suite, args.task, sites=envs.TRAIN_SITES)
+def train_row(args, config, spec) -> str:
+    """Train this row afresh in ``--work_dir``/``--label`` (the bank of its levels cached beside it)."""
     run_dir = os.path.join(args.work_dir, args.label)
-    shutil.rmtree(run_dir, ignore_errors=True)  # a scratch run: each invocation trains its row afresh
+    shutil.rmtree(run_dir, ignore_errors=True)
     levels = "-".join(str(v) for v in config.bank.demo_levels)
     bank_dir = os.path.join(args.work_dir, f"bank-{args.suite}-{args.task}-levels{levels}-s{args.train_seed}")
     train = experiment.train(config, spec, run_dir, bank_dir=bank_dir, command="bench/site_learning.py")
     if train.status != "done":
         raise SystemExit(f"training stopped: {train.status} {train.message}")
+    return run_dir
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    t0 = time.time()
+    config = reduced_config(args)
+    spec = envs.spec(args.suite, args.task, sites=envs.TRAIN_SITES)
+    run_dir = args.from_run or train_row(args, config, spec)
     with open(os.path.join(run_dir, "metrics.jsonl")) as f:
         epochs = [{k: m[k] for k in EPOCH_FIELDS if k in m} for m in map(json.loads, f)]
     result = dict(label=args.label, command="python bench/site_learning.py " + " ".join(argv or sys.argv[1:]),
                   device=device_name(), commit=git_commit(), date=time.strftime("%Y-%m-%d"),
-                  overrides=list(args.set), epochs=epochs,
-                  training_success=pooled_training_success(epochs, max(1, len(epochs) // 2)),
+                  overrides=list(args.set), from_run=args.from_run, epochs=epochs,
+                  training_success=pooled_success(epochs, max(1, len(epochs) // 2)),
                   base_training_sites=base_at_training_sites(args))
+    result["criterion"] = holds_the_base(epochs, result["base_training_sites"])
     if not args.skip_dependence:
         held = envs.spec(args.suite, args.task, sites=envs.HELD_OUT_SITES)
         settings = EvalSettings(methods=("efn",), episodes_per_task=args.episodes, wave_envs=args.wave_envs,

@@ -38,3 +38,13 @@ def gap_outside_intervals(a: dict, b: dict) -> bool:
     """True when a's success exceeds b's by more than either 95% half-width (the issues' bar)."""
     gap = a["success"] - b["success"]
     return gap > (a["success"] - a["ci_low"]) and gap > (b["ci_high"] - b["success"])
+
+
+def pooled_success(epochs: list, last: int) -> dict:
+    """Training success pooled over the last ``last`` epoch records of ``metrics.jsonl`` (their episodes summed: each
+    record's ``success_rate`` x ``episodes``), with its Wilson interval, in percent as ``summarize``."""
+    rows = epochs[-last:]
+    episodes = int(sum(r["episodes"] for r in rows))
+    successes = int(round(sum(r["success_rate"] * r["episodes"] for r in rows)))
+    ok = np.arange(episodes) < successes
+    return dict(summarize(ok, np.ones(episodes), np.ones(episodes, bool)), epochs=len(rows))

@@ -98,7 +98,7 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
               for what in (*LEARNER_SETTINGS, "eval")}
     tables |= {f"growth_object_s{seed}" for seed in range(3)}
     tables |= {f"abl_object_{name}_s{seed}" for name in ABLATIONS for seed in range(3)}  # every ablation, 3 seeds
-    demos = {f"demo_{suite}_{what}" for suite in ("object", "long") for what in ("train", "dep", "resact", "eval",
+    demos = {f"demo_{suite}_{what}" for suite in ("object", "long") for what in ("train", "dep", "dep2", "resact", "eval",
                                                                                  "eval2")} | {"demo_object_dense"}
     assert set(totals) == tables | demos | {"tt256", "tt256_cb", "tt1024", "tt4096", "profile", "kernels", "warp",
                                             "dependence", "sites_train", "sites_eval", "sites_resact", "sites_vol",

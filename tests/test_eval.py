@@ -32,7 +32,7 @@ from efn_jax.checkpoint import export_policy, load_policy
 from efn_jax.errors import UsageError
 from efn_jax.keys import mean_max_key
 from efn_jax.learners import gcttt as gcttt_learner
-from efn_jax.metrics import summarize, wilson_interval
+from efn_jax.metrics import pooled_success, summarize, wilson_interval
 from efn_jax.retrieval import candidate_scores
 from efn_jax.similarity import sinkhorn_similarity
 from scripts import load_script
@@ -358,6 +358,15 @@ def test_wilson_interval_and_success_conditioned_steps_by_hand():
     m = summarize([True, True], [12, 40], finished=[True, False])  # an unfinished "success" does not count
     assert m["successes"] == 1 and m["steps"] == 12.0
     assert np.isnan(summarize([False], [50])["steps"])
+
+
+def test_pooled_training_success_sums_the_last_epochs_episodes():
+    epochs = [dict(episodes=10, success_rate=0.9), dict(episodes=20, success_rate=0.25), dict(episodes=30, success_rate=0.1)]
+    late = pooled_success(epochs, 2)  # 5 + 3 successes of 50 episodes
+    lo, hi = wilson_interval(8, 50)
+    assert late["episodes"] == 50 and late["successes"] == 8 and late["epochs"] == 2
+    assert late["success"] == pytest.approx(16.0) and late["ci_low"] == pytest.approx(100 * lo)
+    assert late["ci_high"] == pytest.approx(100 * hi)
 
 
 def test_per_task_summary_and_table_cells():

@@ -1,5 +1,5 @@
 """The site learner on the real MJX path at CPU size (``config.sites_cpu``): trained at the training sites of one
-object task from banks of 0-2 site demonstrations, it must hold the base policy's success there and keep its mean
+object task from banks of 2-8 site demonstrations, it must hold the base policy's success there and keep its mean
 residual well inside its range.
 
 The failure this guards against: a learner whose entropy term pays the critic for staying in an episode, whose
@@ -20,35 +20,32 @@ import envs
 from envs import rollout
 from efn_jax import config as config_lib
 from efn_jax import experiment
-from efn_jax.metrics import wilson_interval
+from efn_jax.metrics import pooled_success
 
 SUITE, TASK = "object", "red_cube_to_tray"
-EPOCHS = 6
+EPOCHS = 10  # the preset's run
 MARGIN = 5.0  # points below the base's training-site success that training may fall (issue: never more than 5)
 MEAN_FRACTION = 0.5
 BASE_EPISODES = 256
 
 
-@pytest.mark.slow  # ~10 minutes on 2 cores: the demonstrations, the epoch's compile, six epochs, the base's rollout
+@pytest.mark.slow  # ~20 minutes on 2 cores: the demonstrations, the epoch's compile, ten epochs, the base's rollout
 def test_site_learner_holds_the_base_at_the_training_sites(tmp_path):
     config = config_lib.sites_cpu()
     t = config.train
-    config = config.replace(train=dict(total_steps=t.num_envs * t.steps_per_epoch * EPOCHS))
+    assert t.total_steps == t.num_envs * t.steps_per_epoch * EPOCHS
     spec = envs.spec(SUITE, TASK, sites=envs.TRAIN_SITES)
     result = experiment.train(config, spec, str(tmp_path / "run"), bank_dir=str(tmp_path / "bank"),
                               log=lambda *_: None)
     assert result.status == "done", result.message
     with open(tmp_path / "run" / "metrics.jsonl") as f:
         epochs = [json.loads(line) for line in f]
-    late = epochs[len(epochs) // 2:]
-    episodes = sum(m["episodes"] for m in late)
-    successes = round(sum(m["success_rate"] * m["episodes"] for m in late))
-    _, high = wilson_interval(successes, episodes)
+    late = pooled_success(epochs, len(epochs) - len(epochs) // 2)
     base = rollout.base_outcomes(envs.make(f"{SUITE}/{TASK}", sites=envs.TRAIN_SITES), BASE_EPISODES, 128, seed=7)
     base_success = 100.0 * float(np.mean(base["success"]))
     record = [(m["epoch"], round(m["success_rate"], 3), round(m.get("mean_abs", 0.0), 3)) for m in epochs]
-    assert 100.0 * high >= base_success - MARGIN, (
-        f"training success {successes}/{episodes} in the second half (95% upper bound {100 * high:.1f}%) is below the "
+    assert late["ci_high"] >= base_success - MARGIN, (
+        f"training success {late['success']:.1f}% in the second half (95% upper bound {late['ci_high']:.1f}%) is below the "
         f"base's {base_success:.1f}% at the training sites less {MARGIN} points; (epoch, success, mean) {record}")
     assert max(m["mean_abs"] for m in epochs) <= MEAN_FRACTION, f"the mean residual drifted: {record}"
     assert os.path.exists(tmp_path / "run" / "policy" / "config.json")

@@ -8,9 +8,9 @@ of one (a learner, an ablation). Configs are frozen and hashable, so they can be
 """
 from efn_jax.config.parsing import SECTIONS, from_dict, override, to_dict
 from efn_jax.config.presets import (ABLATIONS, DIRECT_ACTION_SCALE, ENV_REWARD, EXPLORATION_STD, FAST_ACTOR_WARMUP,
-                                    LEARNER_SETTINGS, PRESETS, RESIDUAL_CONTROL, SITE_ACTOR_LR, SITE_ACTOR_WARMUP,
-                                    SITE_EXPLORATION_STD, SITE_LOG_STD_MAX, SITE_RESIDUAL_CONTROL, ablate, default,
-                                    demo_levels, fast, get_preset, paper, sites, sites_cpu, smoke, with_learner)
+                                    LEARNER_SETTINGS, PRESETS, RESIDUAL_CONTROL, SITE_ACTOR_WARMUP, SITE_DEMO_LEVELS,
+                                    SITE_EXPLORATION_STD, SITE_LOG_STD_MAX, SITE_RESIDUAL_CONTROL, SITE_TEACHER_WEIGHT,
+                                    ablate, default, demo_levels, fast, get_preset, paper, sites, sites_cpu, smoke, with_learner)
 from efn_jax.config.sections import (ADMISSIONS, BANK_PLACEMENTS, BANK_SOURCES, CHOICES, EXACT_MATCH,
                                      EXPERIENCE_CONTEXTS, IMPLS, LEARNER_INPUTS, LEARNERS, PROPRIO_TOKENS,
                                      RETRIEVED_ACTIONS, REWARD_SOURCES, SELECTIONS, TASK_MATCHES, BankConfig,
@@ -30,6 +30,6 @@ __all__ = [
     # presets
     "smoke", "default", "paper", "fast", "sites", "sites_cpu", "PRESETS", "get_preset", "LEARNER_SETTINGS", "ABLATIONS",
     "with_learner", "ablate", "demo_levels", "ENV_REWARD", "RESIDUAL_CONTROL", "EXPLORATION_STD", "FAST_ACTOR_WARMUP",
-    "SITE_RESIDUAL_CONTROL", "SITE_EXPLORATION_STD", "SITE_ACTOR_LR", "SITE_ACTOR_WARMUP", "SITE_LOG_STD_MAX",
+    "SITE_RESIDUAL_CONTROL", "SITE_EXPLORATION_STD", "SITE_TEACHER_WEIGHT", "SITE_DEMO_LEVELS", "SITE_ACTOR_WARMUP", "SITE_LOG_STD_MAX",
     "DIRECT_ACTION_SCALE",
 ]

@@ -80,10 +80,11 @@ ENV_REWARD = dict(reward_source="env", success_bonus=0.0)  # the env's success a
 
 SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
 SITE_EXPLORATION_STD = 0.05
-# The actor's Adam step and its critic-only start at sites: with a range 8x the fixed scene's, fast's actor step
-# (1e-3) drove the zero-initialised mean head to saturation within 600 updates (residual norm 7.3 in the first
-# epoch, the frozen policy at 0% on the held-out sites; bench/results/README.md "Site demonstrations")
-SITE_ACTOR_LR = 3e-5
+# The teacher's weight beside SAC's actor loss at sites, and the demonstrations per task the training sites hold:
+# every training site holds some, so that every decision retrieves a row of its own site (a site without any teaches
+# the actor to act on the current frame alone) and the bank's size varies as a deployed bank's does
+SITE_TEACHER_WEIGHT = 10.0
+SITE_DEMO_LEVELS = (2, 4, 8)
 SITE_ACTOR_WARMUP = 2048
 SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
 
@@ -91,7 +92,7 @@ SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
 def sites() -> EFNConfig:
     """``fast`` for deployment sites (envs' ``sites`` option), where only a site's experience tells the residual
     what the current frame cannot (README "Deployment sites"). The training bank holds the spec's site
-    demonstrations, 0 to 16 per task depending on the site (``BankConfig.demo_levels``; ``bank.grow`` adds the
+    demonstrations, 2 to 8 per task depending on the site (``BankConfig.demo_levels``; ``bank.grow`` adds the
     actor's own successes); retrieval keeps to the episode's site and exact task and takes the best row in training
     as at evaluation; the networks read the retrieved transition (F_hat, a_hat, F_hat+) and l, a_hat as executed
     there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
@@ -100,13 +101,16 @@ def sites() -> EFNConfig:
     base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
     that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
     after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
-    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs."""
+    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs. Beside
+    SAC the actor's squashed mean is distilled toward the site demonstrator's correction at the actor's own states
+    (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a site's correction,
+    and at a held-out site, where there is no teacher, only that site's retrieved experience can stand in for it."""
     config = fast()
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
-        config, name="sites", bank=BankConfig(source="demos"), reward=RewardConfig(),
+        config, name="sites", bank=BankConfig(source="demos", demo_levels=SITE_DEMO_LEVELS), reward=RewardConfig(),
         network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX, critic_layer_norm=True),
-        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, actor_lr=SITE_ACTOR_LR,
+        sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, teacher_weight=SITE_TEACHER_WEIGHT,
                                 actor_warmup=SITE_ACTOR_WARMUP, backup_entropy=False),
         retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
@@ -116,14 +120,13 @@ def sites() -> EFNConfig:
 def sites_cpu() -> EFNConfig:
     """``sites`` at a size a 2-core CPU trains in minutes, for checking a change to the site learner on the real MJX
     path before it goes to a GPU (``bench/site_learning.py``, ``tests/test_site_learner.py``): width 32, one encoder
-    layer, 32 envs, batch 64 with 16 updates per actor step, 512 critic-only steps, epochs of one 50-step horizon,
-    and a training bank of 0 to 2 demonstrations per task and site."""
+    layer, 64 envs, batch 256 with 16 updates per actor step, 512 critic-only steps, ten epochs of one 50-step
+    horizon."""
     config = sites()
     return dataclasses.replace(
-        config, name="sites_cpu", bank=dataclasses.replace(config.bank, demo_levels=demo_levels(2)),
-        network=dataclasses.replace(config.network, width=32, encoder_layers=1),
-        sac=dataclasses.replace(config.sac, batch_size=64, updates_per_step=16, actor_warmup=512),
-        train=dataclasses.replace(config.train, num_envs=32, steps_per_epoch=50, total_steps=32 * 50 * 8,
+        config, name="sites_cpu", network=dataclasses.replace(config.network, width=32, encoder_layers=1),
+        sac=dataclasses.replace(config.sac, batch_size=256, updates_per_step=16, actor_warmup=512),
+        train=dataclasses.replace(config.train, num_envs=64, steps_per_epoch=50, total_steps=64 * 50 * 10,
                                   eval_episodes=0, checkpoint_every=1000))
 
 
