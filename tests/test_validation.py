@@ -96,6 +96,10 @@ def test_override_refuses_a_bad_value_naming_it():
         config_lib.override(config_lib.default(), ["network.residual_scale=-1"])
     with pytest.raises(ValueError, match=r"train\.num_envs must be a number, got None"):
         config_lib.override(config_lib.default(), ["train.num_envs=none"])
+    with pytest.raises(ValueError, match=r"^sac\.batch_size takes an integer, got 'abc'$"):
+        config_lib.override(config_lib.default(), ["sac.batch_size=abc"])
+    with pytest.raises(ValueError, match=r"^sac\.actor_lr takes a number, got '1e-3x'$"):
+        config_lib.override(config_lib.default(), ["sac.actor_lr=1e-3x"])
 
 
 def test_a_config_holds_static_values_only():

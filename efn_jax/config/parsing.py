@@ -28,7 +28,7 @@ def _parse_field(text: str, current: Any, name: str):
         try:
             return kind(text)
         except ValueError:
-            raise ValueError(f"{name} takes a {kind.__name__}, got {text!r}") from None
+            raise ValueError(f"{name} takes {'an integer' if kind is int else 'a number'}, got {text!r}") from None
     if current is None:  # an optional number that is unset by default
         try:
             return float(text)
