@@ -166,13 +166,25 @@ def critic_loss(critic_params, config: EFNConfig, ctx: Context, residual, target
     return masked_mean(per_sample, mask), jnp.mean(q)
 
 
-def teacher_loss(config: EFNConfig, distribution, ctx: Context, teacher):
-    """Per sample: the mean squared distance, in units of the residual's range, of the deterministic residual (the
-    squashed mean, with the copy path where it is on) from the teacher's correction clipped to the range."""
+def teacher_error(config: EFNConfig, distribution, ctx: Context, teacher):
+    """Per entry: the deterministic residual (the squashed mean, with the copy path where it is on) less the
+    teacher's correction clipped to the range, in units of the residual's range."""
     scale = residual_lib.scale(config)
     own = residual_lib.deterministic(distribution[0], scale, residual_lib.copy_of(config, ctx))
     target = jnp.clip(teacher.astype(jnp.float32), -scale, scale)
-    return jnp.mean(jnp.square((own - target) / scale), axis=(-2, -1))
+    return (own - target) / scale
+
+
+def teacher_loss(error):
+    """Per sample: the mean squared ``teacher_error``."""
+    return jnp.mean(jnp.square(error), axis=(-2, -1))
+
+
+def teacher_std_loss(log_std, error):
+    """Per sample: the mean over entries of the Gaussian negative log-likelihood of the (fixed) teacher error under
+    the actor's std, e^2 / (2 sigma^2) + log sigma, minimal at sigma = |e| (``sac.teacher_std``)."""
+    squared = jax.lax.stop_gradient(jnp.square(error))
+    return jnp.mean(0.5 * squared * jnp.exp(-2.0 * log_std) + log_std, axis=(-2, -1))
 
 
 def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng, weight=None,
@@ -194,8 +206,11 @@ def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, l
     loss = masked_mean(alpha * log_prob - min_q, weight)
     distill = jnp.zeros(())
     if teacher is not None and config.sac.teacher_weight > 0:
-        distill = masked_mean(teacher_loss(config, distribution, ctx, teacher), weight)
+        error = teacher_error(config, distribution, ctx, teacher)
+        distill = masked_mean(teacher_loss(error), weight)
         loss = loss + config.sac.teacher_weight * distill
+        if config.sac.teacher_std:
+            loss = loss + config.sac.teacher_weight * masked_mean(teacher_std_loss(distribution[1], error), weight)
     return loss, (log_prob, distill)
 
 

@@ -85,13 +85,17 @@ def fit(config, bank, policy, data: dict, steps: int, batch: int, lr: float, see
     held, train = order[: n // 10], order[n // 10:]
     instruction = lambda b: jax.vmap(policy.instruction)(b["task"])
 
+    def distance(params, ctx, target):
+        return jnp.mean(sac.teacher_loss(sac.teacher_error(config, policy_distribution(config, params, ctx), ctx,
+                                                           target)))
+
     def loss(params, b, rows):
-        ctx = context(config, bank, b["tokens"], b["base"], rows, instruction=instruction(b))
-        return jnp.mean(sac.teacher_loss(config, policy_distribution(config, params, ctx), ctx, b["target"]))
+        return distance(params, context(config, bank, b["tokens"], b["base"], rows, instruction=instruction(b)),
+                        b["target"])
 
     def current_frame(params, b):
-        ctx = controllers.current_frame_context(config, b["tokens"], b["base"], instruction(b))
-        return jnp.mean(sac.teacher_loss(config, policy_distribution(config, params, ctx), ctx, b["target"]))
+        return distance(params, controllers.current_frame_context(config, b["tokens"], b["base"], instruction(b)),
+                        b["target"])
 
     params = init_actor(config, jax.random.key(seed)) if params is None else params
     opt = optax.adam(lr)
