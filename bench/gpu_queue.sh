@@ -59,11 +59,16 @@ tables_parts() {
 BC_SUITES="goal spatial object long"
 DEMO_SUITES="object long"  # site demonstrations (issue: experience carries the correction at a new site)
 PARTS="$(for s in $DEMO_SUITES; do printf 'demo_%s_train demo_%s_dep demo_%s_dep2 demo_%s_resact demo_%s_eval demo_%s_eval2 ' \
-"$s" "$s" "$s" "$s" "$s" "$s"; done)demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt256_cb tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
+"$s" "$s" "$s" "$s" "$s" "$s"; done)demo_object_noteacher_train demo_object_noteacher_dep demo_object_copy_train \
+demo_object_copy_dep demo_object_dense $(tables_parts)$(for s in $BC_SUITES; do printf 'bc_%s_train bc_%s_eval ' "$s" "$s"; done)tt256 tt256_cb tt1024 tt4096 profile kernels warp dependence sites_train sites_eval sites_resact \
 sites_vol sites_check base_sites"
 TT="python3 bench/train_throughput.py --bank_dir /tmp/bank --cache_dir /tmp/jaxcache --skip_split --seconds 6"
 
 member() { case " $2 " in *" $1 "*) return 0 ;; esac; return 1; }
+
+variant_flags() {  # the --set flags of a demo_object variant: one change to the sites preset's learner
+  case "$1" in noteacher) echo "--set sac.teacher_weight=0" ;; copy) echo "--set method.copy_path=true" ;; esac
+}
 
 # Limits, estimated from the H200 times above (nothing of these parts has run yet), x 1.5: a training part is start
 # ~10 s + the seed's offline bank (object 40 s; long, 110-decision episodes, ~80 s, where the machine has none) +
@@ -222,6 +227,15 @@ else echo 'warp-lang is not carried: bash bench/warp_wheel.sh split here, then s
       # 256-env waves (estimates: 60 + 47 + 100 + 10 s, then 45 + 60 + 8 x 5 s; x 1.2, what is left of the budget)
       echo "check_train:260:python3 train.py --preset sites --suite object --sites train --num_envs 256 --max_minutes 1.7 --eval_episodes 0 --run_dir /tmp/runs/sites-check --bank_dir /tmp/banks/sites-object-256 && cp /tmp/runs/sites-check/*.json* \$P/"
       echo "check_eval:150:python3 eval.py --checkpoint /tmp/runs/sites-check --sites heldout --methods base,efn --vol 8 --start_rollouts 2 --volume_curve 0,2,8 --episodes_per_task 32 --wave_envs 256 --seed 1000 --no_plots --out \$P/sites_check_heldout" ;;
+    demo_object_noteacher_train|demo_object_copy_train)  # after demo_object_train, same machine: one change to its
+      # learner with exactly its env steps (read from its metrics.jsonl, as demo_object_resact does) and its bank:
+      # noteacher: sac.teacher_weight=0 (SAC alone); copy: method.copy_path=true (the retrieved correction mixed in by
+      # distance). ~demo_object_train's time, limits as its
+      local what=${1#demo_object_}; what=${what%_train}
+      echo "train_$what:450:STEPS=\$(tail -1 /tmp/runs/demo-object/metrics.jsonl | python3 -c 'import json, sys; print(int(json.load(sys.stdin)[\"env_steps\"]))') && python3 train.py --preset sites --suite object --sites train $(variant_flags "$what") --num_envs 1024 --total_steps \$STEPS --eval_episodes 0 --run_dir /tmp/runs/demo-object-$what --bank_dir /tmp/banks/demo-object && cp /tmp/runs/demo-object-$what/*.json* \$P/" ;;
+    demo_object_noteacher_dep|demo_object_copy_dep)  # after its _train part, same machine: demo_object_dep's table
+      local what=${1#demo_object_}; what=${what%_dep}
+      echo "dependence_$what:225:python3 eval.py --checkpoint /tmp/runs/demo-object-$what --sites heldout --dependence --site_demos 8 --episodes_per_task 128 --wave_envs 512 --seed 1000 --out \$P/dependence_heldout" ;;
     demo_*_train)  # EFN (--preset sites: a training bank of 2-8 site demonstrations per task by site, the teacher
       # beside SAC; exact-task retrieval, argmax in training; the env's success as reward) at the 64 training sites.
       # Measured on object (H200, 2026-12-24, the preset before the teacher): 309 s (demonstrations 53 s, 11 epochs

@@ -99,7 +99,8 @@ def test_gpu_queue_lists_every_part_within_ten_minutes():
     tables |= {f"growth_object_s{seed}" for seed in range(3)}
     tables |= {f"abl_object_{name}_s{seed}" for name in ABLATIONS for seed in range(3)}  # every ablation, 3 seeds
     demos = {f"demo_{suite}_{what}" for suite in ("object", "long") for what in ("train", "dep", "dep2", "resact", "eval",
-                                                                                 "eval2")} | {"demo_object_dense"}
+                                                                                 "eval2")} | {"demo_object_dense"} \
+        | {f"demo_object_{v}_{w}" for v in ("noteacher", "copy") for w in ("train", "dep")}
     assert set(totals) == tables | demos | {"tt256", "tt256_cb", "tt1024", "tt4096", "profile", "kernels", "warp",
                                             "dependence", "sites_train", "sites_eval", "sites_resact", "sites_vol",
                                             "sites_check", "base_sites"} | {f"bc_{suite}_{what}" for suite in ("spatial", "object",
