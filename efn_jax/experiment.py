@@ -129,8 +129,6 @@ def inapplicable_settings(config: EFNConfig) -> list[str]:
                      + (", less reward.lam_res ||Delta a / scale||^2)" if config.reward.lam_res else ")"))
     if config.sac.target_std is not None:
         notes.append(f"sac.entropy_kappa (sac.target_std {config.sac.target_std:g} sets the entropy target)")
-    if config.sac.teacher_std and config.sac.teacher_weight == 0:
-        notes.append("sac.teacher_std (sac.teacher_weight is 0: there is no teacher)")
     return notes
 
 

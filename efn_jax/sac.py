@@ -180,13 +180,6 @@ def teacher_loss(error):
     return jnp.mean(jnp.square(error), axis=(-2, -1))
 
 
-def teacher_std_loss(log_std, error):
-    """Per sample: the mean over entries of the Gaussian negative log-likelihood of the (fixed) teacher error under
-    the actor's std, e^2 / (2 sigma^2) + log sigma, minimal at sigma = |e| (``sac.teacher_std``)."""
-    squared = jax.lax.stop_gradient(jnp.square(error))
-    return jnp.mean(0.5 * squared * jnp.exp(-2.0 * log_std) + log_std, axis=(-2, -1))
-
-
 def actor_loss(actor_params, config: EFNConfig, critic_params, log_alpha, ctx: Context, rng, weight=None,
                teacher=None):
     """L_actor = E[alpha log pi(Delta a | c) - min_i Q_i(c, a0 + Delta a)], Delta a reparameterised, plus
@@ -206,11 +199,8 @@ def actor_loss_of_distribution(distribution, config: EFNConfig, critic_params, l
     loss = masked_mean(alpha * log_prob - min_q, weight)
     distill = jnp.zeros(())
     if teacher is not None and config.sac.teacher_weight > 0:
-        error = teacher_error(config, distribution, ctx, teacher)
-        distill = masked_mean(teacher_loss(error), weight)
+        distill = masked_mean(teacher_loss(teacher_error(config, distribution, ctx, teacher)), weight)
         loss = loss + config.sac.teacher_weight * distill
-        if config.sac.teacher_std:
-            loss = loss + config.sac.teacher_weight * masked_mean(teacher_std_loss(distribution[1], error), weight)
     return loss, (log_prob, distill)
 
 

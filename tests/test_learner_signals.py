@@ -93,6 +93,3 @@ def test_settings_a_run_does_not_read_are_reported():
     notes = experiment.inapplicable_settings(config_lib.sites())
     assert any("reward_norm" in n for n in notes) and any("entropy_kappa" in n for n in notes)
     assert experiment.inapplicable_settings(config_lib.paper()) == []
-    untaught = config_lib.paper().replace(sac=dict(teacher_std=True))
-    assert experiment.inapplicable_settings(untaught) == ["sac.teacher_std (sac.teacher_weight is 0: there is no teacher)"]
-    assert experiment.inapplicable_settings(untaught.replace(sac=dict(teacher_weight=1.0))) == []

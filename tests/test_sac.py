@@ -165,22 +165,6 @@ def test_actor_loss_masks_samples_without_a_row_and_adds_the_teacher(rng, state,
     np.testing.assert_allclose(float(distill), ref_distill, rtol=1e-5)
     np.testing.assert_allclose(float(loss), (weight * sac_term).sum() / weight.sum() + 2.0 * ref_distill,
                                rtol=1e-5, atol=1e-5)
-    # sac.teacher_std: plus the Gaussian NLL of the (fixed) error under the pre-tanh std, which alone moves log_std
-    taught = cfg.replace(sac=dict(teacher_std=True))
-    loss_std, _ = loss_fn(state.actor_params, taught, state.critic_params, state.log_alpha, ctx, key, weight, teacher)
-    _, log_std = policy_distribution(CFG, state.actor_params, ctx, key, train=True)
-    sigma2 = np.exp(2 * np.asarray(log_std, np.float64))
-    error2 = ((own - np.clip(teacher, -scale, scale)) / scale) ** 2
-    nll = np.mean(0.5 * error2 / sigma2 + np.log(np.sqrt(sigma2)), axis=(-2, -1))
-    np.testing.assert_allclose(float(loss_std), float(loss) + 2.0 * (weight * nll).sum() / weight.sum(),
-                               rtol=1e-5, atol=1e-5)
-    error = jnp.asarray(np.maximum(error2 ** 0.5, 0.05), jnp.float32)  # away from 0, where sigma -> 0 is the minimum
-    grad_log_std = jax.grad(lambda ls: jnp.sum(sac.teacher_std_loss(ls, error)))(jnp.log(error + 0.3))
-    assert np.all(np.asarray(grad_log_std) > 0)  # a std above the error is pulled down ...
-    grad_log_std = jax.grad(lambda ls: jnp.sum(sac.teacher_std_loss(ls, error)))(jnp.log(error) - 1.0)
-    assert np.all(np.asarray(grad_log_std) < 0)  # ... and one below it pushed up
-    grad_error = jax.grad(lambda e: jnp.sum(sac.teacher_std_loss(jnp.zeros_like(e), e)))(error)
-    assert np.all(np.asarray(grad_error) == 0)  # the std term never moves the mean
 
 
 def test_target_entropy_does_not_depend_on_the_residual_range():

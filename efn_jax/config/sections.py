@@ -95,11 +95,6 @@ class SACConfig:
     # range, of the deterministic residual from the teacher's correction (the spec's demonstrator's latent action
     # minus a0 at the actor's own states, DAgger-style). Training only: the exported policy never sees a teacher.
     teacher_weight: float = 0.0
-    # Whether the teacher also sets the actor's std: beside the mean's distance, the Gaussian negative
-    # log-likelihood of that distance (held fixed) under the pre-tanh std, whose minimum is a std equal to the
-    # imitation error per entry. Without it nothing but the critic pulls the std down, and an uninformed critic
-    # leaves it at its upper bound, exploring with the bound's noise where the teacher is already matched.
-    teacher_std: bool = False
     # The residual is applied to each env's decision with a probability that rises linearly from 0 to 1 over these
     # env decision steps (summed over envs); where it is not applied the env executes a0 and the replay stores a zero
     # residual (progressive exploration). 0: always applied.
@@ -123,7 +118,7 @@ class SACConfig:
                 ("target_std", lambda v: v is None or positive(v), "none or finite and > 0"),
                 ("teacher_weight", lambda v: finite(v) and v >= 0, "finite and >= 0"),
                 ("progressive_steps", lambda v: v >= 0, ">= 0")))
-        for name in ("flat_optimizer", "backup_entropy", "teacher_std"):
+        for name in ("flat_optimizer", "backup_entropy"):
             if getattr(self, name) not in (True, False):
                 raise ValueError(f"sac.{name} must be true or false, got {getattr(self, name)!r}")
 
