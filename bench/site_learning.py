@@ -34,6 +34,7 @@ from efn_jax.evaluation import EvalSettings
 from efn_jax.metrics import intervals_disjoint, pooled_success, summarize
 
 EPOCH_FIELDS = ("epoch", "env_steps", "grad_steps", "episodes", "success_rate", "residual_norm", "residual_applied",
+                "residual_bound",
                 "mean_abs", "log_std", "mean_q", "critic_loss", "alpha", "entropy", "teacher_loss", "reward_train",
                 "retrieval_valid", "sps")
 

@@ -269,7 +269,8 @@ class Trainer:
                 noise = EXPLORATION_NOISE * scale * jax.random.normal(noise_rng, residual.shape)
                 residual = jnp.clip(residual + noise, -scale, scale)
             applied = self._applied(ts, ec, apply_rng)
-            residual = jnp.where(applied[:, None, None], residual, 0.0)
+            bound = self._range_bound(ts)
+            residual = jnp.where(applied[:, None, None], jnp.clip(residual, -bound, bound), 0.0)
             executed = ctx.base_action + residual
         teacher = None
         if self._teaches:
@@ -305,6 +306,7 @@ class Trainer:
             episode_steps=jnp.sum(jnp.where(done, next_state.info["last_steps"], 0)).astype(jnp.float32),
             residual_norm=jnp.mean(jnp.sqrt(jnp.sum(jnp.square(residual), axis=(-2, -1)))),
             residual_applied=jnp.mean(applied.astype(jnp.float32)),
+            residual_bound=jnp.asarray(bound, jnp.float32),
             retrieval_valid=jnp.mean(ec.retrieved.valid.astype(jnp.float32)),
             **retrieval_logs(bank, ec.retrieved, ec.env_state.info["task_id"]))
         ts = ts.replace(rng=rng, reward_norm=norm, env_steps=ts.env_steps + self._sum(self.num_envs))
@@ -326,6 +328,15 @@ class Trainer:
             return acts
         chance = jnp.minimum(1.0, ts.env_steps.astype(jnp.float32) / steps)
         return acts & (jax.random.uniform(rng, acts.shape) < chance)
+
+    def _range_bound(self, ts: sac.TrainingState):
+        """The executed residual's bound this step, latent units: ``sac.range_start`` of the range widening linearly
+        to the whole range over ``sac.range_steps`` env steps."""
+        s, scale = self.config.sac, residual_lib.scale(self.config)
+        if not s.range_steps or s.range_start >= 1.0:
+            return scale
+        progress = jnp.minimum(1.0, ts.env_steps.astype(jnp.float32) / s.range_steps)
+        return scale * (s.range_start + (1.0 - s.range_start) * progress)
 
     # ------------------------------------------------------------------ learner-side pieces
     def _batch_contexts(self, bank, batch: sac.Transition, memory=None):

@@ -93,3 +93,23 @@ def test_settings_a_run_does_not_read_are_reported():
     notes = experiment.inapplicable_settings(config_lib.sites())
     assert any("reward_norm" in n for n in notes) and any("entropy_kappa" in n for n in notes)
     assert experiment.inapplicable_settings(config_lib.paper()) == []
+
+
+def test_the_executed_residual_is_clipped_to_a_range_that_widens():
+    """``sac.range_start`` / ``sac.range_steps``: the executed (and stored) residual stays within start x the range
+    at the first step, the bound widening linearly to the whole range; an actor pushed to the range's edge
+    reaches the bound exactly."""
+    cfg = CONFIG.replace(sac=dict(teacher_weight=0.0, range_start=0.25, range_steps=1000))
+    scale = cfg.network.residual_scale
+    bank, _ = toy.build_bank(jax.random.key(2))
+    trainer = Trainer(cfg, toy.PointEnv(64), toy.POLICY, 64, horizon=toy.HORIZON)
+    carry = jax.jit(trainer.init)(jax.random.key(0), bank)
+    bound = jax.jit(trainer._range_bound)
+    for env_steps, share in ((0, 0.25), (500, 0.625), (1000, 1.0), (4000, 1.0)):
+        ts = carry.train.replace(env_steps=jnp.int32(env_steps))
+        assert float(bound(ts)) == pytest.approx(share * scale, rel=1e-6)
+    pushed = jax.tree.map(lambda x: x + 3.0, carry.train.actor_params)  # the squashed mean at the range's edge
+    ts = carry.train.replace(actor_params=pushed, env_steps=jnp.int32(0))
+    _, _, transition, _ = jax.jit(trainer._actor_step)(bank, ts, carry.env)
+    executed = np.abs(np.asarray(transition.residual))
+    assert executed.max() == pytest.approx(0.25 * scale, rel=1e-5)

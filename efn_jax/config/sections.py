@@ -99,6 +99,13 @@ class SACConfig:
     # env decision steps (summed over envs); where it is not applied the env executes a0 and the replay stores a zero
     # residual (progressive exploration). 0: always applied.
     progressive_steps: int = 0
+    # The residual's range widened on a schedule: in training the executed residual is clipped to this share of the
+    # range at the start, widening linearly to the whole range over ``range_steps`` env decision steps (summed over
+    # envs); the replay stores the clipped residual. The actor's output and the exported policy keep the whole
+    # range. A half-learned correction clipped stays a step in the teacher's direction rather than a wrong one of
+    # full size. 1.0 or range_steps 0: the whole range from the start.
+    range_start: float = 1.0
+    range_steps: int = 0
     # Adam over the actor's (and the critics') parameters concatenated into one vector (optax.flatten) instead of
     # leaf by leaf: the same update, in fewer, larger kernels. Opt-in until timed on a GPU; it changes the layout of
     # the optimizer state in a training checkpoint, so a run resumes only with the setting it was saved with.
@@ -117,7 +124,9 @@ class SACConfig:
                 ("actor_warmup", lambda v: v >= 0, ">= 0"),
                 ("target_std", lambda v: v is None or positive(v), "none or finite and > 0"),
                 ("teacher_weight", lambda v: finite(v) and v >= 0, "finite and >= 0"),
-                ("progressive_steps", lambda v: v >= 0, ">= 0")))
+                ("progressive_steps", lambda v: v >= 0, ">= 0"),
+                ("range_start", lambda v: finite(v) and 0 < v <= 1, "in (0, 1]"),
+                ("range_steps", lambda v: v >= 0, ">= 0")))
         for name in ("flat_optimizer", "backup_entropy"):
             if getattr(self, name) not in (True, False):
                 raise ValueError(f"sac.{name} must be true or false, got {getattr(self, name)!r}")
