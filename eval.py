@@ -58,14 +58,13 @@ SETTING_FLAGS = (
     ("similarity_threshold", "Sinkhorn similarity the similarity detector needs"),
     ("retrieval_temperature", "EFN retrieval: 0 = argmax; > 0 samples softmax(score / T) over the top-k"),
     ("seed", "evaluation seed"),
-    ("start_rollouts", "the bank starts with at most this many offline rollouts per task and site (-1: all)"),
-    ("site_demos", "the bank starts with this many site demonstrations per task and site, collected at the "
-                   "evaluated sites by the suite's demonstrator (-1: off); --volume_curve then counts them"))
+    ("start_rollouts", "the bank starts with at most this many offline rollouts per task and site (-1: all)"))
 
 
 def parse_args(argv=None):
-    from efn_jax import cli
-    from efn_jax.evaluation import CHOICES, EvalSettings
+    import envs
+    from efn_jax.evaluation.pipeline import CHOICES, EvalSettings
+    from efn_jax.running import cli
 
     defaults = EvalSettings()
     p = cli.Parser(prog="eval.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -76,13 +75,16 @@ def parse_args(argv=None):
     p.add_argument("--vol", default=",".join(map(str, defaults.vol)), help="per-task bank caps in rollouts, one EFN "
                    "row each (default: %(default)s)")
     cli.field_flags(p, defaults, SETTING_FLAGS, CHOICES)
+    p.add_argument("--site_demos", type=int, default=None, metavar="N", help=cli.SITE_DEMOS_HELP + ", collected at "
+                   "the evaluated sites by the suite's demonstrator; every evaluated site holds N, and --volume_curve "
+                   "then counts them (default: none)")
     p.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval)")
     p.add_argument("--baseline_checkpoints", default=None, help="comma list of name=path ({suite} allowed); "
                    "name: resact, r2a or gcttt (default: <checkpoint's parent>/<name>-{suite})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--dependence", action="store_true", help="instead of Table 1: does the EFN policy read its "
                    "retrieved experience? (its real bank against shuffled, other-task and empty ones and the current "
-                   "frame as context; efn_jax.dependence), written as dependence.md and dependence.json")
+                   "frame as context; efn_jax.evaluation.dependence), written as dependence.md and dependence.json")
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang; default: %(default)s)")
     p.add_argument("--sites", default="none", choices=SITES, help="deployment sites of the envs: none (one fixed "
@@ -90,8 +92,8 @@ def parse_args(argv=None):
                    "no policy trained on; the bank is then collected there, as --fresh_bank; default: %(default)s)")
     p.add_argument("--site_count", type=int, default=None, help="use only the first N sites of --sites (a deployment "
                    "of one site grows its own bank fastest; default: all of them)")
-    p.add_argument("--base", default=None, help="the frozen base policy the checkpoints must have trained on: "
-                   "scripted or bc (default: the run's own, from its config.json)")
+    p.add_argument("--base", default=None, choices=envs.BASES, help="the frozen base policy the checkpoints must have "
+                   "trained on (default: the run's own, from its config.json)")
     p.add_argument("--fresh_bank", action="store_true", help="start from a bank of base-policy rollouts collected "
                    "at the evaluated envs instead of the policy's own offline bank")
     p.add_argument("--volume_curve", default="", help="comma list of V: also score EFN and kNN-RAG frozen, without "
@@ -103,6 +105,8 @@ def parse_args(argv=None):
         p.error(f"--jobs must be positive, got {args.jobs}")
     if args.site_count is not None and args.site_count < 1:
         p.error(f"--site_count must be positive, got {args.site_count}")
+    if args.site_demos is not None and args.site_demos < 0:
+        p.error(f"--site_demos must be >= 0, got {args.site_demos}")
     return args
 
 
@@ -115,8 +119,8 @@ def parse_vols(text: str) -> tuple[int, ...]:
 
 def baseline_templates(args) -> dict:
     """{baseline: run template} from --baseline_checkpoints, each missing one at its default sibling path."""
-    from efn_jax import runs
-    from efn_jax.evaluation import BASELINES
+    from efn_jax.evaluation.pipeline import BASELINES
+    from efn_jax.running import runs
 
     given = {}
     for item in _csv(args.baseline_checkpoints or ""):
@@ -130,16 +134,17 @@ def baseline_templates(args) -> dict:
 
 
 def settings_from(args):
-    from efn_jax import evaluation
+    from efn_jax.evaluation import pipeline
 
     try:
         curve = tuple(int(v) for v in _csv(args.volume_curve))
     except ValueError:
         raise UsageError(f"--volume_curve must be a comma list of integers, got {args.volume_curve!r}") from None
-    return evaluation.EvalSettings(methods=tuple(_csv(args.methods)), vol=parse_vols(args.vol),
-                                   plots=not args.no_plots,
-                                   fresh_bank=args.fresh_bank or args.sites in ("heldout", "heldout2"),
-                                   volume_curve=curve, **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
+    return pipeline.EvalSettings(methods=tuple(_csv(args.methods)), vol=parse_vols(args.vol),
+                                 plots=not args.no_plots,
+                                 fresh_bank=args.fresh_bank or args.sites in ("heldout", "heldout2"),
+                                 volume_curve=curve, site_demos=-1 if args.site_demos is None else args.site_demos,
+                                 **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
 
 
 def make_spec(args):
@@ -159,7 +164,8 @@ def make_spec(args):
 
 def run(args, argv) -> int:
     import envs
-    from efn_jax import dependence, evaluation, report, runs
+    from efn_jax.evaluation import dependence, pipeline, report
+    from efn_jax.running import runs
 
     settings = settings_from(args)
     templates = baseline_templates(args)
@@ -179,9 +185,9 @@ def run(args, argv) -> int:
                                       command=command)
         print(dependence.markdown(results))
         return 0
-    results = evaluation.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
-                                  baseline_templates=templates, env_version=envs.READS_VERSIONS, jobs=args.jobs,
-                                  command=command)
+    results = pipeline.evaluate(make_spec(args), plan, settings, out_dir, suite_order=envs.list_suites(),
+                                baseline_templates=templates, env_version=envs.READS_VERSIONS, jobs=args.jobs,
+                                command=command)
     print(report.format_console(results["table"]))
     print(f"wrote {os.path.join(out_dir, 'results.md')}, results.json and "
           f"{sum(len(s['plots']) for s in results['suites'].values())} plots in {results['wall_s']:.0f}s")
@@ -190,16 +196,16 @@ def run(args, argv) -> int:
 
 def run_interruptible(args, argv) -> int:
     """``run`` where Ctrl-C ends the evaluation at once with status 130 (nothing of it is kept)."""
-    from efn_jax.interrupts import Interrupts
+    from efn_jax.running.interrupts import Interrupts
 
     with Interrupts(exit_at_once=True):
         return run(args, argv)
 
 
 def main(argv=None) -> int:
-    from efn_jax import cli
+    from efn_jax.running import cli
 
-    # every setting is checked before the envs are imported or a checkpoint is read
+    # every setting is checked before a checkpoint is read or an env is built
     return cli.main("eval.py", parse_args, settings_from, run_interruptible, argv)
 
 

@@ -1,4 +1,4 @@
-"""Train EFN with vectorized residual SAC on the MJX suites (a command line over ``efn_jax.experiment.train``).
+"""Train EFN with vectorized residual SAC on the MJX suites (a command line over ``efn_jax.running.experiment.train``).
 
     python train.py --num_envs 256                       # default suite and preset
     python train.py --preset smoke --suite long          # tiny CPU run
@@ -56,7 +56,7 @@ CONFIG_FLAGS = {
 
 def config_flags(parser, group: str) -> None:
     """Adds the config flags of ``group`` (``CONFIG_FLAGS``) to ``parser``."""
-    from efn_jax import cli
+    from efn_jax.running import cli
     from efn_jax import config as config_lib
 
     config = config_lib.EFNConfig()
@@ -81,22 +81,35 @@ def flag_updates(args, groups: int | None = None) -> dict:
 
 
 def parse_args(argv=None):
-    from efn_jax import cli
-    from efn_jax.chunks import CPU_CHUNK_ENV_STEPS
-    from efn_jax.config import ABLATIONS, LEARNER_SETTINGS
+    from efn_jax.running import cli
 
-    p = cli.Parser(prog="train.py", description=__doc__.split("\n")[0],
-                   formatter_class=cli.DefaultsFormatter)
+    p = cli.Parser(prog="train.py", description=__doc__.split("\n")[0], formatter_class=cli.DefaultsFormatter)
     config_flags(p, "main")
-    p.add_argument("--suite", default="spatial", help="spatial | object | goal | long | all (every task of every "
-                   "suite)")
+    run_flags(p)
+    scaling_flags(p.add_argument_group("scaling out (README.md, 'Scaling out')"))
+    method_flags(p.add_argument_group("ablations and baselines (config sections 'method', 'r2a', 'gcttt')"))
+    args = p.parse_args(argv)
+    check_ranges(p, args)
+    return args
+
+
+def run_flags(p) -> None:
+    """What is trained on, where the run lives, and how it runs."""
+    import envs
+    from efn_jax import config as config_lib
+    from efn_jax.running.chunks import CPU_CHUNK_ENV_STEPS
+
+    p.add_argument("--suite", default="spatial", choices=envs.list_suites() + (envs.ALL,),
+                   help=f"the task suite ({envs.ALL}: every task of every suite)")
     p.add_argument("--tasks", default=None, help="train on one task of the suite (default: all its tasks)")
-    p.add_argument("--preset", default="default", help="smoke | default | fast | sites | paper (paper has the paper's "
-                   "shapes, for the networks and act latency; the shipped MJX suites need those of the others)")
+    p.add_argument("--preset", default="default", choices=tuple(config_lib.PRESETS), help="the named config (paper "
+                   "has the paper's shapes, for the networks and act latency; the shipped MJX suites need those of "
+                   "the others)")
     p.add_argument("--physics", default="jax", help="MJX backend of the env's physics step: jax or warp (warp needs "
                    "warp-lang: pip install -e '.[warp]')")
-    p.add_argument("--base", default="scripted", help="the frozen base policy: scripted (the scripted controller) or "
-                   "bc (the shipped behaviour-cloned network, envs/bc_policy.py); eval.py reads it from the run")
+    p.add_argument("--base", default="scripted", choices=envs.BASES, help="the frozen base policy: scripted (the "
+                   "scripted controller) or bc (the shipped behaviour-cloned network, envs/bc_policy.py); eval.py "
+                   "reads it from the run")
     p.add_argument("--sites", choices=("none", "train"), default="none", help="none: one fixed scene; train: every "
                    "episode at one of the training deployment sites (envs.sites: a per-site camera shift the frame "
                    "cannot reveal; use --preset sites)")
@@ -115,8 +128,11 @@ def parse_args(argv=None):
                    help="override any config field, e.g. --set sac.batch_size=128 (repeatable)")
     p.add_argument("--print_config", action="store_true", help="print the resolved config as JSON and exit")
     p.add_argument("--command_buffers", action="store_true", help="GPU: run the epoch's while loops as XLA command "
-                   "buffers (EFN's actor step 5.7%% shorter at 256 envs on an H200; adds to XLA_FLAGS)")
-    s = p.add_argument_group("scaling out (README.md, 'Scaling out')")
+                   "buffers (opt-in; adds to XLA_FLAGS)")
+
+
+def scaling_flags(s) -> None:
+    """Devices, groups and hosts."""
     s.add_argument("--devices", default="auto", help="devices to train on: auto = all (every process's under "
                    "--distributed), or a count (the first N local devices)")
     config_flags(s, "scaling")
@@ -125,36 +141,33 @@ def parse_args(argv=None):
                    help="host:port of process 0 (env JAX_COORDINATOR_ADDRESS; auto-detected on SLURM etc.)")
     s.add_argument("--num_processes", type=int, default=_env_int("JAX_NUM_PROCESSES"), help="env JAX_NUM_PROCESSES")
     s.add_argument("--process_id", type=int, default=_env_int("JAX_PROCESS_ID"), help="env JAX_PROCESS_ID")
-    g = p.add_argument_group("ablations and baselines (config sections 'method', 'r2a', 'gcttt')")
-    g.add_argument("--method", choices=tuple(LEARNER_SETTINGS), default="efn", help="what is trained: EFN, or a "
+
+
+def method_flags(g) -> None:
+    """The learner, the ablations and the training bank's demonstrations."""
+    from efn_jax import config as config_lib
+    from efn_jax.running import cli
+
+    g.add_argument("--method", choices=config_lib.names(), default=config_lib.MAIN, help="what is trained: EFN, or a "
                    "baseline of App. B.4 on the env reward (resact: with the instruction and proprioception; r2a: "
                    "retrieval-context SAC; gcttt: goal-conditioned residual for test-time training)")
-    g.add_argument("--ablation", action="append", default=[], choices=tuple(ABLATIONS), help="remove one part of "
-                   "EFN (a row of the paper's ablation table; repeatable)")
+    g.add_argument("--ablation", action="append", default=[], choices=tuple(config_lib.ABLATIONS), help="remove one "
+                   "part of EFN (a row of the paper's ablation table; repeatable)")
     g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual on (F_t, F_t - F_{t-1}, a_{t-1}) "
                    "alone, env reward (the RESULTS.md runs; --method resact adds l and f_prop)")
-    g.add_argument("--no_instruction_filter", action="store_true", help="= --ablation no_instruction")
-    g.add_argument("--no_efficiency_prior", action="store_true", help="= --ablation no_efficiency")
-    g.add_argument("--no_anti_idle", action="store_true", help="= --ablation no_anti_idle (w_lazy = 0)")
-    g.add_argument("--direct_action", action="store_true", help="= --ablation direct_action (no base action: the "
-                   "actor outputs the action)")
-    g.add_argument("--no_sac", action="store_true", help="= --ablation no_sac (deterministic actor without entropy)")
     config_flags(g, "method")
-    g.add_argument("--site_demos", type=int, default=None, metavar="N", help="the training bank holds site "
-                   "demonstrations instead of base rollouts: 0 to N per task, varied over the sites (0, 1, 2, 4, ..., "
-                   "N; the sites preset: 16)")
-    args = p.parse_args(argv)
-    check_ranges(p, args)
-    return args
+    g.add_argument("--site_demos", type=int, default=None, metavar="N", help=cli.SITE_DEMOS_HELP + "; the training "
+                   "sites hold 0, 1, 2, 4, ..., N of them, so that the actor meets every bank size (default: the "
+                   "preset's bank)")
 
 
-MAX_SEED = 2**31  # seeds and their stream offsets (efn_jax.offline, ...) stay below 2**32
-POSITIVE = ("num_envs", "total_steps", "steps_per_epoch", "log_every", "checkpoint_every", "groups", "chunk_steps",
-            "horizon", "num_processes")
+MAX_SEED = 2**31  # seeds and their stream offsets (efn_jax.running.offline, ...) stay below 2**32
+POSITIVE = ("chunk_steps", "horizon", "num_processes")  # the numeric flags of no config field
 
 
 def check_ranges(p, args) -> None:
-    """Every numeric flag in its range, refused with ``p.error`` (one line, status 2)."""
+    """Every numeric flag of no config field in its range, refused with ``p.error`` (one line, status 2); the config
+    refuses a bad value of its own fields (``build_config``)."""
     if args.site_demos is not None and args.site_demos < 0:
         p.error(f"--site_demos must be >= 0, got {args.site_demos}")
     if args.max_minutes is not None and not 0 < args.max_minutes < math.inf:
@@ -162,18 +175,12 @@ def check_ranges(p, args) -> None:
     for name in POSITIVE:
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             p.error(f"--{name} must be positive, got {getattr(args, name)}")
-    if args.eval_episodes is not None and args.eval_episodes < 0:
-        p.error(f"--eval_episodes must be >= 0 (0 skips the final evaluation), got {args.eval_episodes}")
     if args.seed is not None and not 0 <= args.seed < MAX_SEED:  # JAX keeps a seed's low 32 bits: no two alike
         p.error(f"--seed must be in [0, {MAX_SEED}), got {args.seed}")
     if args.process_id is not None and args.process_id < 0:
         p.error(f"--process_id must be >= 0, got {args.process_id}")
     if args.devices != "auto" and not (args.devices.isdigit() and int(args.devices) > 0):
         p.error(f"--devices must be auto or a positive count, got {args.devices!r}")
-
-
-ABLATION_FLAGS = {"no_sac": "no_sac", "no_instruction_filter": "no_instruction", "no_efficiency_prior": "no_efficiency",
-                  "no_anti_idle": "no_anti_idle", "direct_action": "direct_action"}
 
 
 def build_config(args, groups: int | None = None):
@@ -186,15 +193,15 @@ def build_config(args, groups: int | None = None):
     bank = {}
     if args.site_demos is not None:
         bank.update(source="demos", demo_levels=config_lib.demo_levels(args.site_demos))
-    ablations = list(dict.fromkeys(args.ablation + [a for flag, a in ABLATION_FLAGS.items() if getattr(args, flag)]))
     try:
-        if args.no_retrieval and args.method != "efn":
+        if args.no_retrieval and not config_lib.declaration(args.method).main:
             raise ValueError(f"--no_retrieval trains the frame-only ResAct; it cannot be combined with --method "
                              f"{args.method}")
-        cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(bank=bank), args.method)
-        if args.no_retrieval:
-            cfg = cfg.replace(method=dict(learner="resact", **config_lib.ENV_REWARD))
-        for name in ablations:
+        learner = config_lib.NO_RETRIEVAL if args.no_retrieval else args.method
+        cfg = config_lib.with_learner(config_lib.get_preset(args.preset).replace(bank=bank), learner)
+        if args.no_retrieval:  # the frame-only inputs, without App. B.4's state parts
+            cfg = cfg.replace(method=dict(state_inputs=False))
+        for name in dict.fromkeys(args.ablation):
             cfg = config_lib.ablate(cfg, name)
         return config_lib.override(cfg.replace(**flag_updates(args, groups)), args.set)
     except ValueError as e:
@@ -224,7 +231,7 @@ def enable_compilation_cache(jax) -> str:
 
 def run(args, argv) -> int:
     if args.command_buffers:  # read when the first device is set up, which comes below
-        from efn_jax.cli import with_command_buffers
+        from efn_jax.running.cli import with_command_buffers
 
         os.environ["XLA_FLAGS"] = with_command_buffers(os.environ.get("XLA_FLAGS"))
     import jax
@@ -232,10 +239,11 @@ def run(args, argv) -> int:
     enable_compilation_cache(jax)
 
     import envs
-    from efn_jax import experiment
+    from efn_jax import learners
     from efn_jax.errors import UsageError
-    from efn_jax.interrupts import Interrupts
-    from efn_jax.sharding import device_name, resolve_devices
+    from efn_jax.learning.sharding import device_name, resolve_devices
+    from efn_jax.running import experiment
+    from efn_jax.running.interrupts import Interrupts
 
     if args.distributed:
         try:
@@ -262,8 +270,8 @@ def run(args, argv) -> int:
                               command="python train.py " + " ".join(shlex.quote(a) for a in argv))
     if result.message:
         print(f"\ntrain.py: {result.message}", file=sys.stderr)
-    for name, label in (("efn", cfg.method.learner), ("base", "base")):
-        if result.eval and name in result.eval:  # the JSON key stays "efn" for a ResAct run
+    for name, label in ((learners.TRAINED, cfg.method.learner), ("base", "base")):
+        if result.eval and name in result.eval:  # the trained policy's key whichever learner trained it
             r = result.eval[name]
             print(f"eval {label:>6}: success {r['success']:.1f}% [{r['ci_low']:.1f}, {r['ci_high']:.1f}] over "
                   f"{r['episodes']} episodes, {r['steps']:.1f} steps when successful")
@@ -273,7 +281,7 @@ def run(args, argv) -> int:
 
 
 def main(argv=None) -> int:
-    from efn_jax import cli
+    from efn_jax.running import cli
 
     # every flag and --set value is checked before any device or env is set up
     return cli.main("train.py", parse_args, lambda args: build_config(args, args.groups),

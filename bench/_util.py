@@ -85,9 +85,9 @@ def git_commit() -> str:
 
 
 def device_name() -> str:
-    """The first device as ``efn_jax.sharding.device_name`` names it ('gpu NVIDIA H200', 'cpu'), with the jax
+    """The first device as ``efn_jax.learning.sharding.device_name`` names it ('gpu NVIDIA H200', 'cpu'), with the jax
     version."""
-    from efn_jax.sharding import device_name as name
+    from efn_jax.learning.sharding import device_name as name
 
     return f"{name()} (jax {jax.__version__})"
 

@@ -36,10 +36,10 @@ import jax.numpy as jnp
 
 from _util import device_kind, latency_ms, write_json, write_text
 from efn_jax import config as cfglib
-from efn_jax import networks as nets
-from efn_jax import residual as residual_lib
-from efn_jax.act import act
-from efn_jax.bank import ExperienceBank
+from efn_jax.learning import networks as nets
+from efn_jax.learning import residual as residual_lib
+from efn_jax.learning.act import act
+from efn_jax.memory.bank import ExperienceBank
 
 PAPER = {"bare_policy_ms": 1.944, "param_mb": 208.17, "peak_activation_mb": 2.59,
          "policy_critic_2layer_ms": 48.96, "policy_2layer_ms": 27.89, "policy_1layer_ms": 26.01,

@@ -8,7 +8,7 @@ numbers.
     python bench/results_md.py ... --tables bench/results/tables  # also the paper's tables from bench/gpu_queue.sh
 
 ``--notes`` includes a hand-written Markdown section (caveats, budgets, what was not run). The cells are formatted
-by ``efn_jax.report`` (as eval.py formats them). ``--tables DIR`` adds Table 1 over three training seeds, the
+by ``efn_jax.evaluation.report`` (as eval.py formats them). ``--tables DIR`` adds Table 1 over three training seeds, the
 ablation table and App. C.1's growth comparison from the archives of ``bench/gpu_queue.sh``'s parts unpacked in DIR
 (``DIR/<part>/...``; ``tables.py`` beside this script), each cell "not run" where its part's output is absent.
 
@@ -112,7 +112,7 @@ def check_order(results: dict) -> list[dict]:
 
 def same_episodes(results: dict, keys: list[str]) -> bool:
     """Whether the EFN rows ``keys`` scored the same episodes on every suite: no cap took effect on a scored wave."""
-    from efn_jax.report import caps_never_bound
+    from efn_jax.evaluation.report import caps_never_bound
 
     if not all(k.startswith("efn") for k in keys):
         return False
@@ -148,10 +148,10 @@ def vol_lines(results: dict) -> list[str]:
 
 
 def recomputed(results: dict) -> dict:
-    """``results`` with its averages and table cells computed again by ``efn_jax.report`` from the per-suite
+    """``results`` with its averages and table cells computed again by ``efn_jax.evaluation.report`` from the per-suite
     summaries (NaN restored where results.json holds null), so a results.json written before a table fix gets its
     marks."""
-    from efn_jax import report
+    from efn_jax.evaluation import report
 
     suites = {name: dict(s, methods={k: dict(m, summary=dict(m["summary"], steps=_num(m["summary"]["steps"])))
                                      if "summary" in m else m for k, m in s["methods"].items()})
@@ -199,7 +199,7 @@ def _grad_steps(run_dir: str) -> str:
 
 def render(results: dict, train_dirs: list[str], eval_path: str, out_path: str, notes: str = "",
            tables_dir: str | None = None) -> str:
-    from efn_jax import report
+    from efn_jax.evaluation import report
 
     results = recomputed(results)
     bar = check_bar(results)

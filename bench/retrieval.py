@@ -10,7 +10,7 @@ top-k, ``pallas`` the fused score + block-max kernel (GPU; ``pallas_interpret`` 
 the cosine matmul alone; at N=1e6, d=256, Q=256 the kernel is also timed with other tile shapes
 (``pallas_n64``/``pallas_n256``: 64/256 rows per tile, ``pallas_s32``: block maxima over 32 rows,
 ``pallas_persist``: one program per SM and query tile that keeps its query tile on chip, with the rows per tile
-and stages of the device's tile plan). Every kernel path's tiles (``efn_jax.tiles``: the plan for this device's
+and stages of the device's tile plan). Every kernel path's tiles (``efn_jax.retrieval.tiles``: the plan for this device's
 shared memory) are printed, recorded as ``*_plan`` and listed under the table.
 Floor = max(N d bytes(key) / copy bandwidth, 2 Q N d / peak bf16 flops): reading
 every key once, or the matmul at peak. Every path's shortlist rows are compared with ``plain`` (and ``vmap``)
@@ -35,14 +35,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from _util import Failures, copy_bandwidth_gbs, device_name, table, time_fn, write_json, write_text
-from efn_jax import RetrievalConfig, bank as bank_lib, retrieve
-from efn_jax.retrieval import fused_shortlist, query_cosines, rollout_terms
+from efn_jax import RetrievalConfig, retrieve
+from efn_jax.memory import bank as bank_lib
+from efn_jax.retrieval.retrieval import fused_shortlist, query_cosines, rollout_terms
 
 try:  # the Pallas path is optional: without it (no Triton backend in this jax) its columns stay empty
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 except ImportError as e:
     kernels = None
-    print(f"efn_jax.kernels unavailable ({e}); the pallas columns stay empty")
+    print(f"efn_jax.retrieval.kernels unavailable ({e}); the pallas columns stay empty")
 
 SLOT = 100
 D_L = 64
@@ -78,10 +79,10 @@ KERNEL_TILES = {"pallas": (128, 16, False), "pallas_interpret": (128, 16, False)
 
 
 def kernel_plan(name, queries, dim, dtype, interpret=False):
-    """The tile plan (``efn_jax.tiles``) the kernel path ``name`` runs at this shape on this device, as text."""
+    """The tile plan (``efn_jax.retrieval.tiles``) the kernel path ``name`` runs at this shape on this device, as text."""
     if kernels is None or name not in KERNEL_TILES:
         return None
-    from efn_jax import tiles
+    from efn_jax.retrieval import tiles
 
     block_n, sub, persistent = KERNEL_TILES[name]
     limit = tiles.device_smem_limit(interpret=interpret)

@@ -5,11 +5,11 @@ one host, and the scaling efficiency SPS_N / (N * SPS_1), in ONE command.
     python bench/scaling.py --devices 1,2,4,8 --envs_per_device 4096 --out R.json --md R.md
     python bench/scaling.py --quick --out /tmp/scaling.json   # CPU check: 2 fake devices (XLA_FLAGS), smoke preset
 
-Weak scaling: N devices train N data-parallel groups (``efn_jax.parallel``, one group per device), each of
+Weak scaling: N devices train N data-parallel groups (``efn_jax.running.parallel``, one group per device), each of
 ``--envs_per_device`` envs with the preset's batch per gradient step and replay capacity, so every device does the
 same work at every N (global num_envs, batch and replay are N times the preset's). Each N runs in its own
 subprocess (a fresh process and device memory), on a mesh over its first N devices (``--isolate cuda``: with
-CUDA_VISIBLE_DEVICES=0..N-1 instead). In each: the offline bank of ``efn_jax.experiment.offline_bank`` (built by
+CUDA_VISIBLE_DEVICES=0..N-1 instead). In each: the offline bank of ``efn_jax.running.experiment.offline_bank`` (built by
 the first child, reused by the others), the trainer of ``experiment.make_trainer`` over N devices, its
 ``experiment.jit_epoch`` compiled ahead of time (compile time reported apart), one untimed warm-up epoch (the
 replay then holds a batch, so every timed actor step runs its gradient steps), then whole epochs timed for
@@ -92,8 +92,8 @@ def measure(args, n: int) -> dict:
     import jax
 
     import envs
-    from efn_jax import experiment
-    from efn_jax.sharding import tree_nbytes
+    from efn_jax.running import experiment
+    from efn_jax.learning.sharding import tree_nbytes
 
     if n > jax.device_count():
         raise RuntimeError(f"{n} devices asked, {jax.device_count()} available")
@@ -191,7 +191,7 @@ def table(result: dict) -> str:
                                         fmt(r["sps"]), fmt(r["sps_per_device"]), fmt(r["speedup"]),
                                         fmt(r["efficiency"]), r["bank_placement"], fmt(r["compile_s"])]) + " |")
     lines += ["", "- Weak scaling: one data-parallel group per device, each with the same envs, batch per gradient step "
-              "and replay capacity; gradients averaged over the groups every step (efn_jax.parallel).",
+              "and replay capacity; gradients averaged over the groups every step (efn_jax.running.parallel).",
               "- SPS = env decision steps summed over all envs per second, whole jitted epochs after a warm-up epoch, "
               "each followed by the host read of its metrics; compile excluded.",
               "- scaling efficiency = SPS_N / (N * SPS_1)."]

@@ -5,12 +5,12 @@ same fixed iterations on the same inputs, and against the floor.
     python bench/similarity.py --quick --out /tmp/similarity.json          # CPU check of the script
 
 Methods: ``log`` (log-domain, the reference), ``exp`` (scaling form on the row-shifted kernel, XLA, the
-default), ``pallas`` (the two GPU kernels of efn_jax.kernels; ``pallas_interpret`` under --quick), and for the
+default), ``pallas`` (the two GPU kernels of efn_jax.retrieval.kernels; ``pallas_interpret`` under --quick), and for the
 first case the pallas variants ``pallas_c128`` (the iteration kernel on 128 pairs per launch, so that K fits
 the L2 cache), ``pallas_r2w16`` (2 of the 4 row blocks of K kept in registers, 16 warps per pair), both, and
 ``pallas_bf16*`` (the iterations on K rounded to bfloat16, packed two to a register: all 4 blocks on chip with 8
 or 16 warps, or 2 of them with 16). ``--first_only`` runs the first case alone. The two kernels' tiles (the
-``efn_jax.tiles`` plan for this device's shared memory; the variants change only warps and resident blocks) are
+``efn_jax.retrieval.tiles`` plan for this device's shared memory; the variants change only warps and resident blocks) are
 printed and recorded per case as ``pallas_plan``.
 Floor = max(reading both inputs once at the measured
 copy bandwidth, the S matmuls at peak TF32). ``max_diff_*`` is the largest |sim - sim_log| over the batch;
@@ -33,10 +33,10 @@ from _util import Failures, copy_bandwidth_gbs, device_name, table, time_fn, wri
 from efn_jax import sinkhorn_similarity, token_cosine_matrix
 
 try:  # the Pallas path is optional: without it (no Triton backend in this jax) its columns stay empty
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 except ImportError as e:
     kernels = None
-    print(f"efn_jax.kernels unavailable ({e}); the pallas columns stay empty")
+    print(f"efn_jax.retrieval.kernels unavailable ({e}); the pallas columns stay empty")
 
 PEAK_TF32_TFLOPS = 395.0  # half the dense bf16 peak of an H100/H200; only for the matmul floor
 
@@ -70,10 +70,10 @@ def methods(quick: bool, first: bool):
 
 
 def kernel_plans(length: int, channels: int, interpret: bool) -> str | None:
-    """The tiles (``efn_jax.tiles``) the two Sinkhorn kernels run for pairs of ``length`` tokens on this device."""
+    """The tiles (``efn_jax.retrieval.tiles``) the two Sinkhorn kernels run for pairs of ``length`` tokens on this device."""
     if kernels is None:
         return None
-    from efn_jax import tiles
+    from efn_jax.retrieval import tiles
 
     limit = tiles.device_smem_limit(interpret=interpret)
     padded = max(16, tiles.pow2(length))

@@ -102,7 +102,7 @@ def _budgets(d: str, suite: str) -> list[str]:
 
 
 def table1(d: str) -> list[str]:
-    from efn_jax.report import caps_never_bound
+    from efn_jax.evaluation.report import caps_never_bound
 
     per_key = {key: {suite: [] for suite in SUITES} for key, _ in T1_ROWS}
     same = {suite: [] for suite in SUITES}  # per seed: the two EFN rows scored the same episodes

@@ -14,7 +14,7 @@ steps with the shipped suites). All SPS figures count env decision steps summed 
    ``lax.scan`` of decisions, each ``vmap(policy.latent_action)`` -> ``vmap(policy.decode)`` -> ``env.step``.
    Reports decision steps/s and physics steps/s (x T_a x substeps).
 2. efn: the real training loop with the ``default`` preset (``cfg.replace(train=dict(num_envs=n))``; batch 256, 8
-   gradient steps per actor step) on the offline bank of ``efn_jax.experiment.offline_bank`` (the frozen base
+   gradient steps per actor step) on the offline bank of ``efn_jax.running.experiment.offline_bank`` (the frozen base
    policy on every task of the suite), the trainer of ``experiment.make_trainer`` and its ``experiment.jit_epoch``
    (the bank an argument, the carry donated), compiled ahead of time (compile time reported separately). One
    untimed warm-up epoch runs (the replay then holds >= one batch, so every timed actor step runs its gradient
@@ -23,7 +23,7 @@ steps with the shipped suites). All SPS figures count env decision steps summed 
    Time split of one actor step (``--skip_split`` skips it): the pieces of ``Trainer._actor_step`` and
    ``Trainer._updates`` jitted SEPARATELY on the live training state and timed per call (median, each call
    synchronised; per-call dispatch overhead is reported as ``noop``), as fractions of the measured actor step.
-   The three similarities are ``efn_jax.reward.step_similarities``; the replay insert inserts a transition built
+   The three similarities are ``efn_jax.learning.reward.step_similarities``; the replay insert inserts a transition built
    as ``Trainer._actor_step`` builds it. Inside the fused epoch the pieces can overlap or fuse, so the parts need
    not add up exactly.
 3. brax: ``brax.training.agents.sac.train`` on the SAME env (``envs.make(suite)`` under the same
@@ -184,8 +184,8 @@ def get_bank(args):
     import jax
 
     from _util import scratch_dir
-    from efn_jax import bank as bank_lib
-    from efn_jax import experiment
+    from efn_jax.memory import bank as bank_lib
+    from efn_jax.running import experiment
 
     cfg = efn_config(args, args.num_envs[0])
     bank_dir = args.bank_dir
@@ -206,7 +206,7 @@ def measure_efn(args, n: int, split: bool, raw: dict | None = None) -> dict:
     import jax
 
     from _util import aot
-    from efn_jax import experiment
+    from efn_jax.running import experiment
 
     cfg = efn_config(args, n)
     bank, _ = get_bank(args)
@@ -253,11 +253,11 @@ def measure_split(args, trainer, bank, carry, step_ms: float, raw: dict | None) 
     import jax.numpy as jnp
 
     from _util import median_ms, timed_calls
-    from efn_jax import sac
-    from efn_jax.act import context, row_tokens
-    from efn_jax.keys import mean_max_key
-    from efn_jax.retrieval import retrieve
-    from efn_jax.reward import step_similarities
+    from efn_jax.learning import sac
+    from efn_jax.learning.act import context, row_tokens
+    from efn_jax.memory.keys import mean_max_key
+    from efn_jax.retrieval.retrieval import retrieve
+    from efn_jax.learning.reward import step_similarities
 
     cfg, env, policy, n = trainer.config, trainer.env, trainer.policy, trainer.num_envs
     ts, ec, replay = carry.train, carry.env, carry.replay
@@ -523,7 +523,7 @@ def tables(result: dict) -> str:
         f"{result.get('physics_per_decision', '?')} physics steps. Compile excluded from every SPS.",
         "- raw: `envs.spec(suite).make_env` (fresh-key auto-reset) + frozen base policy (`latent_action` -> "
         "`decode`), jitted `lax.scan` of decisions.",
-        "- EFN: `efn_jax.experiment.jit_epoch` of `experiment.make_trainer`'s trainer (base policy, retrieval, "
+        "- EFN: `efn_jax.running.experiment.jit_epoch` of `experiment.make_trainer`'s trainer (base policy, retrieval, "
         "residual actor, env step, 3 Sinkhorn similarities, shaped reward, replay insert, gradient steps), timed over "
         "whole epochs after a warm-up epoch.",
         "- brax SAC: `brax.training.agents.sac.train` on the same env and auto-reset wrapper through a flat "

@@ -4,8 +4,8 @@
 ``.shapes`` and every config holds as its ``shapes`` section (``efn_jax.config`` re-exports it). ``BasePolicy`` is
 the latent interface a frozen base policy exposes to EFN: wrap your own frozen policy (a real VLA) by implementing
 these four pure, jittable functions over one env's state; everything in efn_jax (bank, retrieval, act, training,
-eval) only talks to this interface. ``EnvSpec`` is what the pipeline (``efn_jax.experiment``,
-``efn_jax.evaluation``) needs from an env family; ``envs.spec`` builds the MJX suites' own.
+eval) only talks to this interface. ``EnvSpec`` is what the pipeline (``efn_jax.running.experiment``,
+``efn_jax.evaluation.pipeline``) needs from an env family; ``envs.spec`` builds the MJX suites' own.
 """
 from __future__ import annotations
 
@@ -74,7 +74,7 @@ class EnvSpec:
     first_site: int = 0
     # A frozen controller that sees what the base policy cannot (at a deployment site, where objects really are):
     # ``demonstrator(state, rng) -> latent action [T_a, D_a]`` in the base policy's latent space, whose successful
-    # episodes are the site demonstrations of ``efn_jax.demos``. None: the env family has none.
+    # episodes are the site demonstrations of ``efn_jax.memory.demos``. None: the env family has none.
     demonstrator: Callable[[Any, jax.Array], jax.Array] | None = None
     # ``relation_token(state) -> int32``: the index of the token that holds the current target's relation to the
     # gripper (the evaluation's retrieval-quality report compares it in the current and the retrieved frame). None:

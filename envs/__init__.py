@@ -5,7 +5,7 @@
     env = envs.make("long/red_cube_red_plate_then_green_box_tray", horizon=80)
     env = envs.make_batched("object", num_envs=256)   # VmapWrapper + fresh-key auto-reset
     policy = env.base_policy                      # tokens / instruction / latent_action / decode
-    spec = envs.spec("spatial")                   # what efn_jax.experiment trains and evaluates on
+    spec = envs.spec("spatial")                   # what efn_jax.running.experiment trains and evaluates on
     env = envs.make("object", sites=envs.TRAIN_SITES)   # deployment sites: a per-site camera shift (envs/sites.py)
 
 Overrides accepted by `make`: horizon, num_tokens, token_dim, action_tokens, substeps,

@@ -11,7 +11,7 @@ from envs.tabletop import TabletopEnv
 from envs.wrappers import FreshAutoResetWrapper
 
 # Bumped whenever what the envs or the base policy produce changes (scene, encoder, codec, controller), so that
-# offline banks built by an older version are rebuilt instead of reused (efn_jax.experiment.bank_fingerprint).
+# offline banks built by an older version are rebuilt instead of reused (efn_jax.running.experiment.bank_fingerprint).
 ENV_VERSION = 6  # 2: latent gain 4 (envs/codec.py); 3: relational scene tokens (envs/encoder.py);
 # 4: coarse phase gates of the base policy (envs/base_policy.py ControllerConfig); 5: one codec embedding shared
 # by all action tokens (envs/codec.py); 6: deployment sites (the `sites` option: a per-site camera shift of objects

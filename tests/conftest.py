@@ -38,27 +38,27 @@ def params(cfg):
     """Smoke-preset actor variables (a test module may define its own ``params``)."""
     import jax
 
-    from efn_jax import networks
+    from efn_jax.learning import networks
 
     return networks.init_actor(cfg, jax.random.key(0))
 
 
 @pytest.fixture(scope="module")
 def append_info():
-    """The bank's jitted single-rollout append (efn_jax.bank.append_rollout_info)."""
+    """The bank's jitted single-rollout append (efn_jax.memory.bank.append_rollout_info)."""
     import jax
 
-    from efn_jax import bank
+    from efn_jax.memory import bank
 
     return jax.jit(bank.append_rollout_info)
 
 
 @pytest.fixture(scope="module")
 def append_batch():
-    """The bank's jitted batched append (efn_jax.bank.append_rollouts_info)."""
+    """The bank's jitted batched append (efn_jax.memory.bank.append_rollouts_info)."""
     import jax
 
-    from efn_jax import bank
+    from efn_jax.memory import bank
 
     return jax.jit(bank.append_rollouts_info)
 

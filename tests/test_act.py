@@ -5,11 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax import bank as banklib
-from efn_jax import networks as nets
-from efn_jax.act import act, make_act_fn
-from efn_jax.keys import mean_max_key
-from efn_jax.retrieval import retrieve
+from efn_jax.memory import bank as banklib
+from efn_jax.learning import networks as nets
+from efn_jax.learning.act import act, make_act_fn
+from efn_jax.memory.keys import mean_max_key
+from efn_jax.retrieval.retrieval import retrieve
 
 STEPS = 6  # steps per stored rollout
 _append = jax.jit(banklib.append_rollout)

@@ -1,4 +1,4 @@
-"""Experience bank (efn_jax.bank): append/successor invariants, volume cap and retention against a pure-Python
+"""Experience bank (efn_jax.memory.bank): append/successor invariants, volume cap and retention against a pure-Python
 reference model, reservoir statistics, batched append, save/load round trip and corruption handling.
 
 Shapes are constant across tests so that the module-scoped jitted functions compile once per bank config.
@@ -15,8 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax import bank as B
-from efn_jax import bank_io as BIO
+from efn_jax.memory import bank as B
+from efn_jax.memory import bank_io as BIO
 
 R, SLOT, L, C, TA, DA, DL, TASKS = 8, 6, 3, 5, 2, 3, 4, 3
 CAP = R * SLOT

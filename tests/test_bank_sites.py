@@ -1,5 +1,5 @@
-"""Deployment sites and executed actions in the experience bank (efn_jax.bank) and site-scoped retrieval
-(efn_jax.retrieval, Sec. 3.4).
+"""Deployment sites and executed actions in the experience bank (efn_jax.memory.bank) and site-scoped retrieval
+(efn_jax.retrieval.retrieval, Sec. 3.4).
 
 * ``executed`` (a_t = a0_t + Delta a) and ``rollout_site`` round-trip through append (one and batched) and save ->
   load (format version 2); a version-1 bank directory loads with executed = actions and site 0.
@@ -22,9 +22,9 @@ import jax
 import numpy as np
 import pytest
 
-from efn_jax import bank as B
-from efn_jax import bank_io as BIO
-from efn_jax.retrieval import TIE_BREAK, RetrievalConfig, instruction_filter, retrieve, retrieve_sharded
+from efn_jax.memory import bank as B
+from efn_jax.memory import bank_io as BIO
+from efn_jax.retrieval.retrieval import TIE_BREAK, RetrievalConfig, instruction_filter, retrieve, retrieve_sharded
 
 L, C, TA, DA, DL = 2, 8, 2, 3, 4
 SLOT, R, TASKS, SITES = 5, 12, 2, 3
@@ -288,7 +288,7 @@ def sharded_and_whole(bank, keys, instr, sites, cfg, mesh):
     """(retrieve_sharded over ``mesh``, retrieve on the whole bank), flat queries split over the devices."""
     from jax.sharding import PartitionSpec as P
 
-    from efn_jax.sharding import DATA, bank_specs, put
+    from efn_jax.learning.sharding import DATA, bank_specs, put
 
     n = mesh.devices.size
     specs = bank_specs(bank, sharded=True)
@@ -314,7 +314,7 @@ def assert_sharded_matches(sharded, whole):
 
 
 def test_retrieve_sharded_with_sites_on_one_device(site_banks):
-    from efn_jax.sharding import make_mesh
+    from efn_jax.learning.sharding import make_mesh
 
     sb = site_banks
     flat = lambda x: x.reshape((-1,) + x.shape[2:])
@@ -326,7 +326,7 @@ def test_retrieve_sharded_with_sites_on_one_device(site_banks):
 
 def work_sharded(out_dir):
     """Worker (4 fake CPU devices): retrieve_sharded with sites and retrieve on the whole bank, every config."""
-    from efn_jax.sharding import make_mesh
+    from efn_jax.learning.sharding import make_mesh
 
     assert jax.device_count() == DEVICES, jax.devices()
     ro = make_rollouts(3)

@@ -10,12 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import gcttt, networks, r2a, reward as reward_lib, sac
-from efn_jax import residual as residual_lib
-from efn_jax.keys import mean_max_key
-from efn_jax.retrieval import candidate_scores
+from efn_jax.learners import gcttt, r2a
+from efn_jax.learning import networks, reward as reward_lib, sac
+from efn_jax.learning import residual as residual_lib
+from efn_jax.memory.keys import mean_max_key
+from efn_jax.retrieval.retrieval import candidate_scores
 
 BASE = config_lib.smoke().replace(network=dict(width=16, num_heads=2, head_hidden=16),
                                   r2a=dict(neighbours=3, key_dim=8, hidden=8))
@@ -208,10 +209,10 @@ def _r2a_outputs(bank, critic: bool):
     @jax.jit
     def outputs(key, ctx, other):
         if critic:
-            params = networks.init_critic(R2A, key)
+            params = networks.init_critic(R2A, key, r2a.zero_rows(R2A))
             f = lambda c: sac.q_values(R2A, params, c, jnp.zeros((2,) + S.action_shape))
         else:
-            params = networks.init_actor(R2A, key)
+            params = networks.init_actor(R2A, key, r2a.zero_rows(R2A))
             f = lambda c: networks.policy_distribution(R2A, params, c)[0]
         return f(ctx), f(ctx._replace(memory=other))
 
@@ -230,14 +231,14 @@ def test_r2a_networks_read_the_retrieval_context(bank):
 def test_r2a_trains_on_its_context_and_the_env_reward(bank):
     """The training loop recomputes u_t and u_{t+1} of a sampled batch from the epoch's bank rows and the episode's
     site (the contexts carry them to the networks), its replay keeps the site, and the reward is the env's alone."""
-    from efn_jax.training import Trainer
+    from efn_jax.running.trainer import Trainer
 
     mem = r2a.memory(bank, R2A.method.proprio_tokens)
     ctx = _ctx(R2A, 2)
     policy = SimpleNamespace(instruction=lambda task: jnp.asarray(_instructions())[task])
-    trainer = Trainer(R2A, None, policy, 2)
+    trainer = Trainer(R2A, None, policy)
     width = lambda t: t.replay_buffer._data_shape[1]
-    assert width(trainer) == width(Trainer(BASE, None, policy, 2)) + 1  # the episode's site, for u_t's retrieval
+    assert width(trainer) == width(Trainer(BASE, None, policy)) + 1  # the episode's site, for u_t's retrieval
     zeros = lambda *shape: jnp.zeros(shape, jnp.float32)
     batch = sac.Transition(tokens=ctx.tokens, next_tokens=ctx.tokens[::-1], base_action=ctx.base_action,
                            next_base_action=ctx.base_action, residual=zeros(2, *S.action_shape),
@@ -252,7 +253,7 @@ def test_r2a_trains_on_its_context_and_the_env_reward(bank):
     np.testing.assert_array_equal(c_next.tokens, batch.next_tokens)
     state = lambda obs, reward, done, success: SimpleNamespace(
         obs=obs, reward=jnp.asarray(reward), done=jnp.asarray(done), info=dict(last_success=jnp.asarray(success)))
-    from efn_jax.retrieval import Retrieved
+    from efn_jax.retrieval.retrieval import Retrieved
 
     found = Retrieved(jnp.zeros(2, jnp.int32), jnp.ones(2, jnp.int32), None, None, None, None, jnp.zeros(2, bool))
     ec = SimpleNamespace(env_state=state(ctx.tokens, [0.0, 0.0], [0.0, 0.0], [0.0, 0.0]), retrieved=found)
@@ -362,8 +363,9 @@ def test_the_baselines_train_export_and_evaluate_end_to_end(tmp_path):
     import json
 
     import envs
-    from efn_jax import evaluation, experiment, runs
-    from efn_jax.checkpoint import load_policy
+    from efn_jax.evaluation import pipeline
+    from efn_jax.running import experiment, runs
+    from efn_jax.running.checkpoint import load_policy
 
     spec = envs.spec("spatial", horizon=25)
     cfg = config_lib.smoke().replace(train=dict(eval_episodes=0))
@@ -382,9 +384,9 @@ def test_the_baselines_train_export_and_evaluate_end_to_end(tmp_path):
     assert not np.array_equal(np.asarray(replay.executed), np.asarray(replay.actions))  # its own residuals
     plan = runs.plan_suites(str(tmp_path / "efn-{suite}"), ["spatial"], envs.list_suites(),
                             env_version=envs.ENV_VERSION)
-    settings = evaluation.EvalSettings(vol=(2,), episodes_per_task=1, wave_envs=8, plots=False)
-    results = evaluation.evaluate(functools.partial(envs.spec, horizon=25), plan, settings, str(tmp_path / "eval"),
-                                  baseline_templates={n: str(tmp_path / f"{n}-{{suite}}") for n in evaluation.BASELINES},
+    settings = pipeline.EvalSettings(vol=(2,), episodes_per_task=1, wave_envs=8, plots=False)
+    results = pipeline.evaluate(functools.partial(envs.spec, horizon=25), plan, settings, str(tmp_path / "eval"),
+                                  baseline_templates={n: str(tmp_path / f"{n}-{{suite}}") for n in pipeline.BASELINES},
                                   env_version=envs.ENV_VERSION)
     methods = results["suites"]["spatial"]["methods"]
     assert list(methods) == ["base", "knn_rag", "resact", "r2a", "gcttt", "efn_vol2"]

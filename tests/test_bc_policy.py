@@ -10,11 +10,12 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import networks, runs
-from efn_jax.act import make_act_fn
-from efn_jax.checkpoint import export_policy, load_policy
+from efn_jax.learning import networks
+from efn_jax.running import runs
+from efn_jax.learning.act import make_act_fn
+from efn_jax.running.checkpoint import export_policy, load_policy
 from envs import bc_policy, rollout
 from references import ref_bc_forward
 from scripts import load_script
@@ -170,7 +171,7 @@ def test_a_run_on_one_base_refuses_the_other(tmp_path, capsys):
 def test_specs_and_banks_are_keyed_by_the_base():
     scripted, bc = envs.spec("spatial"), envs.spec("spatial", base="bc")
     assert "base" not in scripted.identity and bc.identity["base"] == "bc"
-    from efn_jax import offline
+    from efn_jax.running import offline
 
     assert offline.bank_fingerprint(CFG, scripted) != offline.bank_fingerprint(CFG, bc)
     with pytest.raises(ValueError, match="unknown base policy 'vla'; valid: scripted, bc"):

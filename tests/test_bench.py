@@ -79,7 +79,7 @@ def test_every_benchmark_and_probe_has_a_quick_check():
 
 
 def test_no_script_reaches_the_command_lines():
-    """The benchmarks use the library (efn_jax.experiment, ...), never train.py or eval.py as modules."""
+    """The benchmarks use the library (efn_jax.running.experiment, ...), never train.py or eval.py as modules."""
     pattern = re.compile(r"^\s*(import (train|eval)\b|from (train|eval) import)|spec_from_file_location|"
                          r"import_module\(|[\"'](train|eval)\.py[\"']", re.M)
     for path in glob.glob(os.path.join(ROOT, "bench", "**", "*.py"), recursive=True):

@@ -1,9 +1,9 @@
-"""Epochs as compiled chunks (efn_jax.chunks): the chunk lengths, and chunk metrics merged into what one
+"""Epochs as compiled chunks (efn_jax.running.chunks): the chunk lengths, and chunk metrics merged into what one
 whole-epoch ``Trainer.epoch`` reports (its per-step means, sums and per-episode rates)."""
 import numpy as np
 import pytest
 
-from efn_jax import chunks
+from efn_jax.running import chunks
 
 
 def test_the_plan_covers_the_steps_with_one_length_and_a_remainder():

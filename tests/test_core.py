@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from efn_jax import RewardConfig, mean_max_key, shaped_reward, sinkhorn_plan, sinkhorn_similarity, token_cosine_matrix
-from efn_jax.keys import entity_key
+from efn_jax.memory.keys import entity_key
 
 from references import ref_entity_key, ref_mean_max_key, ref_normalize, ref_reward, ref_sinkhorn
 
@@ -157,7 +157,7 @@ def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
     """A pair too large for one block of the iteration kernel (130 x 70 tokens: two row blocks), with none or
     one block kept on chip and one pair per launch, and the same on K rounded to bfloat16 (packed in pairs;
     all, none or one block on chip): the same similarity as the float64 reference."""
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     x = rng.normal(size=(2, 130, 48)).astype(np.float32)
     y = (x[:, :70] + 0.5 * rng.normal(size=(2, 70, 48))).astype(np.float32)
@@ -171,7 +171,7 @@ def test_sinkhorn_kernel_streaming_and_resident_blocks_match_float64(rng):
 
 def test_sinkhorn_bf16_kernel_keeps_a_256_token_pair_on_chip(rng):
     """The benchmark's pair size (256 x 256 tokens: four row blocks, all held packed through the iterations)."""
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     x = rng.normal(size=(1, 256, 32)).astype(np.float32)
     y = (x + 0.7 * rng.normal(size=x.shape)).astype(np.float32)
@@ -185,7 +185,7 @@ def test_bf16_packing_rounds_to_nearest_even_and_unpacks_exactly(rng):
     and values that round up to the next binade), and unpacking returns both halves exactly."""
     import ml_dtypes
 
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     x = np.concatenate([rng.uniform(0, 1, 4000), np.exp(rng.uniform(-80, 0, 4000)), [0.0, 1.0]]).astype(np.float32)
     bits = x.view(np.uint32)
@@ -203,7 +203,7 @@ def test_sinkhorn_kernels_lower_to_triton(pairs, length, channels, bf16):
     """The Pallas path lowers for CUDA (Triton IR) at the benchmark shapes, without a GPU."""
     from jax import export
 
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     checks = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     shape = jax.ShapeDtypeStruct((pairs, length, channels), jnp.float32)

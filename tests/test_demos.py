@@ -1,5 +1,5 @@
 """Experience that carries a site's correction: exact-task retrieval, the training bank's growth with the policy's own
-successes, and the site demonstrations (efn_jax.demos, envs' DEMONSTRATOR).
+successes, and the site demonstrations (efn_jax.memory.demos, envs' DEMONSTRATOR).
 
 * The exact task filter keeps a query to its own task's rollouts at its site, however few they are: with the
   paper's top-n filter counted among one site's rollouts, a site holding fewer rollouts than n lets every task in.
@@ -16,10 +16,11 @@ import pytest
 
 import test_learning as toy
 import test_learning_sites as site_toy
-from efn_jax import bank as B
-from efn_jax import experiment, growth
-from efn_jax.retrieval import RetrievalConfig, candidate_rollouts, retrieve
-from efn_jax.training import Trainer
+from efn_jax.memory import bank as B
+from efn_jax.running import experiment
+from efn_jax.memory import growth
+from efn_jax.retrieval.retrieval import RetrievalConfig, candidate_rollouts, retrieve
+from efn_jax.running.trainer import Trainer
 
 L, C, TA, DA, DL = 2, 8, 2, 3, 4
 TASKS, SITES, PER = 3, 2, 2  # two rollouts per task and site: 6 at a site, far fewer than top_n_rollouts
@@ -70,7 +71,7 @@ def grown():
     t = GROW.train
     start = growth.starting_bank(demos, max_vol=GROW.bank.grow_cap, num_suite_tasks=len(toy.GOALS),
                                  slot_len=toy.HORIZON, num_sites=site_toy.TRAIN_SITES[1])
-    trainer = Trainer(GROW, site_toy.SiteEnv(t.num_envs, site_toy.TRAIN_SITES), site_toy.POLICY, t.num_envs,
+    trainer = Trainer(GROW, site_toy.SiteEnv(t.num_envs, site_toy.TRAIN_SITES), site_toy.POLICY,
                       horizon=toy.HORIZON)
     first = int(start.num_inserted)
     carry = jax.jit(trainer.init)(jax.random.key(0), start)
@@ -128,8 +129,8 @@ L_TOY, C_TOY = toy.SHAPES.token_shape
 @pytest.mark.slow  # an MJX rollout compile and two waves of the demonstrator (~90 s on 2 cores)
 def test_the_demonstrator_succeeds_at_held_out_sites_and_fills_every_group():
     import envs
-    from efn_jax import demos
-    from efn_jax.collect import run_episodes
+    from efn_jax.memory import demos
+    from efn_jax.memory.collect import run_episodes
 
     spec = envs.spec("object", sites=(envs.HELD_OUT_SITES[0], 4))
     n = 128

@@ -232,7 +232,7 @@ def test_tokens_finite_with_configured_shape(suite_envs, reset_fns):
 
 def test_token_similarity_sees_2cm_moves(suite_envs, reset_fns):
     """The reward's Sinkhorn similarity must see a 2 cm move of the gripper or of an object."""
-    from efn_jax.similarity import sinkhorn_similarity
+    from efn_jax.retrieval.similarity import sinkhorn_similarity
 
     env = suite_envs["spatial"]
     data = reset_fns["spatial"](_keys(4)).pipeline_state
@@ -370,7 +370,7 @@ def test_wrapper_step_matches_its_parts(step_fn):
 def test_episode_progress_and_near_success_on_long():
     """run_episodes' sub-goal progress on the two-stage suite: a fraction of the 2 stages, 1 for a success, never
     below what the controller saw at the start of any decision of that episode."""
-    from efn_jax.collect import run_episodes
+    from efn_jax.memory.collect import run_episodes
 
     n = 8
     env = envs.make_batched("long", n)

@@ -1,10 +1,10 @@
-"""Frozen evaluation with live bank growth (efn_jax.growth, efn_jax.evaluation, eval.py) on the real MJX spatial
+"""Frozen evaluation with live bank growth (efn_jax.memory.growth, efn_jax.evaluation.pipeline, eval.py) on the real MJX spatial
 suite, CPU.
 
 One module fixture builds a smoke "run directory" (untrained smoke-preset EFN, ResAct, R2A and GC-TTT actors
 exported with an offline bank of 8 real base-policy rollouts) and compiles the one rollout program every method
 shares; a second
-runs ``efn_jax.evaluation.evaluate`` (what eval.py calls) on it with the same shapes, which finds that program in
+runs ``efn_jax.evaluation.pipeline.evaluate`` (what eval.py calls) on it with the same shapes, which finds that program in
 the persistent compilation cache (tests/conftest.py). Episodes are cut at ``HORIZON`` decisions: every MJX
 rollout costs its length in CPU time. eval.py itself runs in subprocesses: one-line errors here, the whole
 evaluation under ``-m slow``.
@@ -24,17 +24,22 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, evaluation, evaluator, gcttt, growth, networks, report, runs
-from efn_jax.act import act
-from efn_jax.checkpoint import export_policy, load_policy
+from efn_jax import learners
+from efn_jax.learning import controllers, networks
+from efn_jax.evaluation import evaluator, live_growth, report
+from efn_jax.evaluation import pipeline
+from efn_jax.memory import growth
+from efn_jax.running import runs
+from efn_jax.learning.act import act
+from efn_jax.running.checkpoint import export_policy, load_policy
 from efn_jax.errors import UsageError
-from efn_jax.keys import mean_max_key
-from efn_jax.learners import gcttt as gcttt_learner
+from efn_jax.memory.keys import mean_max_key
+from efn_jax.learners import gcttt
 from efn_jax.metrics import pooled_success, summarize, wilson_interval
-from efn_jax.retrieval import candidate_scores
-from efn_jax.similarity import sinkhorn_similarity
+from efn_jax.retrieval.retrieval import candidate_scores
+from efn_jax.retrieval.similarity import sinkhorn_similarity
 from scripts import load_script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -64,7 +69,8 @@ def setup(tmp_path_factory):
     env, policy, horizon = spec.make_env(E), spec.policy, spec.horizon
     s = CFG.shapes
     efn_params = networks.init_actor(CFG, jax.random.key(0))
-    actors = {name: networks.init_actor(c, jax.random.key(i + 1)) for i, (name, c) in enumerate(BASELINE_CFGS.items())}
+    actors = {name: networks.init_actor(c, jax.random.key(i + 1), learners.get(name).networks_memory(c))
+              for i, (name, c) in enumerate(BASELINE_CFGS.items())}
     # the program is compiled for the starting bank's shapes: E offline rollouts + max(VOLS) per task; GC-TTT's replay
     # D is a bank of the offline bank's shapes (its export below)
     placeholder = bank_lib.create((E + max(VOLS) * len(TASK_IDS)) * horizon, s.token_shape, s.action_shape,
@@ -128,17 +134,17 @@ def test_gcttt_adapts_each_env_before_its_episode(setup):
     ev, policy = setup["evaluator"], setup["policy"]
     gc = ev.baselines["gcttt"]
     before = jax.tree.map(np.array, gc.params)
-    prepare = gcttt_learner.prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
+    prepare = gcttt.prepare(policy, gc.config, gc.params, gcttt.replay(gc.bank, gc.config.sac.gamma))
     wave = setup["wave"]  # the first frames of a real wave, as the rollout's prepare sees them after its reset
     adapt = jax.jit(lambda obs, task_id, memory: prepare(SimpleNamespace(obs=obs, info=dict(task_id=task_id)), memory,
                                                          jax.random.key(0)))
-    memory = adapt(wave.tokens[:, 0], wave.task_id, controllers.initial_memory(CFG, E, gc.params))
+    heads = adapt(wave.tokens[:, 0], wave.task_id, gcttt.pretrained_heads(gc.params, E))
     pre = gcttt.head(gc.params)
     for name in networks.HEAD_LAYERS:
-        got, want = np.asarray(memory.adapted[name]["kernel"]), np.asarray(pre[name]["kernel"])
+        got, want = np.asarray(heads[name]["kernel"]), np.asarray(pre[name]["kernel"])
         assert got.shape == (E,) + want.shape
         assert all(not np.allclose(got[e], want) for e in range(E)), name
-    assert any(not np.allclose(memory.adapted["mean"]["kernel"][0], memory.adapted["mean"]["kernel"][e])
+    assert any(not np.allclose(heads["mean"]["kernel"][0], heads["mean"]["kernel"][e])
                for e in range(1, E))
     for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(gc.params)):
         np.testing.assert_array_equal(a, np.asarray(b))
@@ -230,9 +236,9 @@ def test_volume_curve_at_no_experience_is_the_base_policy(setup):
     from tqdm import tqdm
 
     ev, rng = setup["evaluator"], setup["rng"]
-    settings = evaluation.EvalSettings(methods=("base", "efn"), vol=VOLS, episodes_per_task=1, volume_curve=(0, 1))
+    settings = pipeline.EvalSettings(methods=("base", "efn"), vol=VOLS, episodes_per_task=1, volume_curve=(0, 1))
     spec = setup["spec"]
-    curve = evaluation._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
+    curve = pipeline._volume_curve(ev, setup["main"].bank, spec, settings, rng, tqdm(disable=True))
     # the base policy's row at every V (it reads no bank), next to EFN's
     assert [(p["method"], p["rollouts"]) for p in curve] == [("base", 0), ("efn", 0), ("base", 1), ("efn", 1)]
     points = [p for p in curve if p["method"] == "efn"]
@@ -265,7 +271,7 @@ def test_growth_respects_the_cap_and_the_retention_rule(setup, retention):
     for _ in range(2):
         for e in np.flatnonzero(success):
             sequence[int(task[e])].append((True, int(steps[e])))
-    grow = growth.make_grow(setup["policy"], "success", "env")
+    grow = live_growth.make_grow(setup["policy"], "success", "env")
     for _ in range(2):
         bank, _, _, _ = grow(bank, wave)
     for t in TASK_IDS:
@@ -441,11 +447,11 @@ def test_similarity_success_detector(setup):
     without = [t for t in TASK_IDS if not np.any(ok & (tasks == t))]
     frames = jnp.stack([final, wave.tokens[0, 0]])
     ids = jnp.array([task, without[0] if without else task])
-    success, best = jax.jit(growth.similarity_success)(start, frames, ids, self_sim - 1e-3)
+    success, best = jax.jit(live_growth.similarity_success)(start, frames, ids, self_sim - 1e-3)
     assert bool(success[0]) and float(best[0]) >= self_sim - 1e-5  # its own final frame is found
     if without:  # a task with no stored success cannot be detected
         assert not bool(success[1]) and float(best[1]) == 0.0
-    success, _ = jax.jit(growth.similarity_success)(start, frames, ids, 1.01)
+    success, _ = jax.jit(live_growth.similarity_success)(start, frames, ids, 1.01)
     assert not bool(jnp.any(success))  # nothing reaches an impossible threshold
     # growth with the detector: its verdict decides admission and is the stored success flag
     grow = setup["evaluator"].grow_fn("success", "similarity", 0.8)
@@ -505,11 +511,11 @@ def test_mismatched_checkpoint_is_refused(setup, tmp_path):
 def test_checkpoint_checks_in_process(setup, tmp_path):
     base_dir, v = setup["base_dir"], envs.ENV_VERSION
     # a baseline that is missing, or is not a --no_retrieval run, is skipped with a reason
-    loaded, why = runs.load_resact(str(tmp_path / "resact-{suite}"), SUITE, v)
+    loaded, why = runs.load_baseline(str(tmp_path / "resact-{suite}"), SUITE, "resact", v)
     assert loaded is None and "no checkpoint" in why
-    loaded, why = runs.load_resact(str(base_dir / "efn-{suite}"), SUITE, v)
+    loaded, why = runs.load_baseline(str(base_dir / "efn-{suite}"), SUITE, "resact", v)
     assert loaded is None and "--no_retrieval" in why
-    loaded, why = runs.load_resact(str(base_dir / "resact-{suite}"), SUITE, v)
+    loaded, why = runs.load_baseline(str(base_dir / "resact-{suite}"), SUITE, "resact", v)
     assert why is None and loaded.config.method.learner == "resact"
     loaded, why = runs.load_baseline(str(base_dir / "resact-{suite}"), SUITE, "r2a", v)
     assert loaded is None and "--method r2a" in why
@@ -528,8 +534,8 @@ def test_checkpoint_checks_in_process(setup, tmp_path):
     assert runs.default_out("runs/efn-{suite}") == os.path.join("runs", "efn-all", "eval")
     assert report.method_rows(["base", "efn"], [300, 1000])[-1] == ("efn_vol1000", "efn", "+EFN (Vol=1000)", 1000)
     with pytest.raises(UsageError, match="unknown method"):
-        evaluation.EvalSettings(methods=("base", "dagger"))
-    assert evaluation.EvalSettings(methods=("efn", "base"), vol=(1000, 300)).methods == ("base", "efn")
+        pipeline.EvalSettings(methods=("base", "dagger"))
+    assert pipeline.EvalSettings(methods=("efn", "base"), vol=(1000, 300)).methods == ("base", "efn")
 
 
 @pytest.fixture(scope="module")
@@ -539,9 +545,9 @@ def evaluated(setup, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval_out")
     template = str(setup["base_dir"] / "efn-{suite}")
     plan = runs.plan_suites(template, [SUITE], envs.list_suites(), env_version=envs.ENV_VERSION)
-    settings = evaluation.EvalSettings(vol=VOLS, episodes_per_task=1, wave_envs=E, seed=0)
-    templates = {name: runs.sibling_template(template, name) for name in evaluation.BASELINES}
-    results = evaluation.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(out),
+    settings = pipeline.EvalSettings(vol=VOLS, episodes_per_task=1, wave_envs=E, seed=0)
+    templates = {name: runs.sibling_template(template, name) for name in pipeline.BASELINES}
+    results = pipeline.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(out),
                                   suite_order=envs.list_suites(), baseline_templates=templates,
                                   env_version=envs.ENV_VERSION, command="python eval.py ...")
     return dict(out=out, results=results)
@@ -687,7 +693,7 @@ def test_results_md_reads_the_paper_order_and_whether_the_caps_ever_bound():
 
 # ----------------------------------------------------------------------------------------------- dependence
 def test_dependence_variants_break_what_retrieval_returns(setup):
-    from efn_jax import dependence
+    from efn_jax.evaluation import dependence
 
     bank, spec = setup["main"].bank, setup["spec"]
     rows = np.flatnonzero(np.asarray(bank.valid))
@@ -714,7 +720,7 @@ def test_retrieval_report_counts_the_true_task_of_what_was_retrieved():
     from (``row_task``): a relabelled bank (the dependence table's other_task) cannot pass for the episode's own."""
     from types import SimpleNamespace
 
-    from efn_jax.evaluator import retrieval_quality, retrieval_sums
+    from efn_jax.evaluation.evaluator import retrieval_quality, retrieval_sums
 
     bank = SimpleNamespace(slot_len=2, rollout_task=np.array([5, 6, 5]), rollout_success=np.array([True, True, False]))
     info = SimpleNamespace(row=np.array([[0, 2], [4, 3]]), valid=np.array([[True, True], [True, False]]),
@@ -731,8 +737,8 @@ def test_current_frame_context_is_the_frame_and_its_base_action(setup):
     """The dependence table's current_frame row: the actor's retrieved slots hold F_t and a0_t."""
     from types import SimpleNamespace
 
-    from efn_jax.act import residual_of
-    from efn_jax.networks import Context
+    from efn_jax.learning.act import residual_of
+    from efn_jax.learning.networks import Context
 
     main, wave = setup["main"], setup["wave"]
     tokens, base = wave.tokens[:, 2], wave.base_actions[:, 2]
@@ -748,11 +754,11 @@ def test_current_frame_context_is_the_frame_and_its_base_action(setup):
 
 @pytest.mark.slow  # one more compile of the rollout (for the offline bank's shapes) and five variants' waves
 def test_dependence_table_scores_every_variant_on_the_same_episodes(setup, tmp_path):
-    from efn_jax import dependence
+    from efn_jax.evaluation import dependence
 
     template = str(setup["base_dir"] / "efn-{suite}")
     plan = runs.plan_suites(template, [SUITE], envs.list_suites(), env_version=envs.ENV_VERSION)
-    settings = evaluation.EvalSettings(episodes_per_task=1, wave_envs=E)
+    settings = pipeline.EvalSettings(episodes_per_task=1, wave_envs=E)
     results = dependence.evaluate(functools.partial(envs.spec, horizon=HORIZON), plan, settings, str(tmp_path),
                                   suite_order=envs.list_suites(), command="python eval.py --dependence")
     suite = results["suites"][SUITE]

@@ -1,4 +1,4 @@
-"""Ctrl-C in a real process (efn_jax.interrupts): a script whose loop runs compiled chunks of a few tenths of a
+"""Ctrl-C in a real process (efn_jax.running.interrupts): a script whose loop runs compiled chunks of a few tenths of a
 second gets SIGINT from this test. The first signal stops it at the next chunk boundary; the second exits at once
 with status 130, without a traceback, even while the main thread waits for XLA, and runs the clean-ups; where
 nothing is unsaved the first signal already exits; without ``exit_at_once`` the second raises KeyboardInterrupt."""
@@ -48,7 +48,7 @@ def start(tmp_path, mode):
     script.write_text(SCRIPT)
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.Popen([sys.executable, str(script), mode, str(tmp_path / "scratch"),
-                             os.path.join(ROOT, "efn_jax", "interrupts.py")], stdout=subprocess.PIPE,
+                             os.path.join(ROOT, "efn_jax", "running", "interrupts.py")], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)
     assert proc.stdout.readline().strip() == "ready", proc.communicate()[1][-2000:]
     if mode == "blocked":

@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 import test_learning as toy
-from efn_jax import checkpoint, controllers, experiment
+from efn_jax.running import checkpoint, experiment
+from efn_jax.learning import controllers
 from efn_jax import config as config_lib
-from efn_jax.act import make_act_fn
-from efn_jax.collect import run_episodes
-from efn_jax.networks import init_params
-from efn_jax.training import Trainer
+from efn_jax.learning.act import make_act_fn
+from efn_jax.memory.collect import run_episodes
+from efn_jax.learning.networks import init_params
+from efn_jax.running.trainer import Trainer
 
 CONFIG = toy.CONFIG.replace(sac=dict(teacher_weight=1.0, batch_size=32, updates_per_step=1),
                             train=dict(num_envs=8, steps_per_epoch=5, total_steps=8 * 5 * 2))
@@ -36,7 +37,7 @@ class CountingTeacher:
 def trained(tmp_path_factory):
     teacher = CountingTeacher()
     bank, _ = toy.build_bank(jax.random.key(2))
-    trainer = Trainer(CONFIG, toy.PointEnv(8), toy.POLICY, 8, horizon=toy.HORIZON, teacher=teacher)
+    trainer = Trainer(CONFIG, toy.PointEnv(8), toy.POLICY, horizon=toy.HORIZON, teacher=teacher)
     carry = jax.jit(trainer.init)(jax.random.key(0), bank)
     carry, metrics = experiment.jit_epoch(trainer)(carry, bank, CONFIG.train.steps_per_epoch)
     path = os.path.join(str(tmp_path_factory.mktemp("teacher")), "policy")
@@ -71,7 +72,7 @@ def test_the_exported_policy_and_act_never_call_the_teacher(trained):
 
 def test_a_teacher_weight_without_a_teacher_is_refused():
     with pytest.raises(ValueError, match="teacher_weight.*has none"):
-        Trainer(CONFIG, toy.PointEnv(8), toy.POLICY, 8, horizon=toy.HORIZON)
+        Trainer(CONFIG, toy.PointEnv(8), toy.POLICY, horizon=toy.HORIZON)
 
 
 @pytest.mark.parametrize("env_steps,share", [(0, 0.0), (500, 0.5), (2000, 1.0)])
@@ -80,7 +81,7 @@ def test_progressive_residual_is_applied_with_a_rising_probability(env_steps, sh
     progressive_steps), and never where no row was retrieved."""
     cfg = CONFIG.replace(sac=dict(teacher_weight=0.0, progressive_steps=1000))
     bank, _ = toy.build_bank(jax.random.key(2))
-    trainer = Trainer(cfg, toy.PointEnv(4096), toy.POLICY, 4096, horizon=toy.HORIZON)
+    trainer = Trainer(cfg.replace(train=dict(num_envs=4096)), toy.PointEnv(4096), toy.POLICY, horizon=toy.HORIZON)
     carry = jax.jit(trainer.init)(jax.random.key(0), bank)
     ts = carry.train.replace(env_steps=jnp.int32(env_steps))
     applied = np.asarray(jax.jit(trainer._applied)(ts, carry.env, jax.random.key(3)))

@@ -33,13 +33,14 @@ import numpy as np
 import pytest
 from brax.envs.base import State
 
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import controllers, experiment
-from efn_jax.collect import append_episodes, run_episodes
+from efn_jax.learning import controllers
+from efn_jax.running import experiment
+from efn_jax.memory.collect import append_episodes, run_episodes
 from efn_jax.config import Shapes
 from efn_jax.metrics import gap_outside_intervals, summarize
-from efn_jax.training import Trainer
+from efn_jax.running.trainer import Trainer
 
 GOALS = np.array([[-0.35, 0.0], [0.35, 0.0]], np.float32)  # one goal per task
 START_RADII = (0.6, 0.9)  # episodes start uniformly on this annulus around the goal
@@ -166,7 +167,7 @@ def train(config, bank, seed, env=None, policy=POLICY):
     bank (which must have free slots) grows with the policy's successes between epochs, as in
     ``experiment.train``."""
     t = config.train
-    trainer = Trainer(config, env or PointEnv(t.num_envs), policy, t.num_envs, horizon=HORIZON)
+    trainer = Trainer(config, env or PointEnv(t.num_envs), policy, horizon=HORIZON)
     carry = jax.jit(trainer.init)(jax.random.key(seed), bank)
     epoch = experiment.jit_epoch(trainer)
     first = int(bank.num_inserted)
@@ -181,7 +182,7 @@ def train(config, bank, seed, env=None, policy=POLICY):
 def evaluate(config, params, bank, seed):
     """The frozen EFN and the frozen base policy on the same EVAL_EPISODES reset keys (one compiled rollout for
     both), and EFN's mean correction decode(a_t) - decode(a0_t) over the decisions of its episodes."""
-    memory = controllers.initial_memory(config, EVAL_EPISODES)
+    memory = (None, None)  # the base policy's and EFN's carries: neither keeps one
 
     @jax.jit
     def rollout(params, bank, rng, index):

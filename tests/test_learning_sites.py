@@ -33,11 +33,14 @@ import pytest
 from brax.envs.base import State
 
 import test_learning as toy
-from efn_jax import bank as bank_lib
-from efn_jax import controllers, dependence, experiment, growth
-from efn_jax.collect import append_episodes, run_episodes
+from efn_jax.memory import bank as bank_lib
+from efn_jax.learning import controllers
+from efn_jax.evaluation import dependence, live_growth
+from efn_jax.running import experiment
+from efn_jax.memory import growth
+from efn_jax.memory.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
-from efn_jax.training import Trainer
+from efn_jax.running.trainer import Trainer
 
 SHIFT = 0.3  # |d_s|: twice the success radius, so the base policy mostly misses
 TRAIN_SITES = (0, 32)  # (first, count)
@@ -122,7 +125,7 @@ def build_bank(sites, rng, per_task_and_site: int = PER_TASK_AND_SITE):
 def evaluate(config, params, bank, seed):
     """The frozen EFN at the held-out sites with their real bank, the sites relabelled and an empty bank, and the
     base policy, all on the same reset keys."""
-    memory = controllers.initial_memory(config, EVAL_EPISODES)
+    memory = (None, None)  # the base policy's and EFN's carries: neither keeps one
 
     @jax.jit
     def rollout(params, bank, rng, index):
@@ -166,9 +169,9 @@ def growth_curve(config, params, seed, start: int = 0, waves: int = GROWTH_WAVES
     their site) enter the bank. Each wave is scored as it runs; ``frozen`` replays the same waves (same reset keys)
     with the starting bank. Returns per-wave summaries and the mean stored rollouts per task and site before each
     wave."""
-    memory = controllers.initial_memory(config, EVAL_EPISODES)
+    memory = None  # EFN's carry: it keeps none
     env = SiteEnv(EVAL_EPISODES, HELD_OUT_SITES)
-    grow = growth.make_grow(POLICY)
+    grow = live_growth.make_grow(POLICY)
     groups = len(toy.GOALS) * HELD_OUT_SITES[1]
     demos, _ = build_bank(HELD_OUT_SITES, jax.random.key(seed + 3), max(start, 1))
     start_bank = growth.starting_bank(demos, max_vol=-(-waves * EVAL_EPISODES // groups), per_task=start,
@@ -203,10 +206,9 @@ def train_growing(config, seed, grow_from: int = 8):
     groups = len(toy.GOALS) * TRAIN_SITES[1]
     bank = growth.starting_bank(demos, max_vol=-(-epochs * EVAL_EPISODES // groups), num_suite_tasks=len(toy.GOALS),
                                 slot_len=toy.HORIZON, num_sites=TRAIN_SITES[1])
-    trainer = Trainer(config, SiteEnv(t.num_envs, TRAIN_SITES), POLICY, t.num_envs)
+    trainer = Trainer(config, SiteEnv(t.num_envs, TRAIN_SITES), POLICY)
     carry, epoch = jax.jit(trainer.init)(jax.random.key(seed), bank), experiment.jit_epoch(trainer)
-    memory, env, grow = controllers.initial_memory(config, EVAL_EPISODES), SiteEnv(EVAL_EPISODES, TRAIN_SITES), \
-        growth.make_grow(POLICY)
+    memory, env, grow = None, SiteEnv(EVAL_EPISODES, TRAIN_SITES), live_growth.make_grow(POLICY)
 
     @jax.jit
     def wave(params, bank, rng):

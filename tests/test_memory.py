@@ -1,4 +1,4 @@
-"""Sizes before work (efn_jax.memory): the training state, by shape inference on the real MJX spec (nothing is
+"""Sizes before work (efn_jax.running.footprint): the training state, by shape inference on the real MJX spec (nothing is
 allocated), and the one-line refusals of a replay buffer, envs or an evaluation that cannot fit, with a size that
 does."""
 import re
@@ -8,7 +8,7 @@ import pytest
 
 import envs
 from efn_jax import config as config_lib
-from efn_jax import memory
+from efn_jax.running import footprint
 from efn_jax.errors import UsageError
 
 CFG = config_lib.smoke()
@@ -23,14 +23,14 @@ def test_a_replay_entry_is_the_transition_the_trainer_stores(spec):
     s = CFG.shapes
     frames, actions = s.num_tokens * s.token_dim, s.action_tokens * s.action_dim
     scalars = 9  # row, next_row, reward, discount, mask, success, task_id, valid, next_valid
-    efn = memory.training_bytes(CFG, spec)
+    efn = footprint.training_bytes(CFG, spec)
     assert efn["per_transition"] == 4 * (2 * frames + 4 * actions + scalars)
     assert efn["replay"] == CFG.sac.replay_capacity * efn["per_transition"] + 2 * 4  # and its two counters
-    resact = memory.training_bytes(config_lib.with_learner(CFG, "resact"), spec)  # F_{t-1} stored too
+    resact = footprint.training_bytes(config_lib.with_learner(CFG, "resact"), spec)  # F_{t-1} stored too
     assert resact["per_transition"] == efn["per_transition"] + 4 * frames
-    r2a = memory.training_bytes(config_lib.with_learner(CFG, "r2a"), spec)  # and the site
+    r2a = footprint.training_bytes(config_lib.with_learner(CFG, "r2a"), spec)  # and the site
     assert r2a["per_transition"] == efn["per_transition"] + 4
-    taught = memory.training_bytes(CFG.replace(sac=dict(teacher_weight=1.0)), spec)  # the teacher's correction
+    taught = footprint.training_bytes(CFG.replace(sac=dict(teacher_weight=1.0)), spec)  # the teacher's correction
     assert taught["per_transition"] == efn["per_transition"] + 4 * actions
 
 
@@ -41,25 +41,25 @@ def test_the_issue_case_is_refused_in_seconds_with_sizes_that_fit(spec):
     available = 23 * 10**9
     t0 = time.time()
     with pytest.raises(UsageError) as info:
-        memory.check_training_fits(cfg, spec, available=available)
+        footprint.check_training_fits(cfg, spec, available=available)
     message = str(info.value)
     assert time.time() - t0 < 10 and "\n" not in message
     assert "20,000,000 transitions x 9,252 bytes = 185.0 GB" in message and "23.0 GB of memory" in message
     fit = re.search(r"--num_envs (\d+) and --set sac.replay_capacity=(\d+)$", message)
     smaller = CFG.replace(train=dict(num_envs=int(fit.group(1))), sac=dict(replay_capacity=int(fit.group(2))))
-    memory.check_training_fits(smaller, spec, available=available)
+    footprint.check_training_fits(smaller, spec, available=available)
     big_replay = CFG.replace(sac=dict(replay_capacity=20_000_000))
     with pytest.raises(UsageError, match=r"replay_capacity=(\d+)") as info:
-        memory.check_training_fits(big_replay, spec, available=available)
+        footprint.check_training_fits(big_replay, spec, available=available)
     capacity = int(re.search(r"replay_capacity=(\d+)", str(info.value)).group(1))
-    memory.check_training_fits(CFG.replace(sac=dict(replay_capacity=capacity)), spec, available=available)
+    footprint.check_training_fits(CFG.replace(sac=dict(replay_capacity=capacity)), spec, available=available)
 
 
 def test_an_evaluation_that_cannot_fit_is_refused(spec):
-    need = memory.eval_bytes(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64)
+    need = footprint.eval_bytes(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64)
     assert need["rollouts"] == 64 + 1000 * len(spec.task_ids)
-    assert need["waves"] == 2 * 512 * spec.horizon * memory.step_bytes(CFG)
-    memory.check_eval_fits(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64, available=need["total"])
+    assert need["waves"] == 2 * 512 * spec.horizon * footprint.step_bytes(CFG)
+    footprint.check_eval_fits(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64, available=need["total"])
     with pytest.raises(UsageError, match=r"evaluation of 'spatial' does not fit: .*Vol=1000 .*smaller --vol"):
-        memory.check_eval_fits(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64,
+        footprint.check_eval_fits(CFG, spec, wave_envs=512, max_vol=1000, offline_rollouts=64,
                                available=need["total"] - 1)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from efn_jax import config as cfglib
-from efn_jax import networks as nets
-from efn_jax import residual as residual_lib
+from efn_jax.learning import networks as nets
+from efn_jax.learning import residual as residual_lib
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_log_std_stays_within_its_bounds(cfg, params, actor_fn):
     _, log_std = actor_fn(big, *_inputs(cfg))
     assert float(log_std.min()) >= net.log_std_min and float(log_std.max()) <= net.log_std_max
     np.testing.assert_allclose([float(log_std.min()), float(log_std.max())], [net.log_std_min, net.log_std_max],
-                               atol=1e-3)  # reached, smoothly (efn_jax.networks.bounded_log_std)
+                               atol=1e-3)  # reached, smoothly (efn_jax.learning.networks.bounded_log_std)
 
 
 def test_dropout_only_in_train_mode(params, actor_fn):

@@ -51,7 +51,8 @@ def _setup(groups=GROUPS):
     import jax.numpy as jnp
 
     import envs
-    from efn_jax import bank as bank_lib, config as config_lib
+    from efn_jax import config as config_lib
+    from efn_jax.memory import bank as bank_lib
 
     cfg = config_lib.smoke().replace(train=dict(groups=groups))
     spec = envs.spec(SUITE)
@@ -73,8 +74,8 @@ def _setup(groups=GROUPS):
 def _trainers(cfg, env, policy, devices, sharded=False):
     import jax
 
-    from efn_jax.parallel import ParallelTrainer
-    from efn_jax.sharding import make_mesh
+    from efn_jax.running.parallel import ParallelTrainer
+    from efn_jax.learning.sharding import make_mesh
 
     pt = ParallelTrainer(cfg, env, policy, make_mesh(devices), bank_sharded=sharded)
     return pt, jax.jit(pt.init), jax.jit(pt.epoch, static_argnums=2)
@@ -92,7 +93,7 @@ def _epoch_run(cfg, env, policy, bank, devices, sharded=False):
 def work_train(out_dir):
     import jax
 
-    from efn_jax import checkpoint
+    from efn_jax.running import checkpoint
 
     cfg, env, policy, bank = _setup()
     one = _epoch_run(cfg, env, policy, bank, 1)
@@ -126,7 +127,7 @@ def _retrieval_bank(num_shards):
     import jax
     import jax.numpy as jnp
 
-    from efn_jax import bank as bank_lib
+    from efn_jax.memory import bank as bank_lib
 
     l, c, t_a, d_a, d_l, slots, slot_len, n = 16, 64, 4, 16, 32, 4 * num_shards, 8, 12
     bank = bank_lib.create(slots * slot_len, (l, c), (t_a, d_a), d_l, slots, num_tasks=3)
@@ -147,9 +148,9 @@ def work_retrieval():
     import jax.numpy as jnp
     from jax.sharding import PartitionSpec as P
 
-    from efn_jax.keys import mean_max_key
-    from efn_jax.retrieval import RetrievalConfig, retrieve, retrieve_sharded
-    from efn_jax.sharding import DATA, bank_specs, make_mesh, put, take_rows
+    from efn_jax.memory.keys import mean_max_key
+    from efn_jax.retrieval.retrieval import RetrievalConfig, retrieve, retrieve_sharded
+    from efn_jax.learning.sharding import DATA, bank_specs, make_mesh, put, take_rows
 
     mesh = make_mesh(DEVICES)
     bank, tokens, instructions = _retrieval_bank(DEVICES)
@@ -312,7 +313,7 @@ def test_sharded_retrieval_equals_whole_bank(worker):
 
 
 def test_bank_placement_rule():
-    from efn_jax.sharding import auto_placement
+    from efn_jax.learning.sharding import auto_placement
 
     gib = 2**30
     assert auto_placement(4 * gib, 4, 4096, 80 * gib) == "replicated"  # the 1M-row default bank on H100s

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from brax.training import replay_buffers
 
-from efn_jax.replay import RingReplay
+from efn_jax.learning.replay import RingReplay
 
 CAPACITY, BATCH, SAMPLE = 10, 4, 64
 DUMMY = {"id": jnp.zeros(()), "x": jnp.zeros((3,))}

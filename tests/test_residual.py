@@ -1,4 +1,4 @@
-"""The residual in control units (efn_jax.residual): a start that cannot harm and a bound that means the same on the
+"""The residual in control units (efn_jax.learning.residual): a start that cannot harm and a bound that means the same on the
 scripted and on the learned (BC) base policy.
 
 * At initialisation the deterministic EFN executes exactly the base action, on both bases and in every training
@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import networks
-from efn_jax import residual as residual_lib
-from efn_jax.act import act
+from efn_jax.learning import networks
+from efn_jax.learning import residual as residual_lib
+from efn_jax.learning.act import act
 
 N = 64  # base actions per check
 

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from efn_jax import RetrievalConfig, bank as bank_lib, mean_max_key, retrieve, topk
+from efn_jax import RetrievalConfig, mean_max_key, retrieve
+from efn_jax.memory import bank as bank_lib
+from efn_jax.retrieval import topk
 from efn_jax.config import IMPLS
 
 L, C, TA, DA, DL = 4, 16, 2, 3, 8
@@ -199,7 +201,7 @@ def test_instruction_ties_prefer_successful_then_shorter_rollouts(rng, append, r
     for n, ok in spec:
         toks = rng.normal(size=(SLOT, L, C)).astype(np.float32)
         bank = append(bank, toks, rng.normal(size=(SLOT, TA, DA)).astype(np.float32), instr, ok, 0, n)
-    from efn_jax.retrieval import instruction_filter
+    from efn_jax.retrieval.retrieval import instruction_filter
 
     mask = np.asarray(jax.jit(instruction_filter, static_argnums=2)(bank, instr, 2))
     assert np.flatnonzero(mask).tolist() == [2, 3]  # the two shortest successful rollouts, not slots 0 and 1
@@ -308,7 +310,7 @@ def test_every_impl_returns_the_rows_of_lax_top_k(impl_banks, retrieve_fn, cfg):
 def test_score_kernel_block_maxima_match_the_xla_scores(persistent):
     """Kernel (interpret mode) block maxima of s = 0.9 q.k + bias[q, slot] + row_bias over 1000 rows (not a
     multiple of the 128-row tile), 24 channels (not a power of two), some rollouts and rows filtered out."""
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     rng = np.random.default_rng(5)
     q, n, d, slot = 3, 1000, 24, 10
@@ -337,7 +339,7 @@ def lowers_for_cuda(fn, *shapes):
 
 @pytest.mark.parametrize("q, d, persistent", [(256, 256, None), (1, 4096, None), (256, 256, 132)])
 def test_score_kernel_lowers_to_triton_at_the_benchmark_shapes(q, d, persistent):
-    from efn_jax import kernels
+    from efn_jax.retrieval import kernels
 
     n, slot = 1_000_000, 100
     fn = functools.partial(kernels.score_block_maxima, slot_len=slot, scale=0.9, persistent=persistent)

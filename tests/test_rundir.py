@@ -1,4 +1,4 @@
-"""The run directory's checks and writes (efn_jax.rundir, efn_jax.atomic) on real directories: what a run may start
+"""The run directory's checks and writes (efn_jax.running.rundir, efn_jax.running.atomic) on real directories: what a run may start
 in, what a resumed run keeps of metrics.jsonl, and writes that leave no partial file. Checkpoints are real orbax
 steps of a tiny tree; nothing here compiles an MJX program."""
 import json
@@ -7,7 +7,7 @@ import os
 import jax.numpy as jnp
 import pytest
 
-from efn_jax import atomic, checkpoint, rundir
+from efn_jax.running import atomic, checkpoint, rundir
 from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
 
@@ -140,7 +140,7 @@ def test_atomic_writes_replace_whole_files(tmp_path):
 
 
 def test_a_grown_bank_resumes_with_the_checkpoint_it_was_saved_with(tmp_path, append_info):
-    from efn_jax import bank as bank_lib
+    from efn_jax.memory import bank as bank_lib
 
     s = CFG.shapes
     bank = bank_lib.create(32, s.token_shape, s.action_shape, s.instruction_dim, 4)

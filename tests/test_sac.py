@@ -7,8 +7,9 @@ import numpy as np
 import optax
 import pytest
 
-from efn_jax import config as config_lib, reward as reward_lib, sac
-from efn_jax.networks import Context, policy_distribution
+from efn_jax import config as config_lib
+from efn_jax.learning import reward as reward_lib, sac
+from efn_jax.learning.networks import Context, policy_distribution
 
 CFG = config_lib.smoke()
 B = 6

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax import bank_io
+from efn_jax.memory import bank_io
 from efn_jax import config as config_lib
-from efn_jax import dependence, evaluation, experiment, runs
+from efn_jax.evaluation import dependence, pipeline
+from efn_jax.running import experiment, runs
 
 TASK = envs.list_tasks("object")[0].split("/", 1)[1]
 HORIZON = 10
@@ -41,9 +42,9 @@ def test_sites_train_then_evaluate_at_held_out_sites(trained, tmp_path, monkeypa
     monkeypatch.chdir(tmp_path)  # the fresh bank is cached under runs/banks
     held = envs.spec("object", TASK, sites=HELD_OUT, horizon=HORIZON)
     run = runs.read_run(str(trained["base"] / "run"), envs.ENV_VERSION)
-    settings = evaluation.EvalSettings(methods=("base", "efn"), vol=(4,), episodes_per_task=4, wave_envs=8,
+    settings = pipeline.EvalSettings(methods=("base", "efn"), vol=(4,), episodes_per_task=4, wave_envs=8,
                                        start_rollouts=1, fresh_bank=True, volume_curve=(0, 1), plots=False)
-    out = evaluation.evaluate_suite(held, run, settings, str(tmp_path / "eval"))
+    out = pipeline.evaluate_suite(held, run, settings, str(tmp_path / "eval"))
     fresh = bank_io.load(next(str(p.parent) for p in (tmp_path / "runs" / "banks").glob("*/meta.json")))
     fresh_sites = set(np.asarray(fresh.rollout_site)[np.asarray(fresh.rollout_valid)].tolist())
     assert fresh_sites and fresh_sites <= set(range(HELD_OUT[0], sum(HELD_OUT)))  # never a training site

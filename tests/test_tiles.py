@@ -1,4 +1,4 @@
-"""The Pallas kernels' tile plans (efn_jax.tiles): sized from a card's shared memory per block, they fit the H100,
+"""The Pallas kernels' tile plans (efn_jax.retrieval.tiles): sized from a card's shared memory per block, they fit the H100,
 H200 and A100 at the paper's shapes, the estimate never falls below what Triton asked for on a GPU, and the planned
 persistent retrieval kernel gives the plain kernel's block maxima. CPU only: plans are plain Python, and the kernels
 run in interpret mode."""
@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax import kernels, tiles
+from efn_jax.retrieval import kernels, tiles
 
 CARDS = {"H100": tiles.SMEM_H100, "H200": tiles.SMEM_H200, "A100": tiles.SMEM_A100}
 N, D, SLOT = 1_000_000, 256, 100  # the retrieval benchmark's bank: 1e6 bfloat16 keys of 256 channels

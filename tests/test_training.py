@@ -1,4 +1,4 @@
-"""The vectorized residual-SAC loop, the training pipeline (efn_jax.experiment) and train.py, on the real MJX
+"""The vectorized residual-SAC loop, the training pipeline (efn_jax.running.experiment) and train.py, on the real MJX
 suite with the smoke preset.
 
 Episodes are cut at ``HORIZON`` decisions (``envs.spec(..., horizon=...)``): every MJX rollout costs its length in
@@ -22,12 +22,15 @@ import pytest
 
 import envs
 from scripts import load_script
-from efn_jax import bank as bank_lib, config as config_lib, controllers, experiment, offline, rundir
-from efn_jax.act import context
-from efn_jax.collect import run_episodes
+from efn_jax import config as config_lib
+from efn_jax.memory import bank as bank_lib
+from efn_jax.learning import controllers
+from efn_jax.running import experiment, offline, rundir
+from efn_jax.learning.act import context
+from efn_jax.memory.collect import run_episodes
 from efn_jax.errors import UsageError
-from efn_jax.reward import RunningNorm
-from efn_jax.training import Trainer
+from efn_jax.learning.reward import RunningNorm
+from efn_jax.running.trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CFG = config_lib.smoke()
@@ -42,7 +45,7 @@ def setup(tmp_path_factory):
     bank_dir = str(tmp_path_factory.mktemp("bank") / "bank")  # the training runs below reuse this offline bank
     spec = envs.spec(SUITE, horizon=HORIZON)
     bank, _ = experiment.offline_bank(CFG, spec, bank_dir)
-    trainer = Trainer(CFG, spec.make_env(E), spec.policy, E)
+    trainer = Trainer(CFG, spec.make_env(E), spec.policy)
     init = jax.jit(trainer.init)
     carry = init(jax.random.key(1), bank)
     # one trace serves the compiled epoch (it donates its carry: pass copies of states a test reads again) and the
@@ -66,11 +69,10 @@ def test_one_compiled_evaluation_switches_between_efn_and_the_base_policy(setup)
     reset keys."""
     trainer, bank, horizon = setup["trainer"], setup["bank"], setup["horizon"]
     params, rng, policy = setup["after"].train.actor_params, jax.random.key(3), trainer.policy
-    memory = controllers.initial_memory(CFG, E)
-    run = lambda control: run_episodes(trainer.env, policy, control, memory, E, horizon, rng, record=False)
+    run = lambda control, memory: run_episodes(trainer.env, policy, control, memory, E, horizon, rng, record=False)
     efn = controllers.efn(policy, CFG, params, bank)
-    switched = jax.jit(lambda i: run(controllers.switch([controllers.base(), efn], i)))
-    own = jax.jit(lambda: run(efn))()
+    switched = jax.jit(lambda i: run(controllers.switch([controllers.base(), efn], i), (None, None)))
+    own = jax.jit(lambda: run(efn, None))()
     got, base = switched(jnp.int32(1)), switched(jnp.int32(0))
     for field in ("success", "steps", "finished", "task_id"):
         np.testing.assert_array_equal(np.asarray(getattr(got, field)), np.asarray(getattr(own, field)))
@@ -155,7 +157,7 @@ def test_only_the_resact_replay_stores_the_previous_frame(setup):
     extra = dict(resact=CFG.shapes.num_tokens * CFG.shapes.token_dim, r2a=1, gcttt=0)
     for name, cfg in (("resact", CFG.replace(method=dict(learner="resact", reward_source="env"))),
                       ("r2a", config_lib.with_learner(CFG, "r2a")), ("gcttt", config_lib.with_learner(CFG, "gcttt"))):
-        t = Trainer(cfg, trainer.env, trainer.policy, E)
+        t = Trainer(cfg, trainer.env, trainer.policy)
         assert width(t) - width(trainer) == extra[name], name
         carry = jax.eval_shape(t.init, jax.random.key(0), bank)
         after, metrics = jax.eval_shape(lambda c, b: t.epoch(c, b, 1), carry, bank)
@@ -168,7 +170,7 @@ def test_only_the_resact_replay_stores_the_previous_frame(setup):
 
 
 def test_resume_from_checkpoint_equals_uninterrupted(setup, tmp_path):
-    from efn_jax import checkpoint
+    from efn_jax.running import checkpoint
 
     bank, epoch = setup["bank"], setup["epoch"]
     straight, straight_metrics = epoch(copy(setup["after"]), bank)
@@ -206,7 +208,8 @@ def check_run_dir(run, cfg, result, logged):
     assert any(line.startswith("bank: reusing") for line in logged)
     assert [m["epoch"] for m in read_metrics(run)] == list(range(1, epochs + 1))
     assert (run / "tb").is_dir() and any((run / "tb").iterdir())
-    from efn_jax import checkpoint, load_policy
+    from efn_jax import load_policy
+    from efn_jax.running import checkpoint
 
     assert checkpoint.latest_step(str(run / "checkpoints")) == epochs
     saved = json.loads((run / "config.json").read_text())
@@ -277,7 +280,7 @@ def interrupted_then_resumed(tmp_path_factory):
     proc.send_signal(signal.SIGINT)
     _, interrupt_err = proc.communicate(timeout=600)
     stopped_at = len(read_metrics(run_dir))
-    from efn_jax import checkpoint
+    from efn_jax.running import checkpoint
 
     latest = checkpoint.latest_step(str(run_dir / "checkpoints"))
     resumed = subprocess.run([sys.executable, os.path.join(ROOT, "train.py"), *args, "--resume", "--total_steps",
@@ -307,8 +310,8 @@ def test_bad_input_gives_one_line_errors(setup, tmp_path, capsys):
     """What a user can get wrong is refused before any work, in one line: train.py prints it without a traceback
     and exits 2 (checked on an argparse error and a bad env name); the library raises UsageError for the rest."""
     cli = load_script("train_cli", "train.py")
-    for args, said in ((["--eval_episodes", "-1"], "--eval_episodes must be >= 0"),
-                       (["--suite", "nonexistent", "--physics", "mujoco"], "unknown suite")):
+    for args, said in ((["--eval_episodes", "-1"], "train.eval_episodes must be >= 0"),
+                       (["--suite", "nonexistent", "--physics", "mujoco"], "argument --suite: invalid choice")):
         try:
             code = cli.main([*args, "--run_dir", str(tmp_path / "x")])
         except SystemExit as e:  # argparse's own exit
@@ -342,10 +345,11 @@ def test_bad_input_gives_one_line_errors(setup, tmp_path, capsys):
 
 
 def test_train_py_maps_every_ablation_flag_to_its_config_field():
-    """--print_config shows what the flags built: each ablation switch sets its fields (config.ABLATIONS) and nothing
+    """--print_config shows what the flags built: each --ablation sets its fields (config.ABLATIONS) and nothing
     else, an explicit --reward wins over --no_retrieval's env reward, and --set is applied last."""
-    out = run_train("--print_config", "--no_retrieval", "--reward", "dense", "--no_sac", "--direct_action",
-                    "--no_anti_idle", "--no_instruction_filter", "--no_efficiency_prior", "--admission", "success",
+    ablations = [x for name in ("no_sac", "direct_action", "no_anti_idle", "no_instruction", "no_efficiency")
+                 for x in ("--ablation", name)]
+    out = run_train("--print_config", "--no_retrieval", "--reward", "dense", *ablations, "--admission", "success",
                     "--seed", "4", "--total_steps", "80", "--set", "method.success_bonus=2")
     assert out.returncode == 0, out.stderr[-2000:]
     want = CFG.replace(method=dict(learner="resact", reward_source="dense", deterministic=True, direct_action=True,
@@ -402,7 +406,7 @@ def test_initial_exploration_is_small_in_control_units():
     exp(init_log_std); test_networks checks the near-zero mean head), decoded by the suite's codec, must
     perturb the executed control by far less than the control range (so that training-time episodes still
     succeed) yet visibly (so that there is exploration). See envs/codec.py (LATENT_GAIN)."""
-    from efn_jax.residual import sample as sample_residual
+    from efn_jax.learning.residual import sample as sample_residual
 
     net = config_lib.default().network
     policy = envs.make("spatial").base_policy
@@ -425,8 +429,8 @@ def test_eq13_compares_the_frame_with_the_retrieved_row_and_the_next_frame_with_
     retrieved row, s_next = sim(F_{t+1}, F-hat+) with F-hat+ its successor, s_stay = sim(F_{t+1}, F_t). The four
     frames are unrelated, so reading the rows the other way round (or the frames) changes every value."""
     from brax.envs.base import State
-    from efn_jax.retrieval import Retrieved
-    from efn_jax.training import EnvCarry
+    from efn_jax.retrieval.retrieval import Retrieved
+    from efn_jax.running.trainer import EnvCarry
     from references import ref_sinkhorn
 
     trainer, bank, after = setup["trainer"], setup["bank"], setup["after"]
@@ -457,9 +461,9 @@ def test_resact_inputs_restart_with_every_episode(params):
     in; where the step ended an episode, the new episode's first frame and base action, so its first context has a
     zero frame difference and a_{t-1} = a0 (App. B.4) exactly as the first episode's. The frozen controller starts
     the same way."""
-    from efn_jax import controllers, learners
+    from efn_jax import learners
     from efn_jax.learners import resact as resact_learner
-    from efn_jax.training import previous_step
+    from efn_jax.running.trainer import previous_step
 
     resact = CFG.replace(method=dict(learner="resact", reward_source="env"))  # the same actor, other inputs
     rng = np.random.default_rng(2)
@@ -473,7 +477,7 @@ def test_resact_inputs_restart_with_every_episode(params):
     np.testing.assert_array_equal(np.asarray(ctx.ret_tokens[1]), np.asarray(next_frame[1] - frame[1]))
     np.testing.assert_array_equal(np.asarray(ctx.ret_action[1]), np.asarray(executed[1]))
     control = learners.frozen(None, resact, params, None)
-    first, memory, _ = control(SimpleNamespace(obs=next_frame), next_base, controllers.initial_memory(resact, 2), None)
+    first, memory, _ = control(SimpleNamespace(obs=next_frame), next_base, resact_learner.initial_memory(resact, 2), None)
     want = resact_learner.act(params, next_frame, next_base, next_frame, next_base, resact)
     np.testing.assert_allclose(np.asarray(first), np.asarray(want), atol=1e-6)
     assert bool(memory.started) and np.array_equal(np.asarray(memory.prev_action), np.asarray(first))
@@ -481,10 +485,10 @@ def test_resact_inputs_restart_with_every_episode(params):
 
 # ----------------------------------------------------------------------------------------------- stops and resumes
 def test_the_training_state_is_sized_before_it_is_allocated(setup):
-    from efn_jax import memory
-    from efn_jax.sharding import tree_nbytes
+    from efn_jax.running import footprint
+    from efn_jax.learning.sharding import tree_nbytes
 
-    need = memory.training_bytes(CFG, setup["spec"])
+    need = footprint.training_bytes(CFG, setup["spec"])
     assert need["replay"] == tree_nbytes(setup["before"].replay)
     assert need["replay"] + need["envs"] == tree_nbytes(setup["before"])
 
@@ -504,7 +508,8 @@ def test_ctrl_c_mid_epoch_checkpoints_and_the_resumed_run_is_the_uninterrupted_o
     resumed run trains exactly what was left and writes the run directory an uninterrupted run writes: its
     parameters equal six compiled chunks from the same start bit for bit, and its metrics.jsonl holds each epoch
     once."""
-    from efn_jax import checkpoint, load_policy
+    from efn_jax import load_policy
+    from efn_jax.running import checkpoint
 
     cfg = CFG.replace(train=dict(steps_per_epoch=15, total_steps=2 * 15 * E, eval_episodes=0))
     run = lambda d, **kw: experiment.train(cfg, setup["spec"], str(d), bank_dir=setup["bank_dir"], chunk_steps=5,
@@ -558,7 +563,7 @@ def sigint_after_first_chunk(proc, second_after: float | None = None) -> tuple[i
 
 @pytest.mark.slow  # three train.py processes (their programs cached by the fixture's)
 def test_train_py_stops_on_sigint_mid_epoch_within_seconds_and_resumes_without_duplicates(setup, tmp_path):
-    from efn_jax import checkpoint
+    from efn_jax.running import checkpoint
 
     run = tmp_path / "run"
     code, err, took = sigint_after_first_chunk(train_py_on_the_fixture(setup, run))

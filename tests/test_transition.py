@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import networks, sac
-from efn_jax.act import context, make_act_fn
-from efn_jax.keys import mean_max_key
-from efn_jax.retrieval import retrieve
+from efn_jax.learning import networks, sac
+from efn_jax.learning.act import context, make_act_fn
+from efn_jax.memory.keys import mean_max_key
+from efn_jax.retrieval.retrieval import retrieve
 
 STEP = config_lib.smoke().replace(shapes=dict(num_tokens=4, token_dim=16, action_tokens=2, action_dim=4,
                                               instruction_dim=8),

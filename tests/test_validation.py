@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from efn_jax import bank as bank_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax import memory
+from efn_jax.running import footprint
 from efn_jax.errors import UsageError
-from efn_jax.retrieval import RetrievalConfig
+from efn_jax.retrieval.retrieval import RetrievalConfig
 from scripts import load_script
 
 nan, inf = math.nan, math.inf
@@ -149,8 +149,8 @@ def _refused(main, argv, prog: str, capsys) -> str:
     (["--set", "network.width=0"], "network.width must be >= 1, got 0"),
     (["--set", "sac.replay_capacity=10"], "sac.replay_capacity must be at least sac.batch_size (256), got 10"),
     (["--set", "retrieval.temperature=0"], "positive temperature"),
-    (["--preset", "nope"], "unknown preset 'nope'"),
-    (["--num_envs", "0"], "--num_envs must be positive, got 0"),  # argparse's own error, one line too
+    (["--preset", "nope"], "argument --preset: invalid choice: 'nope'"),  # argparse's own error, one line too
+    (["--num_envs", "0"], "train.num_envs must be >= 1, got 0"),  # the config's own check of its field
     (["--num_envs", "many"], "argument --num_envs: invalid int value: 'many'"),
     (["--admission", "best"], "argument --admission: invalid choice: 'best'"),  # the config's choices
     (["--bank_placement", "everywhere"], "argument --bank_placement: invalid choice: 'everywhere'"),
@@ -218,7 +218,7 @@ def test_estimate_bytes_is_exactly_what_create_allocates(capacity, max_rollouts,
 
 
 def fake_spec(tasks=3, sites=2, horizon=10):
-    """What ``memory.offline_bank_bytes`` reads of an EnvSpec (no env is built)."""
+    """What ``footprint.offline_bank_bytes`` reads of an EnvSpec (no env is built)."""
     return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
                                  horizon=horizon)
 
@@ -229,7 +229,7 @@ def test_offline_bank_estimate_is_the_bank_collect_offline_bank_creates():
     s = cfg.shapes
     bank = bank_lib.create(n * spec.horizon, s.token_shape, s.action_shape, s.instruction_dim, n,
                            num_tasks=spec.num_task_ids)
-    need = memory.offline_bank_bytes(cfg, spec)
+    need = footprint.offline_bank_bytes(cfg, spec)
     assert need["bank"] == sum(x.nbytes for x in jax.tree.leaves(bank)) and need["rows"] == n * spec.horizon
     per_step = 4 * (s.num_tokens * s.token_dim + 2 * s.action_tokens * s.action_dim)  # [n, T, L, C] frames, a0, a
     assert need["recorded"] == n * spec.horizon * per_step
@@ -238,10 +238,10 @@ def test_offline_bank_estimate_is_the_bank_collect_offline_bank_creates():
 
 def test_a_bank_that_cannot_fit_is_refused_in_one_line_with_its_size():
     cfg, spec = config_lib.smoke(), fake_spec()
-    need = memory.offline_bank_bytes(cfg, spec)
-    memory.check_bank_fits(cfg, spec, available=need["peak"])  # fits exactly
+    need = footprint.offline_bank_bytes(cfg, spec)
+    footprint.check_bank_fits(cfg, spec, available=need["peak"])  # fits exactly
     with pytest.raises(UsageError) as info:
-        memory.check_bank_fits(cfg, spec, available=1000)
+        footprint.check_bank_fits(cfg, spec, available=1000)
     message = str(info.value)
     assert "\n" not in message and f"{need['bank'] / 1e6:.1f} MB bank" in message and "0.0 MB of memory" in message
     assert "fewer than 1 rollout per task" in message
@@ -251,32 +251,32 @@ def test_the_issue_case_is_refused_with_a_count_that_fits():
     """train.py --sites train --suite all --num_envs 3 on a 24 GB machine: 64 rollouts per task x 16 tasks x 64
     sites of 110 steps, whose 29.5 GB of recorded frames used to fail to allocate after minutes of work."""
     cfg, spec = config_lib.default().replace(train=dict(num_envs=3)), fake_spec(tasks=16, sites=64, horizon=110)
-    need = memory.offline_bank_bytes(cfg, spec)
+    need = footprint.offline_bank_bytes(cfg, spec)
     assert need["rows"] == 7_208_960 and need["rows"] * 16 * 64 * 4 == 29_527_900_160  # the tokens: 29.5 GB
     with pytest.raises(UsageError, match=r"35\.3 GB bank \(7,208,960 rows\) and need 103\.7 GB at once.* 24\.0 GB"
                                          r" of memory is available; shrink it with --set bank\.rollouts_per_task="
                                          r"(\d+) \(now 64\)") as info:
-        memory.check_bank_fits(cfg, spec, available=24 * 10**9)
+        footprint.check_bank_fits(cfg, spec, available=24 * 10**9)
     fits = int(re.search(r"rollouts_per_task=(\d+)", str(info.value)).group(1))
     assert fits >= 1
-    memory.check_bank_fits(cfg.replace(bank=dict(rollouts_per_task=fits)), spec, available=24 * 10**9)
+    footprint.check_bank_fits(cfg.replace(bank=dict(rollouts_per_task=fits)), spec, available=24 * 10**9)
 
 
 def test_a_demonstration_bank_that_cannot_fit_is_refused():
     cfg, spec = config_lib.sites(), fake_spec(tasks=4, sites=12, horizon=20)
-    need = memory.offline_bank_bytes(cfg, spec)
+    need = footprint.offline_bank_bytes(cfg, spec)
     assert need["rollouts"] == 4 * 2 * sum(config_lib.sites().bank.demo_levels)  # 12 sites: each level twice
     with pytest.raises(UsageError, match=r"site demonstrations .*--site_demos"):
-        memory.check_bank_fits(cfg, spec, available=need["peak"] - 1)
+        footprint.check_bank_fits(cfg, spec, available=need["peak"] - 1)
 
 
 def test_available_memory_is_known_on_this_device():
-    available, where = memory.available_memory()
+    available, where = footprint.available_memory()
     assert available is None or available > 0, (available, where)
 
 
 def test_command_buffers_join_xla_flags_once():
-    from efn_jax.cli import COMMAND_BUFFER_FLAG, with_command_buffers
+    from efn_jax.running.cli import COMMAND_BUFFER_FLAG, with_command_buffers
 
     assert with_command_buffers(None) == COMMAND_BUFFER_FLAG
     assert with_command_buffers("--xla_dump_to=/tmp/x") == f"--xla_dump_to=/tmp/x {COMMAND_BUFFER_FLAG}"

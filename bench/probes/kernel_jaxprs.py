@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import write_text  # noqa: E402
-from efn_jax import kernels  # noqa: E402
+from efn_jax.retrieval import kernels  # noqa: E402
 
 # (pairs, tokens, channels, bf16, resident row blocks): the benchmark pair, the default shapes, odd sizes (padding)
 CASES = [(4, 256, 32, False, None), (4, 256, 32, False, 2), (4, 256, 32, True, None), (4, 256, 32, True, 1),

@@ -1,5 +1,5 @@
 """One actor step's replay insert into a FULL buffer of EFN's default rows: brax's UniformSamplingQueue (rolls the
-whole buffer, then writes at its end) against efn_jax.replay.RingReplay (overwrites the oldest rows in place).
+whole buffer, then writes at its end) against efn_jax.learning.replay.RingReplay (overwrites the oldest rows in place).
 
     python bench/probes/replay_insert.py --out $OUT/replay_insert.json --md $OUT/replay_insert.md
     python bench/probes/replay_insert.py --quick --out /tmp/replay_insert.json     # CPU check of the script
@@ -21,8 +21,8 @@ from brax.training import replay_buffers
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import copy_bandwidth_gbs, device_name, table, time_fn, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.replay import RingReplay  # noqa: E402
-from efn_jax.training import Trainer  # noqa: E402
+from efn_jax.learning.replay import RingReplay  # noqa: E402
+from efn_jax.running.trainer import Trainer  # noqa: E402
 
 
 def full_state(buffer, row_floats: int):
@@ -33,8 +33,8 @@ def full_state(buffer, row_floats: int):
 
 
 def measure(capacity: int, num_envs: int, reps: int, bandwidth_bytes: int = 1 << 30) -> list[dict]:
-    cfg = config_lib.default().replace(sac=dict(replay_capacity=capacity))
-    template = Trainer(cfg, None, None, num_envs).replay_buffer  # the training replay's row layout
+    cfg = config_lib.default().replace(sac=dict(replay_capacity=capacity), train=dict(num_envs=num_envs))
+    template = Trainer(cfg, None, None).replay_buffer  # the training replay's row layout
     row_floats = template._data_shape[1]
     one_row = jax.tree.map(lambda x: x[0], template._unflatten_fn(jnp.zeros((1, row_floats))))
     batch = jax.tree.map(lambda x: jnp.ones((num_envs, *x.shape), x.dtype), one_row)

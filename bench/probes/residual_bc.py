@@ -4,7 +4,7 @@ Rolls out the privileged corrective residual of ``bench/probes/residual_ceiling.
 region positions), records the EFN's inputs at every decision (tokens F_t, base action a0_t, the bank row that
 deterministic retrieval returns) with the corrective residual as the target, fits the actor's squashed mean
 ``scale * tanh(mu)`` to it by mean squared error (Adam), and evaluates the cloned actor through
-``efn_jax.controllers.efn`` (``efn_jax.act``, the frozen evaluation path) against the base policy on fresh reset
+``efn_jax.learning.controllers.efn`` (``efn_jax.act``, the frozen evaluation path) against the base policy on fresh reset
 keys. The actor sees only
 what EFN sees: if the clone recovers most of the corrective gap, the inputs and the network suffice and what is
 missing is the RL signal; if it does not, the inputs or the network are the bottleneck.
@@ -29,13 +29,15 @@ sys.path.insert(0, os.path.dirname(HERE))  # bench/, for _util
 sys.path.insert(0, HERE)  # bench/probes/, for residual_ceiling
 from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
-from efn_jax import config as config_lib, controllers, experiment  # noqa: E402
-from efn_jax.act import bank_rows  # noqa: E402
-from efn_jax.collect import run_episodes  # noqa: E402
-from efn_jax.keys import mean_max_key  # noqa: E402
-from efn_jax.networks import Actor, init_actor
-from efn_jax.residual import deterministic as deterministic_residual  # noqa: E402
-from efn_jax.retrieval import retrieve  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.learning import controllers
+from efn_jax.running import experiment
+from efn_jax.learning.act import bank_rows  # noqa: E402
+from efn_jax.memory.collect import run_episodes  # noqa: E402
+from efn_jax.memory.keys import mean_max_key  # noqa: E402
+from efn_jax.learning.networks import Actor, init_actor
+from efn_jax.learning.residual import deterministic as deterministic_residual  # noqa: E402
+from efn_jax.retrieval.retrieval import retrieve  # noqa: E402
 from residual_ceiling import corrective_controller, success_row  # noqa: E402
 
 

@@ -26,8 +26,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from _util import device_name, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
-from efn_jax import config as config_lib, controllers  # noqa: E402
-from efn_jax.collect import run_episodes  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.learning import controllers
+from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
 
 
@@ -37,7 +38,7 @@ def _cap_norm(x, cap):
 
 
 def corrective_controller(policy, grasp_cap: float, place_cap: float, residual_scale: float):
-    """A controller (``efn_jax.collect.run_episodes``) adding the privileged, capped correction to the base latent
+    """A controller (``efn_jax.memory.collect.run_episodes``) adding the privileged, capped correction to the base latent
     action."""
     steps = policy.shapes.action_tokens
 

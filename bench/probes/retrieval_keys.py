@@ -1,6 +1,6 @@
 """Which retrieval key finds the stored step whose gripper-to-target relation matches the current one? (MJX)
 
-A bank of site demonstrations (``efn_jax.demos``) at the first ``--sites`` held-out sites, and the base policy's
+A bank of site demonstrations (``efn_jax.memory.demos``) at the first ``--sites`` held-out sites, and the base policy's
 episodes there as queries; both record the true xyz of the current stage's target object relative to the gripper at
 every step. For each key, every query step retrieves its nearest stored step of the same task and site (argmax of
 the key cosine), and the probe reports how far that step's relation is from the query's (median and mean, cm), next
@@ -24,8 +24,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from _util import device_name, held_out_sites, site_probe_parser, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
-from efn_jax.collect import run_episodes  # noqa: E402
-from efn_jax.keys import entity_key, mean_max_key  # noqa: E402
+from efn_jax.memory.collect import run_episodes  # noqa: E402
+from efn_jax.memory.keys import entity_key, mean_max_key  # noqa: E402
 
 RELATION_TOKENS = [0, 9, 10, 11, 12, 13]
 

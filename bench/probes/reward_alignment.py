@@ -50,14 +50,16 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
-from efn_jax import config as config_lib, controllers, experiment  # noqa: E402
-from efn_jax.act import row_tokens  # noqa: E402
-from efn_jax.collect import run_episodes  # noqa: E402
+from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.learning import controllers
+from efn_jax.running import experiment
+from efn_jax.learning.act import row_tokens  # noqa: E402
+from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.errors import UsageError  # noqa: E402
-from efn_jax.keys import mean_max_key  # noqa: E402
+from efn_jax.memory.keys import mean_max_key  # noqa: E402
 from efn_jax.metrics import wilson_interval  # noqa: E402
-from efn_jax.retrieval import retrieve  # noqa: E402
-from efn_jax.reward import shaped_reward, step_similarities  # noqa: E402
+from efn_jax.retrieval.retrieval import retrieve  # noqa: E402
+from efn_jax.learning.reward import shaped_reward, step_similarities  # noqa: E402
 
 
 def noisy_controller(scale: float):

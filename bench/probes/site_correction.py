@@ -27,9 +27,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from _util import device_name, held_out_sites, site_probe_parser, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs.base_policy import DEMONSTRATOR, BasePolicy, ControllerConfig  # noqa: E402
-from efn_jax import demos  # noqa: E402
-from efn_jax.collect import run_episodes  # noqa: E402
-from efn_jax.keys import entity_key, mean_max_key  # noqa: E402
+from efn_jax.memory import demos  # noqa: E402
+from efn_jax.memory.collect import run_episodes  # noqa: E402
+from efn_jax.memory.keys import entity_key, mean_max_key  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
 
 

@@ -1,6 +1,6 @@
 """Where one EFN training actor step spends its GPU time: a profiler trace of whole jitted training epochs
 (``Trainer.epoch``, the default preset, as bench/train_throughput.py times it), its kernels summed per part of
-the step. The parts are the ``jax.named_scope`` names of ``efn_jax.training`` and ``efn_jax.sac`` (base_policy,
+the step. The parts are the ``jax.named_scope`` names of ``efn_jax.running.trainer`` and ``efn_jax.learning.sac`` (base_policy,
 retrieval, actor, env_step, reward, replay_insert; grad_steps split into replay_sample, policy_forward, critic_target,
 critic_update, actor_update, target_update, with their optimizer updates apart), read from each kernel's XLA
 op name in the compiled program.
@@ -159,7 +159,7 @@ def measure(args) -> dict:
 
     import envs
     from efn_jax import config as config_lib
-    from efn_jax import experiment
+    from efn_jax.running import experiment
 
     n, steps = args.num_envs, args.steps_per_epoch
     cfg = config_lib.get_preset(args.preset)

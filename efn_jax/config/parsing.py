@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from efn_jax.config.learners import NO_RETRIEVAL
 from efn_jax.config.sections import EFNConfig
 
 # Each section's name in EFNConfig and its dataclass, in EFNConfig's order
@@ -71,7 +72,7 @@ def from_dict(data: dict[str, Any]) -> EFNConfig:
         section = dict(data.get(key, {}))
         if key == "method" and "use_retrieval" in section:  # configs written before ``learner`` existed
             if not section.pop("use_retrieval"):
-                section.setdefault("learner", "resact")
+                section.setdefault("learner", NO_RETRIEVAL)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(section) - known
         if unknown:

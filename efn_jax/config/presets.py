@@ -1,11 +1,12 @@
 """The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied on top of
-one: a learner (``with_learner``, ``LEARNER_SETTINGS``), a removed part (``ablate``, ``ABLATIONS``) and the site
-demonstrations' bank sizes (``demo_levels``)."""
+one: a removed part (``ablate``, ``ABLATIONS``) and the site demonstrations' bank sizes (``demo_levels``); a learner's
+are its declaration's (``efn_jax.config.learners.with_learner``)."""
 from __future__ import annotations
 
 import dataclasses
 import math
 
+from efn_jax.config.learners import ENV_REWARD
 from efn_jax.config.sections import (BankConfig, EFNConfig, GCTTTConfig, MethodConfig, NetworkConfig, R2AConfig,
                                      RetrievalConfig, RewardConfig, SACConfig, Shapes, TrainConfig)
 
@@ -29,7 +30,7 @@ def smoke() -> EFNConfig:
 # The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
 # exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
 # target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
-# policy's more sensitive head gets the same start as the scripted one (efn_jax.residual).
+# policy's more sensitive head gets the same start as the scripted one (efn_jax.learning.residual).
 RESIDUAL_CONTROL = 0.125
 EXPLORATION_STD = 0.38
 
@@ -73,9 +74,6 @@ def fast() -> EFNConfig:
 
 
 FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
-
-
-ENV_REWARD = dict(reward_source="env", success_bonus=0.0)  # the env's success alone (a bonus applies to Eq. 13 only)
 
 
 SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
@@ -130,16 +128,7 @@ def sites_cpu() -> EFNConfig:
                                   eval_episodes=0, checkpoint_every=1000))
 
 
-# ----------------------------------------------------------------------------------------------- learners, ablations
-# The settings ``train.py --method`` applies on top of a preset: each baseline of App. B.4 on the env reward alone
-# (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
-LEARNER_SETTINGS = {
-    "efn": {},
-    "resact": dict(method=dict(learner="resact", state_inputs=True, **ENV_REWARD)),
-    "r2a": dict(method=dict(learner="r2a", **ENV_REWARD)),
-    "gcttt": dict(method=dict(learner="gcttt", **ENV_REWARD)),
-}
-
+# ----------------------------------------------------------------------------------------------- ablations
 DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
 
 # The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
@@ -168,14 +157,6 @@ def demo_levels(most: int) -> tuple[int, ...]:
     if most < 0:
         raise ValueError(f"site demonstrations must be >= 0, got {most}")
     return tuple(sorted({0, most} | {2 ** k for k in range(most.bit_length()) if 2 ** k < most}))
-
-
-def with_learner(config: EFNConfig, learner: str) -> EFNConfig:
-    """``config`` trained as ``learner`` (``LEARNER_SETTINGS``)."""
-    settings = LEARNER_SETTINGS.get(learner)
-    if settings is None:
-        raise ValueError(f"unknown learner {learner!r}; choose one of {', '.join(LEARNER_SETTINGS)}")
-    return config.replace(**settings)
 
 
 def ablate(config: EFNConfig, name: str) -> EFNConfig:

@@ -11,6 +11,7 @@ import dataclasses
 import math
 import numbers
 
+from efn_jax.config.learners import MAIN, GCTTTConfig, LearnerInputs, R2AConfig, declaration, is_declared, names
 from efn_jax.errors import check_fields
 from efn_jax.interface import Shapes  # the base policy's latent interface, a section of every config
 
@@ -29,7 +30,7 @@ class NetworkConfig:
     dropout: float = 0.0  # dropout in the actor's feed-forward block (train mode only)
     residual_scale: float = 0.5  # |residual| <= residual_scale (tanh-squashed), in latent units
     # The bound in control units: training derives residual_scale = residual_control / the decoder's gain
-    # (efn_jax.residual.derive_scale), so that a saturated residual moves any base policy's control alike. None:
+    # (efn_jax.learning.residual.derive_scale), so that a saturated residual moves any base policy's control alike. None:
     # residual_scale as given.
     residual_control: float | None = None
     log_std_min: float = -20.0
@@ -83,7 +84,7 @@ class SACConfig:
     # learns the value of the base policy's actions before the actor moves away from them.
     actor_warmup: int = 0
     # The entropy target as the pre-tanh std it asks for: H_target = dim * (log(target_std) + log(2 pi e) / 2), the
-    # entropy of that Gaussian, in the squashed unit range where log pi lives (efn_jax.residual), so the exploration
+    # entropy of that Gaussian, in the squashed unit range where log pi lives (efn_jax.learning.residual), so the exploration
     # noise settles at that fraction of the residual's range whatever the base policy. None: the paper's
     # -entropy_kappa * dim.
     target_std: float | None = None
@@ -136,7 +137,7 @@ class SACConfig:
 TASK_MATCHES = ("top_n", "exact")
 SELECTIONS = ("sample", "argmax")
 EXACT_MATCH = 1e-4  # 1 - cos of the same instruction is ~1e-7; the suites' closest two instructions: 0.014
-IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")  # shortlist algorithms (efn_jax.retrieval)
+IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")  # shortlist algorithms (efn_jax.retrieval.retrieval)
 
 
 def _number_or_none(value) -> bool:
@@ -147,7 +148,7 @@ def _number_or_none(value) -> bool:
 @dataclasses.dataclass(frozen=True)
 class RetrievalConfig:
     """Retrieval (Sec. 3.2, 3.4): the instruction filter, the efficiency prior, the top-k shortlist and the
-    softmax over it; ``impl`` picks the shortlist algorithm (``efn_jax.retrieval``), all return the same rows."""
+    softmax over it; ``impl`` picks the shortlist algorithm (``efn_jax.retrieval.retrieval``), all return the same rows."""
 
     k: int = 8  # shortlist size N_k
     temperature: float = 0.05  # softmax temperature tau (the paper uses 0.05 throughout)
@@ -163,7 +164,7 @@ class RetrievalConfig:
     # rule of the frozen evaluation, so that training and deployment read the same row
     selection: str = "sample"
     use_efficiency_prior: bool = True
-    impl: str = "two_stage"  # shortlist algorithm, see efn_jax.retrieval's docstring; all return the same rows
+    impl: str = "two_stage"  # shortlist algorithm, see efn_jax.retrieval.retrieval's docstring; all return the same rows
     top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
 
     def __post_init__(self):
@@ -199,7 +200,7 @@ class RetrievalConfig:
 
 @dataclasses.dataclass(frozen=True)
 class RewardConfig:
-    """Weights of Eq. 13 (``efn_jax.reward``); defaults are the paper's (App. B.2)."""
+    """Weights of Eq. 13 (``efn_jax.learning.reward``); defaults are the paper's (App. B.2)."""
 
     w_abs: float = 0.1  # a = s_next: how close the next frame is to the retrieved successor
     w_prog: float = 20.0  # [p]_+ with p = s_next - s_cur: progress along the retrieved experience
@@ -238,50 +239,23 @@ class RewardNormConfig:
 REWARD_SOURCES = ("dense", "env")
 EXPERIENCE_CONTEXTS = ("step", "transition", "correction")
 RETRIEVED_ACTIONS = ("base", "executed")
-# What is trained (paper Sec. 4, App. B.4): EFN, or one of the residual baselines on the same frozen base policy
-LEARNERS = ("efn", "resact", "r2a", "gcttt")
 # The encoder tokens that carry the robot's own state in the bundled MJX suites (envs/encoder.py: 0 the gripper's
 # position, velocity and opening, 13 the two fingers' closures and velocities): f_prop of App. B.4
 PROPRIO_TOKENS = (0, 13)
 
 
 @dataclasses.dataclass(frozen=True)
-class LearnerInputs:
-    """What a learner's actor and critics read besides the current frame F_t and the base action a0_t. The networks
-    and the training loop size and fill their inputs from these traits; the learner's module (``efn_jax.learners``)
-    builds the context itself. Here, below the networks, so that they need not import the learners."""
-
-    retrieval: bool  # a bank row that EFN's retrieval returned (F_hat, a_hat and, per experience_context, more)
-    row_slots: bool  # the (F_hat, a_hat) token and action slots, filled by the retrieved row or ResAct's inputs
-    state: bool  # App. B.4's state parts: the instruction embedding e(l) and the proprioception f_prop
-    prev_frame: bool  # the previous frame F_{t-1} and executed action a_{t-1}, carried from step to step
-    bank_memory: bool  # the bank's rows as memory, for a retrieval context learned inside the networks (R2A's u_t)
-    reads: str  # the inputs in words, for messages that refuse the policy where other inputs are needed
-
-
-LEARNER_INPUTS = {
-    "efn": LearnerInputs(retrieval=True, row_slots=True, state=False, prev_frame=False, bank_memory=False,
-                         reads="EFN's retrieved experience"),
-    "resact": LearnerInputs(retrieval=False, row_slots=True, state=False, prev_frame=True, bank_memory=False,
-                            reads="the token difference and the previous action (a ResAct-style policy)"),
-    "r2a": LearnerInputs(retrieval=False, row_slots=False, state=True, prev_frame=False, bank_memory=True,
-                         reads="its own retrieval context over the bank (an R2A-style policy)"),
-    "gcttt": LearnerInputs(retrieval=False, row_slots=False, state=True, prev_frame=False, bank_memory=False,
-                           reads="the state and goal (a GC-TTT-style policy)"),
-}
-
-
-@dataclasses.dataclass(frozen=True)
 class MethodConfig:
     """What is trained: EFN, one of its ablations (the paper's ablation table) or a baseline of App. B.4.
 
-    ``learner``: "efn"; "resact", the residual on (F_t, F_t - F_{t-1}, a_{t-1}) without retrieval; "r2a", the
-    residual whose actor and critic read a learned retrieval context u_t (``efn_jax.r2a``); "gcttt", a goal-conditioned
-    residual adapted by behaviour cloning before each evaluation episode (``efn_jax.gcttt``). ``inputs`` (a
-    property) says what its networks read (``LEARNER_INPUTS``); ``use_retrieval`` is True for EFN alone: the learner
-    whose networks read a row that ``retrieval.retrieve`` returned."""
+    ``learner``: a learner's name (``efn_jax.config.learners``: EFN, or the baselines ResAct, the residual on (F_t,
+    F_t - F_{t-1}, a_{t-1}) without retrieval; R2A, the residual whose actor and critic read a learned retrieval
+    context u_t; GC-TTT, a goal-conditioned residual adapted by behaviour cloning before each evaluation episode;
+    their code: ``efn_jax.learners``). ``inputs`` (a property) says what its networks read (its declaration's
+    ``LearnerInputs``); ``use_retrieval`` is True for the learner whose networks read a row that
+    ``retrieval.retrieve`` returned (EFN)."""
 
-    learner: str = "efn"
+    learner: str = MAIN
     # "dense": Eq. 13 (normalised by ``reward_norm``); "env": the env's sparse success (w/o dense, the baselines)
     reward_source: str = "dense"
     direct_action: bool = False  # True: no base action; the actor's output is the whole latent action
@@ -297,7 +271,7 @@ class MethodConfig:
     # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
     # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
     retrieved_action: str = "base"
-    # The copy path (efn_jax.residual.Copy, EFN only): the retrieved correction a_hat - a0_hat enters the residual
+    # The copy path (efn_jax.learning.residual.Copy, EFN only): the retrieved correction a_hat - a0_hat enters the residual
     # with weight w = exp(-copy_lambda d / copy_d95), d = 1 - cos(query key, row key), Delta a = w c_hat +
     # (1 - w) scale y. copy_d95: the bank's 95th-percentile retrieval distance, measured on the training bank when
     # training starts (None until then: the run's config records it).
@@ -313,8 +287,9 @@ class MethodConfig:
     proprio_tokens: tuple[int, ...] = PROPRIO_TOKENS
 
     def __post_init__(self):
-        for name, value, valid in (("learner", self.learner, LEARNERS),
-                                   ("reward_source", self.reward_source, REWARD_SOURCES),
+        if not (isinstance(self.learner, str) and is_declared(self.learner)):
+            raise ValueError(f"learner must be one of {names()}, got {self.learner!r}")
+        for name, value, valid in (("reward_source", self.reward_source, REWARD_SOURCES),
                                    ("experience_context", self.experience_context, EXPERIENCE_CONTEXTS),
                                    ("retrieved_action", self.retrieved_action, RETRIEVED_ACTIONS)):
             if value not in valid:
@@ -325,7 +300,7 @@ class MethodConfig:
         if self.proprio_tokens is None or isinstance(self.proprio_tokens, str):
             raise ValueError(f"method.proprio_tokens must be token indices, got {self.proprio_tokens!r}")
         object.__setattr__(self, "proprio_tokens", tuple(int(i) for i in self.proprio_tokens))
-        if self.state_inputs and self.learner == "efn":
+        if self.state_inputs and self.use_retrieval:
             raise ValueError("state_inputs is a ResAct switch (R2A and GC-TTT always read l and f_prop; EFN reads l "
                              "through retrieval, or with experience_context='transition')")
         if self.copy_path not in (True, False):
@@ -345,68 +320,15 @@ class MethodConfig:
 
     @property
     def inputs(self) -> LearnerInputs:
-        """What the learner's networks read (``LEARNER_INPUTS``): ResAct reads the state too with
+        """What the learner's networks read (its declaration's): ResAct reads the state too with
         ``state_inputs``."""
-        inputs = LEARNER_INPUTS[self.learner]
+        inputs = declaration(self.learner).inputs
         return dataclasses.replace(inputs, state=True) if self.state_inputs else inputs
 
     @property
     def use_retrieval(self) -> bool:
-        """Whether the networks read a row that EFN's retrieval returned (``learner == "efn"``)."""
-        return self.inputs.retrieval
-
-
-@dataclasses.dataclass(frozen=True)
-class R2AConfig:
-    """The R2A-style retrieval context (App. B.4; sizes ours, the paper gives none): a key/query MLP of one hidden
-    layer shared by keys and queries, ``neighbours`` cosine nearest bank rows, one attention head of ``key_dim``."""
-
-    neighbours: int = 8  # K
-    key_dim: int = 64  # d of q_t, k_i and the attention logits q_t^T W_a s~_i / sqrt(d)
-    hidden: int = 128  # hidden width of f_key = f_query
-
-    def __post_init__(self):
-        for name in ("neighbours", "key_dim", "hidden"):  # numbers, for the comparisons below
-            value = getattr(self, name)
-            if value is None or isinstance(value, str):
-                raise ValueError(f"r2a.{name} must be a number, got {value!r}")
-        if min(self.neighbours, self.key_dim, self.hidden) < 1:
-            raise ValueError(f"r2a sizes must be positive, got {self}")
-
-
-@dataclasses.dataclass(frozen=True)
-class GCTTTConfig:
-    """The GC-TTT-style test-time adaptation (App. B.4; values ours, the paper gives none): before an episode score
-    D's transitions by cos(z_0, z_i) + lam cos(e(g*), e(g_i)), keep the ``top_m`` best, of those the
-    ``keep_percent`` % with the highest trajectory return, and take ``steps`` Adam steps of rate ``lr`` on the
-    behaviour-cloning loss of the actor's output head. D is the offline bank and ``replay_rollouts_per_task``
-    rollouts per task of the pre-trained (stochastic) policy, collected when its training ends."""
-
-    top_m: int = 256
-    keep_percent: float = 25.0
-    steps: int = 10
-    lr: float = 3e-4
-    lam: float = 1.0
-    replay_rollouts_per_task: int = 64
-
-    def __post_init__(self):
-        # numbers, for the comparisons below
-        for name in ("top_m", "keep_percent", "steps", "lr", "replay_rollouts_per_task"):
-            value = getattr(self, name)
-            if value is None or isinstance(value, str):
-                raise ValueError(f"gcttt.{name} must be a number, got {value!r}")
-        if self.top_m < 1 or self.steps < 0 or not 0 < self.keep_percent <= 100 or self.lr <= 0:
-            raise ValueError(f"gcttt needs top_m >= 1, steps >= 0, 0 < keep_percent <= 100 and lr > 0, got {self}")
-        if self.replay_rollouts_per_task < 0:
-            raise ValueError(f"replay_rollouts_per_task must be >= 0, got {self.replay_rollouts_per_task}")
-        section, finite = "gcttt", math.isfinite
-        check_fields(section, self, (("keep_percent", finite, "finite"), ("lr", finite, "finite"),
-                               ("lam", lambda v: finite(v) and v >= 0, "finite and >= 0")))
-
-    @property
-    def keep(self) -> int:
-        """How many of the ``top_m`` relevant transitions the adaptation clones."""
-        return max(1, round(self.top_m * self.keep_percent / 100))
+        """Whether the networks read a row that EFN's retrieval returned."""
+        return declaration(self.learner).inputs.retrieval
 
 
 ADMISSIONS = ("success", "success_near", "all")
@@ -420,11 +342,11 @@ class BankConfig:
     site), of which ``admission`` decides which are kept. ``source="demos"``: successful demonstrations of the
     spec's demonstrator (a controller that sees what the base policy cannot, e.g. a deployment site's camera
     shift), the i-th site of the spec's range holding ``demo_levels[i % len(demo_levels)]`` per task, so that the
-    actor trains with every bank size it meets at deployment (``efn_jax.demos``). Either holds every admitted
+    actor trains with every bank size it meets at deployment (``efn_jax.memory.demos``). Either holds every admitted
     rollout (one slot each): no cap or retention rule acts on it.
 
     ``grow``: the actor's own successful training episodes join the bank as training goes (their executed
-    action a0 + Delta a), up to ``grow_cap`` of them per task and site (``efn_jax.training``, one group only)."""
+    action a0 + Delta a), up to ``grow_cap`` of them per task and site (``efn_jax.running.trainer``, one group only)."""
 
     rollouts_per_task: int = 64
     admission: str = "all"  # "success", "success_near" or "all" rollouts
@@ -466,7 +388,7 @@ class TrainConfig:
     eval_episodes: int = 1_024
     log_every: int = 1  # epochs
     checkpoint_every: int = 10  # epochs
-    # Data-parallel groups (efn_jax.parallel): each owns num_envs / groups envs, its replay buffer (capacity /
+    # Data-parallel groups (efn_jax.running.parallel): each owns num_envs / groups envs, its replay buffer (capacity /
     # groups) and samples batch_size / groups per gradient step; gradients are averaged over the groups.
     # train.py sets it to the number of devices (--devices); it must be a multiple of them.
     groups: int = 1
@@ -521,7 +443,7 @@ class EFNConfig:
 
 # The fields that take one of a fixed set of values, by "section.field" (a CLI offers them as a flag's choices)
 CHOICES = {"retrieval.task_match": TASK_MATCHES, "retrieval.selection": SELECTIONS, "retrieval.impl": IMPLS,
-           "method.learner": LEARNERS, "method.reward_source": REWARD_SOURCES,
+           "method.reward_source": REWARD_SOURCES,
            "method.experience_context": EXPERIENCE_CONTEXTS, "method.retrieved_action": RETRIEVED_ACTIONS,
            "bank.admission": ADMISSIONS, "bank.source": BANK_SOURCES, "train.bank_placement": BANK_PLACEMENTS}
 

@@ -1,10 +1,11 @@
-"""EFN (Sec. 3): the residual that reads the retrieved experience. Its inputs are ``efn_jax.act.context``'s, its
-frozen policy is ``efn_jax.act`` (``controllers.efn``)."""
+"""EFN (Sec. 3): the residual that reads the retrieved experience. Its inputs are ``efn_jax.learning.act.context``'s,
+its frozen policy is ``efn_jax.act`` (``controllers.efn``)."""
 from __future__ import annotations
 
-from efn_jax import controllers
-from efn_jax.act import context
+from efn_jax.config.learners import EFN
 from efn_jax.learners.base import Learner
+from efn_jax.learning import controllers
+from efn_jax.learning.act import context
 
 
 def frozen(policy, config, params, bank):
@@ -12,4 +13,4 @@ def frozen(policy, config, params, bank):
     return controllers.efn(policy, config, params, bank)
 
 
-LEARNER = Learner(name="efn", style="EFN", train_flag="(the default)", context=context, frozen=frozen)
+LEARNER = Learner(EFN, context=context, frozen=frozen)
