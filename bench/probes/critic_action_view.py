@@ -26,7 +26,7 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import device_name, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import sac
+from efn_jax.learning import sac  # noqa: E402
 from efn_jax.learning.networks import Context, init_critic  # noqa: E402
 from envs.codec import LATENT_GAIN, LatentCodec  # noqa: E402
 

@@ -20,7 +20,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import device_name, table, time_fn, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import sac
+from efn_jax.learning import sac  # noqa: E402
 from efn_jax.learning.networks import Context  # noqa: E402
 
 ENTRY_OP = re.compile(r"^\s*(?:ROOT )?%\S+ = .*? ([a-z][a-z0-9\-]*)\(")

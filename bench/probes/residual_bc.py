@@ -30,12 +30,12 @@ sys.path.insert(0, HERE)  # bench/probes/, for residual_ceiling
 from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import controllers
-from efn_jax.running import experiment
+from efn_jax.learning import controllers  # noqa: E402
+from efn_jax.running import experiment  # noqa: E402
 from efn_jax.learning.act import bank_rows  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.memory.keys import mean_max_key  # noqa: E402
-from efn_jax.learning.networks import Actor, init_actor
+from efn_jax.learning.networks import Actor, init_actor  # noqa: E402
 from efn_jax.learning.residual import deterministic as deterministic_residual  # noqa: E402
 from efn_jax.retrieval.retrieval import retrieve  # noqa: E402
 from residual_ceiling import corrective_controller, success_row  # noqa: E402

@@ -27,7 +27,7 @@ from _util import device_name, write_json  # noqa: E402
 import envs  # noqa: E402
 from envs import scene  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import controllers
+from efn_jax.learning import controllers  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
 

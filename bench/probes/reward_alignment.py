@@ -51,8 +51,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import controllers
-from efn_jax.running import experiment
+from efn_jax.learning import controllers  # noqa: E402
+from efn_jax.running import experiment  # noqa: E402
 from efn_jax.learning.act import row_tokens  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.errors import UsageError  # noqa: E402

@@ -8,7 +8,7 @@ relabelled as another site's) and the teacher's correction. The actor of ``--pre
 correction by mean squared error in the unit range (Adam), and its held-out error is reported with the real rows,
 with another site's rows and with the current frame as the retrieved context: only a network that reads the bank
 does better with the real rows. The fit actor, frozen, then runs at the held-out sites with ``--eval_demos``
-demonstrations per task and site (``efn_jax.evaluation.dependence``'s variants, the same episodes in every row).
+demonstrations per task and site (``efn_jax.dependence``'s variants, the same episodes in every row).
 
     python bench/probes/site_bc.py --steps 3000 --out bench/results/site_bc_cpu.json
     python bench/probes/site_bc.py --set method.experience_context=correction --set method.copy_path=true ...
@@ -29,9 +29,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__)))) 
 from _util import device_name, write_json  # noqa: E402
 import envs  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
-from efn_jax.learning import controllers, residual, sac  # noqa: E402
-from efn_jax.memory import demos
-from efn_jax.evaluation import dependence
+from efn_jax import controllers, demos, dependence, residual, sac  # noqa: E402
 from efn_jax.learning.act import context, residual_of  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.evaluation.evaluator import Evaluator, retrieval_quality  # noqa: E402
@@ -39,7 +37,7 @@ from efn_jax.running.experiment import derive_copy_distance, derive_residual  # 
 from efn_jax.memory.keys import mean_max_key  # noqa: E402
 from efn_jax.metrics import intervals_disjoint, summarize  # noqa: E402
 from efn_jax.learning.networks import init_actor, policy_distribution  # noqa: E402
-from efn_jax.retrieval.retrieval import retrieve  # noqa: E402
+from efn_jax.retrieval import retrieve  # noqa: E402
 
 
 def recording_controller(config, bank, other, policy, teacher, num_envs: int, params=None):
@@ -126,7 +124,7 @@ def fit(config, bank, policy, data: dict, steps: int, batch: int, lr: float, see
 
 
 def frozen_at_held_out_sites(config, params, args) -> dict:
-    """The fit actor frozen at the held-out sites: ``efn_jax.evaluation.dependence``'s variants on the same episodes."""
+    """The fit actor frozen at the held-out sites: ``efn_jax.dependence``'s variants on the same episodes."""
     spec = envs.spec(args.suite, args.task, sites=envs.HELD_OUT_SITES)
     bank = demos.bank(spec, demos.per_site(spec, args.eval_demos), args.seed + 40_000)
     evaluator = Evaluator(spec.make_env(args.wave_envs), spec.policy, config, params, args.wave_envs, spec.horizon)
