@@ -56,8 +56,8 @@ CONFIG_FLAGS = {
 
 def config_flags(parser, group: str) -> None:
     """Adds the config flags of ``group`` (``CONFIG_FLAGS``) to ``parser``."""
-    from efn_jax.running import cli
     from efn_jax import config as config_lib
+    from efn_jax.running import cli
 
     config = config_lib.EFNConfig()
     for flag, path, what, unset in CONFIG_FLAGS[group]:

@@ -13,8 +13,7 @@ below it:
     evaluation  the frozen evaluation: the compiled rollout and its waves, the pipeline, dependence, Table 1
 
 The core math, ``act`` and ``make_act_fn`` are importable from here directly; ``export_policy`` and ``load_policy``
-are loaded on first use (they pull in orbax). ``act`` is imported eagerly: an import of a submodule named ``act``
-must not shadow the function. A module's name from before the layers (``efn_jax.experiment``, ``efn_jax.bank``,
+are loaded on first use (they pull in orbax). A module's name from before the layers (``efn_jax.experiment``, ``efn_jax.bank``,
 ...) still resolves to that module in its layer (``MOVED``).
 """
 from efn_jax import config

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax.memory import bank as banklib
 from efn_jax.learning import networks as nets
 from efn_jax.learning.act import act, make_act_fn
+from efn_jax.memory import bank as banklib
 from efn_jax.memory.keys import mean_max_key
 from efn_jax.retrieval.retrieval import retrieve
 

@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax.learners import gcttt, r2a
 from efn_jax.learning import networks, reward as reward_lib, sac
 from efn_jax.learning import residual as residual_lib
+from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.keys import mean_max_key
 from efn_jax.retrieval.retrieval import candidate_scores
 

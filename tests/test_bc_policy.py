@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax.learning import networks
-from efn_jax.running import runs
 from efn_jax.learning.act import make_act_fn
+from efn_jax.memory import bank as bank_lib
+from efn_jax.running import runs
 from efn_jax.running.checkpoint import export_policy, load_policy
 from envs import bc_policy, rollout
 from references import ref_bc_forward

@@ -10,8 +10,8 @@ import optax
 import pytest
 from flax import struct
 
-from efn_jax.memory import bank as banklib
 from efn_jax.learning.act import make_act_fn
+from efn_jax.memory import bank as banklib
 from efn_jax.running.checkpoint import (CONFIG_FILE, PARAMS_FILE, CheckpointError, all_steps, export_policy,
                                 latest_step, load_policy, restore_checkpoint, save_checkpoint)
 

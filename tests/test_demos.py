@@ -17,9 +17,9 @@ import pytest
 import test_learning as toy
 import test_learning_sites as site_toy
 from efn_jax.memory import bank as B
-from efn_jax.running import experiment
 from efn_jax.memory import growth
 from efn_jax.retrieval.retrieval import RetrievalConfig, candidate_rollouts, retrieve
+from efn_jax.running import experiment
 from efn_jax.running.trainer import Trainer
 
 L, C, TA, DA, DL = 2, 8, 2, 3, 4

@@ -24,22 +24,22 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax import learners
-from efn_jax.learning import controllers, networks
+from efn_jax.errors import UsageError
 from efn_jax.evaluation import evaluator, live_growth, report
 from efn_jax.evaluation import pipeline
-from efn_jax.memory import growth
-from efn_jax.running import runs
-from efn_jax.learning.act import act
-from efn_jax.running.checkpoint import export_policy, load_policy
-from efn_jax.errors import UsageError
-from efn_jax.memory.keys import mean_max_key
 from efn_jax.learners import gcttt
+from efn_jax.learning import controllers, networks
+from efn_jax.learning.act import act
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory import growth
+from efn_jax.memory.keys import mean_max_key
 from efn_jax.metrics import pooled_success, summarize, wilson_interval
 from efn_jax.retrieval.retrieval import candidate_scores
 from efn_jax.retrieval.similarity import sinkhorn_similarity
+from efn_jax.running import runs
+from efn_jax.running.checkpoint import export_policy, load_policy
 from scripts import load_script
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import test_learning as toy
-from efn_jax.running import checkpoint, experiment
-from efn_jax.learning import controllers
 from efn_jax import config as config_lib
+from efn_jax.learning import controllers
 from efn_jax.learning.act import make_act_fn
-from efn_jax.memory.collect import run_episodes
 from efn_jax.learning.networks import init_params
+from efn_jax.memory.collect import run_episodes
+from efn_jax.running import checkpoint, experiment
 from efn_jax.running.trainer import Trainer
 
 CONFIG = toy.CONFIG.replace(sac=dict(teacher_weight=1.0, batch_size=32, updates_per_step=1),

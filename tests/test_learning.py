@@ -33,13 +33,13 @@ import numpy as np
 import pytest
 from brax.envs.base import State
 
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax.learning import controllers
-from efn_jax.running import experiment
-from efn_jax.memory.collect import append_episodes, run_episodes
 from efn_jax.config import Shapes
+from efn_jax.learning import controllers
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
+from efn_jax.running import experiment
 from efn_jax.running.trainer import Trainer
 
 GOALS = np.array([[-0.35, 0.0], [0.35, 0.0]], np.float32)  # one goal per task

@@ -33,13 +33,13 @@ import pytest
 from brax.envs.base import State
 
 import test_learning as toy
-from efn_jax.memory import bank as bank_lib
-from efn_jax.learning import controllers
 from efn_jax.evaluation import dependence, live_growth
-from efn_jax.running import experiment
+from efn_jax.learning import controllers
+from efn_jax.memory import bank as bank_lib
 from efn_jax.memory import growth
 from efn_jax.memory.collect import append_episodes, run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
+from efn_jax.running import experiment
 from efn_jax.running.trainer import Trainer
 
 SHIFT = 0.3  # |d_s|: twice the success radius, so the base policy mostly misses

@@ -8,8 +8,8 @@ import pytest
 
 import envs
 from efn_jax import config as config_lib
-from efn_jax.running import footprint
 from efn_jax.errors import UsageError
+from efn_jax.running import footprint
 
 CFG = config_lib.smoke()
 

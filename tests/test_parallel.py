@@ -74,8 +74,8 @@ def _setup(groups=GROUPS):
 def _trainers(cfg, env, policy, devices, sharded=False):
     import jax
 
-    from efn_jax.running.parallel import ParallelTrainer
     from efn_jax.learning.sharding import make_mesh
+    from efn_jax.running.parallel import ParallelTrainer
 
     pt = ParallelTrainer(cfg, env, policy, make_mesh(devices), bank_sharded=sharded)
     return pt, jax.jit(pt.init), jax.jit(pt.epoch, static_argnums=2)
@@ -148,9 +148,9 @@ def work_retrieval():
     import jax.numpy as jnp
     from jax.sharding import PartitionSpec as P
 
+    from efn_jax.learning.sharding import DATA, bank_specs, make_mesh, put, take_rows
     from efn_jax.memory.keys import mean_max_key
     from efn_jax.retrieval.retrieval import RetrievalConfig, retrieve, retrieve_sharded
-    from efn_jax.learning.sharding import DATA, bank_specs, make_mesh, put, take_rows
 
     mesh = make_mesh(DEVICES)
     bank, tokens, instructions = _retrieval_bank(DEVICES)

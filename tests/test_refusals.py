@@ -12,9 +12,9 @@ import jax.numpy as jnp
 import pytest
 
 import envs
+from efn_jax import config as config_lib
 from efn_jax.memory import bank as bank_lib
 from efn_jax.running import checkpoint
-from efn_jax import config as config_lib
 from scripts import load_script
 
 CFG = config_lib.smoke()

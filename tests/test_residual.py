@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax.learning import networks
 from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.act import act
+from efn_jax.memory import bank as bank_lib
 
 N = 64  # base actions per check
 

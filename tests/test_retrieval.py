@@ -10,9 +10,9 @@ import pytest
 from scipy import stats
 
 from efn_jax import RetrievalConfig, mean_max_key, retrieve
+from efn_jax.config import IMPLS
 from efn_jax.memory import bank as bank_lib
 from efn_jax.retrieval import topk
-from efn_jax.config import IMPLS
 
 L, C, TA, DA, DL = 4, 16, 2, 3, 8
 SLOT, ROLLOUTS = 10, 12

@@ -7,9 +7,9 @@ import os
 import jax.numpy as jnp
 import pytest
 
-from efn_jax.running import atomic, checkpoint, rundir
 from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
+from efn_jax.running import atomic, checkpoint, rundir
 
 IDENTITY = dict(env_version=1, suite="spatial", tasks=None, physics="jax")
 CFG = config_lib.smoke()

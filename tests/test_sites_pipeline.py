@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import envs
-from efn_jax.memory import bank_io
 from efn_jax import config as config_lib
 from efn_jax.evaluation import dependence, pipeline
+from efn_jax.memory import bank_io
 from efn_jax.running import experiment, runs
 
 TASK = envs.list_tasks("object")[0].split("/", 1)[1]

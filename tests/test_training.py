@@ -23,13 +23,13 @@ import pytest
 import envs
 from scripts import load_script
 from efn_jax import config as config_lib
-from efn_jax.memory import bank as bank_lib
-from efn_jax.learning import controllers
-from efn_jax.running import experiment, offline, rundir
-from efn_jax.learning.act import context
-from efn_jax.memory.collect import run_episodes
 from efn_jax.errors import UsageError
+from efn_jax.learning import controllers
+from efn_jax.learning.act import context
 from efn_jax.learning.reward import RunningNorm
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory.collect import run_episodes
+from efn_jax.running import experiment, offline, rundir
 from efn_jax.running.trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -485,8 +485,8 @@ def test_resact_inputs_restart_with_every_episode(params):
 
 # ----------------------------------------------------------------------------------------------- stops and resumes
 def test_the_training_state_is_sized_before_it_is_allocated(setup):
-    from efn_jax.running import footprint
     from efn_jax.learning.sharding import tree_nbytes
+    from efn_jax.running import footprint
 
     need = footprint.training_bytes(CFG, setup["spec"])
     assert need["replay"] == tree_nbytes(setup["before"].replay)

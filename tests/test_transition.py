@@ -5,10 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
 from efn_jax.learning import networks, sac
 from efn_jax.learning.act import context, make_act_fn
+from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.keys import mean_max_key
 from efn_jax.retrieval.retrieval import retrieve
 

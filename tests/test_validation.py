@@ -12,11 +12,11 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from efn_jax.memory import bank as bank_lib
 from efn_jax import config as config_lib
-from efn_jax.running import footprint
 from efn_jax.errors import UsageError
+from efn_jax.memory import bank as bank_lib
 from efn_jax.retrieval.retrieval import RetrievalConfig
+from efn_jax.running import footprint
 from scripts import load_script
 
 nan, inf = math.nan, math.inf

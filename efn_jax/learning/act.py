@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 
 from efn_jax.config import EFNConfig
-from efn_jax.memory.keys import mean_max_key
 from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.networks import Context, base_action, policy_distribution, uses_correction, uses_transition
+from efn_jax.memory.keys import mean_max_key
 from efn_jax.retrieval.retrieval import retrieve
 
 

@@ -18,11 +18,11 @@ from typing import Any, Callable, NamedTuple, Sequence
 import jax
 import jax.numpy as jnp
 
-from efn_jax.learning.act import act, residual_of
-from efn_jax.memory.bank import ExperienceBank
 from efn_jax.config import EFNConfig, RetrievalConfig
-from efn_jax.memory.keys import mean_max_key
+from efn_jax.learning.act import act, residual_of
 from efn_jax.learning.networks import Context, base_action, uses_correction, uses_transition
+from efn_jax.memory.bank import ExperienceBank
+from efn_jax.memory.keys import mean_max_key
 from efn_jax.retrieval.retrieval import Retrieved, retrieve
 
 

@@ -19,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from efn_jax.errors import UsageError
 from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.collect import append_episodes, run_episodes
-from efn_jax.errors import UsageError
 
 MAX_WAVES = 64
 DEMO_STREAM = 50_000  # the seed offset of demonstration waves

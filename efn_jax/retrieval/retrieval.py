@@ -26,9 +26,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from efn_jax.retrieval import topk
-from efn_jax.memory.bank import ExperienceBank
 from efn_jax.config import EXACT_MATCH, RetrievalConfig
+from efn_jax.memory.bank import ExperienceBank
+from efn_jax.retrieval import topk
 
 
 class Retrieved(NamedTuple):

@@ -38,25 +38,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from efn_jax.memory import bank as bank_lib
-from efn_jax import learners
-from efn_jax.running import checkpoint, chunks, footprint, offline, rundir, train_loop
-from efn_jax.learning import controllers
-from efn_jax.learning.controllers import Branch
 from efn_jax import config as config_lib
-from efn_jax.learning import residual as residual_lib
-from efn_jax.running.atomic import write_json
-from efn_jax.memory.collect import run_episodes
+from efn_jax import learners
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.interface import EnvSpec
-from efn_jax.running.interrupts import Interrupts
+from efn_jax.learning import controllers
+from efn_jax.learning import residual as residual_lib
+from efn_jax.learning.controllers import Branch
+from efn_jax.learning.sharding import choose_bank_placement, device_name, make_mesh, tree_nbytes
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory.collect import run_episodes
 from efn_jax.metrics import gap_outside_intervals, summarize
+from efn_jax.retrieval.retrieval import distance_percentile
+from efn_jax.running import checkpoint, chunks, footprint, offline, rundir, train_loop
+from efn_jax.running.atomic import write_json
+from efn_jax.running.interrupts import Interrupts
 from efn_jax.running.offline import offline_bank
 from efn_jax.running.parallel import ParallelTrainer
-from efn_jax.retrieval.retrieval import distance_percentile
 from efn_jax.running.trainer import teacher_for
-from efn_jax.learning.sharding import choose_bank_placement, device_name, make_mesh, tree_nbytes
 
 EVAL_STREAM = 20_000  # seed offset of the final evaluation's keys
 

@@ -16,11 +16,11 @@ import os
 
 import jax
 
-from efn_jax.memory import bank as bank_lib
-from efn_jax.memory import demos
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.learning.sharding import tree_nbytes
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory import demos
 
 FIT_FRACTION = 0.8  # the share of the available memory a suggested smaller size may take
 

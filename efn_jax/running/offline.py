@@ -21,15 +21,15 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from efn_jax.memory import bank as bank_lib
-from efn_jax.memory import bank_io, demos
-from efn_jax.learning import controllers
-from efn_jax.running import footprint
-from efn_jax.running.chunks import divisors_up_to
-from efn_jax.memory.collect import append_episodes, run_episodes_chunked
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
+from efn_jax.learning import controllers
+from efn_jax.memory import bank as bank_lib
+from efn_jax.memory import bank_io, demos
+from efn_jax.memory.collect import append_episodes, run_episodes_chunked
 from efn_jax.retrieval.retrieval import retrievable_rows
+from efn_jax.running import footprint
+from efn_jax.running.chunks import divisors_up_to
 
 ORIGIN_FILE = "origin.json"  # beside the bank's own files: what it was collected from (bank_origin)
 OFFLINE_STREAM = 10_000  # the seed offset of the offline bank's keys

@@ -23,8 +23,8 @@ from typing import Any
 import jax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from efn_jax.learning import sac
 from efn_jax.config import EFNConfig
+from efn_jax.learning import sac
 from efn_jax.learning.sharding import DATA, bank_specs, put
 from efn_jax.running.trainer import Carry, Trainer
 

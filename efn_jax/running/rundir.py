@@ -20,10 +20,10 @@ import json
 import os
 import tempfile
 
+from efn_jax.errors import UsageError
 from efn_jax.memory import bank_io
 from efn_jax.running import checkpoint
 from efn_jax.running.atomic import write_text
-from efn_jax.errors import UsageError
 from efn_jax.running.runs import read_run_config
 
 CONFIG, METRICS, EVAL, POLICY, CHECKPOINTS = "config.json", "metrics.jsonl", "eval.json", "policy", "checkpoints"
