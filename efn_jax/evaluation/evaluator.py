@@ -107,10 +107,15 @@ def baseline_args(baselines: dict) -> dict:
 
 def _branches(env, policy, config: EFNConfig, baselines: dict, bank, efn_params, args, num_envs: int,
               retrieval_temperature) -> list[Branch]:
-    """The rollout's branches in ``BRANCH`` order, then one per baseline of ``baselines`` ({name: config})."""
-    held = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval),
-            controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
-            controllers.efn_current_frame(policy, config, efn_params)]
+    """The rollout's branches in ``BRANCH`` order, then one per baseline of ``baselines`` ({name: config}). A main
+    checkpoint whose policy retrieves no row serves kNN-RAG (its bank and retrieval settings) and the baselines
+    alone: its own rows hold the base policy."""
+    held = [controllers.base(), controllers.knn_rag(policy, bank, config.retrieval)]
+    if config.method.use_retrieval:
+        held += [controllers.efn(policy, config, efn_params, bank, retrieval_temperature),
+                 controllers.efn_current_frame(policy, config, efn_params)]
+    else:
+        held += [controllers.base(), controllers.base()]
     return [Branch(c) for c in held] + [learners.get(name).evaluation_branch(policy, cfg, args[name], bank, num_envs)
                                         for name, cfg in baselines.items()]
 
@@ -227,6 +232,9 @@ class Evaluator:
             raise ValueError(f"unknown method {method!r}; use one of {tuple(BRANCH) + BASELINES}")
         if method not in self.branch:
             raise ValueError(f"{method} needs an Evaluator built with its checkpoint (baselines={{{method!r}: ...}})")
+        if method in (MAIN, CURRENT_FRAME) and not self.config.method.use_retrieval:
+            raise ValueError(f"{method} needs a main checkpoint whose policy retrieves (config {self.config.name!r} "
+                             f"trains {self.config.method.learner!r})")
         t0 = time.time()
         grows = method in GROWS if grow is None else bool(grow)
         waves = _Waves(self, method, bank, vol, self.grow_fn(admit, detector, threshold) if grows else None,
