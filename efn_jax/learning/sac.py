@@ -255,6 +255,16 @@ def _group_mean(x, axis_name):
     return x if axis_name is None else jax.lax.pmean(x, axis_name)
 
 
+def alpha_update(config: EFNConfig, state: TrainingState, alpha_opt, log_prob, valid, mean):
+    """(alpha loss, log alpha, its optimizer state) after one temperature step; unchanged for a deterministic
+    actor. ``mean`` averages the gradient over the data-parallel groups."""
+    if config.method.deterministic:
+        return jnp.zeros(()), state.log_alpha, state.alpha_opt_state
+    al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config), valid)
+    al_update, alpha_opt_state = alpha_opt.update(mean(al_grad), state.alpha_opt_state, state.log_alpha)
+    return al_loss, optax.apply_updates(state.log_alpha, al_update), alpha_opt_state
+
+
 def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Context, batch: Transition,
              axis_name=None):
     """Critic update, actor update, temperature update and the soft target update (Algorithm B.1).
@@ -295,19 +305,12 @@ def sgd_step(config: EFNConfig, state: TrainingState, ctx: Context, next_ctx: Co
             a_updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state, state.actor_params)
             actor_params = optax.apply_updates(state.actor_params, a_updates)
 
-    if config.method.deterministic:
-        al_loss, log_alpha, alpha_opt_state = jnp.zeros(()), state.log_alpha, state.alpha_opt_state
-    else:
-        al_loss, al_grad = jax.value_and_grad(alpha_loss)(state.log_alpha, log_prob, target_entropy(config),
-                                                          batch.valid)
-        al_grad = mean(al_grad)
-        al_update, alpha_opt_state = alpha_opt.update(al_grad, state.alpha_opt_state, state.log_alpha)
-        log_alpha = optax.apply_updates(state.log_alpha, al_update)
+    al_loss, log_alpha, alpha_opt_state = alpha_update(config, state, alpha_opt, log_prob, batch.valid, mean)
     if config.sac.actor_warmup > 0:  # critic-only steps first: the actor and alpha keep their initial values
-        actor_moves = state.grad_steps >= config.sac.actor_warmup
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(actor_moves, a, b), new, old)
-        actor_params, actor_opt_state = keep((actor_params, actor_opt_state), (state.actor_params, state.actor_opt_state))
-        log_alpha, alpha_opt_state = keep((log_alpha, alpha_opt_state), (state.log_alpha, state.alpha_opt_state))
+        actor_params, actor_opt_state, log_alpha, alpha_opt_state = jax.tree.map(
+            lambda new, old: jnp.where(state.grad_steps >= config.sac.actor_warmup, new, old),
+            (actor_params, actor_opt_state, log_alpha, alpha_opt_state),
+            (state.actor_params, state.actor_opt_state, state.log_alpha, state.alpha_opt_state))
 
     with jax.named_scope("target_update"):
         target_critic_params = polyak(state.target_critic_params, critic_params, config.sac.tau)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import functools
 import operator
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -227,6 +228,41 @@ def _unpack_bf16(packed):
     return as_f32(packed << 16), as_f32(packed & jnp.uint32(0xFFFF0000))
 
 
+class _Blocks(NamedTuple):
+    """How the Sinkhorn kernel reads K's row blocks: ``exact(r)`` the float32 pieces of row block ``r`` from memory,
+    ``load(r)`` the pieces the iterations use, ``kept`` the resident blocks (packed with bfloat16), ``unkeep`` their
+    unpacking, ``rows_of(r)`` the block's row slice, ``col_ok`` the valid columns of each piece."""
+
+    exact: Callable
+    load: Callable
+    kept: list
+    unkeep: Callable
+    rows_of: Callable
+    col_ok: tuple
+    pieces: int
+    width: int
+
+
+def _blocks(k_ref, *, l2, block_r, resident, l2p, bf16) -> _Blocks:
+    pieces = 2 if bf16 else 1
+    w = l2p // pieces
+    # the first piece is indexed without an offset, and the float32 block read whole, so that the float32 program
+    # stays the one timed before the bfloat16 variant existed (bench/probes/kernel_jaxprs.py)
+    iota = jnp.arange(w, dtype=jnp.int32)
+    col_ok = (iota < l2,) + tuple(i * w + iota < l2 for i in range(1, pieces))
+    rows_of = lambda r: pl.ds(r * block_r, block_r)
+
+    def exact(r):
+        if not bf16:
+            return (k_ref[rows_of(r), :],)
+        return tuple(k_ref[rows_of(r), pl.ds(i * w, w)] for i in range(pieces))
+
+    keep = (lambda ks: _pack_bf16(*ks)) if bf16 else (lambda ks: ks)
+    unkeep = _unpack_bf16 if bf16 else (lambda ks: ks)
+    return _Blocks(exact, lambda r: unkeep(keep(exact(r))), [keep(exact(r)) for r in range(resident)], unkeep,
+                   rows_of, col_ok, pieces, w)
+
+
 def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps, n_iter, block_r, resident, l1p,
                           l2p, bf16):
     """``n_iter`` iterations u = a / (K v), v = b / (K^T u) for one pair, one pass over K each, then
@@ -237,26 +273,10 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
     halves rounded to bfloat16 and kept packed in one uint32 [block_r, L2p / 2] (half the registers, so all
     four blocks of a 256 x 256 pair stay on chip). The score then weighs the bfloat16 K the iterations
     balanced, and takes S from the float32 K."""
-    pieces = 2 if bf16 else 1
-    w = l2p // pieces
+    b = _blocks(k_ref, l2=l2, block_r=block_r, resident=resident, l2p=l2p, bf16=bf16)
+    pieces, w = b.pieces, b.width
     nb = l1p // block_r
     streamed = nb - resident
-    # the first piece is indexed without an offset, and the float32 block read whole, so that the float32 program
-    # stays the one timed before the bfloat16 variant existed (bench/probes/kernel_jaxprs.py)
-    iota = jnp.arange(w, dtype=jnp.int32)
-    col_ok = (iota < l2,) + tuple(i * w + iota < l2 for i in range(1, pieces))
-    rows_of = lambda r: pl.ds(r * block_r, block_r)
-
-    def exact(r):
-        """The float32 pieces of row block ``r``, read from memory."""
-        if not bf16:
-            return (k_ref[rows_of(r), :],)
-        return tuple(k_ref[rows_of(r), pl.ds(i * w, w)] for i in range(pieces))
-
-    keep = (lambda ks: _pack_bf16(*ks)) if bf16 else (lambda ks: ks)
-    unkeep = _unpack_bf16 if bf16 else (lambda ks: ks)
-    load = lambda r: unkeep(keep(exact(r)))
-    kept = [keep(exact(r)) for r in range(resident)]
 
     def row_scaling(r, ks, v):
         rows = r * block_r + jnp.arange(block_r, dtype=jnp.int32)
@@ -271,38 +291,42 @@ def _sinkhorn_iter_kernel(k_ref, m_ref, u_ref, v_ref, score_ref, *, l1, l2, eps,
         v = carry[pieces:]
         col = tuple(jnp.zeros(w, jnp.float32) for _ in range(pieces))
         for r in range(resident):
-            col = add_col_share(r, unkeep(kept[r]), v, col)
+            col = add_col_share(r, b.unkeep(b.kept[r]), v, col)
 
         def streamed_block(j, col):
             r = resident + jnp.where(jax.lax.rem(t, 2) == 0, j, streamed - 1 - j)  # last read, first re-read
-            return add_col_share(r, load(r), v, col)
+            return add_col_share(r, b.load(r), v, col)
 
         col = jax.lax.fori_loop(0, streamed, streamed_block, col)
-        return v + tuple(jnp.where(ok, (1.0 / l2) / jnp.where(ok, c, 1.0), 0.0) for c, ok in zip(col, col_ok))
+        return v + tuple(jnp.where(ok, (1.0 / l2) / jnp.where(ok, c, 1.0), 0.0) for c, ok in zip(col, b.col_ok))
 
-    v0 = tuple(ok.astype(jnp.float32) for ok in col_ok)
+    v0 = tuple(ok.astype(jnp.float32) for ok in b.col_ok)
     carry = jax.lax.fori_loop(0, n_iter, iteration, v0 + v0)
     v_prev, v = carry[:pieces], carry[pieces:]
 
     def score(r, ks, acc):
         u = row_scaling(r, ks, v_prev)  # the u of the last iteration, recomputed bit for bit
-        u_ref[rows_of(r)] = u
-        m = m_ref[rows_of(r)][:, None]
-        for k, k32, vi in zip(ks, exact(r) if bf16 else ks, v):
+        u_ref[b.rows_of(r)] = u
+        m = m_ref[b.rows_of(r)][:, None]
+        for k, k32, vi in zip(ks, b.exact(r) if bf16 else ks, v):
             s = m + eps * jnp.log(jnp.where(k32 > 0, k32, 1.0))
             acc = acc + jnp.sum(jnp.where(k32 > 0, u[:, None] * k * vi[None, :] * s, 0.0))
         return acc
 
     total = jnp.float32(0.0)
     for r in range(resident):
-        total = score(r, unkeep(kept[r]), total)
-    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, load(r), acc), total)
+        total = score(r, b.unkeep(b.kept[r]), total)
+    total = jax.lax.fori_loop(resident, nb, lambda r, acc: score(r, b.load(r), acc), total)
+    _write_v(v_ref, v, w, bf16)
+    score_ref[...] = jnp.full((1,), total, jnp.float32)
+
+
+def _write_v(v_ref, v, w, bf16):
     if bf16:
         for i, vi in enumerate(v):
             v_ref[pl.ds(i * w, w)] = vi
     else:
         v_ref[...] = v[0]
-    score_ref[...] = jnp.full((1,), total, jnp.float32)
 
 
 def sinkhorn_iterations(kernel, m, l1: int, l2: int, eps: float, n_iter: int, *, interpret: bool = False,
