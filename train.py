@@ -2,7 +2,7 @@
 
     python train.py --num_envs 256                       # default suite and preset
     python train.py --preset smoke --suite long          # tiny CPU run
-    python train.py --preset fast --num_envs 1024 --max_minutes 4.6 --suite long   # learns in minutes on a GPU
+    python train.py --preset fast --num_envs 1024 --max_minutes 5 --suite long     # a short run on a GPU
     python train.py --resume --run_dir runs/<name>       # continue exactly where a run stopped
     python train.py --preset fast --method r2a           # a baseline of App. B.4: resact | r2a | gcttt
     python train.py --preset fast --ablation no_sac      # a row of the paper's ablation table

@@ -9,16 +9,15 @@ an action head that maps many latents to one action. Norms scale exactly: |z_t| 
 Sharing E matters to the learner: the paper's critic sees the action tokens mean-pooled over T_a (App. B.3),
 and with a shared E that pooled vector holds the chunk's mean control exactly (mean_t z_t E^T / scale). With
 one random E_t per step (ENV_VERSION <= 4) it did not, and the critic's action gradient, identical for every
-token, decoded into different controls at the four steps. Measured (bench/probes/critic_action_view.py, CPU): the
-default critic fitted to a Q of the chunk's mean control reaches held-out R^2 0.90 with the shared embedding
-and 0.36 with one per token.
+token, decoded into different controls at the four steps (a critic fitted to a Q of the chunk's mean control,
+with either embedding: bench/probes/critic_action_view.py, its result in bench/results/README.md).
 
 The default gain ``LATENT_GAIN = 4`` sets the units of the latent space, and with them what a residual of a
 given size does to the robot: SAC explores with a residual that is near-uniform over its tanh range early on
 (and again whenever the entropy target asks for it), so with the default range +-0.5 per latent entry the
 random part of the executed control is ~0.3 / LATENT_GAIN of the control range per control step. With unit
-gain that was 10x the base policy's own action noise and loosened grasps through the grip channel (measured:
-training-time success fell from 67% to 20-30%, bench/results/learning/README.md); at gain 4 it is ~0.07,
+gain that is ten times the base policy's own action noise and loosens grasps through the grip channel (the runs:
+bench/results/learning/README.md); at gain 4 it is ~0.07,
 while a saturated residual can still move a control entry by ~0.4 per step, enough to cancel the base
 policy's few-cm perception and placement biases.
 """

@@ -10,11 +10,10 @@ aligns the gripper with the *perceived* object and misses it by the shift. One f
     env = envs.make("object", sites=TRAIN_SITES)   # each episode draws its site from [0, 64)
     env.reset(key).info["site"], .info["view_shift"]
 
-Calibration (base policy alone, first episode of 1024 envs per suite and seed over TRAIN_SITES, NVIDIA H200, JAX
-0.11.2; envs/README.md "Deployment sites"): object 65% -> 34%, spatial 70% -> 39% (seeds 0 and 1 pooled), goal
-73% -> 37%, long 51% -> 18%; 63 (object) / 64 (spatial) / 63 (goal) of the 64 training sites have successes. The
-clip keeps a grasp that really is on the object within `envs.base_policy.NEAR_XY` of where the camera sees it
-(3 cm: else the base would take a corrected grasp for a miss).
+The shift's spread is chosen so that the base policy's success falls well below its fixed-scene success at every
+suite and yet almost every training site keeps some successes (the calibration runs: envs/README.md "Deployment
+sites"). The clip keeps a grasp that really is on the object within `envs.base_policy.NEAR_XY` of where the camera
+sees it (3 cm: else the base would take a corrected grasp for a miss).
 
 Named site ranges, ``(first, count)``, fixed now: the training sites, and held-out sites that no training run
 may use (the test of generalisation to an unseen site's calibration).
@@ -24,14 +23,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-# Why these values: base success over TRAIN_SITES 65->34% (object), 70->39% (spatial), successes at 63/64 sites.
+# Why these values: the base policy's success roughly halves over TRAIN_SITES, and nearly every site keeps successes
 SITE_SHIFT_STD = 0.02  # m per axis: the camera miscalibration's spread over sites
 SITE_SHIFT_MAX = 0.025  # m: the norm is clipped: no site hopeless for the base, and below base_policy.NEAR_XY
 SITE_SEED = 20250611  # the fixed seed of every site's shift (a site's shift never changes)
 
 TRAIN_SITES = (0, 64)  # (first, count): the sites training runs draw from
 HELD_OUT_SITES = (1000, 16)  # (first, count): sites never used in training, for evaluation on unseen calibrations
-# A second held-out range, fixed on 2026-12-23 before any run evaluated the site demonstrations: results reported on
+# A second held-out range, fixed before any run evaluated the site demonstrations: results reported on
 # HELD_OUT_SITES are confirmed on it, so that no choice made while looking at the first range carries over
 HELD_OUT_SITES_2 = (2000, 16)
 

@@ -61,12 +61,11 @@ def paper() -> EFNConfig:
 
 
 def fast() -> EFNConfig:
-    """``default`` with the SAC settings that learn in a few minutes of wall time at ~1024 envs on one GPU
-    (bench/results/learning/README.md): 32 gradient steps of batch 512 per actor step, a success bonus of 5
-    (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for actor
-    and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
-    gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
-    five changes matters has not been measured."""
+    """``default`` with SAC settings for short runs at ~1024 envs on one GPU: 32 gradient steps of batch 512 per
+    actor step, a success bonus of 5 (normalised reward units) on successful episode ends, Polyak tau 0.02 (App.
+    B.2: 0.005), Adam 1e-3 for actor and critic (App. B.2: 3e-4) and initial alpha 0.01: the paper's values need
+    more gradient steps than a short run has to move the policy off the base (the runs under both:
+    bench/results/learning/README.md)."""
     return EFNConfig(name="fast", network=_bounded(),
                      sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
                                    init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
@@ -96,13 +95,14 @@ def sites() -> EFNConfig:
     there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
     bench/results/README.md "Site demonstrations"). The residual may move the control by a
     whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
-    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
-    that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
-    after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
-    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs. Beside
-    SAC the actor's squashed mean is distilled toward the site demonstrator's correction at the actor's own states
-    (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a site's correction,
-    and at a held-out site, where there is no teacher, only that site's retrieved experience can stand in for it."""
+    base policy's success, bench/results/README.md "Site demonstrations"), exploring with a twentieth of that range.
+    With that much authority the dense reward of Eq. 13 can be raised without succeeding (its motion term pays for
+    moving, [p]_+ for returning after moving away; the run: bench/results/README.md "Site demonstrations"), so the
+    residual learns from the env's success, as the baselines do, and the retrieved experience enters through the
+    networks' inputs. Beside SAC the actor's squashed mean is distilled toward the site demonstrator's correction at
+    the actor's own states (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a
+    site's correction, and at a held-out site, where there is no teacher, only that site's retrieved experience can
+    stand in for it."""
     config = fast()
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(

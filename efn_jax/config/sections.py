@@ -75,8 +75,8 @@ class SACConfig:
     init_alpha: float = 0.1
     entropy_kappa: float = 0.25  # target entropy = -kappa * dim(residual)
     # Fixed at every num_envs (not scaled with it, unlike SPEC.md's default): 2,048 samples per actor step, i.e. 8
-    # replayed samples per new transition at 256 envs, 2 at 1,024, 0.5 at 4,096. Every measured throughput and
-    # learning figure used these values; --set sac.batch_size=B --set sac.updates_per_step=U changes them.
+    # replayed samples per new transition at 256 envs, 2 at 1,024, 0.5 at 4,096 (the throughput and learning runs of
+    # bench/results used these values); --set sac.batch_size=B --set sac.updates_per_step=U changes them.
     batch_size: int = 256
     updates_per_step: int = 8  # gradient steps per actor step (one actor step = all envs step once)
     replay_capacity: int = 200_000

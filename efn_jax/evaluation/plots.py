@@ -52,7 +52,7 @@ def plot_growth(curves: dict, path: str, title: str = "", baselines: dict | None
 
 
 def _finish(fig, ax, path: str, ylabel: str, title: str) -> str:
-    """A success plot's y axis (0-100%), title, grid and legend; saved to ``path``."""
+    """A success plot's y axis (percent, 0 to 100), title, grid and legend; saved to ``path``."""
     ax.set_ylabel(ylabel)
     ax.set_ylim(-2, 102)
     ax.set_title(title)

@@ -16,10 +16,10 @@ when asked for in interpret mode (``interpret=True``, the CPU tests).
   bfloat16, two values packed per 32-bit word, so that a 256 x 256 pair's K stays on chip (opt-in until timed).
 
 Every kernel takes its tiles and pipeline stages from ``efn_jax.retrieval.tiles`` at trace time: the largest of its
-configurations whose estimated shared memory fits the device's limit per block (an H100's or H200's 232448 bytes,
-an A100's 166912), so that a launch does not fail on a card or at a shape that fixed tiles would not fit. On an
-H100 or H200 (and in interpret mode, which plans for an H100) the persistent retrieval kernel at d=256 runs 64-row
-key tiles, since 128 x 128 tiles ask for 262144 bytes (``tiles.plan_score_block_maxima``).
+configurations whose estimated shared memory fits the device's limit per block (232448 bytes on Hopper, 166912 on
+sm_80), so that a launch does not fail on a card or at a shape that fixed tiles would not fit. Under Hopper's limit
+(and in interpret mode, which plans for it) the persistent retrieval kernel at d=256 runs 64-row key tiles, since
+128 x 128 tiles ask for 262144 bytes (``tiles.plan_score_block_maxima``).
 """
 from __future__ import annotations
 

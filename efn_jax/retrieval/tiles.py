@@ -3,9 +3,10 @@
 Triton keeps a kernel's pipelined dot operands and the scratch of its layout changes in shared memory, and a launch
 that asks for more than the device's per-block maximum fails at run time ("RESOURCE_EXHAUSTED: Shared memory size
 limit exceeded"). Hard-coded tiles that fit one card can thus fail on another, or at another shape: the persistent
-retrieval kernel asked for 262144 bytes of the 232448 an H100 or H200 allows at N=1e6, d=256, bfloat16. Each kernel
-therefore takes its tiles from a ``TilePlan``: the first configuration, in the kernel's order of preference (the
-fastest tiles measured on Hopper first, then ever smaller ones), whose estimated shared memory fits the limit. Everything here
+retrieval kernel's 128 x 128 tiles ask for 262144 bytes of the 232448 a Hopper card (sm_90) allows at d=256,
+bfloat16. Each kernel therefore takes its tiles from a ``TilePlan``: the first configuration, in the kernel's order
+of preference (its fastest tiles on Hopper first, then ever smaller ones), whose estimated shared memory fits the
+limit. Everything here
 except ``device_smem_limit`` is plain Python, so a plan can be checked for any card on a machine without one.
 
 The estimate (bytes), as Triton lays these kernels out:
@@ -26,13 +27,11 @@ The estimate (bytes), as Triton lays these kernels out:
 * ``sinkhorn_iterations``: no dot; its row blocks live in registers (16384 values), and shared memory holds only
   the scratch of the cross-warp column sums, num_warps * block_n * 4 bytes.
 
-Calibration: XLA's Triton compiler logs each kernel's shared memory ("Shared memory usage", with
-``TF_CPP_VMODULE=xtile_compiler=2``). On an H200 (jax 0.11.2) the estimate was at or above the logged bytes for all
-364 configurations tried of the four kernels (tiles 16-256, 1-4 stages, 2- and 4-byte operands), equal for 111,
-among them every bfloat16 score kernel with 64-128 queries and 64-128 rows per tile and 2+ stages (the paper's
-tiles); above it mostly for 16-query tiles and 4-byte operands, whose dots pipeline one stage fewer. Triton's
-pipeline for pre-Hopper tensor cores (an A100's) also keeps one stage fewer, so the estimate should bound it too
-(not measured). ``tests/test_tiles.py`` keeps a sample of those figures.
+The estimate is meant to bound what XLA's Triton compiler logs as each kernel's shared memory ("Shared memory
+usage", with ``TF_CPP_VMODULE=xtile_compiler=2``): exact where the dots pipeline every stage, above it where they
+pipeline one stage fewer (16-query tiles, 4-byte operands, and Triton's pipeline for pre-Hopper tensor cores). The
+comparison with the logged sizes is in bench/results/README.md ("Tiles sized from the device's shared memory");
+``tests/test_tiles.py`` keeps a sample of the logged figures.
 """
 from __future__ import annotations
 
@@ -185,7 +184,7 @@ def plan_score_block_maxima(nq: int, d: int, itemsize: int, smem_limit: int = DE
     Persistent: the whole padded channel count (pow2(d), <= 512 by the kernel) held on chip with block_q
     queries, and of the row tiles and stages that fit, the most key rows in flight (block_n x stages, at most
     ``IN_FLIGHT_ROWS``, stages at most ``MAX_STAGES``), the larger tile on a tie; fewer queries per tile only
-    where nothing fits (each extra query tile reads every key once more). At d=256 bfloat16 on an H100 or H200
+    where nothing fits (each extra query tile reads every key once more). At d=256 bfloat16 under Hopper's limit
     that is 64 rows x 4 stages (128 x 2 asks for 262144 bytes); more key rows in flight hide more of the HBM
     latency, the kernel's bound."""
     block_q = min(128, max(16, pow2(nq)))
