@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any
+from typing import Any, Callable
 
 from efn_jax.errors import check_fields
 
@@ -118,15 +118,20 @@ def is_declared(name: str) -> bool:
     return name in BUILTIN or name in declared()
 
 
+def named(name: str, shipped: dict, every: Callable[[], dict]):
+    """``shipped[name]``, else ``every()[name]`` (which loads the entry points); a ValueError naming the valid names
+    otherwise. A shipped learner is found without loading any entry point."""
+    if name in shipped:
+        return shipped[name]
+    found = every()
+    if name not in found:
+        raise ValueError(f"unknown learner {name!r}; valid: {', '.join(found)}")
+    return found[name]
+
+
 def declaration(name: str) -> Declaration:
-    """The learner ``name``'s declaration; a ValueError naming the valid ones otherwise. A shipped learner is found
-    without loading any entry point."""
-    if name in BUILTIN:
-        return BUILTIN[name]
-    every = declared()
-    if name not in every:
-        raise ValueError(f"unknown learner {name!r}; valid: {', '.join(every)}")
-    return every[name]
+    """The learner ``name``'s declaration; a ValueError naming the valid ones otherwise."""
+    return named(name, BUILTIN, declared)
 
 
 def with_learner(config, learner: str):

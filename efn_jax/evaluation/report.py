@@ -9,7 +9,8 @@ from efn_jax import learners
 from efn_jax.metrics import summarize
 
 # Each method's row label: the base policy's, kNN-RAG's, and each learner's declared one
-LABELS = {"base": "Base", "knn_rag": "+kNN-RAG", **{name: learners.get(name).label for name in learners.names()}}
+LABELS = {"base": "Base", "knn_rag": "+kNN-RAG",
+          **{name: learners.get(name).declaration.label for name in learners.names()}}
 # the rows that grow the bank under the largest Vol: kNN-RAG, and the learners declared to grow but the main one
 GROWING = ("knn_rag",) + tuple(n for n in learners.names() if learners.get(n).declaration.grows
                                and not learners.get(n).declaration.main)

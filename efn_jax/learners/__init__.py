@@ -28,12 +28,7 @@ def names() -> tuple[str, ...]:
 
 def get(name: str) -> Learner:
     """The learner called ``name``; a ValueError naming the valid ones otherwise."""
-    if name in SHIPPED:
-        return SHIPPED[name]
-    every = registry()
-    if name not in every:
-        raise ValueError(f"unknown learner {name!r}; valid: {', '.join(every)}")
-    return every[name]
+    return declarations.named(name, SHIPPED, registry)
 
 
 def find(method: str) -> Learner | None:

@@ -55,18 +55,6 @@ class Learner:
     def name(self) -> str:
         return self.declaration.name
 
-    @property
-    def label(self) -> str:
-        return self.declaration.label
-
-    @property
-    def style(self) -> str:
-        return self.declaration.style
-
-    @property
-    def train_flag(self) -> str:
-        return self.declaration.train_flag
-
     def frozen_branch(self, policy, config, params, bank, num_envs: int) -> Branch:
         """The frozen controller of a policy ``params`` trained as this learner, with its initial memory."""
         return Branch(self.frozen(policy, config, params, bank), memory=self.memory(config, num_envs))

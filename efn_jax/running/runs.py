@@ -160,9 +160,9 @@ def load_main(run: dict, needs_retrieval: bool) -> LoadedPolicy:
     except CheckpointError as e:
         raise UsageError(str(e)) from None
     if needs_retrieval and not loaded.config.method.inputs.retrieval:
-        learner = learners.of(loaded.config)
-        raise UsageError(f"checkpoint {run['path']!r} is a {learner.style} policy (trained with "
-                         f"{learner.train_flag}); pass it as the {learner.name} baseline and give an EFN checkpoint")
+        trained = learners.of(loaded.config).declaration
+        raise UsageError(f"checkpoint {run['path']!r} is a {trained.style} policy (trained with {trained.train_flag}); "
+                         f"pass it as the {trained.name} baseline and give an EFN checkpoint")
     return loaded
 
 
@@ -185,5 +185,5 @@ def load_baseline(template: str, suite: str, name: str, env_version=None, all_su
     trained, wanted = learners.of(loaded.config), learners.get(name)
     if trained is not wanted:
         return None, (f"{path!r} trained learner {trained.name!r}: a {name} baseline is trained with train.py "
-                      f"{wanted.train_flag}")
+                      f"{wanted.declaration.train_flag}")
     return loaded, None

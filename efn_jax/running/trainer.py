@@ -169,7 +169,7 @@ class Trainer:
         if not self._reads_bank:
             return None
         if self.bank_axis is not None:
-            raise ValueError(f"{self.learner.style} networks read the whole bank; train with a replicated bank")
+            raise ValueError(f"{self.learner.declaration.style} networks read the whole bank; train with a replicated bank")
         return self.learner.networks_memory(self.config, bank)
 
     # ------------------------------------------------------------------ data-parallel reductions
