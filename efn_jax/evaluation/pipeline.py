@@ -32,6 +32,7 @@ from efn_jax.memory import demos, growth
 from efn_jax.memory.bank import RETENTIONS, ExperienceBank
 from efn_jax.memory.growth import ADMIT
 from efn_jax.memory.keys import mean_max_key
+from efn_jax.memory.plan import plan_bank
 from efn_jax.retrieval.retrieval import retrieve
 from efn_jax.running import footprint, offline, runs
 
@@ -133,7 +134,7 @@ def offline_rollouts(spec, main, settings: EvalSettings) -> int:
     if settings.site_demos >= 0:
         return max((settings.site_demos,) + settings.volume_curve) * len(spec.task_ids) * spec.num_sites
     if settings.fresh_bank:
-        return main.config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+        return plan_bank(main.config.replace(bank=dict(source="base")), spec).rollouts
     return int(bank_lib.num_rollouts(main.bank))
 
 

@@ -110,9 +110,3 @@ def counts(bank_: bank_lib.ExperienceBank) -> dict:
         out[pair] = out.get(pair, 0) + 1
     return out
 
-
-def training_plan(spec, bank_config) -> tuple[dict, int]:
-    """(demonstrations per (task, site), free rollout slots) of the training bank a ``BankConfig`` asks for:
-    ``demo_levels`` by site, and room for ``grow_cap`` of the policy's own per task and site when it grows."""
-    room = bank_config.grow_cap * len(spec.task_ids) * spec.num_sites if bank_config.grow else 0
-    return levels(spec, bank_config.demo_levels), room

@@ -20,7 +20,7 @@ from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.learning.sharding import tree_nbytes
 from efn_jax.memory import bank as bank_lib
-from efn_jax.memory import demos
+from efn_jax.memory.plan import plan_bank
 
 FIT_FRACTION = 0.8  # the share of the available memory a suggested smaller size may take
 
@@ -77,20 +77,13 @@ def offline_bank_bytes(config: EFNConfig, spec) -> dict:
     twice while they are collected (stacked by the scan, then transposed); for demonstrations the bank (filled in
     place) and three waves (the last one's, and the next one's stacked and transposed). The envs' own state comes
     on top."""
-    b, s, horizon = config.bank, config.shapes, spec.horizon
-    if b.source == "demos":
-        need, room = demos.training_plan(spec, b)
-        total = sum(need.values())
-        slots = max(total + room, 1)
-        envs_at_once = 0 if total == 0 else demos.wave_size(need)
-        rollouts = total
-    else:
-        slots = envs_at_once = rollouts = b.rollouts_per_task * len(spec.task_ids) * spec.num_sites
-    bank = bank_lib.estimate_bytes(slots * horizon, s.token_shape, s.action_shape, s.instruction_dim, slots,
-                                   num_tasks=spec.num_task_ids)
-    recorded = envs_at_once * horizon * step_bytes(config)
-    peak = bank + 3 * recorded if b.source == "demos" else max(recorded + 2 * bank, 2 * recorded)
-    return dict(bank=bank, recorded=recorded, peak=peak, rollouts=rollouts, slots=slots, rows=slots * horizon)
+    plan, s, horizon = plan_bank(config, spec), config.shapes, spec.horizon
+    bank = bank_lib.estimate_bytes(plan.slots * horizon, s.token_shape, s.action_shape, s.instruction_dim,
+                                   plan.slots, num_tasks=spec.num_task_ids)
+    recorded = plan.envs_at_once * horizon * step_bytes(config)
+    peak = bank + 3 * recorded if plan.demos is not None else max(recorded + 2 * bank, 2 * recorded)
+    return dict(bank=bank, recorded=recorded, peak=peak, rollouts=plan.rollouts, slots=plan.slots,
+                rows=plan.slots * horizon)
 
 
 def step_bytes(config: EFNConfig) -> int:

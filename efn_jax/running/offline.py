@@ -27,6 +27,7 @@ from efn_jax.learning import controllers
 from efn_jax.memory import bank as bank_lib
 from efn_jax.memory import bank_io, demos
 from efn_jax.memory.collect import append_episodes, run_episodes_chunked
+from efn_jax.memory.plan import BankPlan, plan_bank
 from efn_jax.retrieval.retrieval import retrievable_rows
 from efn_jax.running import footprint
 from efn_jax.running.chunks import divisors_up_to
@@ -127,24 +128,25 @@ def _bar(total: int, unit: str, desc: str):
     return tqdm(total=total, unit=unit, dynamic_ncols=True, desc=desc, file=sys.stderr, leave=False)
 
 
-def collect(config: EFNConfig, spec, progress: bool = True):
-    """(bank, base success rate): ``bank.rollouts_per_task`` rollouts of the frozen base policy per task (App. C.1)
-    and deployment site (on average: tasks and sites are drawn per episode), those ``bank.admission`` admits
-    stored, one slot each (the bank is never full). With ``bank.source="demos"`` the spec's site demonstrations
-    instead (``efn_jax.memory.demos``: ``bank.demo_levels`` per task, by site), with free slots for the policy's own
-    successes when the bank grows in training (the success rate is then the demonstrations', 1). ``progress``:
-    a progress bar (the decisions collected, or the demonstrations stored) on stderr."""
+def collect(config: EFNConfig, spec, plan: BankPlan | None = None, progress: bool = True):
+    """(bank, base success rate) of the bank ``plan`` (default: ``plan_bank``) holds: ``bank.rollouts_per_task``
+    rollouts of the frozen base policy per task (App. C.1) and deployment site (on average: tasks and sites are drawn
+    per episode), those ``bank.admission`` admits stored, one slot each (the bank is never full). With
+    ``bank.source="demos"`` the spec's site demonstrations instead (``efn_jax.memory.demos``: ``bank.demo_levels``
+    per task, by site), with free slots for the policy's own successes when the bank grows in training (the success
+    rate is then the demonstrations', 1). ``progress``: a progress bar (the decisions collected, or the
+    demonstrations stored) on stderr."""
     footprint.check_bank_fits(config, spec)
+    plan = plan or plan_bank(config, spec)
     seed = config.train.seed + OFFLINE_STREAM
-    if config.bank.source == "demos":
-        need, room = demos.training_plan(spec, config.bank)
-        bar = _bar(sum(need.values()), "demo", "bank: demonstrations") if progress else None
+    if plan.demos is not None:
+        bar = _bar(plan.rollouts, "demo", "bank: demonstrations") if progress else None
         try:
-            return demos.bank(spec, need, seed, room=room, bar=bar), 1.0
+            return demos.bank(spec, plan.demos, seed, room=plan.room, bar=bar), 1.0
         finally:
             if bar is not None:
                 bar.close()
-    n = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
+    n = plan.rollouts
     env, policy, s = spec.make_env(n), spec.policy, config.shapes
     chunk = divisors_up_to(spec.horizon, -(-spec.horizon // PROGRESS_CHUNKS))
     bar = _bar(spec.horizon, "decision", f"bank: {n} base rollouts") if progress else None
@@ -178,20 +180,20 @@ def offline_bank(config: EFNConfig, spec, bank_dir: str | None = None, *, write:
         log(f"bank: reusing {bank_dir} ({int(bank_lib.num_rollouts(bank))} rollouts, "
             f"{int(bank_lib.num_rows(bank))} steps)")
     else:
-        n = config.bank.rollouts_per_task * len(spec.task_ids) * spec.num_sites
-        what = "site demonstrations" if config.bank.source == "demos" else f"{n} base rollouts"
+        plan = plan_bank(config, spec)
+        what = "site demonstrations" if plan.demos is not None else f"{plan.rollouts} base rollouts"
         log(f"bank: collecting {what} of up to {spec.horizon} decisions into {bank_dir} (the first steps include "
             "compilation)")
         t0 = time.time()
-        bank, rate = collect(config, spec)
+        bank, rate = collect(config, spec, plan)
         if write:
             save(bank, bank_dir, bank_origin(config, spec), interrupts)
-        if config.bank.source == "demos":
+        if plan.demos is not None:
             log(f"bank: built {bank_dir} from {int(bank_lib.num_rollouts(bank))} site demonstrations "
                 f"({int(bank_lib.num_rows(bank))} steps, levels {config.bank.demo_levels} per task by site) in "
                 f"{time.time() - t0:.0f}s")
         else:
-            log(f"bank: built {bank_dir} from {n} base rollouts (base success {100 * rate:.1f}%, "
+            log(f"bank: built {bank_dir} from {plan.rollouts} base rollouts (base success {100 * rate:.1f}%, "
                 f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
     require_candidates(config, bank, bank_dir)
     return bank, bank_dir
