@@ -33,7 +33,7 @@ from efn_jax import controllers, demos, dependence, residual, sac  # noqa: E402
 from efn_jax.learning.act import context, residual_of  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.evaluation.evaluator import Evaluator, retrieval_quality  # noqa: E402
-from efn_jax.running.experiment import derive_copy_distance, derive_residual  # noqa: E402
+from efn_jax.running.calibration import derive_copy_distance, derive_residual  # noqa: E402
 from efn_jax.memory.keys import mean_max_key  # noqa: E402
 from efn_jax.metrics import intervals_disjoint, summarize  # noqa: E402
 from efn_jax.learning.networks import init_actor, policy_distribution  # noqa: E402

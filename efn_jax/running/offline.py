@@ -199,6 +199,20 @@ def offline_bank(config: EFNConfig, spec, bank_dir: str | None = None, *, write:
     return bank, bank_dir
 
 
+def prepare(config: EFNConfig, spec, bank_dir: str, reuse: bool, *, first: Callable = lambda: None,
+            write: bool = True, log: Callable = print, interrupts=None):
+    """(bank, its directory) for a training run: the bank ``bank_dir`` holds where ``reuse`` (``check`` said so), else
+    one collected there (``offline_bank``). ``first`` runs once the bank to reuse is read, or before a collection
+    starts: the run's first write (its config.json, which says what the directory is while a bank is collected)."""
+    bank = None
+    if reuse:  # read (and checked) before the run writes anything
+        bank, bank_dir = offline_bank(config, spec, bank_dir, write=write, log=log, interrupts=interrupts)
+    first()
+    if bank is None:
+        bank, bank_dir = offline_bank(config, spec, bank_dir, write=write, log=log, interrupts=interrupts)
+    return bank, bank_dir
+
+
 def save(bank, bank_dir: str, origin: dict | None, interrupts=None) -> None:
     """``bank_io.save`` with ``origin.json`` in the same atomic rename; a run that ends on a signal meanwhile
     removes the temporary copy (``interrupts.cleanup``)."""

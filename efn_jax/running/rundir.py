@@ -20,11 +20,14 @@ import json
 import os
 import tempfile
 
+from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
+from efn_jax.memory import bank as bank_lib
 from efn_jax.memory import bank_io
 from efn_jax.running import checkpoint
-from efn_jax.running.atomic import write_text
+from efn_jax.running.atomic import write_json, write_text
 from efn_jax.running.runs import read_run_config
+from efn_jax.running.train_loop import position
 
 CONFIG, METRICS, EVAL, POLICY, CHECKPOINTS = "config.json", "metrics.jsonl", "eval.json", "policy", "checkpoints"
 
@@ -249,3 +252,29 @@ def grown_bank(run_dir: str, latest: int, steps) -> tuple[int, object | None]:
         return stamp, bank_io.load(directory)
     except bank_io.BankFormatError as e:
         raise UsageError(f"resume: the grown bank in {directory!r} cannot be used: {e}") from None
+
+
+# ----------------------------------------------------------------------------------------------- config and resume
+def write_config(config, spec, run_dir: str, record: dict) -> None:
+    """config.json: the spec's identity, the config, the command and the device (atomically)."""
+    write_json(os.path.join(run_dir, CONFIG), dict(spec.identity, config=config_lib.to_dict(config), **record))
+
+
+def resume(config, run_dir: str, carry, train_bank, main: bool, log=print):
+    """(carry, training bank, metrics rows kept, the partial row of the epoch resumed in) from the latest checkpoint
+    (for a growing bank, the checkpoint its saved bank belongs to); metrics.jsonl is rewritten to the rows kept."""
+    ckpt_dir = os.path.abspath(os.path.join(run_dir, CHECKPOINTS))
+    step, grown = checkpoint.latest_step(ckpt_dir), None
+    if config.bank.grow:
+        step, grown = grown_bank(run_dir, step, checkpoint.all_steps(ckpt_dir))
+    carry = checkpoint.restore_checkpoint(ckpt_dir, carry, step)
+    if grown is not None:
+        train_bank = grown
+        log(f"resumed the grown bank ({int(bank_lib.num_rollouts(train_bank))} rollouts)")
+    env_steps = int(carry.train.env_steps)
+    rows, partial = rows_to_resume(read_metrics(os.path.join(run_dir, METRICS)), env_steps)
+    MetricsLog(os.path.join(run_dir, METRICS), rows + ([partial] if partial else []), main).write()
+    epoch, into = position(env_steps, config.train.num_envs, config.train.steps_per_epoch)
+    log(f"resumed from epoch {epoch}" + (f" and {into} steps into epoch {epoch + 1}" if into else "")
+        + f" ({env_steps} env steps)")
+    return carry, train_bank, rows, partial

@@ -22,16 +22,6 @@ LOSS_METRICS = ("critic_loss", "actor_loss", "alpha_loss", "mean_q", "entropy", 
 HOST_KEYS = ("epoch", "sps", "wall", "partial", "bank_admitted", "bank_rollouts", "grow_s")  # not a device metric
 
 
-class NullWriter:
-    """Stands in for the TensorBoard writer on the processes other than 0 of a multi-host run."""
-
-    def add_scalar(self, *args, **kwargs):
-        pass
-
-    def close(self):
-        pass
-
-
 def first_nonfinite(metrics: dict) -> str | None:
     return next((name for name in LOSS_METRICS if name in metrics and not math.isfinite(metrics[name])), None)
 
