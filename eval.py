@@ -20,14 +20,15 @@ run in waves of ``--wave_envs`` batched envs; after each wave the successful rol
               episode, then returns to its trained weights (``train.py --method gcttt``)
     efn       EFN, one row per --vol
 
-A checkpoint is a ``train.py`` run directory (``config.json`` naming its suite, and ``policy/``, the exported
-policy with its offline bank) and covers one suite, or every suite when it was trained with ``--suite all``.
-For per-suite runs put ``{suite}`` in the path: ``--checkpoint runs/efn-{suite}`` reads runs/efn-spatial,
-runs/efn-object, ... Without ``--suites`` the suites are those whose directory exists (a plain path: its own
-suite). A baseline's checkpoint (``--baseline_checkpoints resact=DIR,r2a=DIR,gcttt=DIR``) defaults to
-``<checkpoint's parent>/<name>-{suite}``; a missing or unusable one skips that row with a one-line reason. ``--warmup_waves N`` lets the bank grow towards Vol before anything is
-scored. ``--jobs N`` evaluates up to N suites at once in worker processes. Output (default ``<checkpoint>/eval``,
-or ``<parent>/<name with {suite} -> all>/eval`` for a template): results.md, results.json, plots/*.png.
+A checkpoint is a ``train.py`` run directory (``config.json`` naming its suite, and ``policy/``, the exported policy
+with its offline bank) and covers one suite, or every suite when it was trained with ``--suite all``. For per-suite runs
+put ``{suite}`` in the path: ``--checkpoint runs/efn-{suite}`` reads runs/efn-spatial, runs/efn-object, ... Without
+``--suites`` the suites are those whose directory exists (a plain path: its own suite). A baseline's checkpoint
+(``--baseline_checkpoints resact=DIR,r2a=DIR,gcttt=DIR``) defaults to ``<checkpoint's parent>/<name>-{suite}``; a
+missing or unusable one skips that row with a one-line reason. ``--warmup_waves N`` lets the bank grow towards Vol
+before anything is scored. ``--jobs N`` evaluates up to N suites at once in worker processes. Output (default
+``<checkpoint>/eval``, or ``<parent>/<name with {suite} -> all>/eval`` for a template): results.md, results.json,
+plots/*.png.
 """
 from __future__ import annotations
 

@@ -12,9 +12,9 @@ below it:
                 bank, memory checks, checkpoints and the export, Ctrl-C, the command lines' shared flags
     evaluation  the frozen evaluation: the compiled rollout and its waves, the pipeline, dependence, Table 1
 
-The core math, ``act`` and ``make_act_fn`` are importable from here directly; ``export_policy`` and ``load_policy``
-are loaded on first use (they pull in orbax). A module's name from before the layers (``efn_jax.experiment``, ``efn_jax.bank``,
-...) still resolves to that module in its layer (``MOVED``).
+The core math, ``act`` and ``make_act_fn`` are importable from here directly; ``export_policy`` and ``load_policy`` are
+loaded on first use (they pull in orbax). A module's name from before the layers (``efn_jax.experiment``,
+``efn_jax.bank``, ...) still resolves to that module in its layer (``MOVED``).
 """
 from efn_jax import config
 from efn_jax.config import EFNConfig, RetrievalConfig, RewardConfig, get_preset

@@ -251,7 +251,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--demos_per_task", default=",".join(map(str, d.demos_per_task)),
-                   help="successful demonstrations per task: one count, or one per suite (" + ",".join(tasks.SUITES) + ")")
+                   help=f"successful demonstrations per task: one count, or one per suite ({','.join(tasks.SUITES)})")
     p.add_argument("--demo_file", default=None, help="keep the demonstrations in this .npz: read when it exists (its "
                    "first ones), else collected and written there")
     p.add_argument("--steps", type=int, default=d.steps)

@@ -6,7 +6,8 @@
 * Learners: no module outside ``efn_jax/learners/`` compares a learner's name or indexes by one (string literals
   of registered learner names stand only there and in the registry's config, ``efn_jax/config/learners.py``), and
   no baseline's model code lives outside ``efn_jax/learners/``.
-* Size: no file of ``efn_jax`` or ``envs`` over ``MAX_LINES`` lines, no function over ``MAX_FUNCTION_LINES``.
+* Size: no file of ``efn_jax`` or ``envs`` over ``MAX_LINES`` lines, no function over ``MAX_FUNCTION_LINES``, no
+  line wider than ``MAX_LINE``.
 * The README's Python examples import what they name.
 Also the registry against the config's learner list."""
 import ast
@@ -23,6 +24,7 @@ PACKAGES = ("efn_jax", "envs")
 CLIS = ("train", "eval")
 MAX_LINES = 500
 MAX_FUNCTION_LINES = 60
+MAX_LINE = 120  # characters
 LEARNER_NAMES = frozenset(config_lib.LEARNERS)
 BASELINE_NAMES = LEARNER_NAMES - {config_lib.LEARNERS[0]}  # the main learner comes first
 # where a learner's name may stand: the learners' package and the registry's config
@@ -270,6 +272,12 @@ def test_no_baseline_model_code_outside_the_learners():
 def test_library_files_stay_short(name):
     lines = len(MODULES[name].read_text().splitlines())
     assert lines <= MAX_LINES, f"{MODULES[name]}: {lines} lines"
+
+
+def test_no_line_outgrows_the_width():
+    wide = {name: [i + 1 for i, line in enumerate(path.read_text().splitlines()) if len(line) > MAX_LINE]
+            for name, path in {**MODULES, **{name: ROOT / f"{name}.py" for name in CLIS}}.items()}
+    assert {name: lines for name, lines in wide.items() if lines} == {}
 
 
 def long_functions(tree: ast.AST, limit: int = MAX_FUNCTION_LINES) -> list[str]:

@@ -4,9 +4,9 @@
 Every knob of the method lives in this package: ``sections`` holds one frozen dataclass per part of the method and
 ``EFNConfig`` over them, ``learners`` what the config knows of each learner (its declaration: inputs, ``--method``
 settings, table label; the learner registry's config), ``parsing`` their text forms (``override`` for ``--set``,
-``to_dict``/``from_dict`` for the JSON written into checkpoints and exported policies), ``presets`` the named
-configs and what is applied on top of one (an ablation). Configs are frozen and hashable, so they can be passed as static arguments to
-``jax.jit``. The package imports none of the modules that read it: any of them may import it.
+``to_dict``/``from_dict`` for the JSON written into checkpoints and exported policies), ``presets`` the named configs
+and what is applied on top of one (an ablation). Configs are frozen and hashable, so they can be passed as static
+arguments to ``jax.jit``. The package imports none of the modules that read it: any of them may import it.
 """
 from efn_jax.config.learners import (ENV_REWARD, LEARNER_SETTINGS, LEARNERS, MAIN, NO_RETRIEVAL, Declaration,
                                      GCTTTConfig, LearnerInputs, R2AConfig, declaration, names, with_learner)

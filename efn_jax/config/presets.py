@@ -1,6 +1,6 @@
-"""The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied on top of
-one: a removed part (``ablate``, ``ABLATIONS``) and the site demonstrations' bank sizes (``demo_levels``); a learner's
-are its declaration's (``efn_jax.config.learners.with_learner``)."""
+"""The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied
+on top of one: a removed part (``ablate``, ``ABLATIONS``) and the site demonstrations' bank sizes (``demo_levels``); a
+learner's are its declaration's (``efn_jax.config.learners.with_learner``)."""
 from __future__ import annotations
 
 import dataclasses

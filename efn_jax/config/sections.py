@@ -30,8 +30,8 @@ class NetworkConfig:
     dropout: float = 0.0  # dropout in the actor's feed-forward block (train mode only)
     residual_scale: float = 0.5  # |residual| <= residual_scale (tanh-squashed), in latent units
     # The bound in control units: training derives residual_scale = residual_control / the decoder's gain
-    # (efn_jax.learning.residual.derive_scale), so that a saturated residual moves any base policy's control alike. None:
-    # residual_scale as given.
+    # (efn_jax.learning.residual.derive_scale), so that a saturated residual moves any base policy's control alike.
+    # None: residual_scale as given.
     residual_control: float | None = None
     log_std_min: float = -20.0
     log_std_max: float = 2.0
@@ -84,8 +84,8 @@ class SACConfig:
     # learns the value of the base policy's actions before the actor moves away from them.
     actor_warmup: int = 0
     # The entropy target as the pre-tanh std it asks for: H_target = dim * (log(target_std) + log(2 pi e) / 2), the
-    # entropy of that Gaussian, in the squashed unit range where log pi lives (efn_jax.learning.residual), so the exploration
-    # noise settles at that fraction of the residual's range whatever the base policy. None: the paper's
+    # entropy of that Gaussian, in the squashed unit range where log pi lives (efn_jax.learning.residual), so the
+    # exploration noise settles at that fraction of the residual's range whatever the base policy. None: the paper's
     # -entropy_kappa * dim.
     target_std: float | None = None
     # Whether the critic's target carries the entropy term, y = r + gamma (min Q' - alpha log pi') (the paper's
@@ -137,7 +137,8 @@ class SACConfig:
 TASK_MATCHES = ("top_n", "exact")
 SELECTIONS = ("sample", "argmax")
 EXACT_MATCH = 1e-4  # 1 - cos of the same instruction is ~1e-7; the suites' closest two instructions: 0.014
-IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")  # shortlist algorithms (efn_jax.retrieval.retrieval)
+# shortlist algorithms (efn_jax.retrieval.retrieval)
+IMPLS = ("two_stage", "plain", "vmap", "pallas", "pallas_interpret")
 
 
 def _number_or_none(value) -> bool:
@@ -147,8 +148,8 @@ def _number_or_none(value) -> bool:
 
 @dataclasses.dataclass(frozen=True)
 class RetrievalConfig:
-    """Retrieval (Sec. 3.2, 3.4): the instruction filter, the efficiency prior, the top-k shortlist and the
-    softmax over it; ``impl`` picks the shortlist algorithm (``efn_jax.retrieval.retrieval``), all return the same rows."""
+    """Retrieval (Sec. 3.2, 3.4): the instruction filter, the efficiency prior, the top-k shortlist and the softmax over
+    it; ``impl`` picks the shortlist algorithm (``efn_jax.retrieval.retrieval``), all return the same rows."""
 
     k: int = 8  # shortlist size N_k
     temperature: float = 0.05  # softmax temperature tau (the paper uses 0.05 throughout)
@@ -164,7 +165,7 @@ class RetrievalConfig:
     # rule of the frozen evaluation, so that training and deployment read the same row
     selection: str = "sample"
     use_efficiency_prior: bool = True
-    impl: str = "two_stage"  # shortlist algorithm, see efn_jax.retrieval.retrieval's docstring; all return the same rows
+    impl: str = "two_stage"  # shortlist algorithm (efn_jax.retrieval.retrieval's docstring); all return the same rows
     top_k_block: int | None = None  # block size of the two-stage top-k; None: automatic (small banks: plain)
 
     def __post_init__(self):
@@ -271,10 +272,10 @@ class MethodConfig:
     # a_hat: the stored base action a0 of the retrieved step ("base", App. B.1's tuple) or the latent action that
     # was executed there ("executed": a0 + Delta a for rollouts grown by EFN, a0 for the base policy's).
     retrieved_action: str = "base"
-    # The copy path (efn_jax.learning.residual.Copy, EFN only): the retrieved correction a_hat - a0_hat enters the residual
-    # with weight w = exp(-copy_lambda d / copy_d95), d = 1 - cos(query key, row key), Delta a = w c_hat +
-    # (1 - w) scale y. copy_d95: the bank's 95th-percentile retrieval distance, measured on the training bank when
-    # training starts (None until then: the run's config records it).
+    # The copy path (efn_jax.learning.residual.Copy, EFN only): the retrieved correction a_hat - a0_hat enters the
+    # residual with weight w = exp(-copy_lambda d / copy_d95), d = 1 - cos(query key, row key),
+    # Delta a = w c_hat + (1 - w) scale y. copy_d95: the bank's 95th-percentile retrieval distance, measured on the
+    # training bank when training starts (None until then: the run's config records it).
     copy_path: bool = False
     copy_lambda: float = 10.0
     copy_d95: float | None = None

@@ -175,10 +175,10 @@ def markdown(results: dict) -> str:
             cells.append(f"{m['success']:.1f} [{m['ci_low']:.1f}, {m['ci_high']:.1f}]" if m else "-")
         label = "empty (residual off)" if name == "empty" else name
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "What each variant retrieved (% of the decisions that found a row: whose content is from the episode's "
-              "own task, from a successful rollout; relation: cos of the target-to-gripper token in the current and the retrieved "
-              "frame, 1 = the same relation):", "", "| Variant | suite | same task | from success | relation |",
-              "|:---|:---|---:|---:|---:|"]
+    lines += ["", "What each variant retrieved (% of the decisions that found a row: whose content is from the "
+              "episode's own task, from a successful rollout; relation: cos of the target-to-gripper token in the "
+              "current and the retrieved frame, 1 = the same relation):", "",
+              "| Variant | suite | same task | from success | relation |", "|:---|:---|---:|---:|---:|"]
     for suite, s in suites.items():
         for name, v in s["variants"].items():
             q = v.get("retrieval")

@@ -17,9 +17,9 @@ and the growth curve (success of each wave vs rollouts stored when it started). 
 and the learners declared to grow: R2A, EFN) grow the bank they retrieve from; GC-TTT's D stays what pre-training
 left.
 
-The module never imports ``envs``: ``env`` is any brax-style batched, auto-resetting env whose ``reset`` takes
-one key, and ``policy`` the frozen base policy (``efn_jax.interface.BasePolicy``). ``efn_jax.evaluation.pipeline`` runs a
-whole evaluation on top of it.
+The module never imports ``envs``: ``env`` is any brax-style batched, auto-resetting env whose ``reset`` takes one key,
+and ``policy`` the frozen base policy (``efn_jax.interface.BasePolicy``). ``efn_jax.evaluation.pipeline`` runs a whole
+evaluation on top of it.
 """
 from __future__ import annotations
 

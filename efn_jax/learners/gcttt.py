@@ -217,6 +217,7 @@ def replay_bank(config, spec, offline, params):
     return jax.jit(append_episodes, static_argnums=2)(bank, episodes, policy, episodes.finished)
 
 
-LEARNER = Learner(GCTTT, context=context, frozen=lambda policy, config, params, bank: pretrained(policy, config, params),
-                  branch=branch, export_args=lambda baseline: dict(params=baseline.params, bank=baseline.bank),
+LEARNER = Learner(GCTTT, context=context,
+                  frozen=lambda policy, config, params, bank: pretrained(policy, config, params), branch=branch,
+                  export_args=lambda baseline: dict(params=baseline.params, bank=baseline.bank),
                   export_bank=replay_bank)

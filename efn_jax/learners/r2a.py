@@ -7,15 +7,15 @@ implementation of R2A (Goyal et al., 2022) for a residual on the frozen base pol
     s~_i = [s_i, a_i, r_i]                                  a neighbour's state, executed action and scalar reward
     alpha_j = softmax_j(q_t^T W_a s~_ij / sqrt(d)),   u_t = sum_j alpha_j W_v s~_ij     (single-head attention)
 
-f_vis is the pooled visual embedding of the frozen tokens (the mean-max key of Eq. 1-2, which the bank stores for
-every row), f_prop the tokens that encode the robot's own state (``config.method.proprio_tokens``), e(l) the
-rollout's instruction embedding, a_i the latent action executed at the step and r_i the env's reward of that step
-(1 at the last step of a successful rollout, else 0). ``Memory`` holds these frozen parts of every bank row;
-``RetrievalContext`` holds the learned ones. The actor and the twin critics each hold one (``efn_jax.learning.networks``)
-and recompute u_t with their current parameters at every call: for every sampled transition, at t and at t+1,
-during training, and at every decision of the frozen evaluation, over the bank as it stands (grown or not). The
-paper leaves open which loss trains the shared key/query MLP; here each network's copy is trained by its own loss,
-through the attention logits (the top-K choice itself passes no gradient).
+f_vis is the pooled visual embedding of the frozen tokens (the mean-max key of Eq. 1-2, which the bank stores for every
+row), f_prop the tokens that encode the robot's own state (``config.method.proprio_tokens``), e(l) the rollout's
+instruction embedding, a_i the latent action executed at the step and r_i the env's reward of that step (1 at the last
+step of a successful rollout, else 0). ``Memory`` holds these frozen parts of every bank row; ``RetrievalContext`` holds
+the learned ones. The actor and the twin critics each hold one (``efn_jax.learning.networks``) and recompute u_t with
+their current parameters at every call: for every sampled transition, at t and at t+1, during training, and at every
+decision of the frozen evaluation, over the bank as it stands (grown or not). The paper leaves open which loss trains
+the shared key/query MLP; here each network's copy is trained by its own loss, through the attention logits (the top-K
+choice itself passes no gradient).
 
 The first layer of f_key is linear in [f_vis, f_prop] and e(l), so the bank's keys take the instruction part once
 per rollout slot instead of once per row; the function is the same MLP over the concatenated s_i.

@@ -45,8 +45,8 @@ def act(params, tokens, latent_action, prev_tokens, prev_action, config, instruc
 
 
 def controller(config, params, policy=None):
-    """The frozen residual as a controller over a ``PreviousStep`` (``initial_memory``); ``policy`` gives the instruction
-    where ``method.state_inputs`` reads it."""
+    """The frozen residual as a controller over a ``PreviousStep`` (``initial_memory``); ``policy`` gives the
+    instruction where ``method.state_inputs`` reads it."""
     if config.method.inputs.state and policy is None:
         raise ValueError("a ResAct policy with state_inputs reads the instruction: pass the base policy")
 

@@ -97,8 +97,8 @@ def retrieved_correction(bank, rows, take=None):
 
 
 def copy_inputs(config: EFNConfig, bank, tokens, rows, take=None):
-    """(c_hat, w) of the copy path (``efn_jax.learning.residual.Copy``; ``method.copy_path``), or (c_hat, None) where only
-    the "correction" context reads c_hat, or (None, None)."""
+    """(c_hat, w) of the copy path (``efn_jax.learning.residual.Copy``; ``method.copy_path``), or (c_hat, None) where
+    only the "correction" context reads c_hat, or (None, None)."""
     method = config.method
     if not (method.copy_path or uses_correction(config)):
         return None, None

@@ -1,4 +1,5 @@
-"""EFN actor and twin critic (paper App. B.3) in Flax linen, whose output the residual squash (``efn_jax.learning.residual``) turns into Delta a.
+"""EFN actor and twin critic (paper App. B.3) in Flax linen, whose output the residual squash
+(``efn_jax.learning.residual``) turns into Delta a.
 
 Shapes (``config.shapes``): tokens ``[..., L, C]``, latent actions ``[..., T_a, D_a]``; any number of leading
 batch dims (including none). Parameters are float32; the compute dtype is ``config.network.dtype``
@@ -50,9 +51,10 @@ def base_action(latent_action, config: EFNConfig):
 
 class Context(NamedTuple):
     """The actor's and critics' inputs for one step (leading batch dims allowed): c_t of Sec. 3.3, built by the
-    learner's ``context`` (``efn_jax.learners``; EFN's is ``efn_jax.act.context``). With ``method.experience_context="step"`` the 4-tuple of App. B.3 (the last two fields
-    None); with ``"transition"`` also the retrieved step's successor F_hat+ and the instruction l, the inputs of
-    Sec. 3.3-3.4 ("conditioned on the current context and the sampled experience (F_hat, a_hat, F_hat+)")."""
+    learner's ``context`` (``efn_jax.learners``; EFN's is ``efn_jax.act.context``). With
+    ``method.experience_context="step"`` the 4-tuple of App. B.3 (the last two fields None); with ``"transition"`` also
+    the retrieved step's successor F_hat+ and the instruction l, the inputs of Sec. 3.3-3.4 ("conditioned on the current
+    context and the sampled experience (F_hat, a_hat, F_hat+)")."""
 
     tokens: jax.Array  # F_t [..., L, C]
     base_action: jax.Array  # a0_t [..., T_a, D_a] (zeros for the direct-action ablation)
@@ -256,9 +258,9 @@ class Actor(nn.Module):
 
     With ``uses_transition(config)`` the context gains two segments: F_hat+ pooled by the same MAP block as F_hat
     (``actor_latents`` tokens) and l projected to one token, so the cross-attention reads 3M + T_a + 1 tokens; with
-    ``uses_correction(config)`` two more, F_hat - F_t pooled by that block and a_hat - a0_hat projected (T_a
-    tokens): 4M + 2 T_a + 1. The baselines' segments are in the module docstring. ``features=True`` returns the input of the output head
-    ([..., T_a, width], float32), which ``actor_head`` maps to (mean, log_std).
+    ``uses_correction(config)`` two more, F_hat - F_t pooled by that block and a_hat - a0_hat projected (T_a tokens):
+    4M + 2 T_a + 1. The baselines' segments are in the module docstring. ``features=True`` returns the input of the
+    output head ([..., T_a, width], float32), which ``actor_head`` maps to (mean, log_std).
 
     ``mean``/``log_std`` parameterise the pre-tanh Gaussian u ~ N(mean, exp(log_std)^2) of the residual
     Delta a = residual_scale * tanh(u) (Sec. 3.3); ``log_std`` is kept within (log_std_min, log_std_max) by
@@ -286,7 +288,8 @@ class Actor(nn.Module):
             pooled = map_ret(jnp.stack(views, axis=-3)) if len(views) > 1 else map_ret(ret_tokens)[..., None, :, :]
             parts += [pooled[..., 0, :, :], nn.Dense(w, dtype=dt, name="ret_action_proj")(ret_action)]
             if transition:
-                parts += [pooled[..., 1, :, :], nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)[..., None, :]]
+                projected = nn.Dense(w, dtype=dt, name="instruction_proj")(instruction)
+                parts += [pooled[..., 1, :, :], projected[..., None, :]]
             if correction:
                 parts += [pooled[..., 2, :, :], nn.Dense(w, dtype=dt, name="correction_proj")(ret_correction)]
         cur_a = nn.Dense(w, dtype=dt, name="cur_action_proj")(cur_action)

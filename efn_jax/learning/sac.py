@@ -71,10 +71,10 @@ def optimizers(config: EFNConfig):
 
 
 def target_entropy(config: EFNConfig) -> float:
-    """H_target of the unit residual y = tanh(u) (``efn_jax.learning.residual``, where log pi lives): -kappa * dim(Delta a)
-    (App. B.2), or with ``sac.target_std`` the entropy of a Gaussian of that pre-tanh std, dim * (log(target_std) +
-    log(2 pi e) / 2), so that the exploration settles at that fraction of the range. Neither depends on the
-    residual's scale."""
+    """H_target of the unit residual y = tanh(u) (``efn_jax.learning.residual``, where log pi lives):
+    -kappa * dim(Delta a) (App. B.2), or with ``sac.target_std`` the entropy of a Gaussian of that pre-tanh std,
+    dim * (log(target_std) + log(2 pi e) / 2), so that the exploration settles at that fraction of the range. Neither
+    depends on the residual's scale."""
     dim = config.shapes.action_tokens * config.shapes.action_dim
     if config.sac.target_std is None:
         return -config.sac.entropy_kappa * dim

@@ -1,8 +1,8 @@
 """Vectorized episode collection: one episode per env, with any controller, recorded for the bank.
 
 Used for the offline bank (the frozen base policy), for evaluation and for live bank growth (EFN, kNN-RAG, ...;
-``efn_jax.learning.controllers``). A controller maps ``(env_state, base_latent, memory, rng) -> (executed_latent, memory,
-info)``; ``memory`` is the controller's own carry (e.g. ResAct's previous frame and action).
+``efn_jax.learning.controllers``). A controller maps ``(env_state, base_latent, memory, rng) -> (executed_latent,
+memory, info)``; ``memory`` is the controller's own carry (e.g. ResAct's previous frame and action).
 """
 from __future__ import annotations
 

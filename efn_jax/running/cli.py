@@ -75,10 +75,9 @@ def with_command_buffers(xla_flags: str | None) -> str:
 
 
 def main(prog: str, parse_args: Callable, check: Callable, run: Callable, argv=None) -> int:
-    """A CLI's whole life: parse ``argv`` (the process's by default), ``check(args)`` every value before any work,
-    then ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2; a
-    Ctrl-C that reaches it (before a run installs its own handling, ``efn_jax.running.interrupts``) is one line and status
-    130."""
+    """A CLI's whole life: parse ``argv`` (the process's by default), ``check(args)`` every value before any work, then
+    ``run(args, argv)``; a ``UsageError`` from either is one line, ``<prog>: error: ...``, and status 2; a Ctrl-C that
+    reaches it (before a run installs its own handling, ``efn_jax.running.interrupts``) is one line and status 130."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = parse_args(argv)

@@ -5,8 +5,8 @@ whether the one on disk can be reused, and its collection with a progress bar.
     reuse = offline.check(config, spec, bank_dir)               # refuses a foreign or mismatched bank, or one that
     bank, bank_dir = offline.offline_bank(config, spec, bank_dir)   # cannot fit; then loads or collects it
 
-A bank directory holds ``efn_jax.memory.bank_io``'s layout and ``origin.json`` (``bank_origin``), written together into a
-temporary directory that is renamed into place: an interrupted collection or save leaves no bank behind.
+A bank directory holds ``efn_jax.memory.bank_io``'s layout and ``origin.json`` (``bank_origin``), written together into
+a temporary directory that is renamed into place: an interrupted collection or save leaves no bank behind.
 """
 from __future__ import annotations
 

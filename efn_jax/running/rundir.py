@@ -81,10 +81,10 @@ def _first_line(e: BaseException) -> str:
 
 
 def check_start(found: Found, resume: bool) -> None:
-    """Refuses, in one line saying what to pass, a run that would overwrite or contradict what ``found`` holds:
-    without ``resume``, a directory holding other files, a finished or checkpointed run, or logged epochs; with
-    ``resume``, one without a run (``check_checkpoint`` then refuses one without a checkpoint). Starting over is allowed where a run left nothing of its
-    training (config.json and its bank alone: stopped before its first epoch)."""
+    """Refuses, in one line saying what to pass, a run that would overwrite or contradict what ``found`` holds: without
+    ``resume``, a directory holding other files, a finished or checkpointed run, or logged epochs; with ``resume``, one
+    without a run (``check_checkpoint`` then refuses one without a checkpoint). Starting over is allowed where a run
+    left nothing of its training (config.json and its bank alone: stopped before its first epoch)."""
     path = found.path
     if resume:
         if found.saved is None:

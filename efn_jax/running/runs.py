@@ -55,9 +55,9 @@ DEFAULT_BASE = "scripted"  # the base policy of a run whose spec identity names 
 
 def read_run(path: str, env_version=None) -> dict:
     """``{"path", "policy": dir, "suite": str|None, "tasks": str|None, "base", "sites"}`` for a run directory (or an
-    exported policy directory inside one); "sites" is the run's [first, count], None (one fixed scene) or "unknown"
-    (no run config.json beside the policy). Raises UsageError when there is no exported policy, or when the run recorded an env
-    version other than ``env_version`` (None: not checked)."""
+    exported policy directory inside one); "sites" is the run's [first, count], None (one fixed scene) or "unknown" (no
+    run config.json beside the policy). Raises UsageError when there is no exported policy, or when the run recorded an
+    env version other than ``env_version`` (None: not checked)."""
     if not os.path.exists(path):
         raise UsageError(f"no checkpoint at {path!r} (expected a train.py run directory with config.json and policy/)")
     if os.path.isfile(os.path.join(path, "policy", "config.json")):

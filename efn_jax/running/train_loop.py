@@ -3,10 +3,10 @@ bank's growth between epochs, metrics.jsonl, TensorBoard and the progress bar, c
 at a chunk boundary, a non-finite loss, the wall-time budget).
 
 Checkpoint step N holds the state at the end of epoch N, or, after a stop mid-epoch, part-way through epoch N: its
-``env_steps`` say how far (``position``). The part of the epoch trained is logged as epoch N's row marked
-``"partial"`` (``{"steps", "seconds"}``), which a resumed run merges into epoch N's row when it ends
-(``efn_jax.running.rundir.rows_to_resume``), so that metrics.jsonl holds every epoch once. A resumed run trains exactly the
-steps the stopped one had left.
+``env_steps`` say how far (``position``). The part of the epoch trained is logged as epoch N's row marked ``"partial"``
+(``{"steps", "seconds"}``), which a resumed run merges into epoch N's row when it ends
+(``efn_jax.running.rundir.rows_to_resume``), so that metrics.jsonl holds every epoch once. A resumed run trains exactly
+the steps the stopped one had left.
 """
 from __future__ import annotations
 

@@ -169,7 +169,8 @@ class Trainer:
         if not self._reads_bank:
             return None
         if self.bank_axis is not None:
-            raise ValueError(f"{self.learner.declaration.style} networks read the whole bank; train with a replicated bank")
+            raise ValueError(f"{self.learner.declaration.style} networks read the whole bank; train with a replicated "
+                             "bank")
         return self.learner.networks_memory(self.config, bank)
 
     # ------------------------------------------------------------------ data-parallel reductions
@@ -300,7 +301,8 @@ class Trainer:
             row=ec.retrieved.row.astype(jnp.float32), next_row=next_retrieved.row.astype(jnp.float32),
             reward=reward, discount=discount, mask=mask, success=success.astype(jnp.float32),
             task_id=ec.env_state.info["task_id"].astype(jnp.float32),
-            valid=self._acts(ec.retrieved).astype(jnp.float32), next_valid=self._acts(next_retrieved).astype(jnp.float32),
+            valid=self._acts(ec.retrieved).astype(jnp.float32),
+            next_valid=self._acts(next_retrieved).astype(jnp.float32),
             site=site.astype(jnp.float32) if self._reads_bank else None, teacher=teacher)
         done = next_state.done.astype(bool)
         record = ec.record
