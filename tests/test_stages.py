@@ -1,0 +1,80 @@
+"""The training pipeline's stages, each alone (``efn_jax.running``): the offline bank's plan and preparation, what a
+run measures on its bank, the loop's sizes, the start lines and TensorBoard, config.json. No env is built."""
+import json
+import types
+
+import jax.numpy as jnp
+
+from efn_jax import config as config_lib
+from efn_jax.memory.plan import BankPlan, plan_bank
+from efn_jax.running import build, calibration, logs, offline, rundir
+
+CFG = config_lib.smoke()
+
+
+def fake_spec(tasks=3, sites=2, horizon=10):
+    return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
+                                 horizon=horizon, name="fake", identity=dict(suite="fake", env_version=0))
+
+
+def test_the_plan_of_a_base_bank_and_of_a_demonstration_bank():
+    spec = fake_spec()
+    base = plan_bank(CFG, spec)
+    assert base == BankPlan(CFG.bank.rollouts_per_task * 3 * 2) and base.slots == base.envs_at_once == base.rollouts
+    demos = plan_bank(CFG.replace(bank=dict(source="demos", demo_levels=(0, 2), grow=True, grow_cap=1)), spec)
+    assert demos.demos == {(0, 0): 0, (1, 0): 0, (2, 0): 0, (0, 1): 2, (1, 1): 2, (2, 1): 2}
+    assert (demos.rollouts, demos.room, demos.slots) == (6, 6, 12) and demos.envs_at_once == 64
+    empty = plan_bank(CFG.replace(bank=dict(source="demos", demo_levels=(0,))), spec)
+    assert (empty.rollouts, empty.slots, empty.envs_at_once) == (0, 1, 0)
+
+
+def test_prepare_writes_first_after_reading_a_bank_to_reuse_and_before_collecting(monkeypatch):
+    calls = []
+
+    def fake_offline_bank(config, spec, bank_dir, **kwargs):
+        calls.append("bank")
+        return "the bank", bank_dir
+
+    monkeypatch.setattr(offline, "offline_bank", fake_offline_bank)
+    for reuse, order in ((True, ["bank", "first"]), (False, ["first", "bank"])):
+        calls.clear()
+        got = offline.prepare(CFG, fake_spec(), "dir", reuse, first=lambda: calls.append("first"))
+        assert got == ("the bank", "dir") and calls == order
+
+
+def test_calibration_leaves_a_config_that_measures_nothing():
+    config = CFG.replace(network=dict(residual_control=None), method=dict(copy_path=False))
+    assert calibration.calibrate(config, fake_spec(), bank=None, log=None) is config
+
+
+def test_the_copy_distance_a_run_already_holds_is_kept():
+    config = CFG.replace(method=dict(copy_path=True, copy_d95=0.25))
+    assert calibration.derive_copy_distance(config, bank=None, log=None) is config
+
+
+def test_the_loop_sizes_and_its_start_lines():
+    t = CFG.train
+    assert logs.epochs(CFG) == -(-t.total_steps // (t.num_envs * t.steps_per_epoch))
+    assert build.chunk_length(CFG, 3) == min(3, t.steps_per_epoch)
+    assert build.chunk_length(CFG, 10 ** 6) == t.steps_per_epoch
+    lines = []
+    logs.report_epochs(CFG, 5, lines.append)
+    logs.report_groups(CFG, {"keys": jnp.zeros(4)}, "replicated", 1, lines.append)  # one group: no line
+    assert lines == [f"train: {logs.epochs(CFG)} epochs of {t.steps_per_epoch} actor steps x {t.num_envs} envs, each "
+                     "run in chunks of 5 steps (chunk_steps)"]
+    assert isinstance(logs.tensorboard("unused", main=False), logs.NullWriter)
+
+
+def test_settings_a_run_does_not_read_are_named():
+    notes = logs.inapplicable_settings(CFG.replace(method=dict(reward_source="env", success_bonus=0.0)))
+    assert any(note.startswith("reward.w_*") for note in notes)
+    lines = []
+    logs.report_unused(CFG.replace(method=dict(reward_source="env", success_bonus=0.0)), lines.append)
+    assert lines and all(line.startswith("not used by this run: ") for line in lines)
+
+
+def test_config_json_holds_the_identity_the_config_and_the_record(tmp_path):
+    rundir.write_config(CFG, fake_spec(), str(tmp_path), dict(command="python train.py", device="cpu"))
+    saved = json.loads((tmp_path / rundir.CONFIG).read_text())
+    assert saved["suite"] == "fake" and saved["command"] == "python train.py" and saved["device"] == "cpu"
+    assert config_lib.from_dict(saved["config"]) == CFG
