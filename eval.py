@@ -144,7 +144,7 @@ def settings_from(args):
     return pipeline.EvalSettings(methods=tuple(_csv(args.methods)), vol=parse_vols(args.vol),
                                  plots=not args.no_plots,
                                  fresh_bank=args.fresh_bank or args.sites in ("heldout", "heldout2"),
-                                 volume_curve=curve, site_demos=-1 if args.site_demos is None else args.site_demos,
+                                 volume_curve=curve, site_demos=args.site_demos,
                                  **{name: getattr(args, name) for name, _ in SETTING_FLAGS})
 
 

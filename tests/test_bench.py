@@ -65,7 +65,9 @@ def _params():
 def test_quick_mode_runs_and_writes_its_outputs(script, tmp_path):
     args, outputs = QUICK[script]
     cmd = [sys.executable, script, "--quick", *(a.format(tmp=tmp_path) for a in args)]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=1200)
+    # this checkout's library, whichever checkout the environment installed
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")])))
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     for name in outputs:
         path = tmp_path / name

@@ -67,10 +67,11 @@ class EvalSettings:
     # The volume curve (Fig. "threeplots"): EFN and kNN-RAG frozen, without growth, from a bank of the first V offline
     # rollouts of each task and site, for each V here
     volume_curve: tuple[int, ...] = ()
-    # >= 0: the deployment starts from this many site demonstrations per task and site (``efn_jax.memory.demos``: the
-    # spec's demonstrator, collected at the evaluated envs from the evaluation seed) instead of base rollouts, and
-    # the volume curve counts demonstrations. -1: off
-    site_demos: int = -1
+    # eval.py --site_demos N: the deployment starts from N site demonstrations per task at every evaluated site
+    # (``efn_jax.memory.demos``: the spec's demonstrator, collected at the evaluated envs from the evaluation seed)
+    # instead of base rollouts, and the volume curve counts demonstrations; N is the demonstrations per task at the
+    # most-demonstrated site, as in train.py. None: off
+    site_demos: int | None = None
 
     def __post_init__(self):
         for name, valid in CHOICES.items():
@@ -90,10 +91,10 @@ class EvalSettings:
                 ("retrieval_temperature", lambda v: 0 <= v < math.inf, "finite and >= 0"),
                 ("similarity_threshold", lambda v: 0 <= v <= 1, "in [0, 1] (a Sinkhorn similarity)"),
                 ("start_rollouts", lambda v: v >= -1, ">= 0 (or -1: the whole offline bank)"),
-                ("site_demos", lambda v: v >= -1, ">= 0 (or -1: no demonstrations)")):
+                ("site_demos", lambda v: v is None or v >= 0, ">= 0 (or None: no demonstrations)")):
             if not ok(getattr(self, name)):
                 raise UsageError(f"{name} must be {want}, got {getattr(self, name)}")
-        if self.site_demos >= 0 and self.start_rollouts >= 0:
+        if self.site_demos is not None and self.start_rollouts >= 0:
             raise UsageError("site_demos and start_rollouts both set the starting bank; give one")
         object.__setattr__(self, "volume_curve", tuple(sorted(set(int(v) for v in self.volume_curve))))
         if self.volume_curve and self.volume_curve[0] < 0:
@@ -120,7 +121,7 @@ def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
     (``offline.offline_bank``: the policy's bank settings, a base-rollout source) from the evaluation seed,
     cached under runs/banks."""
     log = lambda msg: print(msg, file=sys.stderr)
-    if settings.site_demos >= 0:
+    if settings.site_demos is not None:
         most = max((settings.site_demos,) + settings.volume_curve)
         return demos.bank(spec, demos.per_site(spec, most), settings.seed + FRESH_BANK_STREAM, log=log)
     if not settings.fresh_bank:
@@ -131,7 +132,7 @@ def eval_bank(spec, main, settings: EvalSettings) -> ExperienceBank:
 
 def offline_rollouts(spec, main, settings: EvalSettings) -> int:
     """How many rollouts ``eval_bank`` gives (by arithmetic: a bank still to be collected is not built)."""
-    if settings.site_demos >= 0:
+    if settings.site_demos is not None:
         return max((settings.site_demos,) + settings.volume_curve) * len(spec.task_ids) * spec.num_sites
     if settings.fresh_bank:
         return plan_bank(main.config.replace(bank=dict(source="base")), spec).rollouts
@@ -140,7 +141,7 @@ def offline_rollouts(spec, main, settings: EvalSettings) -> int:
 
 def start_per_task(settings: EvalSettings) -> int | None:
     """How many of the offline bank's rollouts per task and site the deployment starts from (None: all)."""
-    if settings.site_demos >= 0:
+    if settings.site_demos is not None:
         return settings.site_demos
     return None if settings.start_rollouts < 0 else settings.start_rollouts
 
@@ -217,7 +218,7 @@ def evaluate_suite(spec, run: dict, settings: EvalSettings, out_dir: str, *, sui
                 volume_curve=volume, offline_bank=dict(rollouts=int(bank_lib.num_rollouts(start)),
                                                        steps=int(bank_lib.num_rows(start)),
                                                        per_task=_task_counts(spec, start),
-                                                       source="site demonstrations" if settings.site_demos >= 0
+                                                       source="site demonstrations" if settings.site_demos is not None
                                                        else "offline rollouts"),
                 waves_planned=planned, methods=results, rows=[r[0] for r in rows], plots=figures)
 
