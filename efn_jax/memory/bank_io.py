@@ -1,7 +1,8 @@
 """The experience bank's disk format (host side, NumPy): ``save`` and ``load`` write and read the paper's layout,
 one JSON line per stored step plus row-aligned array files (App. B.1), atomically (a bank interrupted mid-save
 leaves the previous one in place), and ``load`` refuses a missing, truncated or inconsistent directory with a
-``BankFormatError`` naming the file. The device structure itself lives in ``efn_jax.memory.bank``.
+``BankFormatError`` naming the file. The layout and those checks live in ``efn_jax.memory.bank_format``, the
+device structure itself in ``efn_jax.memory.bank``.
 
     bank_io.save(bank, "runs/banks/spatial")
     bank = bank_io.load("runs/banks/spatial")
