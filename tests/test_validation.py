@@ -265,7 +265,8 @@ def test_the_issue_case_is_refused_with_a_count_that_fits():
 def test_a_demonstration_bank_that_cannot_fit_is_refused():
     cfg, spec = config_lib.sites(), fake_spec(tasks=4, sites=12, horizon=20)
     need = footprint.offline_bank_bytes(cfg, spec)
-    assert need["rollouts"] == 4 * 2 * sum(config_lib.sites().bank.demo_levels)  # 12 sites: each level twice
+    levels = config_lib.sites().bank.demo_levels
+    assert need["rollouts"] == 4 * sum(levels[i % len(levels)] for i in range(12))  # 12 sites cycle through the levels
     with pytest.raises(UsageError, match=r"site demonstrations .*--site_demos"):
         footprint.check_bank_fits(cfg, spec, available=need["peak"] - 1)
 
