@@ -4,12 +4,14 @@ The library is built in layers, bottom up (``LAYERS``); a module imports only fr
 below it:
 
     base        errors, interface (the base policy and env spec a user implements), metrics, config/
-    memory      the experience bank: mean-max keys, the bank, its disk format, episodes, demonstrations, growth
+    memory      the experience bank: mean-max keys, the bank, its disk format, episodes, demonstrations, growth,
+                the offline bank's plan
     retrieval   top-k, tiles, Pallas kernels, Sinkhorn similarity, retrieval from the bank (Sec. 3.2, 3.4)
     learning    the networks, the residual, the shaped reward, replay, SAC, ``act``, frozen controllers, sharding
     learners    one module per learner (EFN and the baselines of App. B.4) and their registry
-    running     a training run: the trainer, data parallelism, the epoch loop, the run directory, the offline
-                bank, memory checks, checkpoints and the export, Ctrl-C, the command lines' shared flags
+    running     a training run as a pipeline of stages (the run directory and resume, the offline bank, memory
+                checks, calibration, the trainer and its loop, logs, Ctrl-C, the final evaluation and the export),
+                the trainer, data parallelism, checkpoints, the command lines' shared flags
     evaluation  the frozen evaluation: the compiled rollout and its waves, the pipeline, dependence, Table 1
 
 The core math, ``act`` and ``make_act_fn`` are importable from here directly; ``export_policy`` and ``load_policy`` are

@@ -133,6 +133,12 @@ def layer_of(module: str) -> str | None:
     return parts[1] if len(parts) > 2 or (len(parts) == 2 and parts[1] in LAYERS) else None
 
 
+def test_the_package_declares_these_layers():
+    import efn_jax
+
+    assert efn_jax.LAYERS == LAYERS and tuple(f"efn_jax.{m}" for m in efn_jax.BASE) == BASE_MODULES
+
+
 def test_layer_of_reads_the_module_path():
     assert layer_of("efn_jax.config.sections") == "base" and layer_of("efn_jax.errors") == "base"
     assert layer_of("efn_jax.memory") == "memory" and layer_of("efn_jax.running.trainer") == "running"
