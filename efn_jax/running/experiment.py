@@ -2,7 +2,7 @@
 and the run directory they write (``train.py`` is a thin command line over it).
 
     import envs
-    from efn_jax import config
+    from efn_jax import config, learners
     from efn_jax.running import experiment
 
     spec = envs.spec("spatial")                              # or an EnvSpec for your own env and base policy
@@ -20,12 +20,13 @@ the offline bank (``offline.prepare``) and what the run measures on it (``calibr
 (``build``: resumed by ``rundir.resume``; reported by ``logs``), the epochs (``train_loop``, in chunks: ``chunks``;
 Ctrl-C: ``interrupts``), and the final evaluation and export (``finish``); all of ``efn_jax.running``.
 
-A run directory holds config.json (the config and the spec's identity, written first), bank/ (the offline bank,
-unless ``bank_dir`` puts it elsewhere), metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, the whole training
-state for an exact resume), eval.json (EFN against the frozen base policy) and policy/ (the exported policy,
-``efn_jax.running.checkpoint.load_policy``). Every learner of ``config.method.learner`` goes through the same pipeline;
-GC-TTT's exported bank is its replay D (the offline bank and rollouts of the pre-trained policy,
-``learners.gcttt.replay_bank``).
+A run directory holds config.json (the config and the spec's identity: written first, so that the directory says
+what it is while its bank is collected, then once more with what the run measured on the bank), bank/ (the offline
+bank, unless ``bank_dir`` puts it elsewhere), metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, the whole
+training state for an exact resume), eval.json (the trained policy against the frozen base policy) and policy/ (the
+exported policy, ``efn_jax.running.checkpoint.load_policy``). Every learner of ``config.method.learner`` goes
+through the same pipeline; a learner's own exported bank is its ``Learner.export_bank`` (GC-TTT's: its replay D,
+the offline bank and rollouts of the pre-trained policy).
 """
 from __future__ import annotations
 
