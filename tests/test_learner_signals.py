@@ -103,7 +103,7 @@ def test_the_executed_residual_is_clipped_to_a_range_that_widens():
     cfg = CONFIG.replace(sac=dict(teacher_weight=0.0, range_start=0.25, range_steps=1000))
     scale = cfg.network.residual_scale
     bank, _ = toy.build_bank(jax.random.key(2))
-    trainer = Trainer(cfg, toy.PointEnv(64), toy.POLICY, 64, horizon=toy.HORIZON)
+    trainer = Trainer(cfg.replace(train=dict(num_envs=64)), toy.PointEnv(64), toy.POLICY, horizon=toy.HORIZON)
     carry = jax.jit(trainer.init)(jax.random.key(0), bank)
     bound = jax.jit(trainer._range_bound)
     for env_steps, share in ((0, 0.25), (500, 0.625), (1000, 1.0), (4000, 1.0)):

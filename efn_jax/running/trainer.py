@@ -112,6 +112,8 @@ class Trainer:
     config: EFNConfig
     env: Any
     policy: Any
+    # by name only: the number of envs is the config's (``config.train.num_envs``), never an argument here
+    _: dataclasses.KW_ONLY
     axis_name: tuple[str, ...] | None = None  # data-parallel axes every group is mapped over (efn_jax.running.parallel)
     bank_axis: str | None = None  # the mesh axis a row-sharded bank is split along (None: a whole bank)
     horizon: int | None = None  # the env's longest episode: how much of each episode the growth record keeps
