@@ -64,15 +64,16 @@ SETTING_FLAGS = (
 
 def parse_args(argv=None):
     import envs
-    from efn_jax.evaluation.pipeline import CHOICES, EvalSettings
+    from efn_jax.evaluation.pipeline import BASELINES, CHOICES, METHODS, EvalSettings
     from efn_jax.running import cli
 
     defaults = EvalSettings()
     p = cli.Parser(prog="eval.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", required=True, help="train.py run directory; may contain {suite} (see above)")
-    p.add_argument("--suites", default=None, help="comma list of spatial,object,goal,long (default: every suite "
-                   "whose checkpoint exists)")
-    p.add_argument("--methods", default=",".join(defaults.methods), help="comma list (default: %(default)s)")
+    p.add_argument("--suites", default=None, help=f"comma list of {','.join(envs.list_suites())} (default: every "
+                   "suite whose checkpoint exists)")
+    p.add_argument("--methods", default=",".join(defaults.methods), help=f"comma list of {','.join(METHODS)} "
+                   "(default: %(default)s)")
     p.add_argument("--vol", default=",".join(map(str, defaults.vol)), help="per-task bank caps in rollouts, one EFN "
                    "row each (default: %(default)s)")
     cli.field_flags(p, defaults, SETTING_FLAGS, CHOICES)
@@ -81,7 +82,7 @@ def parse_args(argv=None):
                    "then counts them (default: none)")
     p.add_argument("--out", default=None, help="output directory (default: <checkpoint>/eval)")
     p.add_argument("--baseline_checkpoints", default=None, help="comma list of name=path ({suite} allowed); "
-                   "name: resact, r2a or gcttt (default: <checkpoint's parent>/<name>-{suite})")
+                   f"name: {', '.join(BASELINES)} (default: <checkpoint's parent>/<name>-{{suite}})")
     p.add_argument("--no_plots", action="store_true", help="skip the PNG figures")
     p.add_argument("--dependence", action="store_true", help="instead of Table 1: does the EFN policy read its "
                    "retrieved experience? (its real bank against shuffled, other-task and empty ones and the current "

@@ -148,9 +148,9 @@ def method_flags(g) -> None:
     from efn_jax import config as config_lib
     from efn_jax.running import cli
 
-    g.add_argument("--method", choices=config_lib.names(), default=config_lib.MAIN, help="what is trained: EFN, or a "
-                   "baseline of App. B.4 on the env reward (resact: with the instruction and proprioception; r2a: "
-                   "retrieval-context SAC; gcttt: goal-conditioned residual for test-time training)")
+    reads = "; ".join(f"{name}: {config_lib.declaration(name).inputs.reads}" for name in config_lib.names())
+    g.add_argument("--method", choices=config_lib.names(), default=config_lib.MAIN, help="the learner trained, by what "
+                   f"its policy reads ({reads}); the baselines of App. B.4 train on the env reward")
     g.add_argument("--ablation", action="append", default=[], choices=tuple(config_lib.ABLATIONS), help="remove one "
                    "part of EFN (a row of the paper's ablation table; repeatable)")
     g.add_argument("--no_retrieval", action="store_true", help="ResAct-style residual on (F_t, F_t - F_{t-1}, a_{t-1}) "
