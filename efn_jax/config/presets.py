@@ -1,11 +1,12 @@
-"""The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied on top of
-one: a learner (``with_learner``, ``LEARNER_SETTINGS``), a removed part (``ablate``, ``ABLATIONS``) and the site
-demonstrations' bank sizes (``demo_levels``)."""
+"""The named presets ``smoke``, ``default``, ``fast``, ``paper``, ``sites`` and ``sites_cpu``, and the settings applied
+on top of one: a removed part (``ablate``, ``ABLATIONS``) and the site demonstrations' bank sizes (``demo_levels``); a
+learner's are its declaration's (``efn_jax.config.learners.with_learner``)."""
 from __future__ import annotations
 
 import dataclasses
 import math
 
+from efn_jax.config.learners import ENV_REWARD
 from efn_jax.config.sections import (BankConfig, EFNConfig, GCTTTConfig, MethodConfig, NetworkConfig, R2AConfig,
                                      RetrievalConfig, RewardConfig, SACConfig, Shapes, TrainConfig)
 
@@ -29,7 +30,7 @@ def smoke() -> EFNConfig:
 # The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
 # exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
 # target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
-# policy's more sensitive head gets the same start as the scripted one (efn_jax.residual).
+# policy's more sensitive head gets the same start as the scripted one (efn_jax.learning.residual).
 RESIDUAL_CONTROL = 0.125
 EXPLORATION_STD = 0.38
 
@@ -60,12 +61,11 @@ def paper() -> EFNConfig:
 
 
 def fast() -> EFNConfig:
-    """``default`` with the SAC settings that learn in a few minutes of wall time at ~1024 envs on one GPU
-    (bench/results/learning/README.md): 32 gradient steps of batch 512 per actor step, a success bonus of 5
-    (normalised reward units) on successful episode ends, Polyak tau 0.02 (App. B.2: 0.005), Adam 1e-3 for actor
-    and critic (App. B.2: 3e-4) and initial alpha 0.01. Under the paper's values (``default``) no run of <= 13k
-    gradient steps beat the base policy; this preset did on spatial and long within 8 minutes each. Which of the
-    five changes matters has not been measured."""
+    """``default`` with SAC settings for short runs at ~1024 envs on one GPU: 32 gradient steps of batch 512 per
+    actor step, a success bonus of 5 (normalised reward units) on successful episode ends, Polyak tau 0.02 (App.
+    B.2: 0.005), Adam 1e-3 for actor and critic (App. B.2: 3e-4) and initial alpha 0.01: the paper's values need
+    more gradient steps than a short run has to move the policy off the base (the runs under both:
+    bench/results/learning/README.md)."""
     return EFNConfig(name="fast", network=_bounded(),
                      sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
                                    init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
@@ -73,9 +73,6 @@ def fast() -> EFNConfig:
 
 
 FAST_ACTOR_WARMUP = 1024  # fast's critic-only gradient steps: 32 of its actor steps, about two thirds of one epoch
-
-
-ENV_REWARD = dict(reward_source="env", success_bonus=0.0)  # the env's success alone (a bonus applies to Eq. 13 only)
 
 
 SITE_RESIDUAL_CONTROL = 1.0  # control units: a site's camera shift needs the whole grasp and the grip (envs/README)
@@ -98,13 +95,14 @@ def sites() -> EFNConfig:
     there (the "correction" context, which adds a_hat - a0_hat and F_hat - F_t, did worse on the CPU site toy:
     bench/results/README.md "Site demonstrations"). The residual may move the control by a
     whole unit (a corrected grasp needs it: with the fixed scene's 1/8 even a privileged correction stays at the
-    base policy's success, bench/results/README.md "Site demonstrations"), exploring with 5% of that range. With
-    that much authority the dense reward of Eq. 13 was gamed (its motion term pays for moving, [p]_+ for returning
-    after moving away: training reward -0.10 -> +0.12 while success fell 41% -> 0%), so the residual learns from
-    the env's success, as the baselines do, and the retrieved experience enters through the networks' inputs. Beside
-    SAC the actor's squashed mean is distilled toward the site demonstrator's correction at the actor's own states
-    (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a site's correction,
-    and at a held-out site, where there is no teacher, only that site's retrieved experience can stand in for it."""
+    base policy's success, bench/results/README.md "Site demonstrations"), exploring with a twentieth of that range.
+    With that much authority the dense reward of Eq. 13 can be raised without succeeding (its motion term pays for
+    moving, [p]_+ for returning after moving away; the run: bench/results/README.md "Site demonstrations"), so the
+    residual learns from the env's success, as the baselines do, and the retrieved experience enters through the
+    networks' inputs. Beside SAC the actor's squashed mean is distilled toward the site demonstrator's correction at
+    the actor's own states (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a
+    site's correction, and at a held-out site, where there is no teacher, only that site's retrieved experience can
+    stand in for it."""
     config = fast()
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
@@ -130,16 +128,7 @@ def sites_cpu() -> EFNConfig:
                                   eval_episodes=0, checkpoint_every=1000))
 
 
-# ----------------------------------------------------------------------------------------------- learners, ablations
-# The settings ``train.py --method`` applies on top of a preset: each baseline of App. B.4 on the env reward alone
-# (no similarity terms, no success bonus, which enters only with the dense reward); ResAct with App. B.4's full inputs.
-LEARNER_SETTINGS = {
-    "efn": {},
-    "resact": dict(method=dict(learner="resact", state_inputs=True, **ENV_REWARD)),
-    "r2a": dict(method=dict(learner="r2a", **ENV_REWARD)),
-    "gcttt": dict(method=dict(learner="gcttt", **ENV_REWARD)),
-}
-
+# ----------------------------------------------------------------------------------------------- ablations
 DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
 
 # The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
@@ -168,14 +157,6 @@ def demo_levels(most: int) -> tuple[int, ...]:
     if most < 0:
         raise ValueError(f"site demonstrations must be >= 0, got {most}")
     return tuple(sorted({0, most} | {2 ** k for k in range(most.bit_length()) if 2 ** k < most}))
-
-
-def with_learner(config: EFNConfig, learner: str) -> EFNConfig:
-    """``config`` trained as ``learner`` (``LEARNER_SETTINGS``)."""
-    settings = LEARNER_SETTINGS.get(learner)
-    if settings is None:
-        raise ValueError(f"unknown learner {learner!r}; choose one of {', '.join(LEARNER_SETTINGS)}")
-    return config.replace(**settings)
 
 
 def ablate(config: EFNConfig, name: str) -> EFNConfig:
