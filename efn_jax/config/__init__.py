@@ -13,8 +13,9 @@ from efn_jax.config.learners import (ENV_REWARD, LEARNER_SETTINGS, LEARNERS, MAI
 from efn_jax.config.parsing import SECTIONS, from_dict, override, to_dict
 from efn_jax.config.presets import (ABLATIONS, DIRECT_ACTION_SCALE, EXPLORATION_STD, FAST_ACTOR_WARMUP, PRESETS,
                                     RESIDUAL_CONTROL, SITE_ACTOR_WARMUP, SITE_DEMO_LEVELS, SITE_EXPLORATION_STD,
-                                    SITE_LOG_STD_MAX, SITE_RESIDUAL_CONTROL, SITE_TEACHER_WEIGHT, ablate, default,
-                                    demo_levels, fast, get_preset, paper, sites, sites_cpu, smoke)
+                                    SITE_LOG_STD_MAX, SITE_RANGE_START, SITE_RANGE_STEPS, SITE_RESIDUAL_CONTROL,
+                                    SITE_TEACHER_WEIGHT, ablate, default, demo_levels, fast, get_preset, paper, sites,
+                                    sites_cpu, smoke)
 from efn_jax.config.sections import (ADMISSIONS, BANK_PLACEMENTS, BANK_SOURCES, CHOICES, EXACT_MATCH,
                                      EXPERIENCE_CONTEXTS, IMPLS, PROPRIO_TOKENS, RETRIEVED_ACTIONS, REWARD_SOURCES,
                                      SELECTIONS, TASK_MATCHES, BankConfig, EFNConfig, MethodConfig, NetworkConfig,
@@ -37,6 +38,6 @@ __all__ = [
     "smoke", "default", "paper", "fast", "sites", "sites_cpu", "PRESETS", "get_preset", "ABLATIONS",
     "ablate", "demo_levels", "RESIDUAL_CONTROL", "EXPLORATION_STD", "FAST_ACTOR_WARMUP",
     "SITE_RESIDUAL_CONTROL", "SITE_EXPLORATION_STD", "SITE_TEACHER_WEIGHT", "SITE_DEMO_LEVELS", "SITE_ACTOR_WARMUP",
-    "SITE_LOG_STD_MAX",
+    "SITE_RANGE_START", "SITE_RANGE_STEPS", "SITE_LOG_STD_MAX",
     "DIRECT_ACTION_SCALE",
 ]

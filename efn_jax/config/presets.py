@@ -83,6 +83,11 @@ SITE_EXPLORATION_STD = 0.05
 SITE_TEACHER_WEIGHT = 10.0
 SITE_DEMO_LEVELS = (2, 4, 8)
 SITE_ACTOR_WARMUP = 2048
+# The executed residual's range widens from a quarter to the whole over training (``sac.range_start``,
+# ``range_steps``): a correction the actor has half learned acts as a bounded step in the teacher's direction.
+# ``sites`` widens it over about the env steps a 3-minute run of 1024 envs takes; ``sites_cpu`` over its whole run
+SITE_RANGE_START = 0.25
+SITE_RANGE_STEPS = 500_000
 SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
 
 
@@ -102,14 +107,15 @@ def sites() -> EFNConfig:
     networks' inputs. Beside SAC the actor's squashed mean is distilled toward the site demonstrator's correction at
     the actor's own states (``sac.teacher_weight``): a sparse success says nothing about which retrieved row carries a
     site's correction, and at a held-out site, where there is no teacher, only that site's retrieved experience can
-    stand in for it."""
+    stand in for it. The executed residual's range widens from a quarter to the whole over training."""
     config = fast()
     network = _bounded(config.network, SITE_RESIDUAL_CONTROL, SITE_EXPLORATION_STD)
     return dataclasses.replace(
         config, name="sites", bank=BankConfig(source="demos", demo_levels=SITE_DEMO_LEVELS), reward=RewardConfig(),
         network=dataclasses.replace(network, log_std_max=SITE_LOG_STD_MAX, critic_layer_norm=True),
         sac=dataclasses.replace(config.sac, target_std=SITE_EXPLORATION_STD, teacher_weight=SITE_TEACHER_WEIGHT,
-                                actor_warmup=SITE_ACTOR_WARMUP, backup_entropy=False),
+                                actor_warmup=SITE_ACTOR_WARMUP, backup_entropy=False, range_start=SITE_RANGE_START,
+                                range_steps=SITE_RANGE_STEPS),
         retrieval=dataclasses.replace(config.retrieval, task_match="exact", selection="argmax"),
         method=dataclasses.replace(config.method, experience_context="transition", retrieved_action="executed",
                                    **ENV_REWARD))
@@ -123,7 +129,8 @@ def sites_cpu() -> EFNConfig:
     config = sites()
     return dataclasses.replace(
         config, name="sites_cpu", network=dataclasses.replace(config.network, width=32, encoder_layers=1),
-        sac=dataclasses.replace(config.sac, batch_size=256, updates_per_step=16, actor_warmup=512),
+        sac=dataclasses.replace(config.sac, batch_size=256, updates_per_step=16, actor_warmup=512,
+                                range_steps=64 * 50 * 10),
         train=dataclasses.replace(config.train, num_envs=64, steps_per_epoch=50, total_steps=64 * 50 * 10,
                                   eval_episodes=0, checkpoint_every=1000))
 
