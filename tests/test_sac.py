@@ -293,11 +293,13 @@ def test_flat_optimizer_takes_the_same_adam_steps(rng, state):
 
 def test_fast_preset_is_default_with_the_learning_check_overrides():
     """bench/results/learning ran the default preset with these --set flags; ``--preset fast`` must be the same
-    config with its critic-only start (``sac.actor_warmup``), and ``default`` must keep App. B.2's SAC values and the
-    paper's reward alone."""
+    config with its critic-only start (``sac.actor_warmup``) and its critic (LayerNorm, the task's value as the
+    target: bench/results/README.md, "The learned (BC) base on the CPU"), and ``default`` must keep App. B.2's SAC
+    values and the paper's reward alone."""
     flags = ["sac.updates_per_step=32", "sac.batch_size=512", "method.success_bonus=5", "sac.tau=0.02",
              "sac.actor_lr=1e-3", "sac.critic_lr=1e-3", "sac.init_alpha=0.01",
-             f"sac.actor_warmup={config_lib.FAST_ACTOR_WARMUP}"]
+             f"sac.actor_warmup={config_lib.FAST_ACTOR_WARMUP}", "network.critic_layer_norm=true",
+             "sac.backup_entropy=false"]
     assert config_lib.override(config_lib.default(), flags).replace(name="fast") == config_lib.get_preset("fast")
     s = config_lib.default().sac
     assert (s.tau, s.gamma, s.actor_lr, s.critic_lr, s.alpha_lr) == (0.005, 0.98, 3e-4, 3e-4, 3e-4)

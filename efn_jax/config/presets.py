@@ -65,10 +65,13 @@ def fast() -> EFNConfig:
     actor step, a success bonus of 5 (normalised reward units) on successful episode ends, Polyak tau 0.02 (App.
     B.2: 0.005), Adam 1e-3 for actor and critic (App. B.2: 3e-4) and initial alpha 0.01: the paper's values need
     more gradient steps than a short run has to move the policy off the base (the runs under both:
-    bench/results/learning/README.md)."""
-    return EFNConfig(name="fast", network=_bounded(),
+    bench/results/learning/README.md). The critic normalises its layers and learns the task's value without the
+    entropy term (``sac.backup_entropy``): with the soft value its loss and Q drifted on the learned base policy
+    (bench/results/README.md, "The learned (BC) base on the CPU: critic loss and Q")."""
+    return EFNConfig(name="fast", network=dataclasses.replace(_bounded(), critic_layer_norm=True),
                      sac=SACConfig(batch_size=512, updates_per_step=32, tau=0.02, actor_lr=1e-3, critic_lr=1e-3,
-                                   init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP),
+                                   init_alpha=0.01, target_std=EXPLORATION_STD, actor_warmup=FAST_ACTOR_WARMUP,
+                                   backup_entropy=False),
                      method=MethodConfig(success_bonus=5.0))
 
 
