@@ -9,6 +9,11 @@
 #                                      # profile | kernels | warp | dependence | base_sites | sites_check |
 #                                      # sites_train | sites_eval | sites_resact | sites_vol |
 #                                      # bc_SUITE_{train,eval} (EFN on the learned base policy)
+# The site learner at full size, in this order on one machine (each reads the runs the earlier ones leave in
+# /tmp/runs): demo_object_train, demo_object_dep (the base at the training sites, then the dependence table),
+# demo_object_dep2, demo_object_resact, demo_object_eval, demo_object_eval2, demo_object_noteacher_train and _dep,
+# demo_object_copy_train and _dep; then the same demo_long_* parts; then bc_long_train and bc_long_eval, bc_object_*,
+# bc_goal_* (EFN on the learned base, evaluation seed 2000).
 # sites_eval, sites_resact and sites_vol read the run sites_train leaves in /tmp/runs: run them right after it on the
 # same machine (sites_vol after sites_resact).
 #
