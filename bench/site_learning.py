@@ -6,9 +6,10 @@ frozen policy's dependence on its bank at held-out sites.
 
 Training: the ``sites_cpu`` preset (``sites`` at CPU sizes) on one task of object (``--task``) at the 64 training
 sites for ``--epochs`` epochs (the preset's training bank of site demonstrations, or 0 to ``--site_demos`` per
-task and site), any ``--set`` on top. Written per epoch: training success, residual norm, |tanh(mean)| (the squashed mean's share of the range),
-log std, Q, critic loss, alpha, the teacher's loss. The base policy's success at the training sites on its own
-episodes (the reference the learner must hold) and, for the trained policy frozen, at held-out sites with
+task and site), any ``--set`` on top. Written per epoch: training success, residual norm, |tanh(mean)| (the
+squashed mean's share of the range), log std, Q, critic loss, alpha, the teacher's loss. The base policy's success
+at the training sites on its own episodes (the reference the learner must hold) and, for the trained policy
+frozen, at held-out sites with
 ``--eval_demos`` demonstrations per task and site: the dependence table (``efn_jax.dependence``: real, permuted,
 other site, current frame, empty = residual off), each row on the same episodes, evaluation seed ``--seed``
 (>= 1000, fixed before the run).
