@@ -124,7 +124,7 @@ def actor_critic_fn(cfg):
 
     def step(params, tokens, a0, ret_tokens, ret_action):
         mean, _ = actor.apply(params["actor"], tokens, a0, ret_tokens, ret_action)
-        corrected = a0 + residual_lib.deterministic(mean, cfg.network.residual_scale)
+        corrected = a0 + residual_lib.deterministic(mean, residual_lib.scale(cfg))
         return corrected, critic.apply(params["critic"], tokens, ret_tokens, corrected, ret_action)
     return jax.jit(step)
 

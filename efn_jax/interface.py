@@ -41,6 +41,10 @@ class Shapes:
 
 
 class BasePolicy(Protocol):
+    """A policy whose action head is a fixed linear codec may also say how far it moves the control per latent unit,
+    ``control_gain`` (control units per latent unit, where it does not clip): the residual's bound is then converted
+    at it rather than at the head's Jacobian measured on the offline bank (``efn_jax.learning.residual``)."""
+
     def tokens(self, state: Any) -> jax.Array:
         """F_t [L, C]: frozen visual/scene token features of the current frame."""
 

@@ -149,6 +149,12 @@ class BasePolicy:
         """Latent [..., T_a, D_a] -> env control chunk [..., T_a, ctrl_dim] in [-1, 1]."""
         return self.codec.decode(latent)
 
+    @property
+    def control_gain(self) -> float:
+        """Control units per latent unit of the codec where it does not clip (1 / its scale): the residual's bound
+        is converted at it (efn_jax.interface.BasePolicy)."""
+        return 1.0 / self.codec.scale
+
     def latent_action(self, state, rng: jax.Array) -> jax.Array:
         """The base policy's latent action tokens [T_a, D_a] for one state."""
         return self.encode(self.control(state, rng))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from efn_jax.learning import networks as nets
+from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.act import act, make_act_fn
 from efn_jax.memory import bank as banklib
 from efn_jax.memory.keys import mean_max_key
@@ -61,7 +62,7 @@ def test_shapes_and_residual_range(cfg, act_fn, batch, deterministic):
     assert corrected.shape == batch + cfg.shapes.action_shape and corrected.dtype == jnp.float32
     assert info.row.shape == info.prob.shape == info.valid.shape == info.residual_norm.shape == batch
     assert bool(jnp.all(info.valid)) and not bool(jnp.any(info.fallback))
-    scale = cfg.network.residual_scale
+    scale = residual_lib.scale(cfg)
     assert float(jnp.max(jnp.abs(info.residual))) <= scale
     np.testing.assert_allclose(corrected, a0 + info.residual, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(info.residual_norm, jnp.linalg.norm(info.residual.reshape(batch + (-1,)), axis=-1),
@@ -77,7 +78,7 @@ def test_deterministic_act_equals_squashed_mean_by_hand(cfg, params, bank, act_f
         found = retrieve(bank, mean_max_key(tokens), instruction, jax.random.key(0), cfg.retrieval,
                          deterministic=True)
         mean, _ = nets.Actor(cfg).apply(params, tokens, a0, bank.tokens[found.row], bank.actions[found.row])
-        return a0 + cfg.network.residual_scale * jnp.tanh(mean), found.row
+        return a0 + residual_lib.scale(cfg) * jnp.tanh(mean), found.row
 
     expected, rows = by_hand(tokens, a0, instruction)
     # one unbatched instruction is broadcast to the batch

@@ -127,11 +127,11 @@ def test_each_ablation_changes_what_it_removes(bank):
     mean = jnp.asarray(np.random.default_rng(3).normal(size=(2,) + S.action_shape), jnp.float32)
     det = config_lib.ablate(fast, "no_sac")
     residual, log_prob = sac.squash(det, (mean, jnp.zeros_like(mean)), jax.random.key(0))
-    np.testing.assert_allclose(residual, det.network.residual_scale * np.tanh(np.asarray(mean)), rtol=1e-6)
+    np.testing.assert_allclose(residual, residual_lib.scale(det) * np.tanh(np.asarray(mean)), rtol=1e-6)
     np.testing.assert_array_equal(log_prob, 0.0)
     direct = config_lib.ablate(fast, "direct_action")
     np.testing.assert_array_equal(networks.base_action(mean, direct), 0.0)
-    assert direct.network.residual_scale == config_lib.DIRECT_ACTION_SCALE
+    assert residual_lib.scale(direct) == config_lib.DIRECT_ACTION_SCALE
 
 
 # ----------------------------------------------------------------------------------------------- R2A
@@ -331,9 +331,9 @@ def test_gcttt_adaptation_clones_the_selected_residuals_on_the_head_alone(bank):
                    loss=gcttt.bc_loss(gcttt.head(params), cfg, feats, target, ok),
                    adapted_loss=gcttt.bc_loss(first, cfg, feats, target, ok),
                    residual=residual_lib.deterministic(networks.actor_head(cfg, gcttt.head(params), feats)[0],
-                                                            cfg.network.residual_scale),
+                                                            residual_lib.scale(cfg)),
                    adapted=residual_lib.deterministic(networks.actor_head(cfg, first, feats)[0],
-                                                           cfg.network.residual_scale),
+                                                           residual_lib.scale(cfg)),
                    wave=gcttt.residual(cfg, params, heads, ctx._replace(
                        tokens=ctx.tokens[:1].repeat(2, 0), base_action=ctx.base_action[:1].repeat(2, 0),
                        instruction=ctx.instruction[:1].repeat(2, 0))))

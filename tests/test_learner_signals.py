@@ -12,6 +12,7 @@ import pytest
 import test_learning as toy
 from efn_jax import config as config_lib
 from efn_jax.learning import controllers
+from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.act import make_act_fn
 from efn_jax.learning.networks import init_params
 from efn_jax.memory.collect import run_episodes
@@ -101,7 +102,7 @@ def test_the_executed_residual_is_clipped_to_a_range_that_widens():
     at the first step, the bound widening linearly to the whole range; an actor pushed to the range's edge
     reaches the bound exactly."""
     cfg = CONFIG.replace(sac=dict(teacher_weight=0.0, range_start=0.25, range_steps=1000))
-    scale = cfg.network.residual_scale
+    scale = residual_lib.scale(cfg)
     bank, _ = toy.build_bank(jax.random.key(2))
     trainer = Trainer(cfg.replace(train=dict(num_envs=64)), toy.PointEnv(64), toy.POLICY, horizon=toy.HORIZON)
     carry = jax.jit(trainer.init)(jax.random.key(0), bank)

@@ -25,10 +25,14 @@ N = 64  # base actions per check
 
 
 @pytest.fixture(scope="module")
-def bases():
+def scripted():
+    return envs.make("object").base_policy
+
+
+@pytest.fixture(scope="module")
+def bases(scripted):
     """{name: (decode, base latent actions [N, T_a, D_a])}: the scripted codec at encoded controls, the shipped BC
     head at layer-normalised latents (its latent actions have unit variance per token)."""
-    scripted = envs.make("object").base_policy
     bc = envs.bc_policy.shipped()
     controls = jax.random.uniform(jax.random.key(0), (N, 4, 4), minval=-0.9, maxval=0.9)
     return dict(scripted=(scripted.decode, scripted.encode(controls)),
@@ -54,6 +58,17 @@ def test_decoder_gain_matches_a_numeric_jacobian(bases):
         assert residual_lib.decoder_gain(decode, latents) == pytest.approx(_numeric_gain(decode, latents), rel=2e-3), name
 
 
+def test_the_scripted_codec_states_the_gain_of_its_jacobian(bases, scripted):
+    """Where no control clips, the Jacobian's gain is the one the scripted base policy states (``control_gain``),
+    at which a run converts its bound; a config no run has derived reads its bound at that same gain."""
+    decode, latents = bases["scripted"]
+    assert scripted.control_gain == config_lib.REFERENCE_GAIN == 0.25
+    assert residual_lib.decoder_gain(decode, latents) == pytest.approx(scripted.control_gain, rel=1e-6)
+    config = config_lib.fast()
+    assert residual_lib.derive_scale(config, None, None, scripted.control_gain)[0].network.residual_scale == \
+        residual_lib.scale(config) == config.network.residual_bound / 0.25
+
+
 @pytest.mark.parametrize("preset", ["default", "fast", "sites"])
 def test_efn_at_init_executes_the_base_action_exactly(bases, preset):
     config = config_lib.get_preset(preset)
@@ -76,7 +91,7 @@ def test_efn_at_init_executes_the_base_action_exactly(bases, preset):
 
 def test_initial_exploration_moves_both_bases_alike_within_the_bound(bases):
     config = config_lib.get_preset("fast")
-    bound, moved = config.network.residual_control, {}
+    bound, moved = config.network.residual_bound, {}
     mean = jnp.zeros((N,) + config.shapes.action_shape)
     log_std = jnp.full_like(mean, config.network.init_log_std)  # the log-std head's bias at init
     for name, (decode, latents) in bases.items():
@@ -84,7 +99,7 @@ def test_initial_exploration_moves_both_bases_alike_within_the_bound(bases):
         residual, _ = residual_lib.sample(mean, log_std, jax.random.key(6), residual_lib.scale(derived))
         moved[name] = float(jnp.sqrt(jnp.mean(jnp.square(decode(latents + residual) - decode(latents)))))
         assert moved[name] <= 1.1 * config_lib.EXPLORATION_STD * bound, (name, moved[name])
-        underived = residual * (config_lib.NetworkConfig().residual_scale / residual_lib.scale(derived))
+        underived = residual * (residual_lib.scale(config) / residual_lib.scale(derived))
         moved[name + "_latent_0.5"] = float(jnp.sqrt(jnp.mean(jnp.square(decode(latents + underived)
                                                                           - decode(latents)))))
     assert 0.5 < moved["bc"] / moved["scripted"] < 2.0, moved

@@ -8,7 +8,7 @@ import optax
 import pytest
 
 from efn_jax import config as config_lib
-from efn_jax.learning import reward as reward_lib, sac
+from efn_jax.learning import residual as residual_lib, reward as reward_lib, sac
 from efn_jax.learning.networks import Context, policy_distribution
 
 CFG = config_lib.smoke()
@@ -151,7 +151,7 @@ def test_actor_loss_masks_samples_without_a_row_and_adds_the_teacher(rng, state,
     ctx = random_ctx(rng)
     key = jax.random.key(13)
     weight = np.array([1, 1, 0, 1, 0, 1], np.float32)
-    scale = CFG.network.residual_scale
+    scale = residual_lib.scale(CFG)
     teacher = rng.uniform(-2 * scale, 2 * scale, size=(B, *CFG.shapes.action_shape)).astype(np.float32)
     loss_fn = jax.jit(sac.actor_loss, static_argnums=1)
     loss, (logp, distill) = loss_fn(state.actor_params, cfg, state.critic_params, state.log_alpha, ctx, key,

@@ -4,17 +4,21 @@ import json
 import types
 
 import jax.numpy as jnp
+import numpy as np
+import pytest
 
 from efn_jax import config as config_lib
+from efn_jax.errors import UsageError
 from efn_jax.memory.plan import BankPlan, plan_bank
 from efn_jax.running import build, calibration, logs, offline, rundir
 
 CFG = config_lib.smoke()
 
 
-def fake_spec(tasks=3, sites=2, horizon=10):
+def fake_spec(tasks=3, sites=2, horizon=10, policy=None):
     return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
-                                 horizon=horizon, name="fake", identity=dict(suite="fake", env_version=0))
+                                 horizon=horizon, name="fake", identity=dict(suite="fake", env_version=0),
+                                 policy=policy)
 
 
 def test_the_plan_of_a_base_bank_and_of_a_demonstration_bank():
@@ -43,8 +47,27 @@ def test_prepare_writes_first_after_reading_a_bank_to_reuse_and_before_collectin
 
 
 def test_calibration_leaves_a_config_that_measures_nothing():
-    config = CFG.replace(network=dict(residual_control=None), method=dict(copy_path=False))
-    assert calibration.calibrate(config, fake_spec(), bank=None, log=None) is config
+    """Direct action bounds the whole latent action (gain 1) and no copy path: neither the bank nor the base
+    policy is read, and the scale recorded is the bound itself."""
+    config = CFG.replace(method=dict(direct_action=True, copy_path=False))
+    got = calibration.calibrate(config, fake_spec(), bank=None, log=lambda line: None)
+    assert got == config.replace(network=dict(residual_scale=config.network.residual_bound))
+
+
+def test_the_residual_bound_becomes_a_latent_range_at_the_decoders_gain():
+    """At the gain a linear codec states (the bank is not read), else at the Jacobian's measured on the bank's base
+    actions; a bank without a step to measure it at is refused in one line."""
+    bound, lines = CFG.network.residual_bound, []
+    stated = fake_spec(policy=types.SimpleNamespace(control_gain=0.25, decode=None))
+    assert calibration.derive_residual(CFG, stated, None, lines.append).network.residual_scale == bound / 0.25
+    learned = fake_spec(policy=types.SimpleNamespace(decode=lambda z: 0.5 * z[..., :2]))  # 0.5 per latent unit
+    s = CFG.shapes
+    bank = types.SimpleNamespace(valid=np.array([True, False, True]), actions=np.ones((3,) + s.action_shape))
+    derived = calibration.derive_residual(CFG, learned, bank, lines.append)
+    assert derived.network.residual_scale == pytest.approx(bound / 0.5, rel=1e-6)
+    assert len(lines) == 2 and all(line.startswith(f"residual: +-{bound:g} control units") for line in lines)
+    with pytest.raises(UsageError, match="holds no step to measure the decoder's gain at"):
+        calibration.derive_residual(CFG, learned, types.SimpleNamespace(valid=np.zeros(3, bool), actions=bank.actions))
 
 
 def test_the_copy_distance_a_run_already_holds_is_kept():

@@ -25,6 +25,7 @@ from scripts import load_script
 from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
 from efn_jax.learning import controllers
+from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.act import context
 from efn_jax.learning.reward import RunningNorm
 from efn_jax.memory import bank as bank_lib
@@ -213,7 +214,10 @@ def check_run_dir(run, cfg, result, logged):
 
     assert checkpoint.latest_step(str(run / "checkpoints")) == epochs
     saved = json.loads((run / "config.json").read_text())
-    assert config_lib.from_dict(saved["config"]) == cfg and saved["suite"] == SUITE
+    trained = config_lib.from_dict(saved["config"])  # with the residual's latent scale the run derived
+    assert trained == cfg.replace(network=dict(residual_scale=trained.network.residual_scale))
+    assert saved["suite"] == SUITE
+    assert trained.network.residual_scale == pytest.approx(residual_lib.scale(cfg), rel=1e-5)  # the scripted codec
     assert saved["env_version"] == envs.ENV_VERSION and saved["overrides"] == dict(horizon=HORIZON)
     ev = json.loads((run / "eval.json").read_text())
     assert ev["command"] == saved["command"] == "python x" and ev["device"] == saved["device"] == "cpu"
@@ -355,7 +359,7 @@ def test_train_py_maps_every_ablation_flag_to_its_config_field():
     want = CFG.replace(method=dict(learner="resact", reward_source="dense", deterministic=True, direct_action=True,
                                    success_bonus=2.0),
                        reward=dict(w_lazy=0.0), bank=dict(admission="success"),
-                       network=dict(residual_scale=config_lib.DIRECT_ACTION_SCALE),
+                       network=dict(residual_bound=config_lib.DIRECT_ACTION_SCALE),
                        train=dict(seed=4, total_steps=80),
                        retrieval=dict(use_instruction_filter=False, use_efficiency_prior=False))
     assert config_lib.from_dict(json.loads(out.stdout)) == want
@@ -406,21 +410,21 @@ def test_initial_exploration_is_small_in_control_units():
     exp(init_log_std); test_networks checks the near-zero mean head), decoded by the suite's codec, must
     perturb the executed control by far less than the control range (so that training-time episodes still
     succeed) yet visibly (so that there is exploration). See envs/codec.py (LATENT_GAIN)."""
-    from efn_jax.learning.residual import sample as sample_residual
+    from efn_jax.learning.residual import sample as sample_residual, scale as residual_scale
 
-    net = config_lib.default().network
+    net, scale = config_lib.default().network, residual_scale(config_lib.default())
     policy = envs.make("spatial").base_policy
     shape = (256,) + policy.shapes.action_shape
     controls = jax.random.uniform(jax.random.key(0), shape[:2] + (4,), minval=-0.5, maxval=0.5)
     base = policy.encode(controls)
     residual, _ = sample_residual(jnp.zeros(shape), jnp.full(shape, net.init_log_std), jax.random.key(5),
-                                  net.residual_scale)
+                                  scale)
     delta = np.asarray(policy.decode(base + residual) - controls)
     rms = float(np.sqrt(np.mean(delta ** 2)))
     assert 0.01 < rms < 0.1, rms
     # a saturated residual can still move a control entry by a useful amount
     emb = policy.codec.embedding  # [T_a, ctrl, D_a]
-    reach = net.residual_scale * np.abs(emb).sum(-1) / policy.codec.scale
+    reach = scale * np.abs(emb).sum(-1) / policy.codec.scale
     assert reach.min() > 0.25, reach.min()
 
 

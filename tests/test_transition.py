@@ -7,6 +7,7 @@ import pytest
 
 from efn_jax import config as config_lib
 from efn_jax.learning import networks, sac
+from efn_jax.learning import residual as residual_lib
 from efn_jax.learning.act import context, make_act_fn
 from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.keys import mean_max_key
@@ -93,7 +94,7 @@ def test_act_hands_the_actor_the_retrieved_step_its_successor_and_l(params, cfg)
     instructions = jnp.broadcast_to(instruction, (3, s.instruction_dim))
     mean, _ = jax.jit(networks.Actor(cfg).apply)(actor, tokens, a0, bank.tokens[found.row], stored[found.row],
                                                  bank.tokens[succ], instructions)
-    want = a0 + cfg.network.residual_scale * jnp.tanh(mean)
+    want = a0 + residual_lib.scale(cfg) * jnp.tanh(mean)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-5)
     # the executed actions (stored + 1) are what the context's a_hat holds
     ctx = context(cfg, bank, tokens, a0, found.row, instruction=instruction)

@@ -28,8 +28,8 @@ BAD = [  # (section, field, value): each must be refused with a ValueError namin
     ("network", "actor_latents", 0), ("network", "critic_latents", 0), ("network", "encoder_layers", -1),
     ("network", "ffn_multiplier", 0), ("network", "head_hidden", 0), ("network", "dropout", 1.0),
     ("network", "dropout", -0.1), ("network", "residual_scale", -1.0), ("network", "residual_scale", 0.0),
-    ("network", "residual_scale", nan), ("network", "residual_control", -2.0), ("network", "residual_control", 0.0),
-    ("network", "residual_control", "abc"), ("network", "log_std_min", 5.0), ("network", "log_std_max", -inf),
+    ("network", "residual_scale", nan), ("network", "residual_bound", -2.0), ("network", "residual_bound", 0.0),
+    ("network", "residual_bound", "abc"), ("network", "residual_bound", None), ("network", "log_std_min", 5.0), ("network", "log_std_max", -inf),
     ("network", "mean_init_scale", -1.0), ("network", "init_log_std", inf), ("network", "dtype", "int8"),
     ("sac", "gamma", 1.5), ("sac", "gamma", -0.1), ("sac", "gamma", nan), ("sac", "tau", 0.0), ("sac", "tau", 1.5),
     ("sac", "actor_lr", 0.0), ("sac", "critic_lr", -1.0), ("sac", "alpha_lr", nan), ("sac", "init_alpha", 0.0),
@@ -72,7 +72,7 @@ def test_bad_config_value_is_refused_in_one_line_naming_its_field(section, field
 @pytest.mark.parametrize("section, field, value", [
     ("sac", "gamma", 0.0), ("sac", "gamma", 1.0), ("sac", "tau", 1.0), ("sac", "target_std", None),
     ("sac", "replay_capacity", 256), ("network", "dropout", 0.0), ("network", "encoder_layers", 0),
-    ("network", "residual_control", None), ("network", "mean_init_scale", 0.0), ("train", "eval_episodes", 0),
+    ("network", "residual_scale", None), ("network", "mean_init_scale", 0.0), ("train", "eval_episodes", 0),
     ("train", "bank_replicate_fraction", 1.0), ("train", "seed", -3), ("retrieval", "lam", 0.0),
     ("retrieval", "ref_length", None), ("retrieval", "beta", 0.0), ("reward", "w_lazy", 0.0),
     ("reward_norm", "momentum", 1.0), ("gcttt", "steps", 0), ("gcttt", "replay_rollouts_per_task", 0),
@@ -91,9 +91,44 @@ def test_every_preset_ablation_and_learner_builds_and_round_trips():
             config_lib.with_learner(cfg, learner)
 
 
+def _saved_with_the_old_pair(config, control, scale) -> dict:
+    """``config`` as a config.json written while the residual was two fields: ``residual_control`` (the bound in
+    control units, or None: the latent scale as given) and ``residual_scale``."""
+    data = config_lib.to_dict(config)
+    network = {k: v for k, v in data["network"].items() if k not in ("residual_bound", "residual_scale")}
+    return dict(data, network=dict(network, residual_control=control, residual_scale=scale))
+
+
+def test_a_config_saved_with_the_old_residual_pair_reads_as_one_bound():
+    """The scale that ran is kept beside the bound: the bound itself, or where there was none the latent scale at
+    the suites' codec gain (at gain 1 under direct action); a file with the scale alone reads as one without a
+    bound."""
+    fast, direct = config_lib.fast(), config_lib.ablate(config_lib.fast(), "direct_action")
+    for config, control, scale, bound in ((fast, 0.125, 0.17, 0.125), (fast, None, 0.5, 0.125),
+                                          (direct, None, 4.5, 4.5), (fast, 1.0, 4.0, 1.0)):
+        loaded = config_lib.from_dict(_saved_with_the_old_pair(config, control, scale))
+        assert (loaded.network.residual_bound, loaded.network.residual_scale) == (bound, scale)
+        assert loaded == config.replace(network=dict(residual_bound=bound, residual_scale=scale))
+    alone = _saved_with_the_old_pair(fast, None, 0.5)
+    del alone["network"]["residual_control"]
+    assert config_lib.from_dict(alone) == config_lib.from_dict(_saved_with_the_old_pair(fast, None, 0.5))
+
+
+def test_a_derived_residual_scale_belongs_to_its_bound():
+    """A new bound, or direct action switched, drops the scale derived from the old one unless it is given."""
+    derived = config_lib.fast().replace(network=dict(residual_scale=0.17))
+    assert derived.replace(sac=dict(batch_size=64)).network.residual_scale == 0.17
+    assert derived.replace(network=dict(residual_bound=0.2)).network.residual_scale is None
+    assert config_lib.ablate(derived, "direct_action").network.residual_scale is None
+    assert derived.replace(network=dict(residual_bound=0.2, residual_scale=0.3)).network.residual_scale == 0.3
+
+
 def test_override_refuses_a_bad_value_naming_it():
-    with pytest.raises(ValueError, match=r"network\.residual_scale must be finite and > 0, got -1\.0"):
-        config_lib.override(config_lib.default(), ["network.residual_scale=-1"])
+    with pytest.raises(ValueError, match=r"network\.residual_bound must be finite and > 0, got -1\.0"):
+        config_lib.override(config_lib.default(), ["network.residual_bound=-1"])
+    with pytest.raises(UsageError, match=r"^network\.residual_scale is derived from network\.residual_bound .*; set "
+                                         r"network\.residual_bound instead$"):
+        config_lib.override(config_lib.default(), ["network.residual_scale=0.2"])
     with pytest.raises(ValueError, match=r"train\.num_envs must be a number, got None"):
         config_lib.override(config_lib.default(), ["train.num_envs=none"])
     with pytest.raises(ValueError, match=r"^sac\.batch_size takes an integer, got 'abc'$"):
@@ -144,7 +179,8 @@ def _refused(main, argv, prog: str, capsys) -> str:
 
 
 @pytest.mark.parametrize("argv, said", [
-    (["--set", "network.residual_scale=-1"], "network.residual_scale must be finite and > 0, got -1.0"),
+    (["--set", "network.residual_bound=-1"], "network.residual_bound must be finite and > 0, got -1.0"),
+    (["--set", "network.residual_scale=0.2"], "network.residual_scale is derived from network.residual_bound"),
     (["--set", "sac.gamma=1.5"], "sac.gamma must be in [0, 1], got 1.5"),
     (["--set", "network.width=0"], "network.width must be >= 1, got 0"),
     (["--set", "sac.replay_capacity=10"], "sac.replay_capacity must be at least sac.batch_size (256), got 10"),

@@ -26,6 +26,7 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # bench/, for _util
 from _util import device_name, write_json, write_text  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
+from efn_jax.learning import residual as residual_lib  # noqa: E402
 from efn_jax.learning import sac  # noqa: E402
 from efn_jax.learning.networks import Context, init_critic  # noqa: E402
 from envs.codec import LATENT_GAIN, LatentCodec  # noqa: E402
@@ -46,7 +47,7 @@ def batch(codec: LatentCodec, cfg, goal, rng, n: int):
     s = cfg.shapes
     c_rng, r_rng, t_rng = jax.random.split(rng, 3)
     controls = jax.random.uniform(c_rng, (n, s.action_tokens, codec.ctrl_dim), minval=-0.5, maxval=0.5)
-    scale = cfg.network.residual_scale
+    scale = residual_lib.scale(cfg)
     residual = jax.random.uniform(r_rng, (n,) + s.action_shape, minval=-scale, maxval=scale)
     executed = codec.encode(controls) + residual
     mean_control = codec.decode(executed).mean(axis=1)

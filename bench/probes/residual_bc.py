@@ -31,6 +31,7 @@ from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.learning import controllers  # noqa: E402
+from efn_jax.learning import residual as residual_lib  # noqa: E402
 from efn_jax.running import experiment  # noqa: E402
 from efn_jax.learning.act import bank_rows  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
@@ -90,7 +91,7 @@ def main(argv=None):
     grasp, place = (float(x) for x in args.caps.split("/"))
 
     env, policy = spec.make_env(args.episodes), spec.policy
-    corrective = corrective_controller(policy, grasp, place, cfg.network.residual_scale)
+    corrective = corrective_controller(policy, grasp, place, residual_lib.scale(cfg))
     record = jax.jit(lambda b, rng: run_episodes(env, policy, recording_controller(cfg, b, policy, corrective), (),
                                                  args.episodes, horizon, rng, record=False))
     ep = record(bank, jax.random.key(args.seed))
@@ -105,7 +106,7 @@ def main(argv=None):
     order = np.random.default_rng(args.seed).permutation(n)
     held = order[: n // 10]
     fit = order[n // 10:]
-    scale = cfg.network.residual_scale
+    scale = residual_lib.scale(cfg)
     actor = Actor(cfg)
 
     def predict(params, batch):

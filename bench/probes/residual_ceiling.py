@@ -4,7 +4,7 @@ A privileged corrective residual knows the true position of the current stage's 
 region (while holding) and shifts the base policy's servo target from the believed point towards it: the
 correction (true - believed) is capped in norm (``GRASP_CAP/PLACE_CAP`` in m), spread evenly over the T_a
 control steps of the chunk, encoded with the frozen codec and clipped to the EFN's residual range
-(+-``network.residual_scale`` per latent entry). Success of the base policy and of each capped corrective
+(+-``residual.scale`` of the default preset per latent entry). Success of the base policy and of each capped corrective
 residual on the same reset keys; the gap is an upper bound of what a learned residual can reach here.
 
     python bench/probes/residual_ceiling.py --suite spatial --episodes 128 --caps 0.012/0.02 0.018/0.024
@@ -28,6 +28,7 @@ import envs  # noqa: E402
 from envs import scene  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.learning import controllers  # noqa: E402
+from efn_jax.learning import residual as residual_lib  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
 from efn_jax.metrics import summarize  # noqa: E402
 
@@ -90,7 +91,7 @@ def main(argv=None):
     controller = parse_controller(args.controller)
     env = envs.make_batched(args.suite, args.episodes, controller=controller)  # the base policy of this controller
     policy = env.base_policy
-    scale = config_lib.default().network.residual_scale
+    scale = residual_lib.scale(config_lib.default())
     horizon = envs.spec(args.suite).horizon
     runs = [("base", controllers.base())]
     for cap in args.caps:

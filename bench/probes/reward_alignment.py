@@ -24,8 +24,9 @@ and the three controllers are:
     cannot invert), and its trajectories are scored on the BC tokens the env recorded. This is the simplest
     controller that is better than the BC base for the BC base's own reasons: the BC net's failures are imitation
     errors of exactly this demonstrator, so "BC without its errors" is the demonstrator;
-  * base + uniform residual: the BC latent plus U(-s, s) per channel, s = ``network.residual_scale`` (0.5, what
-    training on this base uses too), decoded by BC's action head. BC's latent is layer-normalised per action
+  * base + uniform residual: the BC latent plus U(-s, s) per channel, s = the default preset's latent range before a run
+    measures its decoder (``residual.scale``: its bound at the scripted codec's gain, 0.5; training on this base
+    derives its own from BC's decoder), decoded by BC's action head. BC's latent is layer-normalised per action
     token (over its 16 channels: mean 0, variance 1), so the residual's std, 0.5 / sqrt(3) = 0.29, is 0.29 of
     the latent's.
 
@@ -52,6 +53,7 @@ from _util import device_name, scratch_dir, write_json  # noqa: E402
 import envs  # noqa: E402
 from efn_jax import config as config_lib  # noqa: E402
 from efn_jax.learning import controllers  # noqa: E402
+from efn_jax.learning import residual as residual_lib  # noqa: E402
 from efn_jax.running import experiment  # noqa: E402
 from efn_jax.learning.act import row_tokens  # noqa: E402
 from efn_jax.memory.collect import run_episodes  # noqa: E402
@@ -145,8 +147,8 @@ def main(argv=None):
     bank, _ = experiment.offline_bank(cfg, spec, args.bank_dir)
     horizon = spec.horizon
     base = controllers.base()
-    noisy = (f"base + uniform residual +-{cfg.network.residual_scale}", {}, None,
-             noisy_controller(cfg.network.residual_scale))
+    noisy = (f"base + uniform residual +-{residual_lib.scale(cfg)}", {}, None,
+             noisy_controller(residual_lib.scale(cfg)))
     # (name, envs.make overrides, the policy whose latent_action/decode drive the env (None: the env's base
     # policy), controller)
     if args.base == "scripted":
@@ -183,7 +185,7 @@ def main(argv=None):
         print("    " + "  ".join(f"{k} {v:+.4f}" for k, v in row["terms"].items()), flush=True)
     result = dict(device=device_name(), suite=args.suite, base=args.base, episodes=args.episodes,
                   bank_rollouts_per_task=cfg.bank.rollouts_per_task, seed=args.seed,
-                  oracle_controller=dataclasses.asdict(oracle), residual_scale=cfg.network.residual_scale, rows=rows,
+                  oracle_controller=dataclasses.asdict(oracle), residual_scale=residual_lib.scale(cfg), rows=rows,
                   wall_s=time.time() - started)
     write_json(args.out, result)
     return result

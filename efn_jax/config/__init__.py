@@ -16,10 +16,10 @@ from efn_jax.config.presets import (ABLATIONS, DIRECT_ACTION_SCALE, EXPLORATION_
                                     SITE_LOG_STD_MAX, SITE_RANGE_START, SITE_RANGE_STEPS, SITE_RESIDUAL_CONTROL,
                                     SITE_TEACHER_WEIGHT, ablate, default, demo_levels, fast, get_preset, paper, sites,
                                     sites_cpu, smoke)
-from efn_jax.config.sections import (ADMISSIONS, BANK_PLACEMENTS, BANK_SOURCES, CHOICES, EXACT_MATCH,
-                                     EXPERIENCE_CONTEXTS, IMPLS, PROPRIO_TOKENS, RETRIEVED_ACTIONS, REWARD_SOURCES,
-                                     SELECTIONS, TASK_MATCHES, BankConfig, EFNConfig, MethodConfig, NetworkConfig,
-                                     RetrievalConfig, RewardConfig, RewardNormConfig, SACConfig, Shapes,
+from efn_jax.config.sections import (ADMISSIONS, BANK_PLACEMENTS, BANK_SOURCES, CHOICES, DERIVED, EXACT_MATCH,
+                                     EXPERIENCE_CONTEXTS, IMPLS, PROPRIO_TOKENS, REFERENCE_GAIN, RETRIEVED_ACTIONS,
+                                     REWARD_SOURCES, SELECTIONS, TASK_MATCHES, BankConfig, EFNConfig, MethodConfig,
+                                     NetworkConfig, RetrievalConfig, RewardConfig, RewardNormConfig, SACConfig, Shapes,
                                      TrainConfig)
 
 __all__ = [
@@ -28,7 +28,7 @@ __all__ = [
     "LearnerInputs", "R2AConfig", "GCTTTConfig", "BankConfig", "TrainConfig", "EFNConfig",
     "REWARD_SOURCES", "EXPERIENCE_CONTEXTS", "RETRIEVED_ACTIONS", "PROPRIO_TOKENS",
     "TASK_MATCHES", "SELECTIONS", "EXACT_MATCH", "IMPLS", "ADMISSIONS", "BANK_SOURCES", "BANK_PLACEMENTS",
-    "CHOICES",
+    "CHOICES", "DERIVED", "REFERENCE_GAIN",
     # learners
     "Declaration", "LEARNERS", "LEARNER_SETTINGS", "MAIN", "NO_RETRIEVAL", "ENV_REWARD", "declaration", "names",
     "with_learner",

@@ -6,7 +6,8 @@ import dataclasses
 from typing import Any
 
 from efn_jax.config.learners import NO_RETRIEVAL
-from efn_jax.config.sections import EFNConfig
+from efn_jax.config.sections import DERIVED, REFERENCE_GAIN, EFNConfig
+from efn_jax.errors import UsageError
 
 # Each section's name in EFNConfig and its dataclass, in EFNConfig's order
 SECTIONS = {f.name: type(f.default) for f in dataclasses.fields(EFNConfig) if f.name != "name"}
@@ -39,18 +40,19 @@ def _parse_field(text: str, current: Any, name: str):
 
 
 def override(config: EFNConfig, assignments) -> EFNConfig:
-    """``override(cfg, ["sac.batch_size=128", "network.residual_scale=0.2"])``: set fields by dotted name,
-    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them. A residual
-    scale given in latent units turns off its derivation from ``residual_control`` (unless that is set too)."""
+    """``override(cfg, ["sac.batch_size=128", "network.residual_bound=0.2"])``: set fields by dotted name,
+    each value parsed as the field's type. Unknown sections or fields raise a ValueError naming them; a field a run
+    derives (``DERIVED``) a UsageError naming the setting it is derived from."""
     sections: dict[str, dict] = {}
-    names = [item.partition("=")[0].strip() for item in assignments]
-    if "network.residual_scale" in names and "network.residual_control" not in names:
-        sections["network"] = {"residual_control": None}
     for item in assignments:
         name, sep, text = item.partition("=")
-        section, dot, field = name.strip().partition(".")
+        name = name.strip()
+        section, dot, field = name.partition(".")
         if not sep or not dot:
             raise ValueError(f"expected section.field=value, got {item!r}")
+        if name in DERIVED:
+            raise UsageError(f"{name} is derived from {DERIVED[name]} when a run starts and cannot be set; set "
+                             f"{DERIVED[name]} instead")
         if section not in SECTIONS:
             raise ValueError(f"unknown config section {section!r}; valid: {', '.join(SECTIONS)}")
         fields = {f.name for f in dataclasses.fields(SECTIONS[section])}
@@ -73,6 +75,8 @@ def from_dict(data: dict[str, Any]) -> EFNConfig:
         if key == "method" and "use_retrieval" in section:  # configs written before ``learner`` existed
             if not section.pop("use_retrieval"):
                 section.setdefault("learner", NO_RETRIEVAL)
+        if key == "network" and "residual_bound" not in section and "residual_scale" in section:
+            section = _bound_of_old_pair(section, bool(data.get("method", {}).get("direct_action", False)))
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(section) - known
         if unknown:
@@ -83,3 +87,14 @@ def from_dict(data: dict[str, Any]) -> EFNConfig:
         raise ValueError(f"config has unknown sections {sorted(unknown_sections)}")
     return EFNConfig(**kwargs)
 
+
+
+def _bound_of_old_pair(network: dict, direct_action: bool) -> dict:
+    """A network section saved with the residual as two fields (``residual_control``, the bound in control units or
+    None, and ``residual_scale``, the latent scale that ran) as one bound beside its derived scale: the bound, or
+    where there was none the latent scale at its decoder gain (1 with ``direct_action``, else ``REFERENCE_GAIN``)."""
+    network = dict(network)
+    bound = network.pop("residual_control", None)
+    if bound is None:
+        bound = network["residual_scale"] * (1.0 if direct_action else REFERENCE_GAIN)
+    return dict(network, residual_bound=bound)

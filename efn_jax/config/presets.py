@@ -27,18 +27,20 @@ def smoke() -> EFNConfig:
     )
 
 
-# The residual a policy on the shipped suites may add, in control units (the scripted codec's +-0.5 latent), and the
-# exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the range (the paper's entropy
-# target -0.25 per dimension at the scripted codec's range). With both relative to the decoder, a learned base
-# policy's more sensitive head gets the same start as the scripted one (efn_jax.learning.residual).
-RESIDUAL_CONTROL = 0.125
+# The residual a policy on the shipped suites may add, in control units (the config's default: the scripted
+# codec's +-0.5 latent), and the exploration it starts with and settles at: a pre-tanh std of 0.38, relative to the
+# range (the paper's entropy target -0.25 per dimension at the scripted codec's range). With both relative to the
+# decoder, a learned base policy's more sensitive head gets the same start as the scripted one
+# (efn_jax.learning.residual).
+RESIDUAL_CONTROL = NetworkConfig.residual_bound
 EXPLORATION_STD = 0.38
 
 
 def _bounded(network: NetworkConfig = NetworkConfig(), control: float = RESIDUAL_CONTROL,
              std: float = EXPLORATION_STD) -> NetworkConfig:
-    """``network`` with its residual bounded in control units and its initial exploration std ``std``."""
-    return dataclasses.replace(network, residual_control=control, init_log_std=math.log(std))
+    """``network`` with its residual bounded by ``control`` (control units) and its initial exploration std
+    ``std``."""
+    return dataclasses.replace(network, residual_bound=control, residual_scale=None, init_log_std=math.log(std))
 
 
 def default() -> EFNConfig:
@@ -49,7 +51,9 @@ def default() -> EFNConfig:
 
 def paper() -> EFNConfig:
     """The paper's shapes (tokens 256x4096, latent action 4x4096, width 1024, 2 encoder layers) and its SAC
-    schedule (batch 32, one update per env step)."""
+    schedule (batch 32, one update per env step). Its residual keeps the config's bound in control units
+    (``RESIDUAL_CONTROL``), which a run turns into a latent range through its base policy's decoder: +-0.5 per
+    latent entry on a decoder of the suites' gain (``REFERENCE_GAIN``)."""
     return EFNConfig(
         name="paper",
         shapes=Shapes(num_tokens=256, token_dim=4096, action_tokens=4, action_dim=4096, instruction_dim=4096),
@@ -139,7 +143,10 @@ def sites_cpu() -> EFNConfig:
 
 
 # ----------------------------------------------------------------------------------------------- ablations
-DIRECT_ACTION_SCALE = 4.5  # the largest latent entry of any control in [-1, 1]^4 under the suites' codec (gain 4)
+# The direct-action ablation's bound: with no base action the actor's output is the whole latent action, so its bound
+# is that action's range, in latent units (gain 1): the largest latent entry of any control in [-1, 1]^4 under the
+# suites' codec (gain 4)
+DIRECT_ACTION_SCALE = 4.5
 
 # The paper's ablation table (App. C.1, Table "Ablation studies"; Sec. 4.3), one row per removed part, and the
 # ``fast`` preset's own addition. w/o SAC: the paper replaces SAC by "a value-style critic without the
@@ -156,7 +163,7 @@ ABLATIONS = {
     "no_efficiency": dict(retrieval=dict(use_efficiency_prior=False)),
     "no_anti_idle": dict(reward=dict(w_lazy=0.0)),
     "direct_action": dict(method=dict(direct_action=True),
-                          network=dict(residual_scale=DIRECT_ACTION_SCALE, residual_control=None)),
+                          network=dict(residual_bound=DIRECT_ACTION_SCALE)),
     "no_success_bonus": dict(method=dict(success_bonus=0.0)),
 }
 

@@ -16,6 +16,12 @@ from efn_jax.errors import check_fields
 from efn_jax.interface import Shapes  # the base policy's latent interface, a section of every config
 
 
+# Control units per latent unit of the shipped suites' scripted codec (envs.codec: one latent unit is a quarter of
+# the control range): the decoder gain at which a config whose run has not derived its residual scale reads its
+# bound, and at which a config saved with a latent residual scale alone is read (``efn_jax.config.parsing``).
+REFERENCE_GAIN = 0.25
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
     """EFN actor and critic sizes (App. B.3)."""
@@ -28,11 +34,16 @@ class NetworkConfig:
     ffn_multiplier: int = 2  # SwiGLU hidden = ffn_multiplier * width
     head_hidden: int = 256  # hidden width of the 3-layer MLP heads
     dropout: float = 0.0  # dropout in the actor's feed-forward block (train mode only)
-    residual_scale: float = 0.5  # |residual| <= residual_scale (tanh-squashed), in latent units
-    # The bound in control units: training derives residual_scale = residual_control / the decoder's gain
-    # (efn_jax.learning.residual.derive_scale), so that a saturated residual moves any base policy's control alike.
-    # None: residual_scale as given.
-    residual_control: float | None = None
+    # The residual's size, its one setting: how far a saturated residual moves the decoded control, in control
+    # units, so that it means the same on any base policy's decoder (efn_jax.learning.residual). With
+    # method.direct_action there is no base action to correct: the bound is the range of the whole latent action.
+    residual_bound: float = 0.125
+    # Derived, not a setting: the latent range |Delta a| <= residual_scale (tanh-squashed) the bound comes to on the
+    # run's base policy, residual_bound / its decoder's gain (the gain a linear codec states, else the Jacobian's at
+    # the offline bank's base actions; 1 with method.direct_action). A training run records it
+    # (efn_jax.running.calibration), so that its config.json and its exported policy say what ran. None: not
+    # derived yet (the bound is then read at REFERENCE_GAIN).
+    residual_scale: float | None = None
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     mean_init_scale: float = 0.0  # the mean head starts at zero: at init the deterministic EFN executes a0 exactly
@@ -47,8 +58,8 @@ class NetworkConfig:
                 ("actor_latents", lambda v: v >= 1, ">= 1"), ("critic_latents", lambda v: v >= 1, ">= 1"),
                 ("encoder_layers", lambda v: v >= 0, ">= 0"), ("ffn_multiplier", lambda v: v >= 1, ">= 1"),
                 ("head_hidden", lambda v: v >= 1, ">= 1"), ("dropout", lambda v: 0 <= v < 1, "in [0, 1)"),
-                ("residual_scale", lambda v: finite(v) and v > 0, "finite and > 0"),
-                ("residual_control", lambda v: v is None or (finite(v) and v > 0), "none or finite and > 0"),
+                ("residual_bound", lambda v: finite(v) and v > 0, "finite and > 0"),
+                ("residual_scale", lambda v: v is None or (finite(v) and v > 0), "none or finite and > 0"),
                 ("log_std_min", finite, "finite"), ("log_std_max", finite, "finite"),
                 ("mean_init_scale", lambda v: finite(v) and v >= 0, "finite and >= 0"),
                 ("init_log_std", finite, "finite"),
@@ -432,15 +443,26 @@ class EFNConfig:
     gcttt: GCTTTConfig = GCTTTConfig()
 
     def replace(self, **sections) -> "EFNConfig":
-        """``cfg.replace(sac=dict(batch_size=64))`` updates fields inside a section."""
+        """``cfg.replace(sac=dict(batch_size=64))`` updates fields inside a section. A new residual bound (or a
+        switch of ``method.direct_action``) drops the latent scale derived from the old one, unless it is given."""
         updates = {}
         for section, value in sections.items():
             current = getattr(self, section)
             if isinstance(value, dict):
                 value = dataclasses.replace(current, **value)
             updates[section] = value
-        return dataclasses.replace(self, **updates)
+        new = dataclasses.replace(self, **updates)
+        network = sections.get("network", {})
+        given = not isinstance(network, dict) or "residual_scale" in network  # a whole section, or the scale itself
+        rebound = (new.network.residual_bound, new.method.direct_action) != (self.network.residual_bound,
+                                                                             self.method.direct_action)
+        if rebound and not given and new.network.residual_scale is not None:
+            return dataclasses.replace(new, network=dataclasses.replace(new.network, residual_scale=None))
+        return new
 
+
+# The fields a run derives, never set by hand, and the setting each is derived from
+DERIVED = {"network.residual_scale": "network.residual_bound"}
 
 # The fields that take one of a fixed set of values, by "section.field" (a CLI offers them as a flag's choices)
 CHOICES = {"retrieval.task_match": TASK_MATCHES, "retrieval.selection": SELECTIONS, "retrieval.impl": IMPLS,

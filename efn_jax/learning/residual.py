@@ -16,12 +16,16 @@ by a distance-weighted mix, Delta a = w c-hat + (1 - w) scale y with w = exp(-la
 interpolation), so the retrieved correction is the default and the network learns what is left. The mix is affine
 in y with coefficients the policy does not control, so log pi(y) above stays the policy's log-probability.
 
-``scale`` is ``network.residual_scale``, in latent units. A latent unit means different things to different
-decoders (the scripted codec maps one latent unit to 1/4 control unit, a learned head can be several times more
-sensitive), so ``network.residual_control`` states the bound in *control* units instead: ``derive_scale`` sets the
-latent scale to ``residual_control / decoder_gain(policy)``, where the gain is the mean top singular value of the
-decoder's per-token Jacobian over the offline bank's base actions (``decoder_gain``). A saturated residual then
-moves the decoded control by about ``residual_control`` whatever the base policy.
+``scale`` is in latent units, and a latent unit means different things to different decoders (the scripted codec maps
+one latent unit to 1/4 control unit, a learned head can be several times more sensitive), so the config states the
+residual's size in *control* units, ``network.residual_bound``, its one setting. ``derive_scale`` turns it into the
+latent scale ``residual_bound / decoder_gain(policy)``, where the gain is the mean top singular value of the
+decoder's per-token Jacobian over the offline bank's base actions (``decoder_gain``), and records it as
+``network.residual_scale``; a saturated residual then moves the decoded control by about ``residual_bound`` whatever
+the base policy. A policy whose head is a fixed linear codec states its gain instead (``control_gain``, the scripted
+codec's 1/4: ``efn_jax.interface.BasePolicy``). With ``method.direct_action`` the actor's output is the whole latent
+action, not a correction of a base action, and the bound is its latent range (gain 1). A config no run has measured
+reads the bound at the suites' codec gain (``config.REFERENCE_GAIN``).
 """
 from __future__ import annotations
 
@@ -31,6 +35,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from efn_jax.config import REFERENCE_GAIN
 
 _LOG2 = math.log(2.0)
 
@@ -44,8 +50,17 @@ class Copy(NamedTuple):
 
 
 def scale(config) -> float:
-    """The latent residual range: |Delta a| <= scale per latent entry."""
-    return float(config.network.residual_scale)
+    """The latent residual range: |Delta a| <= scale per latent entry. The one the run derived from its base
+    policy's decoder (``network.residual_scale``), or where none was, the bound at ``REFERENCE_GAIN``."""
+    derived = config.network.residual_scale
+    return float(derived) if derived is not None else latent_range(config, REFERENCE_GAIN)
+
+
+def latent_range(config, gain: float) -> float:
+    """The latent range the residual bound comes to on a decoder that moves the control ``gain`` per latent unit:
+    ``residual_bound / gain``; with ``method.direct_action`` the bound itself (the whole latent action, gain 1)."""
+    bound = float(config.network.residual_bound)
+    return bound if config.method.direct_action else bound / gain
 
 
 def _gaussian_log_prob(u, mean, log_std):
@@ -148,17 +163,17 @@ def decoder_gain(decode, latents) -> float:
     return float(jnp.mean(top))
 
 
-def derive_scale(config, decode, latents):
-    """``config`` with ``network.residual_scale`` = ``network.residual_control / decoder_gain`` (unchanged when
-    ``residual_control`` is None), and the gain it used. The derived scale is what the run's config records."""
-    control = config.network.residual_control
-    if control is None:
-        return config, None
-    gain = decoder_gain(decode, latents)
+def derive_scale(config, decode, latents, gain: float | None = None):
+    """(``config`` with ``network.residual_scale`` = ``latent_range(config, gain)``, the gain it used): ``gain`` the
+    decoder's own where it is known (a linear codec's ``control_gain``), else ``decoder_gain(decode, latents)``;
+    with ``method.direct_action`` the bound itself at gain 1. The derived scale is what the run's config records."""
+    if config.method.direct_action:
+        return config.replace(network=dict(residual_scale=latent_range(config, 1.0))), 1.0
+    gain = decoder_gain(decode, latents) if gain is None else float(gain)
     if not np.isfinite(gain) or gain <= 0:
-        raise ValueError(f"the decoder's Jacobian has gain {gain} at the base actions; it cannot bound a residual "
-                         "in control units (set network.residual_control=none and network.residual_scale)")
-    return config.replace(network=dict(residual_scale=float(control / gain))), gain
+        raise ValueError(f"the decoder's Jacobian has gain {gain} at the base actions; it cannot turn "
+                         "network.residual_bound (control units) into a latent range")
+    return config.replace(network=dict(residual_scale=latent_range(config, gain))), gain
 
 
 def control_size(decode, base_latent, residual):

@@ -1,6 +1,6 @@
 """What a training run measures on its offline bank before it trains, and records in its config: the residual's
-latent scale from the bound in control units (``network.residual_control``, through the base policy's decoder) and
-the copy path's distance scale d95 (``method.copy_d95``)."""
+latent scale from its bound in control units (``network.residual_scale`` from ``network.residual_bound``, through
+the base policy's decoder) and the copy path's distance scale d95 (``method.copy_d95``)."""
 from __future__ import annotations
 
 from typing import Callable
@@ -17,19 +17,31 @@ DERIVE_ROWS = 1024  # the base actions the decoder's gain is measured at, at mos
 
 
 def derive_residual(config: EFNConfig, spec: EnvSpec, bank, log: Callable = print) -> EFNConfig:
-    """``config`` with its latent residual scale derived from ``network.residual_control`` and the base policy's
-    decoder at the offline bank's base actions (``residual.derive_scale``; at most ``DERIVE_ROWS`` of them),
-    logged."""
-    if config.network.residual_control is None:
-        return config
+    """``config`` with its latent residual scale derived from ``network.residual_bound`` and the base policy's
+    decoder (``residual.derive_scale``): at the gain the policy states (``control_gain``), else at the decoder's
+    Jacobian at the offline bank's base actions (at most ``DERIVE_ROWS`` of them); with ``method.direct_action``
+    the bound itself. Logged."""
+    if config.method.direct_action:
+        derived, _ = residual_lib.derive_scale(config, None, None)
+        log(f"residual: +-{derived.network.residual_scale:.4g} latent units, the whole latent action (direct_action)")
+        return derived
+    gain = getattr(spec.policy, "control_gain", None)
+    latents = _base_actions(bank) if gain is None else None
+    derived, gain = residual_lib.derive_scale(config, spec.policy.decode, latents, gain)
+    log(f"residual: +-{config.network.residual_bound:g} control units = +-{derived.network.residual_scale:.4g} "
+        f"latent units (the decoder moves the control {gain:.4g} per latent unit"
+        + (" at the base actions)" if latents is not None else ", its codec's)"))
+    return derived
+
+
+def _base_actions(bank) -> np.ndarray:
+    """The base actions of the bank's first ``DERIVE_ROWS`` steps, where the decoder's gain is measured."""
     rows = np.flatnonzero(np.asarray(bank.valid))[:DERIVE_ROWS]
     if len(rows) == 0:
-        raise UsageError("the offline bank holds no step to measure the decoder's gain at; set "
-                         "network.residual_control=none and network.residual_scale")
-    derived, gain = residual_lib.derive_scale(config, spec.policy.decode, np.asarray(bank.actions)[rows])
-    log(f"residual: +-{config.network.residual_control:g} control units = +-{derived.network.residual_scale:.4g} "
-        f"latent units (the decoder moves the control {gain:.4g} per latent unit at the base actions)")
-    return derived
+        raise UsageError("the offline bank holds no step to measure the decoder's gain at, which turns "
+                         "network.residual_bound (control units) into a latent range; collect a bank with steps "
+                         "(bank.admission all, or more rollouts per task)")
+    return np.asarray(bank.actions)[rows]
 
 
 def derive_copy_distance(config: EFNConfig, bank, log: Callable = print) -> EFNConfig:

@@ -201,11 +201,12 @@ def check_resumable(saved: dict, config, identity: dict, run_dir: str) -> None:
 
 
 def _comparable(c: dict) -> dict:
-    """A config dict without what a resumed run may change: its length, its bank placement, and a residual scale
-    derived at start from ``residual_control``."""
-    network = {k: v for k, v in c["network"].items()
-               if not (k == "residual_scale" and c["network"].get("residual_control") is not None)}
-    return {**c, "network": network, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
+    """A config dict without what a resumed run may change, its length and its bank placement, nor what it derives
+    again when it starts (``config.DERIVED``: the residual's latent scale, from its bound)."""
+    derived = {tuple(name.split(".")) for name in config_lib.DERIVED}
+    c = {section: {k: v for k, v in fields.items() if (section, k) not in derived} if isinstance(fields, dict)
+         else fields for section, fields in c.items()}
+    return {**c, "train": {k: v for k, v in c["train"].items() if k not in RESUME_MAY_CHANGE}}
 
 
 def _fields(c: dict, section: str) -> dict:
