@@ -66,6 +66,22 @@ def test_a_foreign_directory_is_refused_resumed_or_not(tmp_path):
     assert "is a file" in refusal(str(tmp_path / "file"))
 
 
+def test_a_run_stopped_before_its_config_starts_over_where_its_bank_is(tmp_path):
+    """Its bank/ alone (a saved bank: meta.json) is what a run leaves that stopped before it wrote config.json: it
+    starts over there without --resume (offline.check then reuses the bank where it is this run's), and there is
+    nothing to resume. A bank/ that holds no saved bank, or beside other files, is not."""
+    run = tmp_path / "run"
+    (run / "bank").mkdir(parents=True)
+    (run / "bank" / "meta.json").write_text("{}")
+    (run / ".bank.old-abc").mkdir()  # a temporary beside it
+    rundir.check_start(rundir.inspect(str(run)), resume=False)
+    assert "nothing to resume in" in refusal(str(run), resume=True)
+    (run / "notes.txt").write_text("my files")
+    assert "holds no train.py run (no config.json)" in refusal(str(run))
+    (tmp_path / "other" / "bank").mkdir(parents=True)
+    assert "holds no train.py run (no config.json)" in refusal(str(tmp_path / "other"))
+
+
 def test_logged_epochs_without_a_checkpoint_are_kept(tmp_path):
     run = make_run(tmp_path / "run", rows=[dict(epoch=1, env_steps=40)])
     assert "1 logged epochs but no checkpoint" in refusal(run)

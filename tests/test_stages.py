@@ -9,6 +9,7 @@ import pytest
 
 from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
+from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.plan import BankPlan, plan_bank
 from efn_jax.running import build, calibration, logs, offline, rundir
 
@@ -32,18 +33,19 @@ def test_the_plan_of_a_base_bank_and_of_a_demonstration_bank():
     assert (empty.rollouts, empty.slots, empty.envs_at_once) == (0, 1, 0)
 
 
-def test_prepare_writes_first_after_reading_a_bank_to_reuse_and_before_collecting(monkeypatch):
-    calls = []
-
-    def fake_offline_bank(config, spec, bank_dir, **kwargs):
-        calls.append("bank")
-        return "the bank", bank_dir
-
-    monkeypatch.setattr(offline, "offline_bank", fake_offline_bank)
-    for reuse, order in ((True, ["bank", "first"]), (False, ["first", "bank"])):
+def test_prepare_reads_the_bank_to_reuse_or_collects_and_saves_one(monkeypatch):
+    """Once ``offline.check`` has said whether to reuse, ``prepare`` loads that bank or collects its plan and saves
+    it; nothing else is written (config.json comes after, once the run has measured the bank)."""
+    s, calls, spec = CFG.shapes, [], fake_spec()
+    bank = bank_lib.create(4, s.token_shape, s.action_shape, s.instruction_dim, 2)
+    monkeypatch.setattr(offline, "load", lambda config, bank_dir: calls.append("load") or bank)
+    monkeypatch.setattr(offline, "collect", lambda config, spec, p: calls.append(p) or (bank, 0.5))
+    monkeypatch.setattr(offline, "save", lambda *args: calls.append("save"))
+    monkeypatch.setattr(offline, "require_candidates", lambda *args: None)
+    for reuse, want in ((True, ["load"]), (False, [plan_bank(CFG, spec), "save"])):
         calls.clear()
-        got = offline.prepare(CFG, fake_spec(), "dir", reuse, first=lambda: calls.append("first"))
-        assert got == ("the bank", "dir") and calls == order
+        assert offline.prepare(CFG, spec, "dir", reuse, log=lambda line: None) == (bank, "dir")
+        assert calls == want
 
 
 def test_calibration_leaves_a_config_that_measures_nothing():

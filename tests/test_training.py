@@ -230,11 +230,14 @@ def check_run_dir(run, cfg, result, logged):
     return ev
 
 
-def test_train_writes_its_run_directory_and_exports(setup, tmp_path):
-    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it. The finished run then
-    refuses a fresh start and keeps every file; a bank that cannot be used is refused before anything is
-    written."""
+def test_train_writes_its_run_directory_and_exports(setup, tmp_path, monkeypatch):
+    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it: config.json written once.
+    The finished run then refuses a fresh start and keeps every file; a bank that cannot be used is refused before
+    anything is written."""
+    writes, write_json = [], rundir.write_json
+    monkeypatch.setattr(rundir, "write_json", lambda path, data: writes.append(path) or write_json(path, data))
     cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=0)
+    assert writes == [str(tmp_path / "run" / "config.json")]
     ev = check_run_dir(tmp_path / "run", cfg, result, logged)
     assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and "base" not in ev and result.eval == ev
     assert any(line.startswith("run: ") for line in logged[:2])  # where it writes, first
@@ -598,4 +601,4 @@ def test_sigint_while_train_py_collects_its_bank_leaves_no_bank(setup, tmp_path)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and time.time() - t0 < 5 and "Traceback" not in err, err[-3000:]
-    assert sorted(os.listdir(tmp_path / "run")) == ["config.json"]  # no bank, no half-written copy of one
+    assert os.listdir(tmp_path / "run") == []  # no bank, no half-written copy of one, no config.json yet

@@ -16,17 +16,18 @@ task ids. The library never imports ``envs``; the MJX suites build their spec wi
 
 ``train`` is a pipeline of stages, each in the module named for what it does: every check first, before anything
 is written (``check_run``: the run directory, ``rundir``; the bank, ``offline``; the memory, ``footprint``), then
-the offline bank (``offline.prepare``) and what the run measures on it (``calibration``), the trainer and its loop
-(``build``: resumed by ``rundir.resume``; reported by ``logs``), the epochs (``train_loop``, in chunks: ``chunks``;
-Ctrl-C: ``interrupts``), and the final evaluation and export (``finish``); all of ``efn_jax.running``.
+the offline bank (``offline.prepare``) and what the run measures on it (``calibration``), config.json, the trainer
+and its loop (``build``: resumed by ``rundir.resume``; reported by ``logs``), the epochs (``train_loop``, in chunks:
+``chunks``; Ctrl-C: ``interrupts``), and the final evaluation and export (``finish``); all of ``efn_jax.running``.
 
-A run directory holds config.json (the config and the spec's identity: written first, so that the directory says
-what it is while its bank is collected, then once more with what the run measured on the bank), bank/ (the offline
-bank, unless ``bank_dir`` puts it elsewhere), metrics.jsonl, tb/ (TensorBoard), checkpoints/ (orbax, the whole
-training state for an exact resume), eval.json (the trained policy against the frozen base policy) and policy/ (the
-exported policy, ``efn_jax.running.checkpoint.load_policy``). Every learner of ``config.method.learner`` goes
-through the same pipeline; a learner's own exported bank is its ``Learner.export_bank`` (GC-TTT's: its replay D,
-the offline bank and rollouts of the pre-trained policy).
+A run directory holds bank/ (the offline bank, unless ``bank_dir`` puts it elsewhere), config.json (the config as it
+trains, with what the run measured on its bank, the spec's identity, the command and the device: written once per
+run, once the bank is measured and before the trainer writes anything; a directory holding its bank alone is a run
+stopped before then, which starts over there and reuses the bank), metrics.jsonl, tb/ (TensorBoard), checkpoints/
+(orbax, the whole training state for an exact resume), eval.json (the trained policy against the frozen base policy)
+and policy/ (the exported policy, ``efn_jax.running.checkpoint.load_policy``). Every learner of
+``config.method.learner`` goes through the same pipeline; a learner's own exported bank is its
+``Learner.export_bank`` (GC-TTT's: its replay D, the offline bank and rollouts of the pre-trained policy).
 """
 from __future__ import annotations
 
@@ -111,16 +112,14 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
     log(f"run: {os.path.abspath(run_dir)}" + (f" (resuming from checkpoint {found.checkpoint})" if resume else ""))
     with interrupts or Interrupts() as stop:
         started = time.time()
-        first = (lambda: rundir.write_config(config, spec, run_dir, record)) if main and not resume else lambda: None
-        bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse, first=first, write=main, log=log,
-                                         interrupts=stop)
+        bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse, write=main, log=log, interrupts=stop)
         wall = dict(bank_s=round(time.time() - started, 1))
         config = calibration.calibrate(config, spec, bank, log)
+        if main:  # the config as trained, with what it measured on the bank (a resumed run's new length, command)
+            rundir.write_config(config, spec, run_dir, record)
         logs.report_unused(config, log)
         loop = make_loop(config, spec, bank, run_dir, resume=resume, num_devices=num_devices,
                          chunk_steps=chunk_steps, stop=stop, max_minutes=max_minutes, main=main, log=log)
-        if main:  # the config as trained, with what it measured on the bank (a resumed run's new length, command)
-            rundir.write_config(config, spec, run_dir, record)
         status, message, wall["train_s"] = _run_epochs(loop)
         result = TrainResult(status, loop.epoch, int(loop.carry.train.env_steps),
                              message=message and f"{message} in {os.path.join(run_dir, rundir.CHECKPOINTS)}")

@@ -3,7 +3,8 @@ whether the one on disk can be reused, and its collection with a progress bar.
 
     bank_dir = offline.default_dir(run_dir)                     # <run_dir>/bank
     reuse = offline.check(config, spec, bank_dir)               # refuses a foreign or mismatched bank, or one that
-    bank, bank_dir = offline.offline_bank(config, spec, bank_dir)   # cannot fit; then loads or collects it
+    bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse)   # cannot fit; then loads or collects it
+    bank, bank_dir = offline.offline_bank(config, spec, bank_dir)     # the two at once
 
 A bank directory holds ``efn_jax.memory.bank_io``'s layout and ``origin.json`` (``bank_origin``), written together into
 a temporary directory that is renamed into place: an interrupted collection or save leaves no bank behind.
@@ -29,7 +30,7 @@ from efn_jax.memory import bank_io, demos
 from efn_jax.memory.collect import append_episodes, run_episodes_chunked
 from efn_jax.memory.plan import BankPlan, plan_bank
 from efn_jax.retrieval.retrieval import retrievable_rows
-from efn_jax.running import footprint
+from efn_jax.running import footprint, rundir
 from efn_jax.running.chunks import divisors_up_to
 
 ORIGIN_FILE = "origin.json"  # beside the bank's own files: what it was collected from (bank_origin)
@@ -55,7 +56,7 @@ def bank_fingerprint(config: EFNConfig, spec) -> str:
 
 def default_dir(run_dir: str) -> str:
     """Where a training run keeps its offline bank unless told otherwise: inside its run directory."""
-    return os.path.join(run_dir, "bank")
+    return os.path.join(run_dir, rundir.BANK)
 
 
 def shared_dir(config: EFNConfig, spec, root: str = os.path.join("runs", "banks")) -> str:
@@ -175,7 +176,16 @@ def offline_bank(config: EFNConfig, spec, bank_dir: str | None = None, *, write:
     ``shared_dir``. A bank of another origin there is refused. ``interrupts`` (``efn_jax.running.interrupts``): a signal
     that ends the run while the bank is saved removes the half-written copy."""
     bank_dir = bank_dir or shared_dir(config, spec)
-    if check(config, spec, bank_dir):
+    return prepare(config, spec, bank_dir, check(config, spec, bank_dir), write=write, log=log,
+                   interrupts=interrupts)
+
+
+def prepare(config: EFNConfig, spec, bank_dir: str, reuse: bool, *, write: bool = True, log: Callable = print,
+            interrupts=None):
+    """(bank, its directory) once ``check`` has passed and said whether to ``reuse`` the bank ``bank_dir`` holds:
+    that bank, or one collected (``plan_bank``) and saved there (``offline_bank``'s ``write`` and
+    ``interrupts``)."""
+    if reuse:
         bank = load(config, bank_dir)
         log(f"bank: reusing {bank_dir} ({int(bank_lib.num_rollouts(bank))} rollouts, "
             f"{int(bank_lib.num_rows(bank))} steps)")
@@ -196,20 +206,6 @@ def offline_bank(config: EFNConfig, spec, bank_dir: str | None = None, *, write:
             log(f"bank: built {bank_dir} from {plan.rollouts} base rollouts (base success {100 * rate:.1f}%, "
                 f"{int(bank_lib.num_rows(bank))} steps) in {time.time() - t0:.0f}s")
     require_candidates(config, bank, bank_dir)
-    return bank, bank_dir
-
-
-def prepare(config: EFNConfig, spec, bank_dir: str, reuse: bool, *, first: Callable = lambda: None,
-            write: bool = True, log: Callable = print, interrupts=None):
-    """(bank, its directory) for a training run: the bank ``bank_dir`` holds where ``reuse`` (``check`` said so), else
-    one collected there (``offline_bank``). ``first`` runs once the bank to reuse is read, or before a collection
-    starts: the run's first write (its config.json, which says what the directory is while a bank is collected)."""
-    bank = None
-    if reuse:  # read (and checked) before the run writes anything
-        bank, bank_dir = offline_bank(config, spec, bank_dir, write=write, log=log, interrupts=interrupts)
-    first()
-    if bank is None:
-        bank, bank_dir = offline_bank(config, spec, bank_dir, write=write, log=log, interrupts=interrupts)
     return bank, bank_dir
 
 

@@ -4,14 +4,18 @@ over), so that a run stopped at any moment leaves files that agree with each oth
 
     found = rundir.inspect("runs/x")                   # reads only
     rundir.check_start(found, resume=False)            # refuses a finished, interrupted or foreign directory
+    rundir.write_config(config, spec, "runs/x", record)   # once per run, the config as it trains
     log = rundir.MetricsLog("runs/x/metrics.jsonl", rows)
     log.add(row)                                       # the whole file rewritten, then renamed into place
 
-metrics.jsonl holds one row per finished epoch, oldest first; a run interrupted mid-epoch adds a last row marked
-``"partial"`` for the part it trained (the checkpoint it saved holds the same state). A resumed run keeps the rows
-up to the checkpoint it resumes from (``rows_to_resume``): rows logged after it are trained again, and a partial
-row is merged into its epoch's row when that epoch ends (``efn_jax.running.train_loop``). A bank that grows in training
-is saved beside the checkpoints, stamped with the one it belongs to (``save_grown_bank``, ``grown_bank``).
+config.json is the first file a run writes of its own, once its offline bank is ready (bank/, collected first where
+it is missing) and the run has calibrated on it (``efn_jax.running.calibration``): a directory holding bank/ alone is
+a run stopped before then, which may start over there. metrics.jsonl holds one row per finished epoch, oldest first;
+a run interrupted mid-epoch adds a last row marked ``"partial"`` for the part it trained (the checkpoint it saved
+holds the same state). A resumed run keeps the rows up to the checkpoint it resumes from (``rows_to_resume``): rows
+logged after it are trained again, and a partial row is merged into its epoch's row when that epoch ends
+(``efn_jax.running.train_loop``). A bank that grows in training is saved beside the checkpoints, stamped with the one
+it belongs to (``save_grown_bank``, ``grown_bank``).
 """
 from __future__ import annotations
 
@@ -30,6 +34,7 @@ from efn_jax.running.runs import read_run_config
 from efn_jax.running.train_loop import position
 
 CONFIG, METRICS, EVAL, POLICY, CHECKPOINTS = "config.json", "metrics.jsonl", "eval.json", "policy", "checkpoints"
+BANK = "bank"  # the offline bank, unless the run keeps it elsewhere (efn_jax.running.offline.default_dir)
 
 
 # ----------------------------------------------------------------------------------------------- writes
@@ -48,7 +53,8 @@ def check_writable(path: str) -> None:
 @dataclasses.dataclass(frozen=True)
 class Found:
     """What a run directory holds: ``saved``, its config.json (None: none); ``checkpoint``, its latest checkpoint
-    step (None: none); ``rows``, its metrics rows; ``finished``, an exported policy; ``entries``, its files."""
+    step (None: none); ``rows``, its metrics rows; ``finished``, an exported policy; ``entries``, its files;
+    ``bank``, a saved offline bank in its bank/."""
 
     path: str
     entries: tuple[str, ...] = ()  # its files and directories, not those named with a leading dot
@@ -56,6 +62,13 @@ class Found:
     checkpoint: int | None = None
     rows: tuple[dict, ...] = ()
     finished: bool = False
+    bank: bool = False
+
+    @property
+    def bank_alone(self) -> bool:
+        """Its bank/ and nothing else: what a run stopped before it wrote its config.json leaves (stopped while it
+        measured its bank, or the moment its collection was saved)."""
+        return self.saved is None and self.entries == (BANK,) and self.bank
 
 
 def inspect(run_dir: str) -> Found:
@@ -72,7 +85,8 @@ def inspect(run_dir: str) -> Found:
         raise UsageError(f"the checkpoints in {os.path.join(run_dir, CHECKPOINTS)!r} cannot be listed "
                          f"({_first_line(e)})") from None
     return Found(run_dir, entries, saved, step, tuple(read_metrics(os.path.join(run_dir, METRICS))),
-                 os.path.isfile(os.path.join(run_dir, POLICY, "config.json")))
+                 os.path.isfile(os.path.join(run_dir, POLICY, "config.json")),
+                 os.path.isfile(os.path.join(run_dir, BANK, bank_io.META_FILE)))
 
 
 def _first_line(e: BaseException) -> str:
@@ -84,14 +98,15 @@ def check_start(found: Found, resume: bool) -> None:
     """Refuses, in one line saying what to pass, a run that would overwrite or contradict what ``found`` holds: without
     ``resume``, a directory holding other files, a finished or checkpointed run, or logged epochs; with ``resume``, one
     without a run (``check_checkpoint`` then refuses one without a checkpoint). Starting over is allowed where a run
-    left nothing of its training (config.json and its bank alone: stopped before its first epoch)."""
+    left nothing of its training: its bank alone (stopped before it wrote config.json; the bank is reused where it is
+    this run's, ``efn_jax.running.offline.check``), or config.json beside it (stopped before its first epoch)."""
     path = found.path
     if resume:
         if found.saved is None:
             raise UsageError(f"resume: nothing to resume in {path!r} (no config.json); start the run without "
                              "--resume")
         return
-    if found.saved is None and found.entries:
+    if found.saved is None and found.entries and not found.bank_alone:
         raise UsageError(f"run directory {path!r} is not empty and holds no train.py run (no config.json); pass a "
                          "new or empty --run_dir")
     if found.finished:
@@ -257,7 +272,8 @@ def grown_bank(run_dir: str, latest: int, steps) -> tuple[int, object | None]:
 
 # ----------------------------------------------------------------------------------------------- config and resume
 def write_config(config, spec, run_dir: str, record: dict) -> None:
-    """config.json: the spec's identity, the config, the command and the device (atomically)."""
+    """config.json: the spec's identity, the config as the run trains it (with what it measured on its bank), the
+    command and the device (atomically), written once per run."""
     write_json(os.path.join(run_dir, CONFIG), dict(spec.identity, config=config_lib.to_dict(config), **record))
 
 
