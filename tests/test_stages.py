@@ -11,7 +11,7 @@ from efn_jax import config as config_lib
 from efn_jax.errors import UsageError
 from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.plan import BankPlan, plan_bank
-from efn_jax.running import build, calibration, logs, offline, rundir
+from efn_jax.running import build, calibration, footprint, logs, offline, rundir
 
 CFG = config_lib.smoke()
 
@@ -19,7 +19,7 @@ CFG = config_lib.smoke()
 def fake_spec(tasks=3, sites=2, horizon=10, policy=None):
     return types.SimpleNamespace(task_ids=tuple(range(tasks)), num_task_ids=tasks, num_sites=sites, first_site=0,
                                  horizon=horizon, name="fake", identity=dict(suite="fake", env_version=0),
-                                 policy=policy)
+                                 check_shapes=lambda config, what: None, policy=policy)
 
 
 def test_the_plan_of_a_base_bank_and_of_a_demonstration_bank():
@@ -46,6 +46,27 @@ def test_prepare_reads_the_bank_to_reuse_or_collects_and_saves_one(monkeypatch):
         calls.clear()
         assert offline.prepare(CFG, spec, "dir", reuse, log=lambda line: None) == (bank, "dir")
         assert calls == want
+
+
+def test_the_plan_a_run_computed_is_the_one_every_stage_reads(monkeypatch, tmp_path):
+    """Given the bank's plan, the bank's check, its memory estimate and its collection read it and none computes it
+    again (experiment.train computes it once: tests/test_training.py counts it)."""
+    def planned_again(*args):
+        raise AssertionError("the bank's plan was computed again")
+
+    s, plan, collected = CFG.shapes, BankPlan(2), []
+    bank = bank_lib.create(4, s.token_shape, s.action_shape, s.instruction_dim, 2)
+    for module in (offline, footprint):
+        monkeypatch.setattr(module, "plan_bank", planned_again)
+    monkeypatch.setattr(offline, "collect", lambda config, spec, p: collected.append(p) or (bank, 0.5))
+    monkeypatch.setattr(offline, "save", lambda *args: None)
+    monkeypatch.setattr(offline, "require_candidates", lambda *args: None)
+    spec = fake_spec()
+    assert offline.check(CFG, spec, str(tmp_path / "bank"), plan) is False  # nothing there: to collect
+    assert footprint.offline_bank_bytes(CFG, spec, plan)["rollouts"] == 2
+    footprint.check_bank_fits(CFG, spec, available=10 ** 12, plan=plan)
+    assert offline.prepare(CFG, spec, "dir", False, log=lambda line: None, plan=plan) == (bank, "dir")
+    assert collected == [plan]
 
 
 def test_calibration_leaves_a_config_that_measures_nothing():

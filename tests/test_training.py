@@ -30,7 +30,7 @@ from efn_jax.learning.act import context
 from efn_jax.learning.reward import RunningNorm
 from efn_jax.memory import bank as bank_lib
 from efn_jax.memory.collect import run_episodes
-from efn_jax.running import experiment, offline, rundir
+from efn_jax.running import experiment, footprint, offline, rundir
 from efn_jax.running.trainer import Trainer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -231,13 +231,16 @@ def check_run_dir(run, cfg, result, logged):
 
 
 def test_train_writes_its_run_directory_and_exports(setup, tmp_path, monkeypatch):
-    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it: config.json written once.
-    The finished run then refuses a fresh start and keeps every file; a bank that cannot be used is refused before
-    anything is written."""
-    writes, write_json = [], rundir.write_json
+    """With the final evaluation skipped (eval_episodes 0), as the default suite runs it: config.json written once,
+    the bank's plan computed once. The finished run then refuses a fresh start and keeps every file; a bank that
+    cannot be used is refused before anything is written."""
+    writes, plans = [], []
+    write_json, plan_bank = rundir.write_json, experiment.plan_bank
     monkeypatch.setattr(rundir, "write_json", lambda path, data: writes.append(path) or write_json(path, data))
+    for module in (experiment, offline, footprint):
+        monkeypatch.setattr(module, "plan_bank", lambda config, spec: plans.append(1) or plan_bank(config, spec))
     cfg, result, logged = train_in_process(setup, tmp_path / "run", eval_episodes=0)
-    assert writes == [str(tmp_path / "run" / "config.json")]
+    assert writes == [str(tmp_path / "run" / "config.json")] and len(plans) == 1
     ev = check_run_dir(tmp_path / "run", cfg, result, logged)
     assert ev["skipped"] == "eval_episodes 0" and "efn" not in ev and "base" not in ev and result.eval == ev
     assert any(line.startswith("run: ") for line in logged[:2])  # where it writes, first

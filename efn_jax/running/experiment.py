@@ -14,7 +14,8 @@ An ``EnvSpec`` is everything the pipeline needs from an env family: a factory of
 ``last_success``, ``last_steps``), the frozen base policy (``efn_jax.interface.BasePolicy``), the horizon and the
 task ids. The library never imports ``envs``; the MJX suites build their spec with ``envs.spec``.
 
-``train`` is a pipeline of stages, each in the module named for what it does: every check first, before anything
+``train`` is a pipeline of stages, each in the module named for what it does: the offline bank's plan
+(``efn_jax.memory.plan``, computed once and read by every stage that sizes the bank), every check before anything
 is written (``check_run``: the run directory, ``rundir``; the bank, ``offline``; the memory, ``footprint``), then
 the offline bank (``offline.prepare``) and what the run measures on it (``calibration``), config.json, the trainer
 and its loop (``build``: resumed by ``rundir.resume``; reported by ``logs``), the epochs (``train_loop``, in chunks:
@@ -42,6 +43,7 @@ import jax
 from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.interface import EnvSpec
+from efn_jax.memory.plan import BankPlan, plan_bank
 from efn_jax.running import calibration, footprint, logs, offline, rundir, train_loop
 from efn_jax.running.build import check_groups, jit_epoch, make_loop, make_trainer
 from efn_jax.running.calibration import derive_copy_distance, derive_residual
@@ -72,20 +74,22 @@ def check_arguments(config: EFNConfig, max_minutes: float | None, chunk_steps: i
         raise UsageError(f"chunk_steps must be a positive number of actor steps, got {chunk_steps!r}")
 
 
-def check_run(config: EFNConfig, spec: EnvSpec, run_dir: str, bank_dir: str, resume: bool,
-              num_devices: int) -> tuple[rundir.Found, bool]:
+def check_run(config: EFNConfig, spec: EnvSpec, run_dir: str, bank_dir: str, resume: bool, num_devices: int,
+              plan: BankPlan | None = None) -> tuple[rundir.Found, bool]:
     """Every check a run can fail before it writes anything: the run directory (what it holds against
     ``resume``), the resumed run's config and spec, the offline bank there (its origin; whether a collection
-    fits), the training state's memory, and that the run directory can be written. Returns (what the run
-    directory holds, whether the bank directory holds the bank to reuse)."""
+    fits), the training state's memory, and that the run directory can be written. The bank is sized by ``plan``
+    (default: ``plan_bank``). Returns (what the run directory holds, whether the bank directory holds the bank to
+    reuse)."""
+    plan = plan_bank(config, spec) if plan is None else plan
     found = rundir.inspect(run_dir)
     rundir.check_start(found, resume)
     if resume:
         rundir.check_resumable(found.saved, config, spec.identity, run_dir)
         rundir.check_checkpoint(found)
     check_groups(config, spec)
-    reuse = offline.check(config, spec, bank_dir)
-    footprint.check_training_fits(config, spec, num_devices)
+    reuse = offline.check(config, spec, bank_dir, plan)
+    footprint.check_training_fits(config, spec, num_devices, plan=plan)
     rundir.check_writable(run_dir)
     return found, reuse
 
@@ -106,13 +110,14 @@ def train(config: EFNConfig, spec: EnvSpec, run_dir: str, *, bank_dir: str | Non
     returns "nonfinite"."""
     check_arguments(config, max_minutes, chunk_steps)
     main = jax.process_index() == 0  # multi-host: process 0 writes logs, evaluates and exports
-    bank_dir = bank_dir or offline.default_dir(run_dir)
-    found, reuse = check_run(config, spec, run_dir, bank_dir, resume, num_devices)
+    bank_dir, plan = bank_dir or offline.default_dir(run_dir), plan_bank(config, spec)
+    found, reuse = check_run(config, spec, run_dir, bank_dir, resume, num_devices, plan)
     record = dict(command=command, device=logs.run_device(num_devices))
     log(f"run: {os.path.abspath(run_dir)}" + (f" (resuming from checkpoint {found.checkpoint})" if resume else ""))
     with interrupts or Interrupts() as stop:
         started = time.time()
-        bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse, write=main, log=log, interrupts=stop)
+        bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse, write=main, log=log, interrupts=stop,
+                                         plan=plan)
         wall = dict(bank_s=round(time.time() - started, 1))
         config = calibration.calibrate(config, spec, bank, log)
         if main:  # the config as trained, with what it measured on the bank (a resumed run's new length, command)

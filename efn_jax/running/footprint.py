@@ -3,7 +3,7 @@ refusals of what cannot fit: the offline bank while it is collected, the trainin
 envs, the bank), and an evaluation's bank and recorded waves.
 
     footprint.check_bank_fits(config, spec)            # raises UsageError naming the size and how to shrink it
-    footprint.check_training_fits(config, spec, num_devices=1)
+    footprint.check_training_fits(config, spec, num_devices=1)    # both: plan= the bank's plan, where it is known
     footprint.check_eval_fits(config, spec, wave_envs=512, max_vol=1000, offline_rollouts=640)
 
 Every check compares with ``available_memory()`` (a device's free memory, or the host's on the CPU) unless given
@@ -20,7 +20,7 @@ from efn_jax.config import EFNConfig
 from efn_jax.errors import UsageError
 from efn_jax.learning.sharding import tree_nbytes
 from efn_jax.memory import bank as bank_lib
-from efn_jax.memory.plan import plan_bank
+from efn_jax.memory.plan import BankPlan, plan_bank
 
 FIT_FRACTION = 0.8  # the share of the available memory a suggested smaller size may take
 
@@ -68,16 +68,16 @@ def _largest_fitting(current: int, need_of, available: int) -> int:
 
 
 # ----------------------------------------------------------------------------------------------- offline bank
-def offline_bank_bytes(config: EFNConfig, spec) -> dict:
-    """The device memory ``offline_bank.collect`` needs, by arithmetic (nothing is built): ``bank``, the bytes of
-    the bank it creates (``bank.estimate_bytes``); ``recorded``, the bytes of the rollouts it records at once
-    ([n, horizon, L, C] float32 tokens and two [n, horizon, T_a, D_a] latent actions: the base policy's ``n``
-    rollouts, or one wave of demonstrations); ``peak``, what is held at once: for base rollouts the recorded
-    rollouts and the bank twice (``append_episodes`` fills a copy of the empty bank), at least the recorded frames
-    twice while they are collected (stacked by the scan, then transposed); for demonstrations the bank (filled in
-    place) and three waves (the last one's, and the next one's stacked and transposed). The envs' own state comes
-    on top."""
-    plan, s, horizon = plan_bank(config, spec), config.shapes, spec.horizon
+def offline_bank_bytes(config: EFNConfig, spec, plan: BankPlan | None = None) -> dict:
+    """The device memory ``offline.collect`` needs for ``plan`` (default: ``plan_bank``), by arithmetic (nothing is
+    built): ``bank``, the bytes of the bank it creates (``bank.estimate_bytes``); ``recorded``, the bytes of the
+    rollouts it records at once ([n, horizon, L, C] float32 tokens and two [n, horizon, T_a, D_a] latent actions:
+    the base policy's ``n`` rollouts, or one wave of demonstrations); ``peak``, what is held at once: for base
+    rollouts the recorded rollouts and the bank twice (``append_episodes`` fills a copy of the empty bank), at least
+    the recorded frames twice while they are collected (stacked by the scan, then transposed); for demonstrations
+    the bank (filled in place) and three waves (the last one's, and the next one's stacked and transposed). The
+    envs' own state comes on top."""
+    plan, s, horizon = plan_bank(config, spec) if plan is None else plan, config.shapes, spec.horizon
     bank = bank_lib.estimate_bytes(plan.slots * horizon, s.token_shape, s.action_shape, s.instruction_dim,
                                    plan.slots, num_tasks=spec.num_task_ids)
     recorded = plan.envs_at_once * horizon * step_bytes(config)
@@ -92,12 +92,12 @@ def step_bytes(config: EFNConfig) -> int:
     return 4 * (s.num_tokens * s.token_dim + 2 * s.action_tokens * s.action_dim)
 
 
-def check_bank_fits(config: EFNConfig, spec, available: int | None = None) -> None:
-    """Refuses, in one line and before anything is built, an offline bank whose collection needs more memory than
-    ``available`` bytes (default: ``available_memory()``; not checked where unknown): its size, the memory there
-    is, and how to shrink it."""
+def check_bank_fits(config: EFNConfig, spec, available: int | None = None, plan: BankPlan | None = None) -> None:
+    """Refuses, in one line and before anything is built, an offline bank (``plan``, default ``plan_bank``) whose
+    collection needs more memory than ``available`` bytes (default: ``available_memory()``; not checked where
+    unknown): its size, the memory there is, and how to shrink it."""
     available, where = _available(available)
-    need = offline_bank_bytes(config, spec)
+    need = offline_bank_bytes(config, spec, plan)
     if available is None or need["peak"] <= available:
         return
     b = config.bank
@@ -118,12 +118,12 @@ def check_bank_fits(config: EFNConfig, spec, available: int | None = None) -> No
 
 
 # ----------------------------------------------------------------------------------------------- training
-def training_bytes(config: EFNConfig, spec, num_devices: int = 1) -> dict:
+def training_bytes(config: EFNConfig, spec, num_devices: int = 1, plan: BankPlan | None = None) -> dict:
     """The training state one device holds, by shape inference (``jax.eval_shape`` of ``Trainer.init`` on an
     abstract bank: nothing is allocated): ``replay``, its replay buffers; ``envs``, the rest of its groups'
     carries (the envs' state, their observations and retrieval, the growth record, the networks and optimizer
-    states); ``bank``, the offline bank; ``total``. Also ``per_transition``, the bytes of one replay entry, and
-    ``per_env``, the bytes ``envs`` takes per env."""
+    states); ``bank``, the offline bank (``plan``, default ``plan_bank``); ``total``. Also ``per_transition``, the
+    bytes of one replay entry, and ``per_env``, the bytes ``envs`` takes per env."""
     from efn_jax.running.parallel import group_config
     from efn_jax.running.trainer import Trainer, teacher_for
 
@@ -134,7 +134,7 @@ def training_bytes(config: EFNConfig, spec, num_devices: int = 1) -> dict:
         trainer = Trainer(one, spec.make_env(n), spec.policy, horizon=spec.horizon, teacher=teacher_for(one, spec))
     except ValueError as e:  # sizes that do not split, a teacher the spec lacks
         raise UsageError(str(e)) from None
-    need, s = offline_bank_bytes(config, spec), config.shapes
+    need, s = offline_bank_bytes(config, spec, plan), config.shapes
     bank = jax.eval_shape(lambda: bank_lib.create(need["rows"], s.token_shape, s.action_shape, s.instruction_dim,
                                                   need["slots"], num_tasks=spec.num_task_ids))
     carry = jax.eval_shape(trainer.init, jax.random.key(0), bank)
@@ -146,14 +146,15 @@ def training_bytes(config: EFNConfig, spec, num_devices: int = 1) -> dict:
                 per_env=envs // max(1, groups * n))
 
 
-def check_training_fits(config: EFNConfig, spec, num_devices: int = 1, available: int | None = None) -> None:
+def check_training_fits(config: EFNConfig, spec, num_devices: int = 1, available: int | None = None,
+                        plan: BankPlan | None = None) -> None:
     """Refuses, in one line and before anything is allocated, a training state (``training_bytes``) that takes more
     than the memory available on one device, naming its parts and how to shrink them to ``FIT_FRACTION`` of that
     memory (``_training_shrink``)."""
     available, where = _available(available)
     if available is None:
         return
-    need = training_bytes(config, spec, num_devices)
+    need = training_bytes(config, spec, num_devices, plan)
     if need["total"] <= available:
         return
     s, t = config.sac, config.train

@@ -2,9 +2,10 @@
 whether the one on disk can be reused, and its collection with a progress bar.
 
     bank_dir = offline.default_dir(run_dir)                     # <run_dir>/bank
-    reuse = offline.check(config, spec, bank_dir)               # refuses a foreign or mismatched bank, or one that
-    bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse)   # cannot fit; then loads or collects it
-    bank, bank_dir = offline.offline_bank(config, spec, bank_dir)     # the two at once
+    plan = plan_bank(config, spec)                              # what it holds (efn_jax.memory.plan)
+    reuse = offline.check(config, spec, bank_dir, plan)         # refuses a foreign or mismatched bank, or one that
+    bank, bank_dir = offline.prepare(config, spec, bank_dir, reuse, plan=plan)   # cannot fit; then loads or collects
+    bank, bank_dir = offline.offline_bank(config, spec, bank_dir)   # the two at once, the plan computed there
 
 A bank directory holds ``efn_jax.memory.bank_io``'s layout and ``origin.json`` (``bank_origin``), written together into
 a temporary directory that is renamed into place: an interrupted collection or save leaves no bank behind.
@@ -86,10 +87,11 @@ def _read_origin(bank_dir: str) -> dict | None:
         raise UsageError(f"{path!r} cannot be read ({e}); remove the bank directory to collect it again") from None
 
 
-def check(config: EFNConfig, spec, bank_dir: str) -> bool:
+def check(config: EFNConfig, spec, bank_dir: str, plan: BankPlan | None = None) -> bool:
     """Whether ``bank_dir`` holds this config's and spec's bank to reuse (True) or one must be collected there
     (False); refuses, in one line and before anything is built, a bank of another origin, a non-empty directory
-    holding no bank, and a collection of the wrong shapes or that cannot fit in memory."""
+    holding no bank, and a collection of the wrong shapes or that cannot fit in memory (that of ``plan``, default
+    ``plan_bank``)."""
     if os.path.exists(os.path.join(bank_dir, bank_io.META_FILE)):
         saved, origin = _read_origin(bank_dir), bank_origin(config, spec)
         if saved is not None and saved != origin:
@@ -104,7 +106,7 @@ def check(config: EFNConfig, spec, bank_dir: str) -> bool:
     if os.path.exists(bank_dir) and not os.path.isdir(bank_dir):
         raise UsageError(f"bank directory {bank_dir!r} is a file; pass another --bank_dir")
     spec.check_shapes(config, f"config {config.name!r}")
-    footprint.check_bank_fits(config, spec)
+    footprint.check_bank_fits(config, spec, plan=plan)
     return False
 
 
@@ -137,8 +139,8 @@ def collect(config: EFNConfig, spec, plan: BankPlan | None = None, progress: boo
     per task, by site), with free slots for the policy's own successes when the bank grows in training (the success
     rate is then the demonstrations', 1). ``progress``: a progress bar (the decisions collected, or the
     demonstrations stored) on stderr."""
-    footprint.check_bank_fits(config, spec)
-    plan = plan or plan_bank(config, spec)
+    plan = plan_bank(config, spec) if plan is None else plan
+    footprint.check_bank_fits(config, spec, plan=plan)
     seed = config.train.seed + OFFLINE_STREAM
     if plan.demos is not None:
         bar = _bar(plan.rollouts, "demo", "bank: demonstrations") if progress else None
@@ -169,28 +171,29 @@ def collect(config: EFNConfig, spec, plan: BankPlan | None = None, progress: boo
 
 
 def offline_bank(config: EFNConfig, spec, bank_dir: str | None = None, *, write: bool = True,
-                 log: Callable = print, interrupts=None):
+                 log: Callable = print, interrupts=None, plan: BankPlan | None = None):
     """(bank, its directory): loaded from ``bank_dir`` when it holds the bank this config and spec collect (its
     ``origin.json``), else collected and saved there with its origin (unless ``write`` is False: the processes
     other than 0 of a multi-host run build the same bank and do not save it). ``bank_dir`` defaults to
     ``shared_dir``. A bank of another origin there is refused. ``interrupts`` (``efn_jax.running.interrupts``): a signal
-    that ends the run while the bank is saved removes the half-written copy."""
+    that ends the run while the bank is saved removes the half-written copy. ``plan``: the bank's ``BankPlan``
+    (default: ``plan_bank``)."""
     bank_dir = bank_dir or shared_dir(config, spec)
-    return prepare(config, spec, bank_dir, check(config, spec, bank_dir), write=write, log=log,
-                   interrupts=interrupts)
+    return prepare(config, spec, bank_dir, check(config, spec, bank_dir, plan), write=write, log=log,
+                   interrupts=interrupts, plan=plan)
 
 
 def prepare(config: EFNConfig, spec, bank_dir: str, reuse: bool, *, write: bool = True, log: Callable = print,
-            interrupts=None):
+            interrupts=None, plan: BankPlan | None = None):
     """(bank, its directory) once ``check`` has passed and said whether to ``reuse`` the bank ``bank_dir`` holds:
-    that bank, or one collected (``plan_bank``) and saved there (``offline_bank``'s ``write`` and
-    ``interrupts``)."""
+    that bank, or one collected as ``plan`` says (default: ``plan_bank``) and saved there (``offline_bank``'s
+    ``write`` and ``interrupts``)."""
     if reuse:
         bank = load(config, bank_dir)
         log(f"bank: reusing {bank_dir} ({int(bank_lib.num_rollouts(bank))} rollouts, "
             f"{int(bank_lib.num_rows(bank))} steps)")
     else:
-        plan = plan_bank(config, spec)
+        plan = plan_bank(config, spec) if plan is None else plan
         what = "site demonstrations" if plan.demos is not None else f"{plan.rollouts} base rollouts"
         log(f"bank: collecting {what} of up to {spec.horizon} decisions into {bank_dir} (the first steps include "
             "compilation)")
