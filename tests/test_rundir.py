@@ -107,6 +107,15 @@ def test_a_resumed_run_must_match_naming_what_differs(tmp_path):
         rundir.check_resumable(saved, CFG, dict(IDENTITY, suite="long"), "r")
 
 
+def test_a_resumed_run_derives_its_residual_scale_again_but_keeps_its_bound(tmp_path):
+    """The latent scale the saved run derived is not compared (the resumed run derives it again from its bound and
+    bank); the bound is."""
+    saved = dict(IDENTITY, config=config_lib.to_dict(CFG.replace(network=dict(residual_scale=0.17))))
+    rundir.check_resumable(saved, CFG, IDENTITY, "r")
+    with pytest.raises(UsageError, match=r"config differs .*\(network\.residual_bound 0\.125 -> 0\.5\)"):
+        rundir.check_resumable(saved, CFG.replace(network=dict(residual_bound=0.5)), IDENTITY, "r")
+
+
 def test_resume_keeps_the_rows_up_to_its_checkpoint_and_the_partial_row_there():
     rows = [dict(epoch=1, env_steps=40), dict(epoch=2, env_steps=80),
             dict(epoch=3, env_steps=96, partial=dict(steps=2, seconds=1.0))]
