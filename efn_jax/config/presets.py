@@ -95,7 +95,11 @@ SITE_ACTOR_WARMUP = 2048
 # ``sites`` widens it over about the env steps a 3-minute run of 1024 envs takes; ``sites_cpu`` over its whole run
 SITE_RANGE_START = 0.25
 SITE_RANGE_STEPS = 500_000
-SITE_LOG_STD_MAX = -1.4  # pre-tanh std <= 0.25 (a quarter of the range)
+# The exploration std may reach twice its target and no more: the temperature's pull for entropy moves the log std
+# by the optimizer's step however small alpha becomes, so the std rises to whatever bound it has; at a quarter of
+# the range the executed noise outweighs the correction the actor has learned, and at the target itself the
+# entropy target is out of reach and alpha grows until it shrinks the mean (bench/results/site_learning/README.md)
+SITE_LOG_STD_MAX = math.log(2 * SITE_EXPLORATION_STD)
 
 
 def sites() -> EFNConfig:
